@@ -1,0 +1,3 @@
+"""The `hilobc` command line."""
+def main() -> None:
+    raise SystemExit("not yet")

@@ -1,0 +1,250 @@
+"""The route plan: the desired path, the desired speed profile and the geometric quantities the
+takeover trigger needs.
+
+The desired path is the ego's planned lane sequence (a list of :class:`sim.network.Leg`) sampled
+every ``ds`` metres along lane centre lines. A lane change between consecutive legs is a smooth
+lateral blend (smoothstep) over ``blend`` metres, placed on the roads where both lanes exist.
+
+Quantities (all SI units):
+
+* ``s``: arc length along the desired path [m], the route-relative position;
+* ``lateral``: signed distance of a point from the path, positive to the right [m];
+* desired speed ``v*(s)`` [m/s]: the lane speed limit, capped so that lateral acceleration on
+  curves stays below :data:`A_LAT_MAX`, and smoothed backwards so the ego can brake into
+  curves at :data:`B_PLAN` (it ignores traffic and lights; the world adds those);
+* distance to the nearest obstacle along a trajectory [m]: the bumper-to-bumper distance along
+  the trajectory to the first vehicle whose footprint enters a corridor of the ego's width.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from highway_env.road.road import RoadNetwork
+
+from sim.network import Leg
+
+A_LAT_MAX = 2.5
+"""Comfortable lateral acceleration for the speed profile [m/s^2]."""
+B_PLAN = 2.0
+"""Deceleration the profile plans with before curves [m/s^2]."""
+VEHICLE_LENGTH = 5.0
+VEHICLE_WIDTH = 2.0
+
+
+def _smoothstep(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return x * x * (3 - 2 * x)
+
+
+@dataclass(frozen=True)
+class PathPoint:
+    """A point of the desired path."""
+
+    x: float
+    y: float
+    heading: float
+    """Path direction [rad], highway-env convention."""
+    speed: float
+    """Desired speed v*(s) [m/s]."""
+
+
+class RoutePlan:
+    """The desired path of one route, with projection and look-ahead queries."""
+
+    def __init__(
+        self,
+        net: RoadNetwork,
+        legs: list[Leg],
+        ds: float = 1.0,
+        blend: float = 50.0,
+    ) -> None:
+        if not legs:
+            raise ValueError("a route plan needs at least one leg")
+        self.legs = legs
+        self.ds = ds
+        pts: list[np.ndarray] = []
+        leg_of: list[int] = []
+        lon_of: list[float] = []
+        for i, leg in enumerate(legs):
+            lane = net.get_lane(leg.lane)
+            last = i == len(legs) - 1
+            n = max(1, int(math.ceil((leg.lon1 - leg.lon0) / ds - 1e-9)))
+            lons = leg.lon0 + (leg.lon1 - leg.lon0) * np.arange(n + (1 if last else 0)) / n
+            for lon in lons:
+                pts.append(lane.position(float(lon), 0.0))
+                leg_of.append(i)
+                lon_of.append(float(lon))
+        P = np.array(pts, dtype=np.float64)
+        leg_arr = np.array(leg_of)
+        lon_arr = np.array(lon_of)
+        # Lane-change blends, as a lateral displacement toward the target lane's centre line.
+        for i in range(len(legs) - 1):
+            a, b = legs[i].lane, legs[i + 1].lane
+            if a[2] == b[2]:
+                continue
+            same_road = a[:2] == b[:2]
+            if not same_road and a[1] != b[0]:
+                continue
+            s_b = int(np.argmax(leg_arr == i + 1))  # first sample of leg i+1
+            prev_ok = _has_lane(net, a[:2], b[2])
+            next_ok = _has_lane(net, b[:2], a[2])
+            half = int(blend / ds / 2)
+            lo, hi = s_b - half, s_b + half
+            if not prev_ok:
+                lo, hi = s_b, s_b + 2 * half
+            elif not next_ok:
+                lo, hi = s_b - 2 * half, s_b
+            lo, hi = max(lo, 0), min(hi, len(P) - 1)
+            w = _smoothstep((np.arange(lo, hi) - lo) / max(hi - lo, 1))
+            for j, wj in zip(range(lo, hi), w, strict=True):
+                road = legs[leg_arr[j]].lane[:2]
+                pa = net.get_lane((*road, a[2])).position(lon_arr[j], 0.0)
+                pb = net.get_lane((*road, b[2])).position(lon_arr[j], 0.0)
+                P[j] = (1 - wj) * pa + wj * pb
+        # Drop duplicate points (lane junctions) so headings are well defined.
+        keep = np.ones(len(P), dtype=bool)
+        keep[1:] = np.linalg.norm(np.diff(P, axis=0), axis=1) > 1e-3
+        P, leg_arr = P[keep], leg_arr[keep]
+        seg = np.diff(P, axis=0)
+        seglen = np.linalg.norm(seg, axis=1)
+        self.points = P
+        self.s = np.concatenate([[0.0], np.cumsum(seglen)])
+        self.length = float(self.s[-1])
+        hd = np.arctan2(seg[:, 1], seg[:, 0])
+        self.heading = np.concatenate([hd, hd[-1:]])
+        self.leg_index = leg_arr
+        # Curvature and speed profile.
+        dh = np.angle(np.exp(1j * np.diff(self.heading)))
+        kappa = np.zeros(len(P))
+        kappa[1:] = np.abs(dh) / np.maximum(seglen, 1e-6)
+        kappa = np.convolve(kappa, np.ones(5) / 5, mode="same")
+        limits = np.array([net.get_lane(legs[i].lane).speed_limit for i in leg_arr])
+        v = np.minimum(limits, np.sqrt(A_LAT_MAX / np.maximum(kappa, 1e-6)))
+        for j in range(len(v) - 2, -1, -1):
+            v[j] = min(v[j], math.sqrt(v[j + 1] ** 2 + 2 * B_PLAN * seglen[j]))
+        self.speed = v
+        self.curvature = kappa
+        self.leg_s0 = np.array(
+            [
+                self.s[int(np.argmax(leg_arr == i))] if np.any(leg_arr == i) else np.nan
+                for i in range(len(legs))
+            ]
+        )
+
+    # -- queries -----------------------------------------------------------------------------
+
+    def index(self, s: float) -> int:
+        """Sample index at (or just before) arc length ``s``."""
+        return int(np.clip(np.searchsorted(self.s, s, side="right") - 1, 0, len(self.s) - 1))
+
+    def point(self, s: float) -> PathPoint:
+        """The desired path point at arc length ``s`` (linear interpolation)."""
+        s = float(np.clip(s, 0.0, self.length))
+        i = self.index(s)
+        j = min(i + 1, len(self.s) - 1)
+        t = 0.0 if j == i else (s - self.s[i]) / (self.s[j] - self.s[i])
+        p = (1 - t) * self.points[i] + t * self.points[j]
+        return PathPoint(float(p[0]), float(p[1]), float(self.heading[i]), float(self.speed[i]))
+
+    def desired_speed(self, s: float) -> float:
+        """The plan's desired speed at ``s`` [m/s] (no traffic, no lights)."""
+        return float(self.speed[self.index(s)])
+
+    def locate(
+        self,
+        position: np.ndarray,
+        s_hint: float | None = None,
+        window: tuple[float, float] = (-15.0, 40.0),
+    ) -> tuple[float, float]:
+        """Project ``position`` on the path: ``(s, lateral)``.
+
+        With ``s_hint`` only the window around it is searched, so routes that pass near
+        themselves (roundabouts, loops) cannot make progress jump.
+        """
+        if s_hint is None:
+            lo, hi = 0, len(self.s) - 1
+        else:
+            lo = self.index(s_hint + window[0])
+            hi = min(self.index(s_hint + window[1]) + 1, len(self.s) - 1)
+        P = self.points[lo : hi + 1]
+        d2 = np.sum((P - position) ** 2, axis=1)
+        k = int(np.argmin(d2))
+        i = lo + k
+        # Refine on the adjacent segment.
+        best_s, best_lat, best_d = self.s[i], 0.0, math.inf
+        for a in (i - 1, i):
+            if a < 0 or a + 1 >= len(self.points):
+                continue
+            p0, p1 = self.points[a], self.points[a + 1]
+            seg = p1 - p0
+            L2 = float(seg @ seg)
+            t = float(np.clip((position - p0) @ seg / L2, 0.0, 1.0)) if L2 > 0 else 0.0
+            q = p0 + t * seg
+            d = float(np.linalg.norm(position - q))
+            if d < best_d:
+                cross = seg[0] * (position[1] - p0[1]) - seg[1] * (position[0] - p0[0])
+                best_s = self.s[a] + t * math.sqrt(L2)
+                best_lat = math.copysign(d, cross) if d > 0 else 0.0
+                best_d = d
+        if best_d == math.inf:
+            best_lat = float(math.sqrt(d2[k]))
+        return float(best_s), float(best_lat)
+
+    def samples_ahead(self, s: float, horizon: float) -> tuple[np.ndarray, np.ndarray]:
+        """Path points and their arc lengths in ``[s, s + horizon]``."""
+        i, j = self.index(s), self.index(s + horizon) + 1
+        return self.points[i:j], self.s[i:j]
+
+
+def _has_lane(net: RoadNetwork, road: tuple[str, str], lane_id: int) -> bool:
+    return lane_id < len(net.graph[road[0]][road[1]])
+
+
+def nearest_obstacle_along(
+    traj: np.ndarray,
+    traj_s: np.ndarray,
+    obstacles: np.ndarray,
+    corridor: float = VEHICLE_WIDTH,
+) -> float:
+    """Bumper-to-bumper distance [m] along a trajectory (points ``traj`` at arc lengths
+    ``traj_s``, starting at the ego's centre) to the first obstacle centre within
+    ``corridor`` of it laterally; ``inf`` if none. Obstacles are (N, 2) world centres."""
+    if len(obstacles) == 0 or len(traj) == 0:
+        return math.inf
+    d = np.linalg.norm(obstacles[:, None, :] - traj[None, :, :], axis=2)  # (N, M)
+    hits = d < corridor
+    if not hits.any():
+        return math.inf
+    first = np.where(hits.any(axis=1), hits.argmax(axis=1), -1)
+    along = traj_s[first[first >= 0]] - traj_s[0]
+    return float(max(0.0, along.min() - VEHICLE_LENGTH))
+
+
+def constant_turn_trajectory(
+    x: float,
+    y: float,
+    heading: float,
+    speed: float,
+    yaw_rate: float,
+    horizon_s: float = 4.0,
+    min_length: float = 20.0,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ego's current trajectory: constant speed and yaw rate over ``horizon_s`` seconds (at
+    least ``min_length`` metres, so a stopped ego still looks ahead), sampled every metre.
+    Returns points and arc lengths."""
+    v = max(speed, 1e-3)
+    length = max(v * horizon_s, min_length)
+    d = np.arange(0.0, length + 1e-9, 1.0)
+    k = yaw_rate / v  # path curvature [1/m]
+    h = heading + k * d
+    if abs(k) < 1e-5:
+        px = x + d * math.cos(heading)
+        py = y + d * math.sin(heading)
+    else:
+        R = 1.0 / k
+        px = x + R * (np.sin(h) - math.sin(heading))
+        py = y - R * (np.cos(h) - math.cos(heading))
+    return np.stack([px, py], axis=1), d

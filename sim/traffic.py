@@ -1,0 +1,310 @@
+"""Vehicles and background traffic: the ego, light-aware IDM/MOBIL traffic, and its spawner.
+
+Background traffic is highway-env's :class:`IDMVehicle` (IDM longitudinal, MOBIL lane changes),
+extended in two ways: it stops for red and yellow lights at stop lines (a yellow light only if it
+can still stop comfortably), and it yields at roundabout entries. Both act as a virtual stopped
+leader in the IDM law, so the car model itself is unchanged.
+
+All vehicles find their lane through the route's :class:`sim.network.LaneGrid` instead of
+highway-env's scan over every lane of the network (the same answer, for nearby lanes only).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+import numpy as np
+from highway_env.road.road import Road
+from highway_env.vehicle.behavior import IDMVehicle
+from highway_env.vehicle.kinematics import Vehicle
+
+from sim.network import Intersection, LaneGrid, NetBuilder, YieldPoint
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+
+class TrafficRoad(Road):
+    """A highway-env Road with a lane grid, lights and yield points attached, and a neighbour
+    search that prefilters by distance (same result: vehicles beyond 150 m are never leaders)."""
+
+    def __init__(self, builder: NetBuilder, np_random: np.random.RandomState) -> None:
+        super().__init__(
+            network=builder.net,
+            vehicles=[],
+            np_random=np_random,
+            record_history=False,
+            neighbour_vehicles_connected_lanes=True,
+        )
+        self.grid = LaneGrid(builder.net)
+        self.builder = builder
+        self.time = 0.0
+        self.light_of: dict[tuple[str, str], Intersection] = {
+            ap: inter for inter in builder.intersections for ap in inter.approaches
+        }
+        self.yield_of: dict[tuple[str, str], YieldPoint] = {y.entry: y for y in builder.yields}
+        self._prev: dict[str, list[tuple[str, int]]] = {}
+        for a, tos in builder.net.graph.items():
+            for b in tos:
+                self._prev.setdefault(b, []).append((a, len(tos[b])))
+
+    def light_state(self, road: tuple[str, str]) -> str | None:
+        inter = self.light_of.get(road)
+        return inter.state(road, self.time) if inter else None
+
+    def neighbour_vehicles(self, vehicle, lane_index=None):  # type: ignore[override]
+        lane_index = lane_index or vehicle.lane_index
+        if not lane_index:
+            return None, None
+        net = self.network
+        lane = net.get_lane(lane_index)
+        s = lane.local_coordinates(vehicle.position)[0]
+        _from, _to, _id = lane_index
+        offsets = [(lane, 0.0)]
+        for nxt in net.graph.get(_to, {}).values():
+            offsets.append((nxt[_id] if _id < len(nxt) else nxt[0], lane.length))
+        for a, n in self._prev.get(_from, []):
+            prev_lanes = net.graph[a][_from]
+            pl = prev_lanes[_id] if _id < n else prev_lanes[0]
+            offsets.append((pl, -pl.length))
+        s_front = s_rear = None
+        v_front = v_rear = None
+        px, py = vehicle.position
+        for v in self.vehicles:
+            if v is vehicle:
+                continue
+            dx, dy = v.position[0] - px, v.position[1] - py
+            if dx * dx + dy * dy > 150.0 * 150.0:
+                continue
+            for search_lane, off in offsets:
+                s_v, lat_v = search_lane.local_coordinates(v.position)
+                if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
+                    continue
+                s_v += off
+                if s <= s_v and (s_front is None or s_v <= s_front):
+                    s_front, v_front = s_v, v
+                if s_v < s and (s_rear is None or s_v > s_rear):
+                    s_rear, v_rear = s_v, v
+                break
+        return v_front, v_rear
+
+
+class _GridLaneMixin:
+    """Lane lookup through the road's LaneGrid; speed never goes negative (no reversing)."""
+
+    def on_state_update(self) -> None:  # type: ignore[override]
+        road = self.road  # type: ignore[attr-defined]
+        if road:
+            self.lane_index = road.grid.closest(self.position, self.heading)  # type: ignore[attr-defined]
+            self.lane = road.network.get_lane(self.lane_index)  # type: ignore[attr-defined]
+
+
+class EgoVehicle(_GridLaneMixin, Vehicle):
+    """The ego car: a kinematic bicycle driven by (acceleration, steering) from our action."""
+
+    MAX_SPEED = 40.0
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0.0:
+            self.speed = 0.0
+
+
+class BackgroundVehicle(_GridLaneMixin, IDMVehicle):
+    """IDM/MOBIL traffic that obeys traffic lights and yields at roundabout entries."""
+
+    STOP_BUFFER = 1.5
+    """Distance short of the stop line where the front bumper stops [m]."""
+    YIELD_GAP_S = 2.5
+    """Critical time gap for entering a roundabout [s]."""
+
+    def act(self, action=None) -> None:  # type: ignore[override]
+        if self.crashed:
+            return
+        super().act()
+        road: TrafficRoad = self.road  # type: ignore[assignment]
+        key = self.lane_index[:2]
+        lane = self.lane
+        lon = lane.local_coordinates(self.position)[0]
+        gap = None
+        light = road.light_state(key)
+        if light in ("red", "yellow"):
+            d = lane.length - lon - self.LENGTH / 2 - self.STOP_BUFFER
+            can_stop = d > self.speed**2 / (2 * 4.0) - 0.5
+            if light == "red" and d > -1.0 or light == "yellow" and can_stop:
+                gap = max(d, 0.1)
+        yp = road.yield_of.get(key)
+        if yp is not None and self.speed < 12:
+            d = lane.length - lon - self.LENGTH / 2
+            if d > -0.5 and _ring_busy(road, yp, self):
+                gap = max(d, 0.1) if gap is None else min(gap, max(d, 0.1))
+        if gap is not None:
+            a_stop = self._idm_to_stopped(gap)
+            self.action["acceleration"] = float(
+                np.clip(min(self.action["acceleration"], a_stop), -self.ACC_MAX, self.ACC_MAX)
+            )
+
+    def _idm_to_stopped(self, gap: float) -> float:
+        v = max(self.speed, 0.0)
+        v0 = max(self.target_speed, 1.0)
+        ab = -self.COMFORT_ACC_MAX * self.COMFORT_ACC_MIN
+        s_star = 2.0 + v * 1.0 + v * v / (2 * math.sqrt(ab))
+        return self.COMFORT_ACC_MAX * (1 - (v / v0) ** self.DELTA - (s_star / gap) ** 2)
+
+    def step(self, dt: float) -> None:
+        super().step(dt)
+        if self.speed < 0.0:
+            self.speed = 0.0
+
+
+def _ring_busy(road: TrafficRoad, yp: YieldPoint, me: Vehicle | None) -> bool:
+    """Whether a vehicle on the ring will reach the merge point within the critical gap."""
+    mp = yp.merge_point
+    for v in road.vehicles:
+        if v is me or v.lane_index[:2] not in yp.circle_upstream:
+            continue
+        d = float(np.linalg.norm(v.position - mp))
+        if d < 6.0 or d < BackgroundVehicle.YIELD_GAP_S * max(v.speed, 3.0):
+            # Only vehicles still upstream of the merge point count.
+            lane = v.lane
+            lon = lane.local_coordinates(v.position)[0]
+            if v.lane_index[:2] == yp.circle_upstream[-1] or lon < lane.length:
+                return True
+    return False
+
+
+class TrafficManager:
+    """Keeps background traffic around the ego: seeds it at reset, removes vehicles that fall far
+    behind, leave the network or crash, and refills from network sources and far lanes.
+
+    ``density`` is vehicles per km per lane on highway roads (urban roads get 60 %);
+    ``max_vehicles`` caps the count (the benchmark fixes it at 10/30/50).
+    """
+
+    RADIUS = 220.0
+    """Traffic is kept within this distance of the ego [m]."""
+    MIN_SPAWN_DIST = 70.0
+    """New vehicles appear at least this far from the ego (out of the near camera range) [m]."""
+
+    def __init__(
+        self,
+        road: TrafficRoad,
+        rng: np.random.Generator,
+        density: float,
+        max_vehicles: int = 40,
+        urban_factor: float = 0.6,
+    ) -> None:
+        self.road = road
+        self.rng = rng
+        self.density = density
+        self.max_vehicles = max_vehicles
+        self.urban_factor = urban_factor
+        self._lanes = road.grid.lanes
+        self._next_id = 0
+
+    def _lane_density(self, road_key: tuple[str, str]) -> float:
+        kind = self.road.builder.road_kind[road_key]
+        f = 1.0 if kind == "highway" else self.urban_factor
+        return self.density * f / 1000.0
+
+    def background(self) -> list[Vehicle]:
+        return [v for v in self.road.vehicles if isinstance(v, BackgroundVehicle)]
+
+    def _free(self, pos: np.ndarray, min_gap: float = 12.0) -> bool:
+        return all(np.linalg.norm(v.position - pos) >= min_gap for v in self.road.vehicles)
+
+    def _spawn(
+        self, idx: tuple[str, str, int], lon: float, speed: float | None = None
+    ) -> BackgroundVehicle | None:
+        lane = self.road.network.get_lane(idx)
+        pos = lane.position(lon, 0.0)
+        if not self._free(pos):
+            return None
+        limit = lane.speed_limit
+        target = float(limit * self.rng.uniform(0.75, 1.0))
+        v = BackgroundVehicle(
+            self.road,
+            pos,
+            heading=lane.heading_at(lon),
+            speed=float(speed if speed is not None else target * self.rng.uniform(0.7, 1.0)),
+            target_lane_index=idx,
+            target_speed=target,
+        )
+        v.lane_index, v.lane = idx, lane
+        # A random onward route, so junction traffic spreads over all exits.
+        dest = self._random_destination(idx)
+        if dest is not None:
+            v.plan_route_to(dest)
+        v.randomize_behavior()
+        self.road.vehicles.append(v)
+        self._next_id += 1
+        return v
+
+    def _random_destination(self, idx: tuple[str, str, int]) -> str | None:
+        graph = self.road.network.graph
+        node = idx[1]
+        for _ in range(int(self.rng.integers(1, 5))):
+            nxt = list(graph.get(node, {}).keys())
+            if not nxt:
+                break
+            node = str(nxt[int(self.rng.integers(len(nxt)))])
+        return node if node != idx[1] else None
+
+    def populate(self, ego_pos: np.ndarray, ego_lane_key: tuple[str, str]) -> None:
+        """Seed traffic on every lane within RADIUS of the ego, Poisson-spaced by density."""
+        candidates: list[tuple[float, tuple[str, str, int], float]] = []
+        for idx, lane in self._lanes:
+            rate = self._lane_density(idx[:2])
+            if rate <= 0:
+                continue
+            lon = float(self.rng.exponential(1.0 / rate))
+            while lon < lane.length:
+                pos = lane.position(lon, 0.0)
+                d = float(np.linalg.norm(pos - ego_pos))
+                if 20.0 < d < self.RADIUS and not (idx[:2] == ego_lane_key and d < 30.0):
+                    candidates.append((float(self.rng.random()), idx, lon))
+                lon += float(self.rng.exponential(1.0 / rate)) + 10.0
+        candidates.sort()
+        for _, idx, lon in candidates:
+            if len(self.background()) >= self.max_vehicles:
+                break
+            self._spawn(idx, lon)
+
+    def update(self, ego: Vehicle, keep: Callable[[Vehicle], bool] | None = None) -> None:
+        """Despawn far, finished or crashed traffic and refill toward the target count."""
+        ego_pos = ego.position
+        kept = []
+        for v in self.road.vehicles:
+            if v is ego or not isinstance(v, BackgroundVehicle):
+                kept.append(v)
+                continue
+            far = np.linalg.norm(v.position - ego_pos) > self.RADIUS + 30.0
+            lane = v.lane
+            lon, lat = lane.local_coordinates(v.position)
+            off_end = lon > lane.length + 2.0 and not self.road.network.graph.get(v.lane_index[1])
+            lost = abs(lat) > 6.0
+            if far or off_end or lost or v.crashed:
+                continue
+            kept.append(v)
+        self.road.vehicles = kept
+        # Refill: sample lanes within RADIUS but beyond MIN_SPAWN_DIST.
+        target = self._target_count(ego_pos)
+        tries = 0
+        while len(self.background()) < target and tries < 6:
+            tries += 1
+            idx, lane = self._lanes[int(self.rng.integers(len(self._lanes)))]
+            if self._lane_density(idx[:2]) <= 0:
+                continue
+            lon = float(self.rng.uniform(0.0, lane.length))
+            d = float(np.linalg.norm(lane.position(lon, 0.0) - ego_pos))
+            if self.MIN_SPAWN_DIST < d < self.RADIUS:
+                self._spawn(idx, lon)
+
+    def _target_count(self, ego_pos: np.ndarray) -> int:
+        total = 0.0
+        for idx, lane in self._lanes:
+            mid = lane.position(lane.length / 2, 0.0)
+            if np.linalg.norm(mid - ego_pos) < self.RADIUS:
+                total += self._lane_density(idx[:2]) * lane.length
+        return int(min(self.max_vehicles, round(total)))

@@ -1,0 +1,421 @@
+"""The world: one route's network, background traffic, lights, the ego, scoring and the plan
+quantities, stepped at a fixed control rate (15 Hz by default).
+
+``World.step(action)`` is pure computation: no I/O, no sleep. Real time is the server's business.
+
+Motion state (:class:`MotionState`, and :data:`MOTION_FIELDS` for its vector form) holds the
+ego's speed, route-relative and world position, acceleration, heading, yaw rate and the control
+signals it is executing; :attr:`World.motion_history` keeps the last ``history`` of them.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.control import Action, to_dynamics
+from sim.plan import constant_turn_trajectory, nearest_obstacle_along
+from sim.routes import BuiltRoute, Instruction, get_route
+from sim.scoring import LAYOUT_MARGIN, RouteScore, Scorer
+from sim.traffic import BackgroundVehicle, EgoVehicle, TrafficManager, TrafficRoad
+
+MOTION_FIELDS = (
+    "speed",  # [m/s]
+    "accel",  # longitudinal acceleration [m/s^2]
+    "s",  # route progress along the desired path [m]
+    "lateral",  # signed offset from the desired path, + right [m]
+    "x",  # world position [m]
+    "y",  # world position [m]
+    "heading",  # world heading [rad], highway-env convention (+ toward +y)
+    "heading_error",  # heading minus path heading, wrapped to [-pi, pi) [rad]
+    "yaw_rate",  # [rad/s]
+    "steer",  # executed steer [-1, 1]
+    "throttle",  # executed throttle [0, 1]
+    "brake",  # executed brake [0, 1]
+)
+"""Order of :meth:`MotionState.as_vector`."""
+LATERAL_MOTION_FIELDS = ("lateral", "heading_error", "yaw_rate", "steer")
+"""Motion fields that change sign under a left-right mirror of the scene (``y`` and
+``heading`` are world-frame and mirror about the route, so datasets use the route-relative
+ones)."""
+
+
+def wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+@dataclass(frozen=True)
+class MotionState:
+    """The ego's motion state at one control step (see :data:`MOTION_FIELDS` for units)."""
+
+    speed: float
+    accel: float
+    s: float
+    lateral: float
+    x: float
+    y: float
+    heading: float
+    heading_error: float
+    yaw_rate: float
+    steer: float
+    throttle: float
+    brake: float
+
+    def as_vector(self) -> np.ndarray:
+        return np.array([getattr(self, f) for f in MOTION_FIELDS], dtype=np.float32)
+
+
+@dataclass(frozen=True)
+class PlanQuantities:
+    """Route-plan quantities at one step, for the takeover trigger and the agents."""
+
+    s: float
+    """Route progress [m]."""
+    e_path: float
+    """Path-tracking error: signed lateral offset from the desired path [m]."""
+    heading_error: float
+    """Ego heading minus desired path heading [rad]."""
+    desired_x: float
+    desired_y: float
+    desired_heading: float
+    desired_speed: float
+    """Desired speed now [m/s]: the plan profile, reduced to stop at a red (or stoppable yellow)
+    light on the route."""
+    d_min: float
+    """Distance to the nearest obstacle along the desired trajectory [m] (inf if none in 60 m)."""
+    d: float
+    """Distance to the nearest obstacle along the current trajectory (constant speed and yaw
+    rate, 4 s, at least 20 m) [m] (inf if none)."""
+    light_ahead: str | None
+    """State of the next traffic light on the route within 80 m, if any."""
+    light_distance: float
+    """Distance to its stop line [m] (inf if none)."""
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """World settings. Validated on construction."""
+
+    control_hz: float = 15.0
+    """Control and simulation rate [Hz]."""
+    max_vehicles: int = 40
+    """Cap on background vehicles around the ego."""
+    density_scale: float = 1.0
+    """Multiplies the route's traffic density (0 = empty roads)."""
+    history: int = 10
+    """Length of the motion-state history [steps]."""
+    traffic_update_every: int = 15
+    """Steps between traffic despawn/refill passes."""
+    start_speed_fraction: float = 0.6
+    """Initial ego speed as a fraction of the desired speed at the start."""
+
+    def __post_init__(self) -> None:
+        if not (1.0 <= self.control_hz <= 100.0):
+            raise ValueError("control_hz must be in [1, 100]")
+        if self.max_vehicles < 0 or self.density_scale < 0:
+            raise ValueError("max_vehicles and density_scale must be >= 0")
+        if self.history < 1 or self.traffic_update_every < 1:
+            raise ValueError("history and traffic_update_every must be >= 1")
+
+
+@dataclass
+class StepInfo:
+    """What one step produced."""
+
+    frame: int
+    time: float
+    action: Action
+    new_infractions: list = field(default_factory=list)
+    done: bool = False
+
+
+class World:
+    """A drivable route. Construct, then ``reset()``, then ``step(action)`` until ``done``."""
+
+    def __init__(
+        self, route: BuiltRoute | str, seed: int = 0, config: WorldConfig | None = None
+    ) -> None:
+        self.route = get_route(route) if isinstance(route, str) else route
+        self.config = config or WorldConfig()
+        self.seed = int(seed)
+        self.dt = 1.0 / self.config.control_hz
+        self._renderer = None
+        self.reset()
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def reset(self) -> None:
+        spec = self.route.spec
+        # One stream per (route, episode seed): the same seed gives the same traffic and frames.
+        seq = [spec.seed, spec.index, {"long": 1, "short": 2, "tiny": 3}[spec.group], self.seed]
+        self.rng = np.random.default_rng(seq)
+        self.road = TrafficRoad(
+            self.route.builder, np.random.RandomState(int(self.rng.integers(2**31)))
+        )
+        plan = self.route.plan
+        leg0 = self.route.legs[0]
+        lane0 = self.road.network.get_lane(leg0.lane)
+        lon = leg0.lon0 + 2.0
+        pos = lane0.position(lon, 0.0)
+        v0 = self.config.start_speed_fraction * plan.desired_speed(0.0)
+        self.ego = EgoVehicle(self.road, pos, heading=lane0.heading_at(lon), speed=v0)
+        self.ego.lane_index, self.ego.lane = leg0.lane, lane0
+        self.road.vehicles.append(self.ego)
+        self.traffic = TrafficManager(
+            self.road,
+            self.rng,
+            density=spec.density * self.config.density_scale,
+            max_vehicles=self.config.max_vehicles,
+        )
+        self.traffic.populate(pos, leg0.lane[:2])
+        for i, v in enumerate(self.traffic.background()):
+            v.hil_id = i  # type: ignore[attr-defined]
+        self.time = 0.0
+        self.frame = 0
+        self.last_action = Action()
+        self.scorer = Scorer(plan.length, self.route.time_limit)
+        self._s = plan.locate(pos)[0]
+        self._prev_heading = self.ego.heading
+        self._prev_speed = self.ego.speed
+        self._accel = 0.0
+        self._approach: tuple[tuple[str, str], float] | None = None
+        self._layout_armed = True
+        self._stop_lines = self._route_stop_lines()
+        self.motion_history: deque[MotionState] = deque(maxlen=self.config.history)
+        self._update_derived()
+        for _ in range(self.config.history - 1):
+            self.motion_history.append(self.motion)
+
+    @property
+    def done(self) -> bool:
+        return self.scorer.done
+
+    @property
+    def score(self) -> RouteScore:
+        return self.scorer.score
+
+    # -- stepping --------------------------------------------------------------------------
+
+    def step(self, action: Action) -> StepInfo:
+        """Advance one control step under ``action``."""
+        if not isinstance(action, Action):
+            raise TypeError(f"World.step expects an Action, got {type(action).__name__}")
+        if self.done:
+            return StepInfo(self.frame, self.time, action, [], True)
+        n_inf = len(self.score.infractions)
+        accel, steering = to_dynamics(action)
+        self.ego.act({"acceleration": accel, "steering": steering})
+        self.last_action = action
+        prev_pos = self.ego.position.copy()
+        self.road.act()
+        self.road.step(self.dt)
+        self.time += self.dt
+        self.road.time = self.time
+        self.frame += 1
+        self._handle_collisions()
+        if self.frame % self.config.traffic_update_every == 0:
+            self.traffic.update(self.ego)
+            for v in self.traffic.background():
+                if not hasattr(v, "hil_id"):
+                    v.hil_id = int(self.rng.integers(1 << 30))  # type: ignore[attr-defined]
+        moved = float(np.linalg.norm(self.ego.position - prev_pos))
+        self._check_lights()
+        outside = self._check_layout()
+        self._update_derived()
+        q = self.plan_q
+        goal = self.route.plan.points[-1]
+        self.scorer.update(
+            self.frame,
+            self.time,
+            float(self.ego.position[0]),
+            float(self.ego.position[1]),
+            float(self.ego.speed),
+            q.s,
+            q.e_path,
+            float(np.linalg.norm(self.ego.position - goal)),
+            moved,
+            outside,
+        )
+        return StepInfo(self.frame, self.time, action, self.score.infractions[n_inf:], self.done)
+
+    def _handle_collisions(self) -> None:
+        ego = self.ego
+        if not ego.crashed:
+            return
+        others = [
+            v
+            for v in self.road.vehicles
+            if v is not ego and v.crashed and np.linalg.norm(v.position - ego.position) < 9.0
+        ]
+        x, y = float(ego.position[0]), float(ego.position[1])
+        for o in others or [None]:
+            detail = f"vehicle {getattr(o, 'hil_id', '?')}" if o is not None else "vehicle"
+            self.scorer.add(self.frame, self.time, "collision_vehicle", x, y, detail)
+            if o is not None:
+                self.road.vehicles.remove(o)
+        ego.crashed = False
+        ego.impact = None
+        ego.speed = 0.0
+
+    def _check_lights(self) -> None:
+        key = self.ego.lane_index[:2]
+        lane = self.ego.lane
+        if key in self.road.light_of:
+            lon = lane.local_coordinates(self.ego.position)[0]
+            self._approach = (key, lon)
+            if lon >= lane.length:
+                self._crossed_stop_line(key)
+        elif self._approach is not None:
+            self._crossed_stop_line(self._approach[0])
+
+    def _crossed_stop_line(self, key: tuple[str, str]) -> None:
+        if self._approach is None:
+            return
+        lane = self.road.network.get_lane((*key, 0))
+        if self._approach[1] > lane.length - 4.0:
+            if self.road.light_state(key) == "red":
+                self.scorer.add(
+                    self.frame,
+                    self.time,
+                    "red_light",
+                    float(self.ego.position[0]),
+                    float(self.ego.position[1]),
+                    self.road.light_of[key].name,
+                )
+        self._approach = None
+
+    def _check_layout(self) -> bool:
+        on_road, wrong_way, outside = self.road.grid.lane_status(
+            self.ego.position, self.ego.heading
+        )
+        if outside > LAYOUT_MARGIN:
+            if self._layout_armed:
+                self.scorer.add(
+                    self.frame,
+                    self.time,
+                    "collision_layout",
+                    float(self.ego.position[0]),
+                    float(self.ego.position[1]),
+                    f"{outside:.1f} m off the road",
+                )
+                self.ego.speed = 0.0
+                self._layout_armed = False
+        elif outside < 0.5:
+            self._layout_armed = True
+        return not on_road or wrong_way
+
+    # -- derived state ---------------------------------------------------------------------
+
+    def _route_stop_lines(self) -> list[tuple[float, tuple[str, str]]]:
+        out = []
+        plan = self.route.plan
+        for i, leg in enumerate(self.route.legs):
+            key = leg.lane[:2]
+            if key in self.road.light_of:
+                lane = self.road.network.get_lane(leg.lane)
+                out.append((float(plan.leg_s0[i] + lane.length - leg.lon0), key))
+        return out
+
+    def next_light(self, horizon: float = 80.0) -> tuple[str | None, float, tuple[str, str] | None]:
+        """State, distance [m] and road of the next traffic light on the route within horizon."""
+        for s_stop, key in self._stop_lines:
+            d = s_stop - self._s
+            if -2.0 < d <= horizon:
+                return self.road.light_state(key), d, key
+        return None, math.inf, None
+
+    def _update_derived(self) -> None:
+        ego, plan = self.ego, self.route.plan
+        self._s, lateral = plan.locate(ego.position, self._s)
+        p = plan.point(self._s)
+        yaw_rate = wrap(ego.heading - self._prev_heading) / self.dt
+        self._accel = (ego.speed - self._prev_speed) / self.dt if self.frame > 0 else 0.0
+        self._prev_heading, self._prev_speed = ego.heading, ego.speed
+        v_des = p.speed
+        light, d_light, _ = self.next_light()
+        if light in ("red", "yellow"):
+            stop_gap = d_light - 3.0
+            can_stop = light == "red" or stop_gap > ego.speed**2 / (2 * 4.0)
+            if can_stop:
+                v_des = min(v_des, math.sqrt(2 * 2.5 * max(stop_gap, 0.0)))
+        obstacles = self.obstacle_positions(100.0)
+        path_pts, path_s = plan.samples_ahead(self._s, 60.0)
+        d_min = nearest_obstacle_along(path_pts, path_s, obstacles)
+        traj, traj_s = constant_turn_trajectory(
+            float(ego.position[0]), float(ego.position[1]), ego.heading, ego.speed, yaw_rate
+        )
+        d_cur = nearest_obstacle_along(traj, traj_s, obstacles)
+        self.plan_q = PlanQuantities(
+            s=self._s,
+            e_path=lateral,
+            heading_error=wrap(ego.heading - p.heading),
+            desired_x=p.x,
+            desired_y=p.y,
+            desired_heading=p.heading,
+            desired_speed=float(v_des),
+            d_min=d_min,
+            d=d_cur,
+            light_ahead=light,
+            light_distance=d_light,
+        )
+        a = self.last_action
+        self.motion = MotionState(
+            speed=float(ego.speed),
+            accel=float(self._accel),
+            s=float(self._s),
+            lateral=float(lateral),
+            x=float(ego.position[0]),
+            y=float(ego.position[1]),
+            heading=float(wrap(ego.heading)),
+            heading_error=float(wrap(ego.heading - p.heading)),
+            yaw_rate=float(yaw_rate),
+            steer=a.steer,
+            throttle=a.throttle,
+            brake=a.brake,
+        )
+        self.motion_history.append(self.motion)
+
+    def obstacle_positions(self, radius: float) -> np.ndarray:
+        """World centres (N, 2) of background vehicles within ``radius`` of the ego."""
+        vs = [v.position for v in self.road.vehicles if v is not self.ego]
+        if not vs:
+            return np.zeros((0, 2))
+        P = np.asarray(vs)
+        return P[np.sum((P - self.ego.position) ** 2, axis=1) < radius * radius]
+
+    @property
+    def instruction(self) -> Instruction:
+        """The latest language instruction issued (by route progress)."""
+        cur = self.route.instructions[0]
+        prog = self.score.rc_progress
+        for ins in self.route.instructions:
+            if ins.s <= max(prog, self._s):
+                cur = ins
+        return cur
+
+    def background(self) -> list[BackgroundVehicle]:
+        return self.traffic.background()  # type: ignore[return-value]
+
+    def motion_array(self) -> np.ndarray:
+        """The motion history as an array (history, len(MOTION_FIELDS)), oldest first."""
+        return np.stack([m.as_vector() for m in self.motion_history])
+
+    # -- cameras ---------------------------------------------------------------------------
+
+    def render(self):  # -> sim.cameras.CameraFrames
+        """Render the three ego cameras (built lazily on first use)."""
+        if self._renderer is None:
+            from sim.cameras import CameraRenderer
+
+            self._renderer = CameraRenderer(self.route)
+        return self._renderer.render(self)
+
+    def render_birdseye(self, size: int = 400, meters: float = 120.0) -> np.ndarray:
+        if self._renderer is None:
+            from sim.cameras import CameraRenderer
+
+            self._renderer = CameraRenderer(self.route)
+        return self._renderer.birdseye(self, size=size, meters=meters)

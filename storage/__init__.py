@@ -1,0 +1,1 @@
+"""Storage: SQLAlchemy models, engine, frame writer, datasets and export (the storage issue)."""

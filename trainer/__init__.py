@@ -1,0 +1,1 @@
+"""Trainer: the MOBC model, losses, training rounds and the Bayesian update (the mobc issue)."""
