@@ -1,3 +1,213 @@
-"""The `hilobc` command line."""
-def main() -> None:
-    raise SystemExit("not yet")
+"""The ``hilobc`` command line.
+
+Commands: ``routes``, ``drive``, ``render``, ``demo``. Bad input (an unknown route, agent or a
+bad argument) prints a clear message and exits with code 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+def _fail(msg: str) -> int:
+    print(f"hilobc: error: {msg}", file=sys.stderr)
+    return EXIT_USAGE
+
+
+def _positive_int(v: str) -> int:
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v!r}") from None
+    if n <= 0:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v!r}")
+    return n
+
+
+def _nonneg_int(v: str) -> int:
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v!r}")
+    return n
+
+
+def cmd_routes(args: argparse.Namespace) -> int:
+    from sim.routes import get_route, suite_ids
+
+    rows = [get_route(rid).summary() for rid in suite_ids(args.seed)]
+    if args.json:
+        print(json.dumps(rows, indent=None))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"Route suite (seed {args.seed}): {len(rows)} routes")
+    for col in (
+        "id",
+        "group",
+        "scenarios",
+        "length m",
+        "limit s",
+        "condition",
+        "density",
+        "instr.",
+        "manoeuvres",
+    ):
+        t.add_column(col)
+    for r in rows:
+        t.add_row(
+            r["id"],
+            r["group"],
+            ",".join(r["scenarios"]),
+            f"{r['length_m']:.0f}",
+            f"{r['time_limit_s']:.0f}",
+            r["condition"],
+            f"{r['density']:.1f}",
+            str(r["instructions"]),
+            str(r["manoeuvres"]),
+        )
+    Console().print(t)
+    return 0
+
+
+def _resolve(route: str, agent: str):  # noqa: ANN202
+    from sim.agents import make_agent
+    from sim.routes import get_route
+
+    built = get_route(route)
+    ag = make_agent(agent)
+    return built, ag
+
+
+def cmd_drive(args: argparse.Namespace) -> int:
+    from sim.episode import run_route
+
+    try:
+        built, ag = _resolve(args.route, args.agent)
+    except KeyError as e:
+        return _fail(str(e.args[0]))
+    res = run_route(built, ag, seed=args.seed)
+    if args.json:
+        print(json.dumps(res.to_json()))
+        return 0
+    print(
+        f"{res.route} with {res.agent}: DS {res.ds:.1f}  RC {res.rc:.1f}  IS {res.is_:.3f}  "
+        f"({res.steps} steps, {res.duration_s:.1f} s simulated, {res.wall_s:.1f} s wall)"
+    )
+    if res.failure:
+        print(f"  ended early: {res.failure}")
+    for inf in res.infractions:
+        print(
+            f"  frame {inf['frame']:5d}  {inf['type']:<20s} at ({inf['x']:.0f}, {inf['y']:.0f})  {inf['detail']}"
+        )
+    return 0
+
+
+def cmd_render(args: argparse.Namespace) -> int:
+    import cv2
+
+    from sim.episode import run_route
+
+    try:
+        built, ag = _resolve(args.route, args.agent)
+    except KeyError as e:
+        return _fail(str(e.args[0]))
+    out = Path(args.out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        return _fail(f"cannot create output directory {out}: {e}")
+    written = 0
+
+    def save(world, obs) -> None:  # noqa: ANN001
+        nonlocal written
+        if world.frame % args.every:
+            return
+        cams = world.render()
+        for name, img in zip(("left", "middle", "right"), cams.views(), strict=True):
+            if not cv2.imwrite(str(out / f"{world.frame:05d}_{name}.png"), img):
+                raise OSError(f"could not write {out}")
+        cv2.imwrite(str(out / f"{world.frame:05d}_bev.png"), world.render_birdseye())
+        written += 1
+
+    try:
+        res = run_route(built, ag, seed=args.seed, on_step=save, max_steps=args.frames * args.every)
+    except OSError as e:
+        return _fail(str(e))
+    print(f"wrote {written} frames x 4 images to {out} ({res.route}, {built.spec.condition.name})")
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from sim.episode import run_route
+    from sim.routes import get_route
+
+    print(
+        "HiL-OBC Lab demo: the expert drives a short route headless (the live server comes later)."
+    )
+    built = get_route(args.route)
+    s = built.summary()
+    print(f"route {s['id']}: {', '.join(s['scenarios'])}, {s['length_m']:.0f} m, {s['condition']}")
+    for ins in built.instructions:
+        print(f"  at {ins.s:6.1f} m: {ins.text}")
+    res = run_route(built, "expert", seed=0)
+    print(
+        f"score: DS {res.ds:.1f}  RC {res.rc:.1f}  IS {res.is_:.3f}  "
+        f"({res.steps} steps = {res.duration_s:.1f} s simulated in {res.wall_s:.1f} s)"
+    )
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="hilobc", description="HiL-OBC Lab: human-in-the-loop online behaviour cloning"
+    )
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("routes", help="list the route suite")
+    r.add_argument("--seed", type=_nonneg_int, default=0, help="suite seed (0 = the fixed suite)")
+    r.add_argument("--json", action="store_true")
+    r.set_defaults(func=cmd_routes)
+
+    d = sub.add_parser("drive", help="drive one route headless and print its score")
+    d.add_argument("--route", required=True, help="route id, e.g. tiny-03 or s777/long-03")
+    d.add_argument("--agent", default="expert")
+    d.add_argument("--seed", type=_nonneg_int, default=0, help="episode seed (traffic)")
+    d.add_argument("--json", action="store_true")
+    d.set_defaults(func=cmd_drive)
+
+    rn = sub.add_parser("render", help="write PNGs of the three views and a bird's-eye view")
+    rn.add_argument("--route", required=True)
+    rn.add_argument("--frames", type=_positive_int, default=10)
+    rn.add_argument("--every", type=_positive_int, default=1, help="save every N-th step")
+    rn.add_argument("--out", required=True)
+    rn.add_argument("--agent", default="expert")
+    rn.add_argument("--seed", type=_nonneg_int, default=0)
+    rn.set_defaults(func=cmd_render)
+
+    dm = sub.add_parser("demo", help="headless demo drive (what `make run` starts)")
+    dm.add_argument("--route", default="short-01")
+    dm.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        code = args.func(args)
+    except KeyError as e:
+        code = _fail(str(e.args[0]))
+    raise SystemExit(code)
+
+
+if __name__ == "__main__":
+    main()

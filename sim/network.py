@@ -107,7 +107,7 @@ class Intersection:
     offset_s: float
     """Phase offset [s], seeded per route."""
     center: np.ndarray
-    green_s: float = 6.0
+    green_s: float = 7.0
     yellow_s: float = 2.0
     all_red_s: float = 1.0
 
@@ -134,6 +134,9 @@ class YieldPoint:
     entry: RoadKey
     circle_upstream: list[RoadKey]
     merge_point: np.ndarray
+    circle_downstream: list[RoadKey] = field(default_factory=list)
+    ring: list[RoadKey] = field(default_factory=list)
+    """Every ring segment of the roundabout (for its capacity check)."""
 
 
 @dataclass
@@ -526,14 +529,19 @@ def build_roundabout(
             "roundabout",
             "roundabout",
         )
+    ring_keys = [(names[a][1], names[ARM_ORDER[(i + 1) % 4]][2]) for i, a in enumerate(ARM_ORDER)]
+    ring_keys += [(names[a][2], names[a][1]) for a in ARM_ORDER]
     for i, a in enumerate(ARM_ORDER):
         prev = ARM_ORDER[(i - 1) % 4]
+        nxt = ARM_ORDER[(i + 1) % 4]
         fillet = nb.net.get_lane((names[a][0], names[a][1], 0))
         nb.yields.append(
             YieldPoint(
                 entry=(names[a][0], names[a][1]),
                 circle_upstream=[(names[prev][1], names[a][2]), (names[a][2], names[a][1])],
                 merge_point=fillet.position(fillet.length, 0),
+                circle_downstream=[(names[a][1], names[nxt][2])],
+                ring=ring_keys,
             )
         )
     # Ego legs: W inbound, fillet, ring segments up to the chosen exit, exit fillet, out arm.

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.road.road import RoadNetwork
 
-from sim.network import Leg
+from sim.network import LaneIndex, Leg
 
 A_LAT_MAX = 2.5
 """Comfortable lateral acceleration for the speed profile [m/s^2]."""
@@ -80,14 +80,16 @@ class RoutePlan:
         P = np.array(pts, dtype=np.float64)
         leg_arr = np.array(leg_of)
         lon_arr = np.array(lon_of)
-        # Lane-change blends, as a lateral displacement toward the target lane's centre line.
+        # Lane-change blends, as a lateral displacement toward the target lane's centre line. A
+        # leg boundary is a lane change when the lanes do not join end to start.
+        self.lane_changes: list[tuple[int, LaneIndex, LaneIndex]] = []
         for i in range(len(legs) - 1):
             a, b = legs[i].lane, legs[i + 1].lane
-            if a[2] == b[2]:
+            end_a = net.get_lane(a).position(legs[i].lon1, 0.0)
+            start_b = net.get_lane(b).position(legs[i + 1].lon0, 0.0)
+            if np.linalg.norm(end_a - start_b) < 1.0:
                 continue
-            same_road = a[:2] == b[:2]
-            if not same_road and a[1] != b[0]:
-                continue
+            self.lane_changes.append((i + 1, a, b))
             s_b = int(np.argmax(leg_arr == i + 1))  # first sample of leg i+1
             prev_ok = _has_lane(net, a[:2], b[2])
             next_ok = _has_lane(net, b[:2], a[2])

@@ -273,39 +273,29 @@ def build(spec: RouteSpec) -> BuiltRoute:
 
 
 def _instructions(plan: RoutePlan, legs: list[Leg], mans: list[Manoeuvre]) -> list[Instruction]:
-    """Announce each manoeuvre ahead of it (100 m on highways, 60 m in town) and say 'follow
-    the road' once it is done (at the end of the manoeuvre's leg)."""
-    out: list[Instruction] = []
+    """Announce each manoeuvre ahead of it (100 m on highways, 60 m in town, never before the
+    previous manoeuvre's position) and say 'follow the road' once it is done (10 m into the leg
+    after it), unless the next announcement comes first."""
+    announce: list[Instruction] = []
+    done_at: list[float] = []
+    prev_m = 0.0
     for m in mans:
         s_m = float(plan.leg_s0[m.leg]) + (m.lon - legs[m.leg].lon0)
-        lead = (
-            100.0
-            if m.kind in ("lane_left", "lane_right", "take_exit", "merge", "pass_exit")
-            else 60.0
-        )
-        s_issue = max(0.0, s_m - lead)
-        if out and s_issue <= out[-1].s:
-            s_issue = out[-1].s + 1.0
-        out.append(Instruction(round(s_issue, 1), m.text, m.command, round(s_m, 1)))
-        end_leg = min(
-            m.leg + (2 if m.kind.startswith(("turn", "straight", "roundabout")) else 1),
-            len(legs) - 1,
-        )
-        s_done = float(plan.leg_s0[end_leg]) + 10.0
-        if s_done < plan.length - 5.0:
-            out.append(
-                Instruction(round(s_done, 1), "follow the road", "keep_lane", round(s_done, 1))
-            )
-    if not out or out[0].s > 0.0:
-        out.insert(0, Instruction(0.0, "follow the road", "keep_lane", 0.0))
-    # Keep the stream ordered and free of duplicates.
-    out.sort(key=lambda i: i.s)
-    dedup: list[Instruction] = []
-    for ins in out:
-        if dedup and dedup[-1].text == ins.text and ins.command == "keep_lane":
-            continue
-        dedup.append(ins)
-    return dedup
+        lead = 100.0 if m.kind in ("lane_left", "lane_right", "take_exit", "merge", "pass_exit") else 60.0
+        s_issue = min(max(0.0, s_m - lead, prev_m), s_m)
+        announce.append(Instruction(round(s_issue, 1), m.text, m.command, round(s_m, 1)))
+        end_leg = min(m.leg + (2 if m.kind.startswith(("turn", "straight", "roundabout")) else 1), len(legs) - 1)
+        done_at.append(float(plan.leg_s0[end_leg]) + 10.0)
+        prev_m = s_m
+    out: list[Instruction] = []
+    if not announce or announce[0].s > 0.0:
+        out.append(Instruction(0.0, "follow the road", "keep_lane", 0.0))
+    for k, ins in enumerate(announce):
+        out.append(ins)
+        nxt = announce[k + 1].s if k + 1 < len(announce) else plan.length - 5.0
+        if ins.s < done_at[k] < nxt:
+            out.append(Instruction(round(done_at[k], 1), "follow the road", "keep_lane", round(done_at[k], 1)))
+    return out
 
 
 def _overlaps(r: BuiltRoute, cell: float = 12.0) -> bool:

@@ -118,6 +118,8 @@ class BackgroundVehicle(_GridLaneMixin, IDMVehicle):
     """Distance short of the stop line where the front bumper stops [m]."""
     YIELD_GAP_S = 2.5
     """Critical time gap for entering a roundabout [s]."""
+    YIELD_SETBACK = 6.0
+    """Where entering cars wait: front bumper this far short of the ring centre line [m]."""
 
     def act(self, action=None) -> None:  # type: ignore[override]
         if self.crashed:
@@ -136,7 +138,7 @@ class BackgroundVehicle(_GridLaneMixin, IDMVehicle):
                 gap = max(d, 0.1)
         yp = road.yield_of.get(key)
         if yp is not None and self.speed < 12:
-            d = lane.length - lon - self.LENGTH / 2
+            d = lane.length - lon - self.LENGTH / 2 - self.YIELD_SETBACK
             if d > -0.5 and _ring_busy(road, yp, self):
                 gap = max(d, 0.1) if gap is None else min(gap, max(d, 0.1))
         if gap is not None:
@@ -144,6 +146,17 @@ class BackgroundVehicle(_GridLaneMixin, IDMVehicle):
             self.action["acceleration"] = float(
                 np.clip(min(self.action["acceleration"], a_stop), -self.ACC_MAX, self.ACC_MAX)
             )
+
+    def follow_road(self) -> None:
+        """At the end of a lane with no route left, pick a random next road (highway-env picks
+        the geometrically closest one, which keeps roundabout traffic circulating forever)."""
+        net = self.road.network
+        if not self.route and net.get_lane(self.target_lane_index).after_end(self.position):
+            nxt = list(net.graph.get(self.target_lane_index[1], {}).keys())
+            if nxt:
+                choice = nxt[int(self.road.np_random.randint(len(nxt)))]
+                self.route = [self.target_lane_index, (self.target_lane_index[1], choice, None)]
+        super().follow_road()
 
     def _idm_to_stopped(self, gap: float) -> float:
         v = max(self.speed, 0.0)
@@ -158,11 +171,29 @@ class BackgroundVehicle(_GridLaneMixin, IDMVehicle):
             self.speed = 0.0
 
 
+RING_CAPACITY = 5
+"""Entering traffic waits while this many vehicles circulate (a 126 m ring holds about 5 cars
+at IDM gaps; letting more in gridlocks it)."""
+STUCK_TIME = 30.0
+"""A background vehicle stopped this long, and not at a red light, is removed [s]."""
+
+
 def _ring_busy(road: TrafficRoad, yp: YieldPoint, me: Vehicle | None) -> bool:
-    """Whether a vehicle on the ring will reach the merge point within the critical gap."""
+    """Whether a vehicle on the ring will reach the merge point within the critical gap, or the
+    ring just downstream of it is queued (entering would block the circulating traffic)."""
     mp = yp.merge_point
+    on_ring = sum(1 for v in road.vehicles if v is not me and v.lane_index[:2] in yp.ring)
+    if on_ring >= RING_CAPACITY:
+        return True
     for v in road.vehicles:
-        if v is me or v.lane_index[:2] not in yp.circle_upstream:
+        if v is me:
+            continue
+        key = v.lane_index[:2]
+        if key in yp.circle_downstream:
+            if float(np.linalg.norm(v.position - mp)) < 12.0:
+                return True
+            continue
+        if key not in yp.circle_upstream:
             continue
         d = float(np.linalg.norm(v.position - mp))
         if d < 6.0 or d < BackgroundVehicle.YIELD_GAP_S * max(v.speed, 3.0):
@@ -193,7 +224,7 @@ class TrafficManager:
         rng: np.random.Generator,
         density: float,
         max_vehicles: int = 40,
-        urban_factor: float = 0.6,
+        urban_factor: float = 0.4,
     ) -> None:
         self.road = road
         self.rng = rng
@@ -202,6 +233,8 @@ class TrafficManager:
         self.urban_factor = urban_factor
         self._lanes = road.grid.lanes
         self._next_id = 0
+        self.update_dt = 1.0
+        """Seconds between update() calls (set by the world)."""
 
     def _lane_density(self, road_key: tuple[str, str]) -> float:
         kind = self.road.builder.road_kind[road_key]
@@ -219,7 +252,7 @@ class TrafficManager:
     ) -> BackgroundVehicle | None:
         lane = self.road.network.get_lane(idx)
         pos = lane.position(lon, 0.0)
-        if not self._free(pos):
+        if check_free and not self._free(pos):
             return None
         limit = lane.speed_limit
         target = float(limit * self.rng.uniform(0.75, 1.0))
@@ -284,7 +317,11 @@ class TrafficManager:
             lon, lat = lane.local_coordinates(v.position)
             off_end = lon > lane.length + 2.0 and not self.road.network.graph.get(v.lane_index[1])
             lost = abs(lat) > 6.0
-            if far or off_end or lost or v.crashed:
+            stopped = getattr(v, "stopped_for", 0.0)
+            v.stopped_for = stopped + self.update_dt if v.speed < 0.1 else 0.0  # type: ignore[attr-defined]
+            at_red = self.road.light_state(v.lane_index[:2]) in ("red", "yellow")
+            stuck = v.stopped_for > STUCK_TIME and not at_red  # type: ignore[attr-defined]
+            if far or off_end or lost or v.crashed or stuck:
                 continue
             kept.append(v)
         self.road.vehicles = kept

@@ -170,6 +170,7 @@ class World:
             density=spec.density * self.config.density_scale,
             max_vehicles=self.config.max_vehicles,
         )
+        self.traffic.update_dt = self.config.traffic_update_every * self.dt
         self.traffic.populate(pos, leg0.lane[:2])
         for i, v in enumerate(self.traffic.background()):
             v.hil_id = i  # type: ignore[attr-defined]
@@ -252,7 +253,15 @@ class World:
         ]
         x, y = float(ego.position[0]), float(ego.position[1])
         for o in others or [None]:
-            detail = f"vehicle {getattr(o, 'hil_id', '?')}" if o is not None else "vehicle"
+            detail = "vehicle"
+            if o is not None:
+                rel = o.position - ego.position
+                c, s_ = math.cos(ego.heading), math.sin(ego.heading)
+                fwd, lat = rel[0] * c + rel[1] * s_, -rel[0] * s_ + rel[1] * c
+                detail = (
+                    f"vehicle {getattr(o, 'hil_id', '?')} at {fwd:+.1f} m ahead, {lat:+.1f} m right, "
+                    f"its speed {o.speed:.1f} m/s, ego lane {ego.lane_index}, its lane {o.lane_index}"
+                )
             self.scorer.add(self.frame, self.time, "collision_vehicle", x, y, detail)
             if o is not None:
                 self.road.vehicles.remove(o)
@@ -275,16 +284,15 @@ class World:
         if self._approach is None:
             return
         lane = self.road.network.get_lane((*key, 0))
-        if self._approach[1] > lane.length - 4.0:
-            if self.road.light_state(key) == "red":
-                self.scorer.add(
-                    self.frame,
-                    self.time,
-                    "red_light",
-                    float(self.ego.position[0]),
-                    float(self.ego.position[1]),
-                    self.road.light_of[key].name,
-                )
+        if self._approach[1] > lane.length - 4.0 and self.road.light_state(key) == "red":
+            self.scorer.add(
+                self.frame,
+                self.time,
+                "red_light",
+                float(self.ego.position[0]),
+                float(self.ego.position[1]),
+                self.road.light_of[key].name,
+            )
         self._approach = None
 
     def _check_layout(self) -> bool:
@@ -419,3 +427,41 @@ class World:
 
             self._renderer = CameraRenderer(self.route)
         return self._renderer.birdseye(self, size=size, meters=meters)
+
+
+@dataclass(frozen=True)
+class Observation:
+    """What an agent sees at one step.
+
+    Non-privileged agents get the three camera views (when rendered), the motion state and
+    its history, the current instruction and the route plan (desired path and speed, and the
+    plan quantities). Only privileged agents (the expert, simulated supervisors) get
+    ``privileged``: the world itself, with every vehicle and light.
+    """
+
+    frame: int
+    time: float
+    cameras: object | None
+    """:class:`sim.cameras.CameraFrames` or None when cameras are off."""
+    motion: MotionState
+    motion_history: np.ndarray
+    """(history, len(MOTION_FIELDS)) float32, oldest first."""
+    instruction: Instruction
+    plan: PlanQuantities
+    route: BuiltRoute
+    privileged: World | None = None
+
+
+def observe(world: World, cameras: bool = False, privileged: bool = False) -> Observation:
+    """Build an observation of ``world`` (rendering cameras only when asked)."""
+    return Observation(
+        frame=world.frame,
+        time=world.time,
+        cameras=world.render() if cameras else None,
+        motion=world.motion,
+        motion_history=world.motion_array(),
+        instruction=world.instruction,
+        plan=world.plan_q,
+        route=world.route,
+        privileged=world if privileged else None,
+    )

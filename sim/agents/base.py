@@ -1,0 +1,52 @@
+"""The agent interface and registry."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Protocol
+
+from sim.control import Action
+from sim.routes import BuiltRoute
+from sim.world import Observation
+
+
+class Agent(Protocol):
+    """A driving policy. ``privileged`` agents receive the world in ``observation.privileged``;
+    ``needs_cameras`` agents receive rendered camera views."""
+
+    name: str
+    privileged: bool
+    needs_cameras: bool
+
+    def reset(self, route: BuiltRoute) -> None: ...
+
+    def act(self, observation: Observation) -> Action: ...
+
+
+_REGISTRY: dict[str, Callable[..., Agent]] = {}
+
+
+def register(name: str) -> Callable[[Callable[..., Agent]], Callable[..., Agent]]:
+    def deco(factory: Callable[..., Agent]) -> Callable[..., Agent]:
+        _REGISTRY[name] = factory
+        return factory
+
+    return deco
+
+
+def registered_agents() -> list[str]:
+    _load_builtin()
+    return sorted(_REGISTRY)
+
+
+def make_agent(name: str, seed: int = 0) -> Agent:
+    """Instantiate a registered agent; unknown names raise ``KeyError`` listing the known ones."""
+    _load_builtin()
+    if name not in _REGISTRY:
+        raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name](seed=seed)
+
+
+def _load_builtin() -> None:
+    # Imported lazily so that importing sim.agents does no work.
+    from sim.agents import expert  # noqa: F401

@@ -1,0 +1,197 @@
+"""The privileged expert: follows the route plan and its instructions, obeys lights, yields at
+roundabouts, keeps gaps with IDM, and changes lanes only into safe gaps.
+
+It reads the full simulator state (``observation.privileged``). It is the teacher for D_Init and
+the basis of the simulated supervisors.
+
+* Lateral: pure pursuit on the desired path (look-ahead 5-14 m, growing with speed), converted
+  to a front-wheel angle through highway-env's bicycle model (beta = arctan(tan(delta) / 2),
+  yaw rate = v sin(beta) / (L / 2)).
+* Longitudinal: the IDM law toward the plan's desired speed, with the nearest vehicle in the
+  path corridor as leader, and virtual stopped leaders at red (or stoppable yellow) stop lines
+  and at busy roundabout entries.
+* Lane changes: while a planned lane change is ahead and the target lane has a vehicle alongside
+  or closing from behind, it holds its current lane (and slows a little to open a gap).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from sim.agents.base import register
+from sim.control import BRAKE_DECEL, STEER_MAX_RAD, THROTTLE_ACCEL, Action
+from sim.routes import BuiltRoute
+from sim.traffic import _ring_busy
+from sim.world import Observation, World, wrap
+
+HALF_WB = 2.5  # highway-env's LENGTH / 2 [m]
+
+
+def pursuit_steer(ex: float, ey: float, heading: float, tx: float, ty: float) -> float:
+    """Normalised steer that puts the car on the arc through the target point."""
+    dx, dy = tx - ex, ty - ey
+    ld = max(math.hypot(dx, dy), 1e-3)
+    alpha = wrap(math.atan2(dy, dx) - heading)
+    kappa = 2.0 * math.sin(alpha) / ld
+    beta = math.asin(float(np.clip(kappa * HALF_WB, -0.99, 0.99)))
+    delta = math.atan(2.0 * math.tan(beta))
+    return float(np.clip(delta / STEER_MAX_RAD, -1.0, 1.0))
+
+
+def idm(
+    v: float, v0: float, gap: float | None, v_lead: float, a_max: float = 2.5, b: float = 3.0
+) -> float:
+    """IDM acceleration [m/s^2] (T = 1.2 s, s0 = 2.5 m, delta = 4)."""
+    v0 = max(v0, 0.1)
+    acc = a_max * (1.0 - (max(v, 0.0) / v0) ** 4)
+    if gap is not None:
+        s_star = 2.5 + v * 1.2 + v * (v - v_lead) / (2 * math.sqrt(a_max * b))
+        acc -= a_max * (max(s_star, 0.0) / max(gap, 0.1)) ** 2
+    return acc
+
+
+def accel_to_action(steer: float, accel: float) -> Action:
+    if accel >= 0:
+        return Action.clipped(steer, accel / THROTTLE_ACCEL, 0.0)
+    return Action.clipped(steer, 0.0, -accel / BRAKE_DECEL)
+
+
+@register("expert")
+class ExpertAgent:
+    """Privileged rule-based driver (see module docstring)."""
+
+    name = "expert"
+    privileged = True
+    needs_cameras = False
+
+    def __init__(self, seed: int = 0) -> None:
+        self.seed = seed
+        self.route: BuiltRoute | None = None
+
+    def reset(self, route: BuiltRoute) -> None:
+        self.route = route
+        legs = route.legs
+        self._changes: list[tuple[float, int, int]] = []  # (s at leg boundary, from id, to id)
+        for i in range(len(legs) - 1):
+            if legs[i].lane[2] != legs[i + 1].lane[2]:
+                self._changes.append(
+                    (float(route.plan.leg_s0[i + 1]), legs[i].lane[2], legs[i + 1].lane[2])
+                )
+        self._yield_s = []
+        for i, leg in enumerate(legs):
+            if leg.lane[:2] in {y.entry for y in route.builder.yields}:
+                yp = next(y for y in route.builder.yields if y.entry == leg.lane[:2])
+                self._yield_s.append((float(route.plan.leg_s0[i] + (leg.lon1 - leg.lon0)), yp))
+
+    def act(self, obs: Observation) -> Action:
+        w = obs.privileged
+        if w is None:
+            raise ValueError("the expert is privileged: pass observe(world, privileged=True)")
+        return self.drive(w, obs)
+
+    # -------------------------------------------------------------------------------------
+
+    def drive(self, w: World, obs: Observation) -> Action:
+        ego, plan, q = w.ego, w.route.plan, obs.plan
+        v = float(ego.speed)
+        ex, ey, h = float(ego.position[0]), float(ego.position[1]), float(ego.heading)
+        s = q.s
+        ld = float(np.clip(4.0 + 0.35 * v, 5.0, 14.0))
+        tgt = plan.point(s + ld)
+        tx, ty = tgt.x, tgt.y
+        v0 = plan.desired_speed(s)
+        hold = self._unsafe_lane_change(w, s, v)
+        if hold is not None:
+            lane = hold
+            lon = lane.local_coordinates(ego.position)[0]
+            p = lane.position(lon + ld, 0.0)
+            tx, ty = float(p[0]), float(p[1])
+            v0 = 0.85 * v0
+        steer = pursuit_steer(ex, ey, h, tx, ty)
+        gap, v_lead = self._leader(w, s, v)
+        # Lights.
+        if q.light_ahead in ("red", "yellow"):
+            stop_gap = q.light_distance - HALF_WB - 1.0
+            if q.light_ahead == "red" or stop_gap > v * v / (2 * 4.0):
+                if gap is None or stop_gap < gap:
+                    gap, v_lead = max(stop_gap, 0.05), 0.0
+        # Roundabout entries.
+        for s_entry, yp in self._yield_s:
+            d = s_entry - s - HALF_WB - 6.0
+            if -1.0 < d < 25.0 and _ring_busy(w.road, yp, ego):
+                if gap is None or d < gap:
+                    gap, v_lead = max(d, 0.05), 0.0
+        # Holding at the end of an acceleration lane must not overrun it.
+        if hold is not None:
+            lane = hold
+            lon = lane.local_coordinates(ego.position)[0]
+            nxt = w.road.network.graph.get(ego.lane_index[1], {})
+            if not any(ego.lane_index[2] < len(ls) for ls in nxt.values()):
+                d_end = lane.length - lon - HALF_WB - 1.0
+                if gap is None or d_end < gap:
+                    gap, v_lead = max(d_end, 0.05), 0.0
+        acc = idm(v, v0, gap, v_lead)
+        return accel_to_action(steer, acc)
+
+    def _leader(self, w: World, s: float, v: float) -> tuple[float | None, float]:
+        """Bumper gap [m] and speed along the path [m/s] of the nearest vehicle in the corridor
+        of the desired path ahead (look-ahead grows with speed)."""
+        plan = w.route.plan
+        horizon = max(40.0, 3.5 * v + 20.0)
+        pts, ss = plan.samples_ahead(s, horizon)
+        best, best_v = None, 0.0
+        for o in w.road.vehicles:
+            if o is w.ego:
+                continue
+            d = o.position - w.ego.position
+            if d @ d > (horizon + 10) ** 2:
+                continue
+            dist = np.linalg.norm(pts - o.position, axis=1)
+            j = int(np.argmin(dist))
+            if (
+                dist[j] > 2.2
+                or j == 0
+                and ss[0] > 0
+                and float(d @ np.array([math.cos(w.ego.heading), math.sin(w.ego.heading)])) < 0
+            ):
+                continue
+            gap = float(ss[j] - s) - 5.0
+            if gap < -4.0:
+                continue
+            hd = plan.heading[plan.index(ss[j])]
+            vl = float(o.speed * math.cos(o.heading - hd))
+            if best is None or gap < best:
+                best, best_v = gap, vl
+        if best is not None:
+            best = max(best, 0.05)
+        return best, best_v
+
+    def _unsafe_lane_change(self, w: World, s: float, v: float):  # noqa: ANN202
+        """The lane to hold if a planned lane change is near and unsafe, else None."""
+        for s_lc, a, b in self._changes:
+            if not (s_lc - 45.0 <= s <= s_lc + 30.0):
+                continue
+            ego = w.ego
+            road = ego.lane_index[:2]
+            graph = w.road.network.graph[road[0]][road[1]]
+            if b >= len(graph) or a >= len(graph):
+                return None
+            origin, target = graph[a], graph[b]
+            lon_o, lat_o = origin.local_coordinates(ego.position)
+            if abs(lat_o) > 2.0:  # already past half-way: commit
+                return None
+            lon_e = target.local_coordinates(ego.position)[0]
+            for o in w.road.vehicles:
+                if o is ego:
+                    continue
+                lon, lat = target.local_coordinates(o.position)
+                if abs(lat) > 2.5:
+                    continue
+                rel = lon - lon_e
+                closing = max(float(o.speed) - v, 0.0)
+                if -(8.0 + 2.5 * closing) < rel < 8.0:
+                    return origin
+            return None
+        return None
