@@ -281,10 +281,17 @@ def _instructions(plan: RoutePlan, legs: list[Leg], mans: list[Manoeuvre]) -> li
     prev_m = 0.0
     for m in mans:
         s_m = float(plan.leg_s0[m.leg]) + (m.lon - legs[m.leg].lon0)
-        lead = 100.0 if m.kind in ("lane_left", "lane_right", "take_exit", "merge", "pass_exit") else 60.0
+        lead = (
+            100.0
+            if m.kind in ("lane_left", "lane_right", "take_exit", "merge", "pass_exit")
+            else 60.0
+        )
         s_issue = min(max(0.0, s_m - lead, prev_m), s_m)
         announce.append(Instruction(round(s_issue, 1), m.text, m.command, round(s_m, 1)))
-        end_leg = min(m.leg + (2 if m.kind.startswith(("turn", "straight", "roundabout")) else 1), len(legs) - 1)
+        end_leg = min(
+            m.leg + (2 if m.kind.startswith(("turn", "straight", "roundabout")) else 1),
+            len(legs) - 1,
+        )
         done_at.append(float(plan.leg_s0[end_leg]) + 10.0)
         prev_m = s_m
     out: list[Instruction] = []
@@ -294,7 +301,11 @@ def _instructions(plan: RoutePlan, legs: list[Leg], mans: list[Manoeuvre]) -> li
         out.append(ins)
         nxt = announce[k + 1].s if k + 1 < len(announce) else plan.length - 5.0
         if ins.s < done_at[k] < nxt:
-            out.append(Instruction(round(done_at[k], 1), "follow the road", "keep_lane", round(done_at[k], 1)))
+            out.append(
+                Instruction(
+                    round(done_at[k], 1), "follow the road", "keep_lane", round(done_at[k], 1)
+                )
+            )
     return out
 
 

@@ -139,7 +139,7 @@ class BackgroundVehicle(_GridLaneMixin, IDMVehicle):
         yp = road.yield_of.get(key)
         if yp is not None and self.speed < 12:
             d = lane.length - lon - self.LENGTH / 2 - self.YIELD_SETBACK
-            if d > -0.5 and _ring_busy(road, yp, self):
+            if d > -0.5 and _ring_busy(road, yp, self, RING_CAPACITY):
                 gap = max(d, 0.1) if gap is None else min(gap, max(d, 0.1))
         if gap is not None:
             a_stop = self._idm_to_stopped(gap)
@@ -178,13 +178,14 @@ STUCK_TIME = 30.0
 """A background vehicle stopped this long, and not at a red light, is removed [s]."""
 
 
-def _ring_busy(road: TrafficRoad, yp: YieldPoint, me: Vehicle | None) -> bool:
+def _ring_busy(road: TrafficRoad, yp: YieldPoint, me: Vehicle | None, capacity: int = 0) -> bool:
     """Whether a vehicle on the ring will reach the merge point within the critical gap, or the
     ring just downstream of it is queued (entering would block the circulating traffic)."""
     mp = yp.merge_point
-    on_ring = sum(1 for v in road.vehicles if v is not me and v.lane_index[:2] in yp.ring)
-    if on_ring >= RING_CAPACITY:
-        return True
+    if capacity > 0:
+        on_ring = sum(1 for v in road.vehicles if v is not me and v.lane_index[:2] in yp.ring)
+        if on_ring >= capacity:
+            return True
     for v in road.vehicles:
         if v is me:
             continue
@@ -247,8 +248,22 @@ class TrafficManager:
     def _free(self, pos: np.ndarray, min_gap: float = 12.0) -> bool:
         return all(np.linalg.norm(v.position - pos) >= min_gap for v in self.road.vehicles)
 
+    def spawn_at(
+        self, idx: tuple[str, str, int], lon: float, speed: float = 0.0
+    ) -> BackgroundVehicle:
+        """Place a background vehicle at ``lon`` on lane ``idx`` (for scripted scenes and tests).
+        It drives on under IDM like any other."""
+        v = self._spawn(idx, lon, speed, check_free=False)
+        assert v is not None
+        v.hil_id = self._next_id  # type: ignore[attr-defined]
+        return v
+
     def _spawn(
-        self, idx: tuple[str, str, int], lon: float, speed: float | None = None
+        self,
+        idx: tuple[str, str, int],
+        lon: float,
+        speed: float | None = None,
+        check_free: bool = True,
     ) -> BackgroundVehicle | None:
         lane = self.road.network.get_lane(idx)
         pos = lane.position(lon, 0.0)

@@ -180,7 +180,7 @@ class ExpertAgent:
                 return None
             origin, target = graph[a], graph[b]
             lon_o, lat_o = origin.local_coordinates(ego.position)
-            if abs(lat_o) > 2.0:  # already past half-way: commit
+            if abs(lat_o) > 3.0:  # nearly in the target lane: commit
                 return None
             lon_e = target.local_coordinates(ego.position)[0]
             for o in w.road.vehicles:

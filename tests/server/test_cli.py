@@ -1,0 +1,54 @@
+"""The hilobc CLI as a real process: routes, drive, render, and its errors."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+
+
+def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    p = subprocess.run(
+        [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=300
+    )
+    if check:
+        assert p.returncode == 0, p.stderr
+    return p
+
+
+def test_routes_json_lists_64():
+    rows = json.loads(_run("routes", "--json").stdout)
+    assert len(rows) == 64
+    assert {"id", "group", "scenarios", "length_m", "condition", "instructions"} <= set(rows[0])
+
+
+def test_routes_other_seed():
+    rows = json.loads(_run("routes", "--seed", "777", "--json").stdout)
+    assert rows[0]["id"] == "s777/long-00" and len(rows) == 64
+
+
+def test_drive_tiny_route_json_fields():
+    out = json.loads(_run("drive", "--route", "tiny-03", "--agent", "expert", "--json").stdout)
+    for k in ("route", "agent", "ds", "rc", "is", "infractions", "steps", "duration_s"):
+        assert k in out
+    assert out["route"] == "tiny-03" and out["agent"] == "expert"
+    assert isinstance(out["infractions"], list) and out["steps"] > 0
+    assert 0 <= out["ds"] <= 100
+
+
+def test_unknown_route_and_agent_exit_2():
+    p = _run("drive", "--route", "tiny-42", check=False)
+    assert p.returncode == 2 and "unknown route" in p.stderr
+    p = _run("drive", "--route", "tiny-01", "--agent", "nobody", check=False)
+    assert p.returncode == 2 and "unknown agent" in p.stderr and "expert" in p.stderr
+    p = _run("render", "--route", "tiny-01", "--frames", "0", "--out", "/tmp/x", check=False)
+    assert p.returncode == 2
+
+
+def test_render_writes_pngs(tmp_path: Path):
+    _run("render", "--route", "tiny-00", "--frames", "3", "--out", str(tmp_path))
+    files = sorted(tmp_path.glob("*.png"))
+    assert len(files) == 12
+    img = cv2.imread(str(files[0]))
+    assert img is not None and img.std() > 5
