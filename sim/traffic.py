@@ -226,7 +226,9 @@ class TrafficManager:
         density: float,
         max_vehicles: int = 40,
         urban_factor: float = 0.4,
+        radius: float = 220.0,
     ) -> None:
+        self.RADIUS = radius
         self.road = road
         self.rng = rng
         self.density = density
@@ -245,8 +247,17 @@ class TrafficManager:
     def background(self) -> list[Vehicle]:
         return [v for v in self.road.vehicles if isinstance(v, BackgroundVehicle)]
 
-    def _free(self, pos: np.ndarray, min_gap: float = 12.0) -> bool:
-        return all(np.linalg.norm(v.position - pos) >= min_gap for v in self.road.vehicles)
+    def _free(self, lane, lon: float, min_gap: float = 10.0) -> bool:  # noqa: ANN001
+        """No vehicle within ``min_gap`` along ``lane`` (nor overlapping it anywhere else)."""
+        pos = lane.position(lon, 0.0)
+        for v in self.road.vehicles:
+            d = v.position - pos
+            if d @ d > min_gap * min_gap:
+                continue
+            lon_v, lat_v = lane.local_coordinates(v.position)
+            if abs(lat_v) < 3.0 or np.linalg.norm(d) < 6.0:
+                return False
+        return True
 
     def spawn_at(
         self, idx: tuple[str, str, int], lon: float, speed: float = 0.0
@@ -267,7 +278,7 @@ class TrafficManager:
     ) -> BackgroundVehicle | None:
         lane = self.road.network.get_lane(idx)
         pos = lane.position(lon, 0.0)
-        if check_free and not self._free(pos):
+        if check_free and not self._free(lane, lon):
             return None
         limit = lane.speed_limit
         target = float(limit * self.rng.uniform(0.75, 1.0))
@@ -312,7 +323,7 @@ class TrafficManager:
                 d = float(np.linalg.norm(pos - ego_pos))
                 if 20.0 < d < self.RADIUS and not (idx[:2] == ego_lane_key and d < 30.0):
                     candidates.append((float(self.rng.random()), idx, lon))
-                lon += float(self.rng.exponential(1.0 / rate)) + 10.0
+                lon += float(self.rng.exponential(1.0 / rate)) + 8.0
         candidates.sort()
         for _, idx, lon in candidates:
             if len(self.background()) >= self.max_vehicles:

@@ -111,12 +111,16 @@ class WorldConfig:
     """Steps between traffic despawn/refill passes."""
     start_speed_fraction: float = 0.6
     """Initial ego speed as a fraction of the desired speed at the start."""
+    traffic_radius: float = 220.0
+    """Background traffic is kept within this distance of the ego [m]."""
 
     def __post_init__(self) -> None:
         if not (1.0 <= self.control_hz <= 100.0):
             raise ValueError("control_hz must be in [1, 100]")
         if self.max_vehicles < 0 or self.density_scale < 0:
             raise ValueError("max_vehicles and density_scale must be >= 0")
+        if self.traffic_radius < 50.0:
+            raise ValueError("traffic_radius must be >= 50 m")
         if self.history < 1 or self.traffic_update_every < 1:
             raise ValueError("history and traffic_update_every must be >= 1")
 
@@ -152,6 +156,7 @@ class World:
         # One stream per (route, episode seed): the same seed gives the same traffic and frames.
         seq = [spec.seed, spec.index, {"long": 1, "short": 2, "tiny": 3}[spec.group], self.seed]
         self.rng = np.random.default_rng(seq)
+        self.perception_rng = np.random.default_rng([*seq, 7])
         self.road = TrafficRoad(
             self.route.builder, np.random.RandomState(int(self.rng.integers(2**31)))
         )
@@ -169,6 +174,7 @@ class World:
             self.rng,
             density=spec.density * self.config.density_scale,
             max_vehicles=self.config.max_vehicles,
+            radius=self.config.traffic_radius,
         )
         self.traffic.update_dt = self.config.traffic_update_every * self.dt
         self.traffic.populate(pos, leg0.lane[:2])
@@ -450,11 +456,18 @@ class Observation:
     plan: PlanQuantities
     route: BuiltRoute
     privileged: World | None = None
+    perception: object | None = None
+    """:class:`sim.perception.Perception`: simulated detector output (non-privileged)."""
 
 
-def observe(world: World, cameras: bool = False, privileged: bool = False) -> Observation:
+def observe(
+    world: World, cameras: bool = False, privileged: bool = False, perception: bool = True
+) -> Observation:
     """Build an observation of ``world`` (rendering cameras only when asked)."""
+    from sim.perception import perceive
+
     return Observation(
+        perception=perceive(world, world.perception_rng) if perception else None,
         frame=world.frame,
         time=world.time,
         cameras=world.render() if cameras else None,

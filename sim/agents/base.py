@@ -49,4 +49,4 @@ def make_agent(name: str, seed: int = 0) -> Agent:
 
 def _load_builtin() -> None:
     # Imported lazily so that importing sim.agents does no work.
-    from sim.agents import expert  # noqa: F401
+    from sim.agents import base_agents, expert  # noqa: F401
