@@ -100,7 +100,9 @@ def main() -> None:
     ap.add_argument("--out", default="results/sim_speed.json")
     args = ap.parse_args()
     rows = []
-    print(f"{'vehicles':>8} {'(ours)':>7} {'raw ms':>8} {'world ms':>9} {'+cams ms':>9} {'cams/raw':>9}")
+    print(
+        f"{'vehicles':>8} {'(ours)':>7} {'raw ms':>8} {'world ms':>9} {'+cams ms':>9} {'cams/raw':>9}"
+    )
     for n in (10, 30, 50):
         raw = statistics.median(raw_highway_env(n, args.steps, args.seed)) * 1e3
         t_nocam, count = ours(n, args.steps, args.seed, False)

@@ -87,14 +87,23 @@ def _resolve(route: str, agent: str):  # noqa: ANN202
     return built, ag
 
 
+def _supervisor(args: argparse.Namespace):  # noqa: ANN202
+    from sim.supervisors import make_supervisor
+
+    if not getattr(args, "supervisor", None):
+        return None
+    return make_supervisor(args.supervisor, getattr(args, "budget", None), args.seed)
+
+
 def cmd_drive(args: argparse.Namespace) -> int:
     from sim.episode import run_route
 
     try:
         built, ag = _resolve(args.route, args.agent)
-    except KeyError as e:
+        sup = _supervisor(args)
+    except (KeyError, ValueError) as e:
         return _fail(str(e.args[0]))
-    res = run_route(built, ag, seed=args.seed)
+    res = run_route(built, ag, seed=args.seed, supervisor=sup)
     if args.json:
         print(json.dumps(res.to_json()))
         return 0
@@ -104,6 +113,10 @@ def cmd_drive(args: argparse.Namespace) -> int:
     )
     if res.failure:
         print(f"  ended early: {res.failure}")
+    if sup is not None:
+        print(
+            f"  supervisor {sup.name}: {res.interventions} interventions, {len(res.intervention_frames)} frames"
+        )
     for inf in res.infractions:
         print(
             f"  frame {inf['frame']:5d}  {inf['type']:<20s} at ({inf['x']:.0f}, {inf['y']:.0f})  {inf['detail']}"
@@ -127,7 +140,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         return _fail(f"cannot create output directory {out}: {e}")
     written = 0
 
-    def save(world, obs) -> None:  # noqa: ANN001
+    def save(world) -> None:  # noqa: ANN001
         nonlocal written
         if world.frame % args.every:
             return
@@ -139,10 +152,62 @@ def cmd_render(args: argparse.Namespace) -> int:
         written += 1
 
     try:
-        res = run_route(built, ag, seed=args.seed, on_step=save, max_steps=args.frames * args.every)
+        res = run_route(
+            built, ag, seed=args.seed, observer=save, max_steps=args.frames * args.every
+        )
     except OSError as e:
         return _fail(str(e))
     print(f"wrote {written} frames x 4 images to {out} ({res.route}, {built.spec.condition.name})")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from sim.agents import registered_agents
+    from sim.evaluate import evaluate, resolve_suite
+    from sim.supervisors import PROFILES
+
+    try:
+        ids = resolve_suite(args.suite, args.seed)
+    except KeyError as e:
+        return _fail(str(e.args[0]))
+    if args.agent not in registered_agents():
+        return _fail(
+            f"unknown agent {args.agent!r}; known agents: {', '.join(registered_agents())}"
+        )
+    if args.supervisor and args.supervisor not in PROFILES:
+        return _fail(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=len(ids), desc=f"eval {args.agent}", unit="route", disable=args.json, file=sys.stderr
+    )
+    res = evaluate(
+        ids,
+        args.agent,
+        seed=args.seed,
+        workers=args.workers,
+        supervisor=args.supervisor,
+        budget=args.budget,
+        progress=lambda r: bar.update(1),
+    )
+    bar.close()
+    if args.json:
+        print(json.dumps(res))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    title = (
+        f"{args.agent}"
+        + (f" + {args.supervisor} supervisor" if args.supervisor else "")
+        + f" on {args.suite} (seed {args.seed})"
+    )
+    t = Table(title=title)
+    for col in ("group", "routes", "DS", "RC", "IS"):
+        t.add_column(col)
+    for g, v in res["groups"].items():
+        t.add_row(g, str(v["n"]), f"{v['ds']:.1f}", f"{v['rc']:.1f}", f"{v['is']:.3f}")
+    Console().print(t)
     return 0
 
 
@@ -181,8 +246,27 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--route", required=True, help="route id, e.g. tiny-03 or s777/long-03")
     d.add_argument("--agent", default="expert")
     d.add_argument("--seed", type=_nonneg_int, default=0, help="episode seed (traffic)")
+    d.add_argument(
+        "--supervisor", default=None, help="simulated supervisor: experienced | inexperienced"
+    )
+    d.add_argument(
+        "--budget",
+        type=_nonneg_int,
+        default=None,
+        help="intervention frame budget (default unlimited)",
+    )
     d.add_argument("--json", action="store_true")
     d.set_defaults(func=cmd_drive)
+
+    ev = sub.add_parser("eval", help="evaluate an agent on a suite (parallel processes)")
+    ev.add_argument("--suite", default="smoke", help="smoke | full | long | short | tiny")
+    ev.add_argument("--seed", type=_nonneg_int, default=0, help="draw the suite from this seed")
+    ev.add_argument("--agent", required=True)
+    ev.add_argument("--supervisor", default=None)
+    ev.add_argument("--budget", type=_nonneg_int, default=None)
+    ev.add_argument("--workers", type=_positive_int, default=2)
+    ev.add_argument("--json", action="store_true")
+    ev.set_defaults(func=cmd_eval)
 
     rn = sub.add_parser("render", help="write PNGs of the three views and a bird's-eye view")
     rn.add_argument("--route", required=True)

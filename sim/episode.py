@@ -1,18 +1,68 @@
-"""Headless episodes: drive one route with one agent and score it.
+"""Episodes: drive one route with one agent, optionally supervised and with a learned policy,
+yielding one frozen record per frame and returning the scored result.
 
-Pure computation, no I/O and no sleeping, so the same loop can serve evaluation, data
-collection and (paced by the server) live supervision.
+Pure computation: no I/O and no sleeping, so the same runner serves evaluation, data collection
+and (paced by the server) live supervision.
+
+Per frame: the base agent proposes ``a_base``; a learned policy (if any) proposes its action and
+P_to, and the arbitration of the paper (eq. 4) blends them:
+``a = P_to * a_policy + (1 - P_to) * a_base``; a supervisor's action, when it intervenes,
+overrides both (``a_exec = a_human``).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import asdict, dataclass
+from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
+from sim.control import Action
 from sim.routes import BuiltRoute, get_route
+from sim.trigger import TriggerValue, from_plan
 from sim.world import Observation, World, WorldConfig, observe
+
+
+class LearnedPolicy(Protocol):
+    """A learned policy (MOBC): ``act`` returns its action, P_to, and its uncertainty."""
+
+    def reset(self) -> None: ...
+
+    def act(self, observation: Observation) -> tuple[Action, float, float | None]: ...
+
+
+@dataclass(frozen=True)
+class FrameRecord:
+    """One frame of an episode."""
+
+    frame: int
+    """Control step index (15 Hz)."""
+    time: float
+    """Simulation time [s]."""
+    observation: Observation
+    """What the policy saw (cameras present when rendered)."""
+    a_base: Action
+    """What the running base agent proposed."""
+    a_human: Action | None
+    """What the supervisor commanded, or None when it did not intervene."""
+    a_exec: Action
+    """What was executed."""
+    intervention: str
+    """'none' | 'prompt' | 'manual'."""
+    prompt: str | None
+    """The prompt text of a prompt intervention."""
+    trigger: TriggerValue
+    """T and its three terms."""
+    p_to: float | None
+    """The learned policy's takeover probability (None without a learned policy)."""
+    uncertainty: float | None
+    """The learned policy's epistemic uncertainty (None without one)."""
+    instruction: str
+    """The current language instruction."""
+    infractions: int
+    """Infractions so far."""
+    done: bool
 
 
 @dataclass(frozen=True)
@@ -21,6 +71,7 @@ class EpisodeResult:
 
     route: str
     agent: str
+    supervisor: str | None
     seed: int
     ds: float
     rc: float
@@ -33,38 +84,104 @@ class EpisodeResult:
     """Simulated time [s]."""
     wall_s: float
     """Wall-clock time the episode took [s]."""
+    intervention_frames: list[int]
+    """Frames where the supervisor intervened."""
+    interventions: int
+    """Number of intervention segments (contiguous runs of intervention frames)."""
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["is"] = d.pop("is_")
+        frames = d.pop("intervention_frames")
+        d["interventions"] = {
+            "count": d.pop("interventions"),
+            "frames": len(frames),
+            "frame_list": frames,
+        }
         return d
 
 
-def run_route(
+def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
+    """Eq. 4: ``P_to * a_policy + (1 - P_to) * a_base``, per channel."""
+    p = min(max(p_to, 0.0), 1.0)
+    return Action.clipped(
+        p * a_policy.steer + (1 - p) * a_base.steer,
+        p * a_policy.throttle + (1 - p) * a_base.throttle,
+        p * a_policy.brake + (1 - p) * a_base.brake,
+    )
+
+
+def run_episode(
     route: BuiltRoute | str,
     agent: Agent | str,
+    supervisor=None,  # noqa: ANN001  (sim.supervisors.SimulatedSupervisor)
+    policy: LearnedPolicy | None = None,
     seed: int = 0,
     config: WorldConfig | None = None,
-    on_step: Callable[[World, Observation], None] | None = None,
+    cameras: bool = False,
     max_steps: int | None = None,
-) -> EpisodeResult:
-    """Drive ``route`` with ``agent`` until the route ends; ``on_step`` sees every step."""
+    observer: Callable[[World], None] | None = None,
+) -> Generator[FrameRecord, None, EpisodeResult]:
+    """Yield a :class:`FrameRecord` per frame; the generator's return value is the result.
+    ``observer`` sees the world before each step (for renderers and viewers; read-only)."""
     built = get_route(route) if isinstance(route, str) else route
     ag = make_agent(agent, seed=seed) if isinstance(agent, str) else agent
     world = World(built, seed=seed, config=config)
     ag.reset(built)
+    if supervisor is not None:
+        supervisor.reset(built)
+    if policy is not None:
+        policy.reset()
     t0 = time.perf_counter()
     steps = 0
+    iv_frames: list[int] = []
+    segments = 0
+    prev_iv = False
+    need_priv = ag.privileged or supervisor is not None
     while not world.done and (max_steps is None or steps < max_steps):
-        obs = observe(world, cameras=ag.needs_cameras, privileged=ag.privileged)
-        if on_step is not None:
-            on_step(world, obs)
-        world.step(ag.act(obs))
+        if observer is not None:
+            observer(world)
+        render = cameras or ag.needs_cameras or (policy is not None)
+        full = observe(world, cameras=render, privileged=need_priv)
+        obs = full if ag.privileged else _unprivileged(full)
+        a_base = ag.act(obs)
+        trig = from_plan(full.plan, full.motion.speed)
+        p_to = unc = None
+        a_run = a_base
+        if policy is not None:
+            a_pol, p_to, unc = policy.act(_unprivileged(full))
+            a_run = blend(a_pol, a_base, p_to)
+        iv = supervisor.step(full, a_run, trig) if supervisor is not None else None
+        a_exec = iv.action if iv is not None else a_run
+        frame, t = world.frame, world.time
+        world.step(a_exec)
         steps += 1
+        if iv is not None:
+            iv_frames.append(frame)
+            if not prev_iv:
+                segments += 1
+        prev_iv = iv is not None
+        yield FrameRecord(
+            frame=frame,
+            time=t,
+            observation=obs,
+            a_base=a_base,
+            a_human=iv.action if iv is not None else None,
+            a_exec=a_exec,
+            intervention=iv.kind if iv is not None else "none",
+            prompt=iv.prompt if iv is not None else None,
+            trigger=trig,
+            p_to=p_to,
+            uncertainty=unc,
+            instruction=obs.instruction.text,
+            infractions=len(world.score.infractions),
+            done=world.done,
+        )
     sc = world.score
     return EpisodeResult(
         route=built.id,
         agent=ag.name,
+        supervisor=getattr(supervisor, "name", None),
         seed=seed,
         ds=round(sc.ds, 3),
         rc=round(sc.rc, 3),
@@ -75,4 +192,53 @@ def run_route(
         steps=steps,
         duration_s=round(world.time, 3),
         wall_s=round(time.perf_counter() - t0, 3),
+        intervention_frames=iv_frames,
+        interventions=segments,
     )
+
+
+def _unprivileged(obs: Observation) -> Observation:
+    if obs.privileged is None:
+        return obs
+    from dataclasses import replace
+
+    return replace(obs, privileged=None)
+
+
+def drive(
+    gen: Generator[FrameRecord, None, EpisodeResult],
+    on_frame: Callable[[FrameRecord], None] | None = None,
+) -> EpisodeResult:
+    """Consume an episode generator and return its result."""
+    while True:
+        try:
+            rec = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        if on_frame is not None:
+            on_frame(rec)
+
+
+def run_route(
+    route: BuiltRoute | str,
+    agent: Agent | str,
+    seed: int = 0,
+    config: WorldConfig | None = None,
+    supervisor=None,  # noqa: ANN001
+    on_frame: Callable[[FrameRecord], None] | None = None,
+    max_steps: int | None = None,
+    cameras: bool = False,
+    observer: Callable[[World], None] | None = None,
+) -> EpisodeResult:
+    """Drive ``route`` with ``agent`` (optionally supervised) until it ends."""
+    gen = run_episode(
+        route,
+        agent,
+        supervisor=supervisor,
+        seed=seed,
+        config=config,
+        max_steps=max_steps,
+        cameras=cameras,
+        observer=observer,
+    )
+    return drive(gen, on_frame)

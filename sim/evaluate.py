@@ -30,11 +30,13 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
     raise KeyError(f"unknown suite {suite!r}; use smoke, full, long, short or tiny")
 
 
-def _run_one(args: tuple[str, str, int]) -> dict:
-    rid, agent, seed = args
+def _run_one(args: tuple[str, str, int, str | None, int | None]) -> dict:
+    rid, agent, seed, supervisor, budget = args
     from sim.episode import run_route
+    from sim.supervisors import make_supervisor
 
-    return run_route(rid, agent, seed=seed).to_json()
+    sup = make_supervisor(supervisor, budget, seed) if supervisor else None
+    return run_route(rid, agent, seed=seed, supervisor=sup).to_json()
 
 
 def evaluate(
@@ -43,12 +45,14 @@ def evaluate(
     seed: int = 0,
     workers: int = 1,
     progress: Callable[[dict], None] | None = None,
+    supervisor: str | None = None,
+    budget: int | None = None,
 ) -> dict:
     """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``."""
     ids = list(route_ids)
     for rid in ids:
         parse_route_id(rid)
-    jobs = [(rid, agent, seed) for rid in ids]
+    jobs = [(rid, agent, seed, supervisor, budget) for rid in ids]
     rows: list[dict] = []
     if workers <= 1:
         for j in jobs:
@@ -68,7 +72,14 @@ def evaluate(
                     progress(r)
     order = {rid: i for i, rid in enumerate(ids)}
     rows.sort(key=lambda r: order[r["route"]])
-    return {"agent": agent, "seed": seed, "groups": aggregate(rows), "routes": rows}
+    return {
+        "agent": agent,
+        "supervisor": supervisor,
+        "budget": budget,
+        "seed": seed,
+        "groups": aggregate(rows),
+        "routes": rows,
+    }
 
 
 def aggregate(rows: list[dict]) -> dict:

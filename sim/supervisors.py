@@ -1,0 +1,204 @@
+"""Simulated supervisors: stand-ins for human supervisors in experiments and tests (never in
+the product, where the supervisor is a person at the dashboard).
+
+A supervisor watches with privileged look-ahead (it reads the world, as a person watching the
+cameras and the map would judge the scene) and intervenes:
+
+* **when**: the trigger T exceeds its threshold, or it foresees an infraction: a red light it
+  will not stop for, a manoeuvre being missed (the car is leaving the planned path), or a
+  collision (an obstacle on the current trajectory closer than a 1.5 s + 4 m margin);
+* **after** its reaction time (experienced ~0.3 s, inexperienced ~0.8 s);
+* **how**: a *prompt* (a high-level command executed by the command-following controller) when a
+  manoeuvre instruction is about to be missed and there is still room to make it, otherwise
+  *manual* control: the expert's action plus the profile's steering and pedal noise;
+* **release**: it hands control back once the situation is resolved (T back under half the
+  threshold and no foreseen infraction) for its release delay (inexperienced ones release later);
+* **budget**: at most ``budget`` intervention frames per episode (0 / 1500 / 3000 / 4500 /
+  None = unlimited, the paper's duration ablation).
+"""
+
+from __future__ import annotations
+
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.agents.controller import BRANCH_COMMANDS, CommandController
+from sim.agents.expert import ExpertAgent
+from sim.control import Action
+from sim.routes import BuiltRoute
+from sim.trigger import TriggerValue
+from sim.world import Observation
+
+BUDGETS = (0, 1500, 3000, 4500, None)
+
+
+@dataclass(frozen=True)
+class SupervisorProfile:
+    name: str
+    reaction_s: float
+    """Delay from noticing to acting [s]."""
+    threshold: float
+    """Trigger threshold on T."""
+    steer_noise: float
+    """Std of steering noise on manual control (normalised units)."""
+    pedal_noise: float
+    """Std of throttle/brake noise on manual control."""
+    release_s: float
+    """How long the situation must stay resolved before handing back [s]."""
+
+
+PROFILES = {
+    "experienced": SupervisorProfile("experienced", 0.3, 0.6, 0.02, 0.03, 0.6),
+    "inexperienced": SupervisorProfile("inexperienced", 0.8, 0.9, 0.08, 0.10, 1.8),
+}
+
+
+@dataclass(frozen=True)
+class Intervention:
+    """What the supervisor does at one frame."""
+
+    kind: str
+    """'manual' or 'prompt'."""
+    action: Action
+    """a_human: the supervisor's action (for a prompt, what the controller executes)."""
+    prompt: str | None = None
+    """The prompt text, for prompt interventions."""
+
+
+def make_supervisor(name: str, budget: int | None = None, seed: int = 0) -> SimulatedSupervisor:
+    """A supervisor by profile name; unknown names raise ``KeyError`` listing the known ones."""
+    if name not in PROFILES:
+        raise KeyError(f"unknown supervisor {name!r}; known: {', '.join(PROFILES)}")
+    if budget is not None and budget < 0:
+        raise ValueError("budget must be >= 0 or None (unlimited)")
+    return SimulatedSupervisor(PROFILES[name], budget, seed)
+
+
+class SimulatedSupervisor:
+    """A simulated supervisor (see module docstring)."""
+
+    def __init__(
+        self, profile: SupervisorProfile, budget: int | None = None, seed: int = 0
+    ) -> None:
+        self.profile = profile
+        self.budget = budget
+        self.seed = seed
+        self.name = profile.name
+
+    def reset(self, route: BuiltRoute) -> None:
+        self.route = route
+        self.expert = ExpertAgent()
+        self.expert.reset(route)
+        self.ctrl = CommandController(route)
+        self.rng = np.random.default_rng(
+            [self.seed, zlib.crc32(route.id.encode()), zlib.crc32(self.name.encode())]
+        )
+        self.frames_used = 0
+        self.active: Intervention | None = None
+        self._mode: str | None = None
+        self._prompt: str | None = None
+        self._concern_since: float | None = None
+        self._resolved_since: float | None = None
+        self._active_since = 0.0
+
+    # -- judgement ---------------------------------------------------------------------
+
+    def _foresee(self, obs: Observation, a_base: Action) -> str | None:
+        """A privileged guess at the infraction the car is heading for, or None."""
+        w = obs.privileged
+        q = obs.plan
+        v = obs.motion.speed
+        if q.light_ahead == "red" and q.light_distance > 0:
+            stop_dist = v * v / (2 * 5.0) + 2.0
+            if q.light_distance < stop_dist + 10.0 and a_base.brake < 0.2 and v > 2.0:
+                return "red_light"
+        if abs(q.e_path) > 1.8 or abs(q.heading_error) > 0.5 and v > 2.0:
+            return "off_route"
+        if q.d < 1.5 * v + 4.0 and q.d < q.d_min - 3.0:
+            return "collision"
+        if w is not None and w.ego.speed < 0.2 and q.desired_speed > 3.0 and q.d > 10.0:
+            return "stalled"
+        return None
+
+    def _pending_manoeuvre(self, obs: Observation) -> str | None:
+        """The current instruction's command, if it is a manoeuvre still at least 20 m ahead."""
+        ins = obs.instruction
+        if ins.command in BRANCH_COMMANDS or ins.command.startswith("change_lane"):
+            if ins.manoeuvre_s - obs.plan.s > 20.0:
+                return ins.command
+        return None
+
+    def step(self, obs: Observation, a_base: Action, trig: TriggerValue) -> Intervention | None:
+        """Decide this frame's intervention (None = let the policy drive)."""
+        if obs.privileged is None:
+            raise ValueError("simulated supervisors need observe(world, privileged=True)")
+        t = obs.time
+        p = self.profile
+        expert_a = self.expert.act(obs)
+        if self.budget is not None and self.frames_used >= self.budget:
+            self.active = None
+            return None
+        concern = self._foresee(obs, a_base)
+        if p.threshold < trig.T and concern is None:
+            concern = "trigger"
+        if self.active is None:
+            if concern is None:
+                self._concern_since = None
+                return None
+            if self._concern_since is None:
+                self._concern_since = t
+            if t - self._concern_since < p.reaction_s:
+                return None
+            cmd = (
+                self._pending_manoeuvre(obs)
+                if concern == "off_route" or concern == "trigger"
+                else None
+            )
+            if cmd is not None:
+                self._mode, self._prompt = "prompt", obs.instruction.text
+                self.ctrl.reset()
+                m = obs.motion
+                self.ctrl.command(cmd, self.ctrl.lane_of(m.x, m.y, m.heading), (m.x, m.y))
+            else:
+                self._mode, self._prompt = "manual", None
+            self._active_since = t
+            self._resolved_since = None
+        # Intervening: act, then decide whether to release.
+        if self._mode == "prompt":
+            m = obs.motion
+            a = self.ctrl.drive(m.x, m.y, m.heading, m.speed, obs.perception)
+            done = self.ctrl.state is not None and self.ctrl.state.status in ("done", "impossible")
+            iv = Intervention("prompt", a, self._prompt)
+        else:
+            a = Action.clipped(
+                expert_a.steer + self.rng.normal(0.0, p.steer_noise),
+                expert_a.throttle
+                + (self.rng.normal(0.0, p.pedal_noise) if expert_a.throttle > 0 else 0.0),
+                expert_a.brake
+                + (self.rng.normal(0.0, p.pedal_noise) if expert_a.brake > 0 else 0.0),
+            )
+            done = False
+            iv = Intervention("manual", a, None)
+        resolved = concern is None and 0.5 * p.threshold > trig.T
+        if done or resolved:
+            if self._resolved_since is None:
+                self._resolved_since = t
+        else:
+            self._resolved_since = None
+        if (
+            self._resolved_since is not None
+            and t - self._resolved_since >= p.release_s
+            and t - self._active_since >= 1.0
+        ):
+            self.active = None
+            self._mode = None
+            self._concern_since = None
+            return None
+        self.active = iv
+        self.frames_used += 1
+        return iv
+
+
+__all__ = ["BUDGETS", "PROFILES", "Intervention", "SimulatedSupervisor", "make_supervisor"]
