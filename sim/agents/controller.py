@@ -271,8 +271,10 @@ class CommandController:
         lon, lat = ln.local_coordinates(np.array([x, y]))
         self._update_progress(lane, lat)
         self._track_ring(lane)
-        if self.branch == "take_exit" and self._applied is None:
-            # Work toward the rightmost lane, one lane at a time, until the ramp is reached.
+        if self.target_id is not None and lane[2] == self.target_id and abs(lat) < 0.6:
+            self.target_id = None  # reached the lane it was changing to
+        if self.branch == "take_exit":
+            # Work toward the rightmost lane (then the deceleration lane), one lane at a time.
             n = len(self.net.graph[lane[0]][lane[1]])
             if lane[2] < n - 1 and self.target_id is None:
                 self.target_id = lane[2] + 1
