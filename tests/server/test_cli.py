@@ -52,3 +52,29 @@ def test_render_writes_pngs(tmp_path: Path):
     assert len(files) == 12
     img = cv2.imread(str(files[0]))
     assert img is not None and img.std() > 5
+
+
+def test_eval_smoke_json_groups_and_routes():
+    out = json.loads(_run("eval", "--suite", "smoke", "--agent", "greedy", "--workers", "2", "--json").stdout)
+    assert set(out["groups"]) == {"long", "short", "tiny"}
+    for g in out["groups"].values():
+        assert {"ds", "rc", "is"} <= set(g) and g["n"] == 2
+    assert len(out["routes"]) == 6 and all("ds" in r for r in out["routes"])
+
+
+def test_eval_bad_names_exit_2():
+    p = _run("eval", "--suite", "huge", "--agent", "weak", check=False)
+    assert p.returncode == 2 and "unknown suite" in p.stderr
+    p = _run("eval", "--suite", "smoke", "--agent", "nobody", check=False)
+    assert p.returncode == 2 and "unknown agent" in p.stderr
+    p = _run("eval", "--suite", "smoke", "--agent", "weak", "--supervisor", "sleepy", check=False)
+    assert p.returncode == 2 and "unknown supervisor" in p.stderr
+    p = _run("eval", "--suite", "smoke", "--agent", "weak", "--workers", "0", check=False)
+    assert p.returncode == 2
+
+
+def test_drive_with_supervisor_reports_interventions():
+    out = json.loads(
+        _run("drive", "--route", "tiny-02", "--agent", "weak", "--supervisor", "experienced", "--json").stdout
+    )
+    assert out["interventions"]["count"] >= 1 and out["interventions"]["frames"] > 0
