@@ -55,7 +55,9 @@ def test_render_writes_pngs(tmp_path: Path):
 
 
 def test_eval_smoke_json_groups_and_routes():
-    out = json.loads(_run("eval", "--suite", "smoke", "--agent", "greedy", "--workers", "2", "--json").stdout)
+    out = json.loads(
+        _run("eval", "--suite", "smoke", "--agent", "greedy", "--workers", "2", "--json").stdout
+    )
     assert set(out["groups"]) == {"long", "short", "tiny"}
     for g in out["groups"].values():
         assert {"ds", "rc", "is"} <= set(g) and g["n"] == 2
@@ -75,6 +77,15 @@ def test_eval_bad_names_exit_2():
 
 def test_drive_with_supervisor_reports_interventions():
     out = json.loads(
-        _run("drive", "--route", "tiny-02", "--agent", "weak", "--supervisor", "experienced", "--json").stdout
+        _run(
+            "drive",
+            "--route",
+            "tiny-02",
+            "--agent",
+            "weak",
+            "--supervisor",
+            "experienced",
+            "--json",
+        ).stdout
     )
     assert out["interventions"]["count"] >= 1 and out["interventions"]["frames"] > 0

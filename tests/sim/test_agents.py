@@ -50,9 +50,10 @@ def test_records_are_frozen_and_complete():
             assert rec.a_human is None and rec.a_exec == rec.a_base
         else:
             assert rec.a_exec == rec.a_human
-        assert pytest.approx(
-            rec.trigger.obstacle + rec.trigger.path + rec.trigger.state
-        ) == rec.trigger.T
+        assert (
+            pytest.approx(rec.trigger.obstacle + rec.trigger.path + rec.trigger.state)
+            == rec.trigger.T
+        )
         assert rec.p_to is None and rec.uncertainty is None
     assert recs[-1].done
 

@@ -1,0 +1,150 @@
+"""SQLAlchemy 2.x models of the corrective-pair log.
+
+* ``Episode``: one drive of one route (live or headless) with its scores and infraction log.
+* ``Frame``: one control step: motion state, ``a_base`` / ``a_human`` / ``a_exec``, intervention
+  type and prompt, T and its terms, P_to, uncertainty, model version, and the three camera views
+  as JPEG bytes.
+* ``TrainingRound`` and ``ModelVersion``: the trainer's rounds and the models they produce.
+* ``Evaluation``: a suite run with per-route results.
+
+Intervention segments (contiguous runs of intervention frames) are queried from ``Frame`` by
+:func:`storage.queries.intervention_segments`.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+
+from sqlalchemy import (
+    JSON,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+INTERVENTIONS = ("none", "prompt", "manual")
+ROUND_STATUS = ("queued", "running", "done", "failed", "cancelled")
+ROUND_TRIGGER = ("capacity", "bottleneck", "request")
+MODEL_STATUS = ("candidate", "active", "retired", "rejected")
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Episode(Base):
+    __tablename__ = "episodes"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    route: Mapped[str] = mapped_column(String(64), index=True)
+    agent: Mapped[str] = mapped_column(String(64))
+    supervisor: Mapped[str | None] = mapped_column(String(64))
+    """Human user name, or a simulated profile (``sim:experienced``)."""
+    model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"))
+    mode: Mapped[str] = mapped_column(String(16))
+    """'live' | 'headless'."""
+    seed: Mapped[int] = mapped_column(Integer, default=0)
+    started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    ds: Mapped[float | None] = mapped_column(Float)
+    rc: Mapped[float | None] = mapped_column(Float)
+    is_: Mapped[float | None] = mapped_column("is", Float)
+    failure: Mapped[str | None] = mapped_column(String(32))
+    infractions: Mapped[list] = mapped_column(JSON, default=list)
+    """The infraction log: ``[{frame, time, type, x, y, detail}, ...]``."""
+
+    frames: Mapped[list[Frame]] = relationship(
+        back_populates="episode", cascade="all, delete-orphan"
+    )
+
+
+class Frame(Base):
+    __tablename__ = "frames"
+    __table_args__ = (
+        UniqueConstraint("episode_id", "index", name="uq_frame_episode_index"),
+        Index("ix_frames_intervention", "episode_id", "intervention"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode_id: Mapped[int] = mapped_column(
+        ForeignKey("episodes.id", ondelete="CASCADE"), index=True
+    )
+    index: Mapped[int] = mapped_column(Integer)
+    """Control step (15 Hz)."""
+    time: Mapped[float] = mapped_column(Float)
+    """Simulation time [s]."""
+    motion: Mapped[list] = mapped_column(JSON)
+    """The motion state vector, in ``sim.world.MOTION_FIELDS`` order."""
+    a_base: Mapped[list] = mapped_column(JSON)
+    """[steer, throttle, brake]."""
+    a_human: Mapped[list | None] = mapped_column(JSON)
+    a_exec: Mapped[list] = mapped_column(JSON)
+    intervention: Mapped[str] = mapped_column(String(8), default="none")
+    prompt: Mapped[str | None] = mapped_column(Text)
+    instruction: Mapped[str] = mapped_column(Text, default="")
+    t_value: Mapped[float] = mapped_column(Float)
+    t_obstacle: Mapped[float] = mapped_column(Float)
+    t_path: Mapped[float] = mapped_column(Float)
+    t_state: Mapped[float] = mapped_column(Float)
+    p_to: Mapped[float | None] = mapped_column(Float)
+    uncertainty: Mapped[float | None] = mapped_column(Float)
+    model_version_id: Mapped[int | None] = mapped_column(Integer)
+    img_left: Mapped[bytes | None] = mapped_column(LargeBinary)
+    """JPEG bytes of the left camera view."""
+    img_middle: Mapped[bytes | None] = mapped_column(LargeBinary)
+    img_right: Mapped[bytes | None] = mapped_column(LargeBinary)
+
+    episode: Mapped[Episode] = relationship(back_populates="frames")
+
+
+class ModelVersion(Base):
+    __tablename__ = "model_versions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    checkpoint_path: Mapped[str] = mapped_column(Text)
+    sha256: Mapped[str] = mapped_column(String(64))
+    config: Mapped[dict] = mapped_column(JSON, default=dict)
+    parent_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"))
+    metrics: Mapped[dict] = mapped_column(JSON, default=dict)
+    status: Mapped[str] = mapped_column(String(16), default="candidate")
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class TrainingRound(Base):
+    __tablename__ = "training_rounds"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    status: Mapped[str] = mapped_column(String(16), default="queued")
+    trigger: Mapped[str] = mapped_column(String(16))
+    dataset_snapshot: Mapped[dict] = mapped_column(JSON, default=dict)
+    """What the round trained on: episode ids, frame counts, max frame id."""
+    metrics: Mapped[dict] = mapped_column(JSON, default=dict)
+    model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"))
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    error: Mapped[str | None] = mapped_column(Text)
+
+
+class Evaluation(Base):
+    __tablename__ = "evaluations"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    suite: Mapped[str] = mapped_column(String(32))
+    seed: Mapped[int] = mapped_column(Integer, default=0)
+    agent: Mapped[str] = mapped_column(String(64))
+    supervisor: Mapped[str | None] = mapped_column(String(64))
+    model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"))
+    groups: Mapped[dict] = mapped_column(JSON, default=dict)
+    routes: Mapped[list] = mapped_column(JSON, default=list)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -1,0 +1,163 @@
+"""Frame writer, engine settings and migrations against SQLite."""
+
+import threading
+import time
+
+import pytest
+from sqlalchemy import func, select, text
+
+from storage.engine import make_engine, write_transaction
+from storage.migrate import SchemaError, check, head_revision, upgrade
+from storage.models import Episode, Frame
+from storage.writer import FrameRow, FrameWriter, MalformedRecord
+from tests.storage.helpers import row
+
+
+def _episode(engine) -> int:
+    def add(s):
+        e = Episode(route="tiny-00", agent="weak", mode="headless")
+        s.add(e)
+        s.flush()
+        return e.id
+
+    return write_transaction(engine, add)
+
+
+def _count(engine, **where) -> int:
+    with engine.connect() as c:
+        q = select(func.count()).select_from(Frame)
+        for k, v in where.items():
+            q = q.where(getattr(Frame, k) == v)
+        return int(c.execute(q).scalar_one())
+
+
+def test_sqlite_pragmas(engine):
+    with engine.connect() as c:
+        assert c.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+        assert c.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
+        assert c.exec_driver_sql("PRAGMA foreign_keys").scalar() == 1
+        assert c.exec_driver_sql("PRAGMA busy_timeout").scalar() == 5000
+
+
+def test_migrations_and_startup_check(sqlite_url, tmp_path):
+    e = make_engine(f"sqlite:///{tmp_path / 'fresh.db'}")
+    with pytest.raises(SchemaError, match="hilobc db upgrade"):
+        check(e)
+    assert upgrade(e) == head_revision()
+    check(e)
+    with e.begin() as c:
+        c.execute(text("UPDATE alembic_version SET version_num = 'ffff_from_the_future'"))
+    with pytest.raises(SchemaError, match="unknown revision 'ffff_from_the_future'"):
+        check(e)
+
+
+def test_write_flush_read_back(engine):
+    ep = _episode(engine)
+    w = FrameWriter(engine, batch=16)
+    for i in range(100):
+        assert w.submit(row(ep, i, labelled=(i % 10 == 0), images=(i < 5)))
+    assert w.flush(10)
+    assert w.close()
+    assert _count(engine, episode_id=ep) == 100
+    assert _count(engine, intervention="manual") == 10
+    with engine.connect() as c:
+        f = c.execute(select(Frame).where(Frame.index == 0)).first()
+        assert f.a_human == [-0.2, 0.0, 0.6] and f.img_left.startswith(b"\xff\xd8")
+    assert w.stats.written == 100 and w.stats.dropped_unlabelled == 0
+
+
+def test_episode_is_readable_while_written(engine):
+    ep = _episode(engine)
+    w = FrameWriter(engine, batch=8, flush_interval=0.05)
+    seen = []
+    for i in range(200):
+        w.submit(row(ep, i))
+        if i % 50 == 49:
+            time.sleep(0.2)
+            seen.append(_count(engine, episode_id=ep))
+    w.close()
+    assert seen == sorted(seen) and 0 < seen[0] < 200
+
+
+def test_full_queue_drops_only_unlabelled_frames(engine):
+    ep = _episode(engine)
+    # Hold the write lock so the writer cannot commit while we flood a tiny queue.
+    blocker = engine.raw_connection()
+    blocker.execute("BEGIN IMMEDIATE")
+    w = FrameWriter(engine, max_queue=8, batch=4)
+    results = [w.submit(row(ep, i, labelled=(i % 3 == 0))) for i in range(300)]
+    blocker.execute("ROLLBACK")
+    blocker.close()
+    assert w.close(timeout=30)
+    n_lab = sum(1 for i in range(300) if i % 3 == 0)
+    assert _count(engine, intervention="manual") == n_lab  # every corrective pair kept
+    assert w.stats.dropped_unlabelled > 0
+    assert results.count(False) == w.stats.dropped_unlabelled
+    assert _count(engine) == 300 - w.stats.dropped_unlabelled
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "reason"),
+    [
+        ({"a_base": (2.0, 0.0, 0.0)}, "out of range"),
+        ({"a_base": (0.0, 0.0)}, "3 values"),
+        ({"motion": (float("nan"),)}, "finite"),
+        ({"intervention": "telepathy"}, "intervention must be one of"),
+        ({"intervention": "manual"}, "needs a_human"),
+        ({"a_human": (0.0, 0.0, 0.0)}, "intervention is 'none'"),
+        ({"episode_id": 0}, "episode_id"),
+        ({"img_left": b"PNG..."}, "JPEG"),
+        ({"p_to": 1.5}, "p_to"),
+    ],
+)
+def test_malformed_records_are_rejected_with_a_reason(kwargs, reason):
+    base = dict(
+        episode_id=1,
+        index=0,
+        time=0.0,
+        motion=(0.0,) * 12,
+        a_base=(0.0, 0.0, 0.0),
+        a_human=None,
+        a_exec=(0.0, 0.0, 0.0),
+    )
+    base.update(kwargs)
+    with pytest.raises(MalformedRecord, match=reason):
+        FrameRow(**base)
+
+
+def test_writer_rejects_non_rows(engine):
+    w = FrameWriter(engine)
+    with pytest.raises(MalformedRecord):
+        w.submit({"episode_id": 1})  # type: ignore[arg-type]
+    w.close()
+
+
+def test_read_only_database_gives_clear_error_and_keeps_running(engine, sqlite_url, tmp_path):
+    ep = _episode(engine)
+    engine.dispose()
+    path = tmp_path / "test.db"
+    ro = make_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
+    w = FrameWriter(ro, batch=4, flush_interval=0.05)
+    for i in range(10):
+        w.submit(row(ep, i, labelled=True))
+    assert not w.flush(timeout=1.0)
+    assert w.stats.errors > 0 and "read-only" in (w.stats.last_error or "")
+    assert w.unwritten == 10  # kept, not lost
+    assert w._thread.is_alive()
+    w._stop.set()
+    ro.dispose()
+
+
+def test_write_transaction_retries_on_busy(engine):
+    ep = _episode(engine)
+    blocker = engine.raw_connection()
+    blocker.execute("BEGIN IMMEDIATE")
+    threading.Timer(0.5, lambda: (blocker.execute("ROLLBACK"), blocker.close())).start()
+
+    def bump(s):
+        e = s.get(Episode, ep)
+        e.ds = (e.ds or 0.0) + 1.0
+        return e.ds
+
+    # busy_timeout waits out the lock holder; the transaction then commits.
+    assert write_transaction(engine, bump) == 1.0
