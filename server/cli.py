@@ -211,6 +211,106 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _open_db(url: str):  # noqa: ANN202
+    from storage.migrate import SchemaError
+    from storage.schema import open_database
+
+    try:
+        return open_database(url)
+    except SchemaError as e:
+        raise _CliError(str(e)) from None
+    except Exception as e:  # sqlalchemy ArgumentError / OperationalError: bad URL or unreachable
+        raise _CliError(f"cannot open database {url!r}: {e}") from None
+
+
+class _CliError(Exception):
+    pass
+
+
+def cmd_db(args: argparse.Namespace) -> int:
+    from storage.engine import make_engine
+    from storage.migrate import current_revision, head_revision, upgrade
+
+    try:
+        engine = make_engine(args.db)
+        if args.action == "upgrade":
+            rev = upgrade(engine)
+            print(f"{args.db}: at revision {rev} (head {head_revision()})")
+        else:
+            print(f"{args.db}: revision {current_revision(engine)} (head {head_revision()})")
+    except Exception as e:  # noqa: BLE001
+        return _fail(f"database {args.db!r}: {e}")
+    return 0
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    from tqdm import tqdm
+
+    from server.recording import _collect_one
+    from sim.agents import registered_agents
+    from sim.evaluate import resolve_suite
+    from sim.supervisors import PROFILES
+
+    try:
+        ids = resolve_suite(args.suite, args.seed)
+    except KeyError as e:
+        return _fail(str(e.args[0]))
+    if args.agent not in registered_agents():
+        return _fail(
+            f"unknown agent {args.agent!r}; known agents: {', '.join(registered_agents())}"
+        )
+    if args.supervisor and args.supervisor not in PROFILES:
+        return _fail(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
+    if not 1 <= args.quality <= 100:
+        return _fail("--quality must be in 1..100")
+    try:
+        engine = _open_db(args.db)
+    except _CliError as e:
+        return _fail(str(e))
+    engine.dispose()
+    jobs = [
+        (args.db, rid, args.agent, args.supervisor, args.seed, args.quality, not args.no_images)
+        for rid in ids
+    ]
+    results = []
+    bar = tqdm(total=len(jobs), desc=f"collect {args.agent}", unit="route", file=sys.stderr)
+    with ProcessPoolExecutor(max_workers=args.workers) as ex:
+        futs = [ex.submit(_collect_one, j) for j in jobs]
+        for f in as_completed(futs):
+            r = f.result()
+            results.append(r)
+            bar.update(1)
+            bar.set_postfix(frames=sum(x["frames_written"] for x in results))
+    bar.close()
+    frames = sum(r["frames_written"] for r in results)
+    iv = sum(r["interventions"]["frames"] for r in results)
+    print(
+        f"collected {len(results)} episodes, {frames} frames ({iv} intervention frames) into {args.db}"
+    )
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from storage.export import export_parquet
+
+    if args.format != "parquet":
+        return _fail(f"unknown format {args.format!r}; supported: parquet")
+    try:
+        engine = _open_db(args.db)
+    except _CliError as e:
+        return _fail(str(e))
+    try:
+        counts = export_parquet(engine, args.out)
+    except OSError as e:
+        return _fail(f"cannot write to {args.out}: {e}")
+    print(
+        f"exported {counts['episodes']} episodes, {counts['frames']} frames to {args.out}/frames.parquet"
+    )
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sim.episode import run_route
     from sim.routes import get_route
@@ -276,6 +376,28 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--agent", default="expert")
     rn.add_argument("--seed", type=_nonneg_int, default=0)
     rn.set_defaults(func=cmd_render)
+
+    db = sub.add_parser("db", help="database schema: upgrade (Alembic) or show the revision")
+    db.add_argument("action", choices=["upgrade", "revision"])
+    db.add_argument("--db", default="sqlite:///data/hilobc.db")
+    db.set_defaults(func=cmd_db)
+
+    co = sub.add_parser("collect", help="run headless episodes into the database")
+    co.add_argument("--suite", default="smoke")
+    co.add_argument("--seed", type=_nonneg_int, default=0)
+    co.add_argument("--agent", required=True)
+    co.add_argument("--supervisor", default=None)
+    co.add_argument("--db", default="sqlite:///data/hilobc.db")
+    co.add_argument("--workers", type=_positive_int, default=2)
+    co.add_argument("--quality", type=int, default=85, help="JPEG quality of the camera views")
+    co.add_argument("--no-images", action="store_true", help="do not render or store camera views")
+    co.set_defaults(func=cmd_collect)
+
+    ex_ = sub.add_parser("export", help="export the database to Parquet")
+    ex_.add_argument("--db", default="sqlite:///data/hilobc.db")
+    ex_.add_argument("--out", required=True)
+    ex_.add_argument("--format", default="parquet")
+    ex_.set_defaults(func=cmd_export)
 
     dm = sub.add_parser("demo", help="headless demo drive (what `make run` starts)")
     dm.add_argument("--route", default="short-01")

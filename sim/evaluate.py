@@ -19,15 +19,23 @@ SMOKE = ("long-00", "long-01", "short-00", "short-01", "tiny-00", "tiny-01")
 
 
 def resolve_suite(suite: str, seed: int = 0) -> list[str]:
-    """Route ids of ``smoke``, ``full`` or one group (``long``/``short``/``tiny``), optionally
-    drawn from another seed. Raises ``KeyError`` for unknown suites."""
+    """Route ids of ``smoke``, ``full``, one group (``long``/``short``/``tiny``, optionally drawn
+    from another seed) or an explicit comma-separated list of route ids. Raises ``KeyError`` for
+    unknown suites or routes."""
     if suite == "full":
         return suite_ids(seed)
     if suite in GROUPS:
         return suite_ids(seed, (suite,))
     if suite == "smoke":
         return [rid if seed == 0 else f"s{seed}/{rid}" for rid in SMOKE]
-    raise KeyError(f"unknown suite {suite!r}; use smoke, full, long, short or tiny")
+    if "-" in suite:  # an explicit comma-separated list of route ids
+        ids = [r.strip() for r in suite.split(",") if r.strip()]
+        for rid in ids:
+            parse_route_id(rid)
+        return ids
+    raise KeyError(
+        f"unknown suite {suite!r}; use smoke, full, long, short, tiny or route ids (a,b,...)"
+    )
 
 
 def _run_one(args: tuple[str, str, int, str | None, int | None]) -> dict:
