@@ -1,0 +1,95 @@
+"""D_Init / D_IA / D_EH, the flip augmentation's label symmetry, and the streaming Dataset."""
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import DataLoader
+
+from server.recording import record_route
+from storage.datasets import (
+    LATERAL_MOTION,
+    FrameWindowDataset,
+    SampleRef,
+    d_eh,
+    d_ia,
+    d_init,
+    split_by_episode,
+)
+from storage.engine import make_engine
+from storage.migrate import upgrade
+
+
+@pytest.fixture(scope="module")
+def db(tmp_path_factory):
+    url = f"sqlite:///{tmp_path_factory.mktemp('ds') / 'ds.db'}"
+    e = make_engine(url)
+    upgrade(e)
+    for rid in ("tiny-01", "tiny-03", "tiny-04"):
+        record_route(e, rid, "expert", cameras=True)
+    record_route(e, "tiny-02", "weak", supervisor="experienced", cameras=True)
+    return url, e
+
+
+def test_d_init_d_ia_and_balance(db):
+    url, e = db
+    init, ia = d_init(e), d_ia(e)
+    assert init and ia
+    assert all(r[3] != "none" for r in ia)
+    refs = d_eh(e, seed=0)
+    n_iv = sum(1 for r in refs if r.frame_id in {x[0] for x in ia})
+    n_non = len(refs) - n_iv
+    assert n_non / n_iv == pytest.approx(4.0, rel=0.05)
+    # Repeats of intervention frames are augmented, never plain copies.
+    seen = set()
+    for r in refs:
+        if r.frame_id in {x[0] for x in ia}:
+            key = (r.frame_id, r.flip, r.rotate_deg)
+            if (r.frame_id, False, 0.0) in seen and not (r.flip or r.rotate_deg):
+                pytest.fail("un-augmented duplicate of an intervention frame")
+            seen.add(key)
+
+
+def test_split_is_by_episode(db):
+    _, e = db
+    refs = d_eh(e)
+    train, val = split_by_episode(refs, val_fraction=0.5, seed=1)
+    assert {r.episode_id for r in train}.isdisjoint({r.episode_id for r in val})
+    assert len(train) + len(val) == len(refs)
+
+
+def test_horizontal_flip_swaps_views_and_negates_every_lateral_quantity(db):
+    url, e = db
+    iv = d_ia(e)[5]
+    ds = FrameWindowDataset(
+        url, [SampleRef(iv[0], iv[1], iv[2]), SampleRef(iv[0], iv[1], iv[2], flip=True)], window=3
+    )
+    a, b = ds[0], ds[1]
+    # Views: left <-> right swapped and each mirrored; middle mirrored.
+    assert torch.equal(b["images"][:, 0], a["images"][:, 2].flip(-1))
+    assert torch.equal(b["images"][:, 2], a["images"][:, 0].flip(-1))
+    assert torch.equal(b["images"][:, 1], a["images"][:, 1].flip(-1))
+    # Steering negated in the label and in a_base; throttle and brake unchanged.
+    assert b["action"][0] == -a["action"][0] and torch.equal(b["action"][1:], a["action"][1:])
+    assert b["a_base"][0] == -a["a_base"][0]
+    # Every lateral motion quantity negated, the rest unchanged.
+    lat = list(LATERAL_MOTION)
+    other = [i for i in range(12) if i not in lat]
+    assert torch.allclose(b["motion"][:, lat], -a["motion"][:, lat])
+    assert torch.equal(b["motion"][:, other], a["motion"][:, other])
+    assert a["intervention"] == 1.0
+
+
+def test_dataset_items_and_workers(db):
+    url, e = db
+    refs = d_eh(e)[:64]
+    ds = FrameWindowDataset(url, refs, window=4)
+    item = ds[0]
+    assert item["images"].shape == (4, 3, 3, 144, 256) and item["images"].dtype == torch.float32
+    assert float(item["images"].min()) >= 0.0 and float(item["images"].max()) <= 1.0
+    assert item["motion"].shape == (4, 12)
+    n = 0
+    for batch in DataLoader(ds, batch_size=16, num_workers=2):
+        assert batch["images"].shape[0] <= 16
+        n += batch["images"].shape[0]
+    assert n == 64
+    assert np.isfinite(batch["motion"].numpy()).all()
