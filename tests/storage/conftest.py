@@ -1,17 +1,41 @@
-"""Storage test fixtures: a migrated SQLite database per test (and PostgreSQL when available)."""
+"""Storage test fixtures: a fresh, migrated database per test, on SQLite and on PostgreSQL.
+
+PostgreSQL tests run against a real server whose URL is in ``HILOBC_TEST_PG_URL`` (``.ci/run``
+starts one on loopback with ``.ci/pg.sh``). Without it they are skipped, and the skip reason
+says so in the test output.
+"""
 
 from __future__ import annotations
 
 import os
 
 import pytest
+from sqlalchemy import text
 
 from storage.engine import make_engine
 from storage.migrate import upgrade
+from storage.models import Base
+
+PG_URL = os.environ.get("HILOBC_TEST_PG_URL")
+NO_PG = "no PostgreSQL server available: set HILOBC_TEST_PG_URL (.ci/run starts one via .ci/pg.sh)"
 
 
-def pg_url() -> str | None:
-    return os.environ.get("HILOBC_TEST_PG_URL")
+def _fresh_pg() -> str:
+    e = make_engine(PG_URL)
+    with e.begin() as c:
+        Base.metadata.drop_all(c)
+        c.execute(text("DROP TABLE IF EXISTS alembic_version"))
+    e.dispose()
+    return PG_URL  # type: ignore[return-value]
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def url(request, tmp_path):
+    if request.param == "postgresql":
+        if not PG_URL:
+            pytest.skip(NO_PG)
+        return _fresh_pg()
+    return f"sqlite:///{tmp_path / 'test.db'}"
 
 
 @pytest.fixture
@@ -20,8 +44,8 @@ def sqlite_url(tmp_path):
 
 
 @pytest.fixture
-def engine(sqlite_url):
-    e = make_engine(sqlite_url)
+def engine(url):
+    e = make_engine(url)
     upgrade(e)
     yield e
     e.dispose()

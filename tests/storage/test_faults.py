@@ -26,8 +26,7 @@ def _proc(role: str, url: str, seconds: float) -> subprocess.Popen:
     )
 
 
-def test_sigkill_mid_episode_loses_no_committed_frame(tmp_path):
-    url = f"sqlite:///{tmp_path / 'kill.db'}"
+def test_sigkill_mid_episode_loses_no_committed_frame(url):
     engine = make_engine(url)
     upgrade(engine)
     rng = __import__("random").Random(0)
@@ -51,12 +50,14 @@ def test_sigkill_mid_episode_loses_no_committed_frame(tmp_path):
                 select(func.count()).select_from(Frame).where(Frame.episode_id == ep)
             ).scalar_one()
             assert got >= n, f"attempt {attempt}: {n} frames were committed, {got} survived"
-            assert c.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+            if engine.dialect.name == "sqlite":
+                assert c.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
+            else:  # every committed frame row is readable and well-formed
+                assert c.execute(select(func.count()).select_from(Frame).where(Frame.a_exec.is_(None))).scalar_one() == 0
 
 
 @pytest.mark.slow
-def test_writer_and_trainer_contend_30s_without_lock_errors(tmp_path):
-    url = f"sqlite:///{tmp_path / 'contend.db'}"
+def test_writer_and_trainer_contend_30s_without_lock_errors(url):
     upgrade(make_engine(url))
     w = _proc("writer", url, 30.0)
     t = _proc("trainer", url, 30.0)

@@ -31,7 +31,8 @@ def _count(engine, **where) -> int:
         return int(c.execute(q).scalar_one())
 
 
-def test_sqlite_pragmas(engine):
+def test_sqlite_pragmas(sqlite_url):
+    engine = make_engine(sqlite_url)
     with engine.connect() as c:
         assert c.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
         assert c.exec_driver_sql("PRAGMA synchronous").scalar() == 2  # FULL
@@ -39,8 +40,8 @@ def test_sqlite_pragmas(engine):
         assert c.exec_driver_sql("PRAGMA busy_timeout").scalar() == 5000
 
 
-def test_migrations_and_startup_check(sqlite_url, tmp_path):
-    e = make_engine(f"sqlite:///{tmp_path / 'fresh.db'}")
+def test_migrations_and_startup_check(url):
+    e = make_engine(url)
     with pytest.raises(SchemaError, match="hilobc db upgrade"):
         check(e)
     assert upgrade(e) == head_revision()
@@ -79,15 +80,29 @@ def test_episode_is_readable_while_written(engine):
     assert seen == sorted(seen) and 0 < seen[0] < 200
 
 
+def _block_writes(engine):
+    """A connection holding the write lock on frames (SQLite: the database; PG: the table)."""
+    raw = engine.raw_connection()
+    cur = raw.cursor()
+    if engine.dialect.name == "sqlite":
+        cur.execute("BEGIN IMMEDIATE")
+    else:
+        cur.execute("LOCK TABLE frames IN EXCLUSIVE MODE")
+    return raw, cur
+
+
+def _release(raw, cur) -> None:
+    cur.execute("ROLLBACK") if raw.driver_connection.__class__.__module__.startswith("sqlite3") else raw.rollback()
+    raw.close()
+
+
 def test_full_queue_drops_only_unlabelled_frames(engine):
     ep = _episode(engine)
     # Hold the write lock so the writer cannot commit while we flood a tiny queue.
-    blocker = engine.raw_connection()
-    blocker.execute("BEGIN IMMEDIATE")
+    raw, cur = _block_writes(engine)
     w = FrameWriter(engine, max_queue=8, batch=4)
     results = [w.submit(row(ep, i, labelled=(i % 3 == 0))) for i in range(300)]
-    blocker.execute("ROLLBACK")
-    blocker.close()
+    _release(raw, cur)
     assert w.close(timeout=30)
     n_lab = sum(1 for i in range(300) if i % 3 == 0)
     assert _count(engine, intervention="manual") == n_lab  # every corrective pair kept
@@ -132,11 +147,18 @@ def test_writer_rejects_non_rows(engine):
     w.close()
 
 
-def test_read_only_database_gives_clear_error_and_keeps_running(engine, sqlite_url, tmp_path):
+def _read_only_engine(engine, url):
+    if engine.dialect.name == "sqlite":
+        path = url.split("///", 1)[1]
+        return make_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
+    from sqlalchemy import create_engine
+
+    return create_engine(url, connect_args={"options": "-c default_transaction_read_only=on"})
+
+
+def test_read_only_database_gives_clear_error_and_keeps_running(engine, url):
     ep = _episode(engine)
-    engine.dispose()
-    path = tmp_path / "test.db"
-    ro = make_engine(f"sqlite:///file:{path}?mode=ro&uri=true")
+    ro = _read_only_engine(engine, url)
     w = FrameWriter(ro, batch=4, flush_interval=0.05)
     for i in range(10):
         w.submit(row(ep, i, labelled=True))
@@ -148,7 +170,9 @@ def test_read_only_database_gives_clear_error_and_keeps_running(engine, sqlite_u
     ro.dispose()
 
 
-def test_write_transaction_retries_on_busy(engine):
+def test_write_transaction_retries_on_busy(sqlite_url):
+    engine = make_engine(sqlite_url)
+    upgrade(engine)
     ep = _episode(engine)
     blocker = engine.raw_connection()
     blocker.execute("BEGIN IMMEDIATE")
