@@ -8,12 +8,12 @@ that a supervisor can see coming and correct, on top of a shared competent core:
 * ``greedy``: keeps its lane at full speed, ignores instructions and lights, never brakes for
   traffic (a floor).
 * ``weak``: **misses instructions**: it ignores 95 % of the turn / exit / lane-change
-  instructions (keeps straight on, or keeps circulating in a roundabout), **runs 60 % of the
-  red lights** it meets, and brakes a little late (0.5 s perception lag on closing speed).
+  instructions (keeps straight on, or keeps circulating in a roundabout), **runs 80 % of the
+  red lights** it meets, and brakes late (0.8 s perception lag on closing speed).
 * ``medium``: **misjudges gaps**: it changes lanes and merges without checking the target lane;
   it also misses 55 % of instructions and runs a fifth of red lights.
-* ``strong``: **reacts late to braking traffic** (it perceives gaps as if it looked 1.2 s late,
-  so it brakes late and hard) and **runs a third of red lights**; it misses 45 % of
+* ``strong``: **reacts late to braking traffic** (it perceives gaps as if it looked 1.0 s late,
+  so it brakes late and hard) and **runs a quarter of red lights**; it misses 30 % of
   instructions (language grounding is the weak point of all three, as in the paper's
   language-guided base policies).
 
@@ -50,9 +50,9 @@ class Profile:
 
 
 PROFILES = {
-    "weak": Profile(miss_instruction=0.95, run_red=0.6, check_gaps=True, reaction_gap_s=0.5),
+    "weak": Profile(miss_instruction=0.95, run_red=0.8, check_gaps=True, reaction_gap_s=0.8),
     "medium": Profile(miss_instruction=0.55, run_red=0.2, check_gaps=False, reaction_gap_s=0.0),
-    "strong": Profile(miss_instruction=0.45, run_red=0.33, check_gaps=True, reaction_gap_s=1.2),
+    "strong": Profile(miss_instruction=0.3, run_red=0.25, check_gaps=True, reaction_gap_s=1.0),
 }
 
 
