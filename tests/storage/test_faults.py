@@ -53,7 +53,12 @@ def test_sigkill_mid_episode_loses_no_committed_frame(url):
             if engine.dialect.name == "sqlite":
                 assert c.exec_driver_sql("PRAGMA integrity_check").scalar() == "ok"
             else:  # every committed frame row is readable and well-formed
-                assert c.execute(select(func.count()).select_from(Frame).where(Frame.a_exec.is_(None))).scalar_one() == 0
+                assert (
+                    c.execute(
+                        select(func.count()).select_from(Frame).where(Frame.a_exec.is_(None))
+                    ).scalar_one()
+                    == 0
+                )
 
 
 @pytest.mark.slow

@@ -92,7 +92,9 @@ def _block_writes(engine):
 
 
 def _release(raw, cur) -> None:
-    cur.execute("ROLLBACK") if raw.driver_connection.__class__.__module__.startswith("sqlite3") else raw.rollback()
+    cur.execute("ROLLBACK") if raw.driver_connection.__class__.__module__.startswith(
+        "sqlite3"
+    ) else raw.rollback()
     raw.close()
 
 
@@ -185,3 +187,24 @@ def test_write_transaction_retries_on_busy(sqlite_url):
 
     # busy_timeout waits out the lock holder; the transaction then commits.
     assert write_transaction(engine, bump) == 1.0
+
+
+def test_intervention_segments_are_queryable(engine):
+    from storage.queries import intervention_segments
+
+    ep = _episode(engine)
+    w = FrameWriter(engine)
+    kinds = ["none"] * 5 + ["manual"] * 4 + ["none"] * 3 + ["prompt"] * 2 + ["manual"] * 3
+    for i, k in enumerate(kinds):
+        r = row(ep, i, labelled=k != "none")
+        if k == "prompt":
+            r = FrameRow(**{**r.__dict__, "intervention": "prompt", "prompt": "slow down"})
+        w.submit(r)
+    w.close()
+    segs = intervention_segments(engine, ep)
+    assert [(s.kind, s.start, s.end) for s in segs] == [
+        ("manual", 5, 8),
+        ("prompt", 12, 13),
+        ("manual", 14, 16),
+    ]
+    assert segs[0].frames == 4
