@@ -1,0 +1,207 @@
+"""MOBC: shapes through every head, the loss formula, overfitting, checkpoints, flip symmetry."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from storage.datasets import LATERAL_MOTION
+from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from trainer.losses import ALPHA, GAMMA, mobc_loss
+from trainer.model import Mobc, MobcConfig, parameter_count
+from trainer.policy import MobcPolicy
+
+SMALL = dict(image_hw=(24, 32), window=2, dropout=0.0)
+
+
+def _batch(n: int, seed: int = 0, window: int = 2, hw=(24, 32)) -> dict[str, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    steer = torch.rand(n, generator=g) * 2 - 1
+    imgs = torch.rand(n, window, 3, 3, *hw, generator=g)
+    # Make the label depend on the image, so the network can fit it: brighten the right half.
+    imgs[..., hw[1] // 2 :] += 0.3 * steer[:, None, None, None, None, None]
+    imgs = imgs.clamp(0, 1)
+    return {
+        "images": imgs,
+        "motion": torch.randn(n, window, 12, generator=g),
+        "action": torch.stack(
+            [steer, torch.rand(n, generator=g), (torch.rand(n, generator=g) > 0.7).float()], 1
+        ),
+        "brake": (torch.rand(n, generator=g) > 0.7).float(),
+        "intervention": (torch.rand(n, generator=g) > 0.8).float(),
+    }
+
+
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        MobcConfig(**SMALL),
+        MobcConfig(backbone="resnet18", **SMALL),
+        MobcConfig(no_state_encoder=True, **SMALL),
+        MobcConfig(no_transformer=True, **SMALL),
+    ],
+    ids=["tiny", "resnet18", "no_state_encoder", "no_transformer"],
+)
+def test_shapes_and_dtypes_through_every_head(cfg):
+    m = Mobc(cfg).eval()
+    b = _batch(3)
+    out = m.predict(b["images"], b["motion"])
+    for k in ("steer", "throttle", "brake_logit", "to_logit"):
+        assert out[k].shape == (3,) and out[k].dtype == torch.float32
+    assert (out["steer"].abs() <= 1).all() and (
+        (out["throttle"] >= 0) & (out["throttle"] <= 1)
+    ).all()
+    loss, info = m(b)
+    assert loss.ndim == 0 and set(info) == {"loss", "l_act", "l_brk", "l_to"}
+    assert parameter_count(m) > 0
+
+
+def test_default_has_4_transformer_layers():
+    m = Mobc(MobcConfig())
+    assert len(m.encoder.layers) == 4
+    with pytest.raises(ValueError):
+        MobcConfig(backbone="vgg")
+
+
+def test_loss_matches_the_formula():
+    torch.manual_seed(0)
+    out = {"steer": torch.tensor([0.2, -0.5]), "throttle": torch.tensor([0.6, 0.1]),
+           "brake_logit": torch.tensor([1.5, -0.3]), "to_logit": torch.tensor([-2.0, 0.7])}  # fmt: skip
+    batch = {"action": torch.tensor([[0.0, 1.0, 0.0], [-1.0, 0.0, 1.0]]),
+             "brake": torch.tensor([0.0, 1.0]), "intervention": torch.tensor([1.0, 0.0])}  # fmt: skip
+
+    def focal(z, y):
+        p = 1 / (1 + np.exp(-z))
+        pt = p if y == 1 else 1 - p
+        at = ALPHA if y == 1 else 1 - ALPHA
+        return -at * (1 - pt) ** GAMMA * np.log(pt)
+
+    mse = np.mean([(0.2 - 0.0) ** 2, (0.6 - 1.0) ** 2, (-0.5 + 1.0) ** 2, (0.1 - 0.0) ** 2])
+    brk = np.mean([focal(1.5, 0), focal(-0.3, 1)])
+    to = np.mean([focal(-2.0, 1), focal(0.7, 0)])
+    total, parts = mobc_loss(out, batch)
+    assert float(parts["l_act"]) == pytest.approx(mse, rel=1e-6)
+    assert float(parts["l_brk"]) == pytest.approx(brk, rel=1e-5)
+    assert float(parts["l_to"]) == pytest.approx(to, rel=1e-5)
+    assert float(total) == pytest.approx(1.0 * mse + 0.8 * brk + 1.2 * to, rel=1e-5)
+
+
+@pytest.mark.slow
+def test_overfits_64_samples():
+    torch.manual_seed(0)
+    m = Mobc(MobcConfig(**SMALL)).train()
+    b = _batch(64)
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    first = None
+    for _ in range(200):
+        loss, _ = m(b)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        first = first if first is not None else float(loss.detach())
+    m.eval()
+    with torch.no_grad():
+        final = float(m(b)[0])
+    assert final < 0.1 * first, (first, final)
+
+
+def test_checkpoint_round_trip_is_bit_exact(tmp_path):
+    torch.manual_seed(1)
+    m = Mobc(MobcConfig(**SMALL)).eval()
+    b = _batch(4)
+    man = save_checkpoint(
+        m, tmp_path / "m1", parent=None, dataset={"frames": 10}, metrics={"da": 0.5}
+    )
+    m2, man2 = load_checkpoint(tmp_path / "m1")
+    assert man2["sha256"] == man["sha256"] and man2["metrics"] == {"da": 0.5}
+    with torch.no_grad():
+        o1, o2 = m.predict(b["images"], b["motion"]), m2.predict(b["images"], b["motion"])
+    for k in o1:
+        assert torch.equal(o1[k], o2[k])
+    assert not list(tmp_path.glob(".m1*"))  # no temp files left behind
+
+
+def test_corrupted_truncated_and_nan_checkpoints_are_refused(tmp_path):
+    m = Mobc(MobcConfig(**SMALL))
+    save_checkpoint(m, tmp_path / "ok")
+    data = (tmp_path / "ok.safetensors").read_bytes()
+    # Corrupted: one byte flipped.
+    (tmp_path / "bad.safetensors").write_bytes(data[:100] + bytes([data[100] ^ 0xFF]) + data[101:])
+    (tmp_path / "bad.json").write_text((tmp_path / "ok.json").read_text())
+    with pytest.raises(CheckpointError, match="corrupted or truncated"):
+        load_checkpoint(tmp_path / "bad")
+    # Truncated.
+    (tmp_path / "bad.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupted or truncated"):
+        load_checkpoint(tmp_path / "bad")
+    # Truncated with a matching sha (someone rewrote the manifest): still refused, by the parser.
+    import hashlib
+
+    man = json.loads((tmp_path / "ok.json").read_text())
+    man["sha256"] = hashlib.sha256(data[: len(data) // 2]).hexdigest()
+    (tmp_path / "bad.json").write_text(json.dumps(man))
+    with pytest.raises(CheckpointError):
+        load_checkpoint(tmp_path / "bad")
+    # NaN weights.
+    with torch.no_grad():
+        next(m.parameters()).fill_(float("nan"))
+    save_checkpoint(m, tmp_path / "nan")
+    with pytest.raises(CheckpointError, match="non-finite"):
+        load_checkpoint(tmp_path / "nan")
+    # Shapes that do not fit the config.
+    man = json.loads((tmp_path / "ok.json").read_text())
+    man["config"]["d_model"] = 64
+    (tmp_path / "ok.json").write_text(json.dumps(man))
+    with pytest.raises(CheckpointError, match="shape|fit"):
+        load_checkpoint(tmp_path / "ok")
+    with pytest.raises(CheckpointError, match="missing"):
+        load_checkpoint(tmp_path / "nothing")
+
+
+def _mirror(b):
+    out = dict(b)
+    out["images"] = b["images"][:, :, [2, 1, 0]].flip(-1)
+    mo = b["motion"].clone()
+    mo[..., list(LATERAL_MOTION)] *= -1
+    out["motion"] = mo
+    a = b["action"].clone()
+    a[:, 0] *= -1
+    out["action"] = a
+    return out
+
+
+@pytest.mark.slow
+def test_flip_symmetry_after_training_on_both():
+    torch.manual_seed(2)
+    m = Mobc(MobcConfig(**SMALL)).train()
+    b = _batch(32, seed=3)
+    mb = _mirror(b)
+    both = {k: torch.cat([b[k], mb[k]]) for k in b}
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    for _ in range(200):
+        loss, _ = m(both)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    m.eval()
+    with torch.no_grad():
+        s = m.predict(b["images"], b["motion"])["steer"]
+        sm = m.predict(mb["images"], mb["motion"])["steer"]
+    assert torch.corrcoef(torch.stack([s, -sm]))[0, 1] > 0.9
+    assert float((s + sm).abs().mean()) < 0.15
+
+
+def test_policy_keeps_history_and_resets():
+    m = Mobc(MobcConfig(**SMALL))
+    p = MobcPolicy(m)
+    views = tuple(
+        np.random.default_rng(0).integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3)
+    )
+    a, p_to, unc = p.act_arrays(views, np.zeros(12))
+    assert 0.0 <= p_to <= 1.0 and unc is None and -1 <= a.steer <= 1
+    assert len(p._views) == m.cfg.window
+    p.act_arrays(views, np.ones(12))
+    assert np.array_equal(p._motion[-1], np.ones(12))
+    p.reset()
+    assert len(p._views) == 0

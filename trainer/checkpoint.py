@@ -1,0 +1,123 @@
+"""Checkpoints: weights in safetensors plus a JSON manifest; atomic and durable writes;
+verified loads. Never unpickles anything.
+
+Layout: ``<name>.safetensors`` and ``<name>.json`` side by side. The manifest holds the model
+config, the sha256 of the weights file, the parent version, the dataset snapshot and the
+metrics.
+
+Writes: temp file in the same directory, fsync, ``os.replace``, then fsync the directory (so
+the rename itself survives power loss). Loads verify the sha256, the tensor names and shapes
+against a model built from the manifest's config, and that every tensor is finite; any failure
+raises :class:`CheckpointError` with the reason.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save
+
+from trainer.model import Mobc, MobcConfig
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupted, truncated, non-finite or does not fit."""
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def save_checkpoint(
+    model: Mobc,
+    path: str | Path,
+    parent: int | str | None = None,
+    dataset: dict | None = None,
+    metrics: dict | None = None,
+) -> dict:
+    """Write ``path`` (.safetensors) and its manifest (.json); returns the manifest."""
+    path = Path(path).with_suffix(".safetensors")
+    state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    blob = save(state)
+    sha = hashlib.sha256(blob).hexdigest()
+    manifest = {
+        "format": "hilobc-mobc/1",
+        "weights": path.name,
+        "sha256": sha,
+        "config": model.cfg.to_dict(),
+        "parent": parent,
+        "dataset": dataset or {},
+        "metrics": metrics or {},
+    }
+    _atomic_write(path, blob)
+    _atomic_write(
+        path.with_suffix(".json"), json.dumps(manifest, indent=2, sort_keys=True).encode()
+    )
+    return manifest
+
+
+def load_checkpoint(path: str | Path) -> tuple[Mobc, dict]:
+    """Load and verify a checkpoint; returns the model (eval mode) and its manifest."""
+    path = Path(path).with_suffix(".safetensors")
+    man_path = path.with_suffix(".json")
+    if not path.is_file() or not man_path.is_file():
+        raise CheckpointError(f"checkpoint {path} or its manifest {man_path.name} is missing")
+    try:
+        manifest = json.loads(man_path.read_text())
+        cfg = MobcConfig.from_dict(manifest["config"])
+    except (ValueError, KeyError, TypeError) as e:
+        raise CheckpointError(f"manifest {man_path} is unreadable: {e}") from None
+    blob = path.read_bytes()
+    sha = hashlib.sha256(blob).hexdigest()
+    if sha != manifest.get("sha256"):
+        raise CheckpointError(
+            f"checkpoint {path} is corrupted or truncated: sha256 {sha[:12]} != manifest {str(manifest.get('sha256'))[:12]}"
+        )
+    try:
+        state = load_file(str(path))
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(f"checkpoint {path} is not a valid safetensors file: {e}") from None
+    model = Mobc(cfg)
+    expected = model.state_dict()
+    missing = set(expected) - set(state)
+    extra = set(state) - set(expected)
+    if missing or extra:
+        raise CheckpointError(
+            f"checkpoint {path} does not fit its config: missing {sorted(missing)[:3]}, unexpected {sorted(extra)[:3]}"
+        )
+    for k, v in state.items():
+        if v.shape != expected[k].shape:
+            raise CheckpointError(
+                f"checkpoint {path}: tensor {k} has shape {tuple(v.shape)}, config needs {tuple(expected[k].shape)}"
+            )
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            raise CheckpointError(f"checkpoint {path}: tensor {k} has non-finite values")
+    model.load_state_dict(state)
+    model.eval()
+    return model, manifest

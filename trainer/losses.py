@@ -1,0 +1,47 @@
+"""The MOBC loss (paper eq. 5):
+
+    L = 1.0 * MSE(action, a_human) + 0.8 * Focal(brake, y_brk) + 1.2 * Focal(takeover, I_human)
+
+* ``L_act``: mean squared error of (steer, throttle) against the label. **Labels**: on an
+  intervention frame the label is ``a_human``; on a frame without intervention it is the executed
+  (accepted) action, and ``I_human = 0``. ``y_brk`` is 1 when the label's brake > 0.5.
+* ``L_brk`` and ``L_to``: binary focal loss (Lin et al. 2017) with alpha = 0.25 and gamma = 2:
+  ``FL(p_t) = -alpha_t (1 - p_t)^gamma log(p_t)``, averaged over the batch.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+G_ACT, G_BRK, G_TO = 1.0, 0.8, 1.2
+ALPHA, GAMMA = 0.25, 2.0
+
+
+def focal_loss(
+    logits: torch.Tensor, targets: torch.Tensor, alpha: float = ALPHA, gamma: float = GAMMA
+) -> torch.Tensor:
+    """Mean binary focal loss of ``logits`` against 0/1 ``targets``."""
+    ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
+    p = torch.sigmoid(logits)
+    p_t = p * targets + (1 - p) * (1 - targets)
+    a_t = alpha * targets + (1 - alpha) * (1 - targets)
+    return (a_t * (1 - p_t) ** gamma * ce).mean()
+
+
+def mobc_loss(
+    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The total loss and its parts (``l_act``, ``l_brk``, ``l_to``)."""
+    target = batch["action"]
+    pred = torch.stack([out["steer"], out["throttle"]], dim=1)
+    l_act = F.mse_loss(pred, target[:, :2])
+    l_brk = focal_loss(out["brake_logit"], batch["brake"])
+    l_to = focal_loss(out["to_logit"], batch["intervention"])
+    total = G_ACT * l_act + G_BRK * l_brk + G_TO * l_to
+    return total, {
+        "loss": total.detach(),
+        "l_act": l_act.detach(),
+        "l_brk": l_brk.detach(),
+        "l_to": l_to.detach(),
+    }

@@ -1,0 +1,304 @@
+"""MOBC: the Multi-modal Online Behaviour Cloning network (paper section III-C-1, Fig. 4).
+
+Structure (and the choices we made where the paper is vague):
+
+* **State encoder.**
+  - *Visual branch*: one backbone shared by the three views. ``tiny`` (default, ours) is a
+    5-layer strided CNN on 72 x 128 inputs, fast on CPU; ``resnet18`` is a built-in ResNet-18
+    (BasicBlocks 2-2-2-2, no torchvision needed) for the paper's backbone ablation; ``timm:<name>``
+    uses any timm model (optional extra ``[timm]``; pretrained weights when the user has them).
+    Images are resized to ``image_hw`` inside the model.
+  - *Motion branch*: a 1-D CNN over the window's motion-state history (12 fields per frame).
+  - *Fusion*: each view feature and the motion feature are projected to ``d_model``; the state
+    token of camera c at frame t is ``proj(vis_c^t) + proj(mot^t)`` (fusion by addition).
+* **Temporal model.** The 3 x window state tokens plus one learnable **action token**, with a
+  learned pose embedding (which camera) and temporal embedding (which frame), through
+  ``layers`` (4) pre-norm Transformer encoder layers.
+* **Heads** on the action token: steering (tanh) and throttle (sigmoid) regression; a brake
+  logit; a takeover logit giving P_to = sigmoid(logit).
+* **Ablations.** ``no_state_encoder``: no CNNs; each view is average-pooled to 9 x 16 and its
+  pixels, and the raw motion history, go straight through a linear projection to the tokens.
+  ``no_transformer``: the tokens are concatenated and go through a 3-layer MLP instead.
+
+``forward(batch) -> (loss, info)`` computes the loss of :mod:`trainer.losses` on a batch from
+:class:`storage.datasets.FrameWindowDataset`; ``predict(images, motion)`` gives the raw heads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+N_VIEWS = 3
+MOTION_DIM = 12
+
+
+@dataclass(frozen=True)
+class MobcConfig:
+    """MOBC hyper-parameters (validated; stored in every checkpoint manifest)."""
+
+    backbone: str = "tiny"
+    """'tiny' | 'resnet18' | 'timm:<name>'."""
+    image_hw: tuple[int, int] = (72, 128)
+    window: int = 4
+    """Frames of history per sample (the temporal embedding's length)."""
+    d_model: int = 128
+    layers: int = 4
+    heads: int = 4
+    dropout: float = 0.1
+    no_state_encoder: bool = False
+    no_transformer: bool = False
+    pretrained: bool = False
+    """timm backbones only: load pretrained weights (needs them available locally)."""
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if not (self.backbone in ("tiny", "resnet18") or self.backbone.startswith("timm:")):
+            raise ValueError(
+                f"unknown backbone {self.backbone!r}; use tiny, resnet18 or timm:<name>"
+            )
+        if self.window < 1 or self.layers < 1 or self.d_model % self.heads:
+            raise ValueError("window and layers must be >= 1, and d_model divisible by heads")
+        if min(self.image_hw) < 16:
+            raise ValueError("image_hw must be at least 16 x 16")
+        object.__setattr__(self, "image_hw", tuple(int(v) for v in self.image_hw))
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> MobcConfig:
+        d = dict(d)
+        d["image_hw"] = tuple(d.get("image_hw", (72, 128)))
+        return cls(**d)
+
+
+def _conv(cin: int, cout: int, k: int, s: int) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, s, k // 2, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True)
+    )
+
+
+class TinyBackbone(nn.Module):
+    """Strided CNN: 72x128 -> 5 stages -> global average pool -> 128-d."""
+
+    out_dim = 128
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            _conv(3, 16, 5, 2),
+            _conv(16, 32, 3, 2),
+            _conv(32, 64, 3, 2),
+            _conv(64, 96, 3, 2),
+            _conv(96, 128, 3, 2),
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x).mean(dim=(2, 3))
+
+
+class _Basic(nn.Module):
+    def __init__(self, cin: int, cout: int, stride: int) -> None:
+        super().__init__()
+        self.c1 = nn.Conv2d(cin, cout, 3, stride, 1, bias=False)
+        self.b1 = nn.BatchNorm2d(cout)
+        self.c2 = nn.Conv2d(cout, cout, 3, 1, 1, bias=False)
+        self.b2 = nn.BatchNorm2d(cout)
+        self.down = (
+            nn.Sequential(nn.Conv2d(cin, cout, 1, stride, bias=False), nn.BatchNorm2d(cout))
+            if stride != 1 or cin != cout
+            else nn.Identity()
+        )
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = F.relu(self.b1(self.c1(x)))
+        return F.relu(self.b2(self.c2(y)) + self.down(x))
+
+
+class ResNet18(nn.Module):
+    """ResNet-18 (He et al. 2016) without the classifier: 512-d pooled features."""
+
+    out_dim = 512
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, 64, 7, 2, 3, bias=False),
+            nn.BatchNorm2d(64),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2, 1),
+        )
+        chans = [64, 128, 256, 512]
+        layers, cin = [], 64
+        for i, c in enumerate(chans):
+            layers += [_Basic(cin, c, 1 if i == 0 else 2), _Basic(c, c, 1)]
+            cin = c
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(self.stem(x)).mean(dim=(2, 3))
+
+
+def make_backbone(cfg: MobcConfig) -> nn.Module:
+    if cfg.backbone == "tiny":
+        return TinyBackbone()
+    if cfg.backbone == "resnet18":
+        return ResNet18()
+    name = cfg.backbone.split(":", 1)[1]
+    try:
+        import timm  # noqa: PLC0415  (optional extra)
+    except ImportError:
+        raise ValueError(
+            f"backbone {cfg.backbone!r} needs timm: pip install 'hilobc-lab[timm]'"
+        ) from None
+    m = timm.create_model(name, pretrained=cfg.pretrained, num_classes=0)
+    m.out_dim = m.num_features  # type: ignore[attr-defined]
+    return m
+
+
+class MotionEncoder(nn.Module):
+    """1-D CNN over the motion history: (B, T, 12) -> (B, T, 64)."""
+
+    out_dim = 64
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv1d(MOTION_DIM, 32, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.Conv1d(32, 64, 3, padding=1),
+            nn.ReLU(inplace=True),
+        )
+
+    def forward(self, m: torch.Tensor) -> torch.Tensor:
+        return self.net(m.transpose(1, 2)).transpose(1, 2)
+
+
+# Motion normalisation: rough scales of each field (speed, accel, s, lateral, x, y, heading,
+# heading_error, yaw_rate, steer, throttle, brake), so the inputs are O(1).
+MOTION_SCALE = torch.tensor([20.0, 4.0, 1000.0, 2.0, 1000.0, 1000.0, 3.14, 0.5, 0.5, 1.0, 1.0, 1.0])
+
+
+class Mobc(nn.Module):
+    """The MOBC network (see module docstring)."""
+
+    def __init__(self, cfg: MobcConfig | None = None) -> None:
+        super().__init__()
+        self.cfg = cfg = cfg or MobcConfig()
+        d = cfg.d_model
+        if cfg.no_state_encoder:
+            self.vis_proj = nn.Linear(3 * 9 * 16, d)
+            self.mot_proj = nn.Linear(MOTION_DIM, d)
+        else:
+            self.backbone = make_backbone(cfg)
+            self.vis_proj = nn.Linear(self.backbone.out_dim, d)  # type: ignore[arg-type]
+            self.motion = MotionEncoder()
+            self.mot_proj = nn.Linear(MotionEncoder.out_dim, d)
+        self.pose = nn.Parameter(torch.zeros(N_VIEWS, d))
+        self.temporal = nn.Parameter(torch.zeros(cfg.window, d))
+        self.action_token = nn.Parameter(torch.zeros(1, 1, d))
+        nn.init.normal_(self.pose, std=0.02)
+        nn.init.normal_(self.temporal, std=0.02)
+        nn.init.normal_(self.action_token, std=0.02)
+        n_tok = N_VIEWS * cfg.window + 1
+        if cfg.no_transformer:
+            self.mlp = nn.Sequential(
+                nn.Linear(n_tok * d, 2 * d),
+                nn.GELU(),
+                nn.Linear(2 * d, d),
+                nn.GELU(),
+                nn.Linear(d, d),
+            )
+        else:
+            layer = nn.TransformerEncoderLayer(
+                d,
+                cfg.heads,
+                4 * d,
+                cfg.dropout,
+                activation="gelu",
+                batch_first=True,
+                norm_first=True,
+            )
+            self.encoder = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
+        self.norm = nn.LayerNorm(d)
+        self.head_act = nn.Linear(d, 2)
+        self.head_brake = nn.Linear(d, 1)
+        self.head_to = nn.Linear(d, 1)
+        self.register_buffer("motion_scale", MOTION_SCALE.clone(), persistent=False)
+
+    # -- encoders --------------------------------------------------------------------------
+
+    def encode_views(self, images: torch.Tensor) -> torch.Tensor:
+        """(N, 3, H, W) float in [0, 1] -> (N, d_model) view features."""
+        h, w = self.cfg.image_hw
+        if self.cfg.no_state_encoder:
+            x = F.adaptive_avg_pool2d(images, (9, 16)).flatten(1)
+            return self.vis_proj(x)
+        if images.shape[-2:] != (h, w):
+            images = F.interpolate(
+                images, size=(h, w), mode="bilinear", align_corners=False, antialias=True
+            )
+        return self.vis_proj(self.backbone((images - 0.45) / 0.25))
+
+    def encode_motion(self, motion: torch.Tensor) -> torch.Tensor:
+        """(B, T, 12) -> (B, T, d_model)."""
+        m = motion / self.motion_scale
+        if self.cfg.no_state_encoder:
+            return self.mot_proj(m)
+        return self.mot_proj(self.motion(m))
+
+    def fuse(self, view_feats: torch.Tensor, motion_feats: torch.Tensor) -> torch.Tensor:
+        """(B, T, 3, d) and (B, T, d) -> the action token's output (B, d)."""
+        B, T = view_feats.shape[:2]
+        tok = (
+            view_feats
+            + motion_feats[:, :, None, :]
+            + self.pose[None, None]
+            + self.temporal[None, :T, None]
+        )
+        tok = tok.reshape(B, T * N_VIEWS, -1)
+        tok = torch.cat([self.action_token.expand(B, -1, -1), tok], dim=1)
+        if self.cfg.no_transformer:
+            if self.cfg.window > T:
+                pad = torch.zeros(
+                    B,
+                    (self.cfg.window - T) * N_VIEWS,
+                    tok.shape[-1],
+                    dtype=tok.dtype,
+                    device=tok.device,
+                )
+                tok = torch.cat([tok, pad], dim=1)
+            return self.norm(self.mlp(tok.flatten(1)))
+        return self.norm(self.encoder(tok)[:, 0])
+
+    def heads(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
+        a = self.head_act(z)
+        return {
+            "steer": torch.tanh(a[:, 0]),
+            "throttle": torch.sigmoid(a[:, 1]),
+            "brake_logit": self.head_brake(z)[:, 0],
+            "to_logit": self.head_to(z)[:, 0],
+        }
+
+    def predict(self, images: torch.Tensor, motion: torch.Tensor) -> dict[str, torch.Tensor]:
+        """images (B, T, 3, 3, H, W) in [0, 1]; motion (B, T, 12) -> the heads."""
+        B, T = images.shape[:2]
+        v = self.encode_views(images.reshape(B * T * N_VIEWS, *images.shape[-3:])).reshape(
+            B, T, N_VIEWS, -1
+        )
+        return self.heads(self.fuse(v, self.encode_motion(motion)))
+
+    def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+        from trainer.losses import mobc_loss
+
+        out = self.predict(batch["images"], batch["motion"])
+        loss, parts = mobc_loss(out, batch)
+        return loss, {k: float(v) for k, v in parts.items()}
+
+
+def parameter_count(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

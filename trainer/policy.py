@@ -1,0 +1,61 @@
+"""MobcPolicy: MOBC as a driving policy for the episode runner and the live loop.
+
+``act(observation) -> (action, p_to, uncertainty)``. It keeps its own history of the last
+``window`` frames: the view features of past frames are cached, so each step runs the visual
+backbone only on the newest three views. ``reset()`` clears the history. Uncertainty is None
+until the Bayesian update issue provides a posterior.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from trainer.model import N_VIEWS, Mobc
+
+
+class MobcPolicy:
+    def __init__(self, model: Mobc, threads: int | None = 1) -> None:
+        self.model = model.eval()
+        self.threads = threads
+        self.reset()
+
+    def reset(self) -> None:
+        self._views: deque[torch.Tensor] = deque(maxlen=self.model.cfg.window)
+        self._motion: deque[np.ndarray] = deque(maxlen=self.model.cfg.window)
+
+    @torch.inference_mode()
+    def act_arrays(self, views: tuple[np.ndarray, np.ndarray, np.ndarray], motion: np.ndarray):  # noqa: ANN201
+        """One step from three (H, W, 3) uint8 BGR views and a 12-d motion state."""
+        from sim.control import Action
+
+        if self.threads:
+            torch.set_num_threads(self.threads)
+        imgs = (
+            torch.from_numpy(np.stack([v[..., ::-1] for v in views]).copy())
+            .permute(0, 3, 1, 2)
+            .float()
+            / 255.0
+        )
+        feats = self.model.encode_views(imgs)  # (3, d)
+        self._views.append(feats)
+        self._motion.append(np.asarray(motion, np.float32))
+        while len(self._views) < self.model.cfg.window:  # pad the start with the first frame
+            self._views.appendleft(self._views[0])
+            self._motion.appendleft(self._motion[0])
+        v = torch.stack(list(self._views))[None]  # (1, T, 3, d)
+        m = torch.from_numpy(np.stack(self._motion))[None]
+        out = self.model.heads(
+            self.model.fuse(v.reshape(1, -1, N_VIEWS, v.shape[-1]), self.model.encode_motion(m))
+        )
+        brake = float(torch.sigmoid(out["brake_logit"])[0] > 0.5)
+        throttle = 0.0 if brake else float(out["throttle"][0])
+        a = Action.clipped(float(out["steer"][0]), throttle, brake)
+        return a, float(torch.sigmoid(out["to_logit"])[0]), None
+
+    def act(self, observation):  # noqa: ANN001, ANN201
+        if observation.cameras is None:
+            raise ValueError("MobcPolicy needs camera views: observe(world, cameras=True)")
+        return self.act_arrays(observation.cameras.views(), observation.motion.as_vector())
