@@ -139,7 +139,7 @@ class BackgroundVehicle(_GridLaneMixin, IDMVehicle):
         yp = road.yield_of.get(key)
         if yp is not None and self.speed < 12:
             d = lane.length - lon - self.LENGTH / 2 - self.YIELD_SETBACK
-            if d > -0.5 and _ring_busy(road, yp, self, RING_CAPACITY):
+            if d > -0.5 and ring_busy(road, yp, self, RING_CAPACITY):
                 gap = max(d, 0.1) if gap is None else min(gap, max(d, 0.1))
         if gap is not None:
             a_stop = self._idm_to_stopped(gap)
@@ -178,7 +178,7 @@ STUCK_TIME = 30.0
 """A background vehicle stopped this long, and not at a red light, is removed [s]."""
 
 
-def _ring_busy(road: TrafficRoad, yp: YieldPoint, me: Vehicle | None, capacity: int = 0) -> bool:
+def ring_busy(road: TrafficRoad, yp: YieldPoint, me: Vehicle | None, capacity: int = 0) -> bool:
     """Whether a vehicle on the ring will reach the merge point within the critical gap, or the
     ring just downstream of it is queued (entering would block the circulating traffic)."""
     mp = yp.merge_point

@@ -82,6 +82,7 @@ class CommandController:
         self.ring_exits_seen = 0
         self._last_ring_node: str | None = None
         self._speed = 0.0
+        self.speed_hold = 1.0
         self.speed_factor = 1.0
         self.stopped = False
         self.state: CommandState | None = None
@@ -314,7 +315,7 @@ class CommandController:
         yp = self._next_yield(pieces)
         if yp is not None:
             d, point, ring = yp
-            if -1.0 < d < 25.0 and _ring_busy_detected(self, ring, point, perception):
+            if -1.0 < d < 25.0 and ring_busy_detected(self, ring, point, perception):
                 if gap is None or d < gap:
                     gap, v_lead = max(d, 0.05), 0.0
         if self.stopped and speed > 0.5:
@@ -414,7 +415,7 @@ class CommandController:
         return None
 
 
-def _ring_busy_detected(
+def ring_busy_detected(
     ctrl: CommandController, yp, point: np.ndarray, perception: Perception
 ) -> bool:  # noqa: ANN001
     """The yield rule from detections: an object on the ring upstream of the entry within 2.5 s,

@@ -23,7 +23,7 @@ import numpy as np
 from sim.agents.base import register
 from sim.control import BRAKE_DECEL, STEER_MAX_RAD, THROTTLE_ACCEL, Action
 from sim.routes import BuiltRoute
-from sim.traffic import _ring_busy
+from sim.traffic import ring_busy
 from sim.world import Observation, World, wrap
 
 HALF_WB = 2.5  # highway-env's LENGTH / 2 [m]
@@ -120,7 +120,7 @@ class ExpertAgent:
         # Roundabout entries.
         for s_entry, yp in self._yield_s:
             d = s_entry - s - HALF_WB - 6.0
-            if -1.0 < d < 25.0 and _ring_busy(w.road, yp, ego):
+            if -1.0 < d < 25.0 and ring_busy(w.road, yp, ego):
                 if gap is None or d < gap:
                     gap, v_lead = max(d, 0.05), 0.0
         # Holding at the end of an acceleration lane must not overrun it.

@@ -6,34 +6,21 @@ import numpy as np
 import pytest
 
 from sim.cameras import CameraConfig, CameraRenderer
-from sim.routes import get_route, suite_ids
-from sim.world import World, WorldConfig
-
-EMPTY = WorldConfig(density_scale=0.0)
+from sim.routes import get_route
+from sim.world import World
+from tests.sim.helpers import EMPTY, place_ego, route_of
 
 
 def _highway_route():
-    """A tiny highway route (lane changes on a straight 3-lane road)."""
-    for rid in suite_ids(0, ("tiny",)):
-        r = get_route(rid)
-        if r.spec.modules[0].kind == "highway":
-            return r
-    raise AssertionError("no tiny highway route")
+    return route_of("highway")
 
 
 def _intersection_route():
-    for rid in suite_ids(0, ("tiny",)):
-        r = get_route(rid)
-        if r.spec.modules[0].kind == "intersection":
-            return r
-    raise AssertionError("no tiny intersection route")
+    return route_of("intersection")
 
 
 def _place_ego(w: World, lane_index, lon: float) -> None:
-    lane = w.road.network.get_lane(lane_index)
-    w.ego.position = lane.position(lon, 0.0)
-    w.ego.heading = lane.heading_at(lon)
-    w.ego.lane_index, w.ego.lane = lane_index, lane
+    place_ego(w, lane_index, lon)
 
 
 def _diff_mask(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -4,19 +4,12 @@ import numpy as np
 import pytest
 
 from sim.agents.controller import CommandController
-from sim.routes import get_route, suite_ids
-from sim.world import World, WorldConfig, observe
-
-EMPTY = WorldConfig(density_scale=0.0)
+from sim.world import World, observe
+from tests.sim.helpers import EMPTY, route_of
 
 
 def _route(kind, **want):
-    for rid in suite_ids(0, ("tiny", "short", "long")):
-        r = get_route(rid)
-        m = r.spec.modules[0]
-        if m.kind == kind and all(m.get(k) == v for k, v in want.items()):
-            return r
-    raise AssertionError(kind)
+    return route_of(kind, ("tiny", "short", "long"), **want)
 
 
 def _drive(w, ctrl, steps, until=None):

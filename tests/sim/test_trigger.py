@@ -8,8 +8,8 @@ import pytest
 from sim import trigger
 from sim.agents import make_agent
 from sim.agents.controller import CommandController
-from sim.routes import get_route, suite_ids
 from sim.world import World, WorldConfig, observe
+from tests.sim.helpers import route_of
 
 
 def test_formula_against_direct_evaluation():
@@ -39,11 +39,7 @@ def test_threshold_is_validated():
 
 
 def _route(kind):
-    for rid in suite_ids(0, ("tiny",)):
-        r = get_route(rid)
-        if r.spec.modules[0].kind == kind:
-            return r
-    raise AssertionError(kind)
+    return route_of(kind)
 
 
 def test_T_rises_before_a_collision_the_greedy_agent_causes():

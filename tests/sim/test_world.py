@@ -6,27 +6,16 @@ import numpy as np
 import pytest
 
 from sim.control import Action
-from sim.routes import get_route, suite_ids
 from sim.world import MOTION_FIELDS, World, WorldConfig, observe
-
-EMPTY = WorldConfig(density_scale=0.0)
+from tests.sim.helpers import EMPTY, place_ego, route_of
 
 
 def _route(kind: str, group: str = "tiny"):
-    for rid in suite_ids(0, (group,)):
-        r = get_route(rid)
-        if r.spec.modules[0].kind == kind:
-            return r
-    raise AssertionError(kind)
+    return route_of(kind, (group,))
 
 
 def _place_ego(w, lane_index, lon, speed=0.0):
-    lane = w.road.network.get_lane(lane_index)
-    w.ego.position = lane.position(lon, 0.0)
-    w.ego.heading = lane.heading_at(lon)
-    w.ego.speed = speed
-    w.ego.lane_index, w.ego.lane = lane_index, lane
-    w._s = w.route.plan.locate(w.ego.position)[0]
+    place_ego(w, lane_index, lon, speed)
 
 
 def test_light_phases_cycle_and_serve_one_arm_at_a_time():
