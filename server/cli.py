@@ -161,21 +161,32 @@ def cmd_render(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_eval(args: argparse.Namespace) -> int:
+def _suite_agent_supervisor(args: argparse.Namespace) -> list[str]:
+    """Validate --suite/--seed, --agent and --supervisor; the route ids, or a _CliError."""
     from sim.agents import registered_agents
-    from sim.evaluate import evaluate, resolve_suite
+    from sim.evaluate import resolve_suite
     from sim.supervisors import PROFILES
 
     try:
         ids = resolve_suite(args.suite, args.seed)
     except KeyError as e:
-        return _fail(str(e.args[0]))
+        raise _CliError(str(e.args[0])) from None
     if args.agent not in registered_agents():
-        return _fail(
+        raise _CliError(
             f"unknown agent {args.agent!r}; known agents: {', '.join(registered_agents())}"
         )
     if args.supervisor and args.supervisor not in PROFILES:
-        return _fail(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
+        raise _CliError(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
+    return ids
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from sim.evaluate import evaluate
+
+    try:
+        ids = _suite_agent_supervisor(args)
+    except _CliError as e:
+        return _fail(str(e))
     from tqdm import tqdm
 
     bar = tqdm(
@@ -249,20 +260,11 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from server.recording import _collect_one
-    from sim.agents import registered_agents
-    from sim.evaluate import resolve_suite
-    from sim.supervisors import PROFILES
 
     try:
-        ids = resolve_suite(args.suite, args.seed)
-    except KeyError as e:
-        return _fail(str(e.args[0]))
-    if args.agent not in registered_agents():
-        return _fail(
-            f"unknown agent {args.agent!r}; known agents: {', '.join(registered_agents())}"
-        )
-    if args.supervisor and args.supervisor not in PROFILES:
-        return _fail(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
+        ids = _suite_agent_supervisor(args)
+    except _CliError as e:
+        return _fail(str(e))
     if not 1 <= args.quality <= 100:
         return _fail("--quality must be in 1..100")
     try:
