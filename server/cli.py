@@ -313,6 +313,59 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    from server.training import TrainingError, run_training
+    from storage.migrate import SchemaError
+
+    role = "pi0" if args.cmd == "pretrain" else "candidate"
+    if role == "pi0":
+        try:
+            engine = _open_db(args.db)
+        except _CliError as e:
+            return _fail(str(e))
+        from storage.datasets import d_init
+
+        if not d_init(engine):
+            print(
+                "no D_Init in the database yet: collecting expert drives on the smoke suite first"
+            )
+            ns = argparse.Namespace(
+                suite="smoke",
+                seed=0,
+                agent="expert",
+                supervisor=None,
+                db=args.db,
+                workers=2,
+                quality=85,
+                no_images=False,
+            )
+            code = cmd_collect(ns)
+            if code:
+                return code
+    try:
+        out = run_training(
+            args.db,
+            scale=args.scale,
+            init=getattr(args, "init", "none"),
+            out_dir=args.out,
+            role=role,
+            epochs=args.epochs,
+            max_samples=args.max_samples,
+        )
+    except (TrainingError, SchemaError, ValueError) as e:
+        return _fail(str(e))
+    last = out["history"][-1]
+    print(
+        f"round {out['round']}: model version {out['model_version']} ({'pi_0, active' if role == 'pi0' else 'candidate'}) "
+        f"-> {out['checkpoint']}"
+    )
+    print(
+        f"  last epoch: loss {last['loss']:.3f}  L_act {last['l_act']:.3f}  L_brk {last['l_brk']:.3f}  "
+        f"L_to {last['l_to']:.3f}  val DA {last['val_da']:.1f} %  val action error {last['val_action_error']:.3f}"
+    )
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sim.episode import run_route
     from sim.routes import get_route
@@ -400,6 +453,24 @@ def build_parser() -> argparse.ArgumentParser:
     ex_.add_argument("--out", required=True)
     ex_.add_argument("--format", default="parquet")
     ex_.set_defaults(func=cmd_export)
+
+    for name, helptext in (
+        ("train", "one MOBC training round on D_EH; registers a candidate"),
+        ("pretrain", "train pi_0 on D_Init (collects it first if missing)"),
+    ):
+        tr = sub.add_parser(name, help=helptext)
+        tr.add_argument("--db", default="sqlite:///data/hilobc.db")
+        tr.add_argument("--scale", choices=["smoke", "paper"], default="smoke")
+        if name == "train":
+            tr.add_argument("--init", choices=["active", "none"], default="none")
+        tr.add_argument("--out", default="data/models")
+        tr.add_argument(
+            "--epochs", type=_positive_int, default=None, help="override the scale's epochs"
+        )
+        tr.add_argument(
+            "--max-samples", type=_positive_int, default=None, help="cap training samples per epoch"
+        )
+        tr.set_defaults(func=cmd_train)
 
     dm = sub.add_parser("demo", help="headless demo drive (what `make run` starts)")
     dm.add_argument("--route", default="short-01")

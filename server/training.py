@@ -1,0 +1,138 @@
+"""Training rounds from a database: D_EH (or D_Init for pi_0) -> train_round -> a checkpoint
+registered as a model version. Composes storage and trainer."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from pathlib import Path
+
+from sqlalchemy import select
+
+from storage.datasets import FrameWindowDataset, SampleRef, d_eh, d_init, split_by_episode
+from storage.engine import write_transaction
+from storage.models import ModelVersion, TrainingRound
+from storage.schema import open_database
+from trainer.checkpoint import load_checkpoint, save_checkpoint
+from trainer.model import MobcConfig
+from trainer.train import TrainConfig, train_round
+
+
+class TrainingError(RuntimeError):
+    """Training could not run (with the reason)."""
+
+
+def run_training(
+    url: str,
+    scale: str = "smoke",
+    init: str = "none",
+    out_dir: str = "data/models",
+    role: str = "candidate",
+    epochs: int | None = None,
+    max_samples: int | None = None,
+    seed: int = 0,
+    progress: bool = True,
+) -> dict:
+    """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init)."""
+    engine = open_database(url)
+    if role == "pi0":
+        refs = [SampleRef(r[0], r[1], r[2]) for r in d_init(engine)]
+        what = "D_Init"
+    else:
+        refs = d_eh(engine, seed=seed)
+        what = "D_EH"
+    if not refs:
+        raise TrainingError(f"{what} is empty in {url}: collect episodes first (hilobc collect)")
+    train, val = split_by_episode(refs, 0.2, seed)
+    if not train or not val:
+        raise TrainingError(
+            f"{what} needs frames from at least two episodes for a train/validation split by episode"
+        )
+    parent = None
+    init_state = None
+    if init == "active":
+        with engine.connect() as c:
+            row = c.execute(
+                select(ModelVersion)
+                .where(ModelVersion.status == "active")
+                .order_by(ModelVersion.id.desc())
+            ).first()
+        if row is None:
+            raise TrainingError(
+                "--init active: the database has no active model (run hilobc pretrain)"
+            )
+        model, _ = load_checkpoint(row.checkpoint_path)
+        init_state, parent = model.state_dict(), row.id
+    elif init != "none":
+        raise TrainingError("--init must be 'active' or 'none'")
+    cfg = TrainConfig(
+        model=MobcConfig(), scale=scale, seed=seed, epochs=epochs, max_samples=max_samples
+    )
+    snapshot = {
+        "set": what,
+        "samples": len(refs),
+        "train_samples": len(train),
+        "val_samples": len(val),
+        "episodes": sorted({r.episode_id for r in refs}),
+        "max_frame_id": max(r.frame_id for r in refs),
+    }
+
+    def add_round(s):  # noqa: ANN001, ANN202
+        r = TrainingRound(status="running", trigger="request", dataset_snapshot=snapshot)
+        s.add(r)
+        s.flush()
+        return r.id
+
+    round_id = write_transaction(engine, add_round)
+    try:
+        w = cfg.model.window
+        res = train_round(
+            cfg,
+            (FrameWindowDataset(url, train, w), FrameWindowDataset(url, val, w)),
+            init=init_state,
+            progress=progress,
+        )
+        path = Path(out_dir) / f"mobc-round{round_id}.safetensors"
+        manifest = save_checkpoint(
+            res.model,
+            path,
+            parent=parent,
+            dataset=snapshot,
+            metrics={"history": res.history, **res.metrics},
+        )
+    except Exception as e:
+        msg = f"{type(e).__name__}: {e}"
+
+        def fail(s):  # noqa: ANN001, ANN202
+            r = s.get(TrainingRound, round_id)
+            r.status, r.error, r.finished_at = "failed", msg, datetime.now(UTC)
+
+        write_transaction(engine, fail)
+        raise
+
+    def register(s):  # noqa: ANN001, ANN202
+        mv = ModelVersion(
+            checkpoint_path=str(path.resolve()),
+            sha256=manifest["sha256"],
+            config=cfg.model.to_dict() | {"role": role},
+            parent_id=parent,
+            metrics={"final": res.history[-1], "best_val_da": res.metrics["best_val_da"]},
+            status="active" if role == "pi0" else "candidate",
+        )
+        if role == "pi0":
+            for old in s.scalars(select(ModelVersion).where(ModelVersion.status == "active")):
+                old.status = "retired"
+        s.add(mv)
+        s.flush()
+        r = s.get(TrainingRound, round_id)
+        r.status, r.model_version_id, r.finished_at = "done", mv.id, datetime.now(UTC)
+        r.metrics = {"history": res.history}
+        return mv.id
+
+    mv_id = write_transaction(engine, register)
+    return {
+        "round": round_id,
+        "model_version": mv_id,
+        "checkpoint": str(path),
+        "history": res.history,
+        "role": role,
+    }

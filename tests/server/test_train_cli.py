@@ -1,0 +1,50 @@
+"""hilobc train / pretrain on a database produced by hilobc collect."""
+
+import json
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from trainer.checkpoint import load_checkpoint
+
+
+def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    p = subprocess.run([sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=900)
+    if check:
+        assert p.returncode == 0, p.stderr[-2000:]
+    return p
+
+
+@pytest.mark.slow
+def test_pretrain_then_train_registers_models(tmp_path):
+    db = tmp_path / "t.db"
+    url = f"sqlite:///{db}"
+    _run("collect", "--suite", "tiny-01,tiny-03,tiny-04", "--agent", "expert", "--db", url)
+    _run("collect", "--suite", "tiny-02,tiny-05", "--agent", "weak", "--supervisor", "experienced", "--db", url)
+    out = tmp_path / "models"
+    p = _run("pretrain", "--db", url, "--epochs", "1", "--max-samples", "32", "--out", str(out))
+    assert "pi_0, active" in p.stdout
+    p = _run("train", "--db", url, "--init", "active", "--epochs", "1", "--max-samples", "32", "--out", str(out))
+    assert "candidate" in p.stdout and "val DA" in p.stdout
+    con = sqlite3.connect(db)
+    rows = con.execute("select id, status, parent_id, checkpoint_path from model_versions order by id").fetchall()
+    assert [r[1] for r in rows] == ["active", "candidate"] and rows[1][2] == rows[0][0]
+    rounds = con.execute("select status, model_version_id from training_rounds order by id").fetchall()
+    assert rounds == [("done", 1), ("done", 2)]
+    model, manifest = load_checkpoint(rows[1][3])
+    hist = manifest["metrics"]["history"]
+    assert {"loss", "l_act", "l_brk", "l_to", "val_da", "val_action_error"} <= set(hist[0])
+    assert manifest["parent"] == 1
+    json.dumps(manifest)
+    assert Path(rows[1][3]).with_suffix(".json").exists()
+
+
+def test_train_on_empty_database_fails_clearly(tmp_path):
+    url = f"sqlite:///{tmp_path / 'e.db'}"
+    p = _run("train", "--db", url, check=False)
+    assert p.returncode == 2 and "empty" in p.stderr
+    p = _run("train", "--db", url, "--init", "active", check=False)
+    assert p.returncode == 2

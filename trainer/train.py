@@ -1,0 +1,182 @@
+"""One training round: ``train_round(config, dataset, init=None) -> RoundResult``.
+
+Pure: no globals; everything it uses comes in through its arguments, and it is seeded.
+
+* Optimiser AdamW, lr 7.5e-4 (paper), weight decay 0.01; linear warm-up then cosine decay,
+  stepped per batch.
+* Scales: ``paper`` = 125 epochs with 15 of warm-up (the paper's schedule); ``smoke`` = a small
+  CPU scale (4 epochs, 1 warm-up, at most 2000 training samples per epoch).
+* Logged per epoch (the columns of the paper's Table V): total loss, L_act, L_brk, L_to,
+  validation **DA** and validation action error.
+* **DA** (spec section 9), on the validation intervention frames: a frame counts as correct
+  when the model predicts that intervention is required (P_to > 0.5) *and* the action
+  (|steer error| <= 0.1, |throttle error| <= 0.15, and the brake decision right). DA is the
+  percentage of correct frames. Validation action error is the mean absolute (steer, throttle)
+  error over all validation frames.
+* CPU: torch threads set to the core count (2 here); CUDA uses AMP (bfloat16 autocast).
+* Warm start: ``init`` is a state dict (e.g. the active model's) loaded before training.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass, field
+
+import torch
+from torch.utils.data import DataLoader, Subset
+
+from trainer.model import Mobc, MobcConfig
+
+SCALES = {"smoke": (4, 1, 2000), "paper": (125, 15, None)}
+"""scale -> (epochs, warm-up epochs, max training samples per epoch)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: MobcConfig = field(default_factory=MobcConfig)
+    scale: str = "smoke"
+    lr: float = 7.5e-4
+    weight_decay: float = 0.01
+    batch_size: int = 16
+    workers: int = 0
+    seed: int = 0
+    epochs: int | None = None
+    """Override the scale's epoch count."""
+    max_samples: int | None = None
+    """Override the scale's cap on training samples per epoch."""
+
+    def __post_init__(self) -> None:
+        if self.scale not in SCALES:
+            raise ValueError(f"unknown scale {self.scale!r}; use {', '.join(SCALES)}")
+        if self.lr <= 0 or self.batch_size < 1:
+            raise ValueError("lr must be > 0 and batch_size >= 1")
+
+
+@dataclass
+class RoundResult:
+    model: Mobc
+    history: list[dict]
+    """One row per epoch: epoch, loss, l_act, l_brk, l_to, val_da, val_action_error, lr."""
+    metrics: dict
+
+
+def lr_at(step: int, total: int, warmup: int, base: float) -> float:
+    """Linear warm-up for ``warmup`` steps, then cosine decay to 0 at ``total``."""
+    if step < warmup:
+        return base * (step + 1) / warmup
+    t = (step - warmup) / max(total - warmup, 1)
+    return base * 0.5 * (1 + math.cos(math.pi * min(t, 1.0)))
+
+
+@torch.no_grad()
+def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
+    model.eval()
+    n_iv = correct = 0
+    err_sum = 0.0
+    n = 0
+    for b in loader:
+        b = {k: v.to(device) for k, v in b.items()}
+        out = model.predict(b["images"], b["motion"])
+        a = b["action"]
+        e_s = (out["steer"] - a[:, 0]).abs()
+        e_t = (out["throttle"] - a[:, 1]).abs()
+        brake_ok = (out["brake_logit"] > 0) == (b["brake"] > 0.5)
+        iv = b["intervention"] > 0.5
+        ok = iv & (torch.sigmoid(out["to_logit"]) > 0.5) & (e_s <= 0.1) & (e_t <= 0.15) & brake_ok
+        n_iv += int(iv.sum())
+        correct += int(ok.sum())
+        err_sum += float((e_s + e_t).sum() / 2)
+        n += len(a)
+    return {
+        "val_da": 100.0 * correct / n_iv if n_iv else float("nan"),
+        "val_action_error": err_sum / max(n, 1),
+    }
+
+
+def train_round(
+    config: TrainConfig, dataset, init: dict | None = None, progress: bool = False
+) -> RoundResult:  # noqa: ANN001
+    """Train MOBC on ``dataset = (train_ds, val_ds)`` (torch Datasets yielding
+    :class:`storage.datasets.FrameWindowDataset` items)."""
+    train_ds, val_ds = dataset
+    torch.manual_seed(config.seed)
+    g = torch.Generator().manual_seed(config.seed)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.type == "cpu":
+        torch.set_num_threads(max(1, min(os.cpu_count() or 1, 8)))
+    epochs, warm, cap = SCALES[config.scale]
+    if config.epochs is not None:
+        epochs, warm = config.epochs, min(warm, max(config.epochs - 1, 0))
+    model = Mobc(config.model).to(device)
+    if init is not None:
+        model.load_state_dict(init)
+    opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    cap = config.max_samples if config.max_samples is not None else cap
+    n_train = len(train_ds) if cap is None else min(len(train_ds), cap)
+    steps_per_epoch = max(1, math.ceil(n_train / config.batch_size))
+    total, warm_steps = epochs * steps_per_epoch, warm * steps_per_epoch
+    # Validation is capped too (at the same size, or 1000 samples), evenly spread.
+    n_val = (
+        len(val_ds)
+        if cap is None
+        else min(len(val_ds), max(cap, 1000) if config.max_samples is None else cap)
+    )
+    val_idx = torch.linspace(0, len(val_ds) - 1, n_val).long().tolist() if n_val else []
+    val_loader = DataLoader(
+        Subset(val_ds, val_idx), batch_size=config.batch_size, num_workers=config.workers
+    )
+    history: list[dict] = []
+    step = 0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc=f"train ({config.scale})", unit="batch")
+    for epoch in range(epochs):
+        model.train()
+        idx = torch.randperm(len(train_ds), generator=g)[:n_train].tolist()
+        loader = DataLoader(
+            Subset(train_ds, idx), batch_size=config.batch_size, num_workers=config.workers
+        )
+        sums = {"loss": 0.0, "l_act": 0.0, "l_brk": 0.0, "l_to": 0.0}
+        nb = 0
+        for b in loader:
+            b = {k: v.to(device) for k, v in b.items()}
+            for pg in opt.param_groups:
+                pg["lr"] = lr_at(step, total, warm_steps, config.lr)
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+                loss, info = model(b)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            opt.step()
+            for k in sums:
+                sums[k] += info[k]
+            nb += 1
+            step += 1
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{info['loss']:.3f}")
+        row = {
+            "epoch": epoch + 1,
+            **{k: v / max(nb, 1) for k, v in sums.items()},
+            "lr": opt.param_groups[0]["lr"],
+        }
+        row.update(evaluate_da(model, val_loader, device))
+        history.append(row)
+    if bar is not None:
+        bar.close()
+    model.eval()
+    last = history[-1] if history else {}
+    metrics = {
+        "epochs": epochs,
+        "train_samples": len(train_ds),
+        "val_samples": len(val_ds),
+        "final": last,
+        "best_val_da": max(
+            (h["val_da"] for h in history if not math.isnan(h["val_da"])), default=float("nan")
+        ),
+        "config": asdict(config) | {"model": config.model.to_dict()},
+    }
+    return RoundResult(model.cpu(), history, metrics)
