@@ -78,13 +78,29 @@ def cmd_routes(args: argparse.Namespace) -> int:
     return 0
 
 
-def _resolve(route: str, agent: str):  # noqa: ANN202
+def _agent_spec(args: argparse.Namespace) -> tuple[str, dict]:
+    """Map ``--agent learned [--model PATH | --db URL]`` to the plugin spec and its kwargs."""
+    if args.agent != "learned":
+        return args.agent, {}
+    from trainer.agent import pi0_path
+
+    model = getattr(args, "model", None)
+    if not model:
+        if not getattr(args, "db", None):
+            raise KeyError("the learned agent needs --model PATH or --db URL (whose pi_0 it loads)")
+        model = pi0_path(args.db)
+    return "trainer.agent:learned", {"model": model}
+
+
+def _resolve(route: str, agent: str, args: argparse.Namespace | None = None):  # noqa: ANN202
     from sim.agents import make_agent
     from sim.routes import get_route
 
     built = get_route(route)
-    ag = make_agent(agent)
-    return built, ag
+    if args is not None:
+        spec, kw = _agent_spec(args)
+        return built, make_agent(spec, **kw)
+    return built, make_agent(agent)
 
 
 def _supervisor(args: argparse.Namespace):  # noqa: ANN202
@@ -99,7 +115,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     from sim.episode import run_route
 
     try:
-        built, ag = _resolve(args.route, args.agent)
+        built, ag = _resolve(args.route, args.agent, args)
         sup = _supervisor(args)
     except (KeyError, ValueError) as e:
         return _fail(str(e.args[0]))
@@ -192,9 +208,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
     bar = tqdm(
         total=len(ids), desc=f"eval {args.agent}", unit="route", disable=args.json, file=sys.stderr
     )
+    try:
+        spec, kw = _agent_spec(args)
+    except KeyError as e:
+        return _fail(str(e.args[0]))
     res = evaluate(
         ids,
-        args.agent,
+        spec,
+        agent_kwargs=kw,
         seed=args.seed,
         workers=args.workers,
         supervisor=args.supervisor,
@@ -401,6 +422,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--route", required=True, help="route id, e.g. tiny-03 or s777/long-03")
     d.add_argument("--agent", default="expert")
     d.add_argument("--seed", type=_nonneg_int, default=0, help="episode seed (traffic)")
+    d.add_argument("--model", default=None, help="--agent learned: a MOBC checkpoint")
+    d.add_argument("--db", default=None, help="--agent learned: use this database's pi_0")
     d.add_argument(
         "--supervisor", default=None, help="simulated supervisor: experienced | inexperienced"
     )
@@ -418,6 +441,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--seed", type=_nonneg_int, default=0, help="draw the suite from this seed")
     ev.add_argument("--agent", required=True)
     ev.add_argument("--supervisor", default=None)
+    ev.add_argument("--model", default=None, help="--agent learned: a MOBC checkpoint")
+    ev.add_argument("--db", default=None, help="--agent learned: use this database's pi_0")
     ev.add_argument("--budget", type=_nonneg_int, default=None)
     ev.add_argument("--workers", type=_positive_int, default=2)
     ev.add_argument("--json", action="store_true")

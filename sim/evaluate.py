@@ -38,13 +38,15 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
     )
 
 
-def _run_one(args: tuple[str, str, int, str | None, int | None]) -> dict:
-    rid, agent, seed, supervisor, budget = args
+def _run_one(args: tuple) -> dict:
+    rid, agent, seed, supervisor, budget, agent_kwargs = args
+    from sim.agents.base import make_agent
     from sim.episode import run_route
     from sim.supervisors import make_supervisor
 
     sup = make_supervisor(supervisor, budget, seed) if supervisor else None
-    return run_route(rid, agent, seed=seed, supervisor=sup).to_json()
+    ag = make_agent(agent, seed=seed, **(agent_kwargs or {}))
+    return run_route(rid, ag, seed=seed, supervisor=sup).to_json()
 
 
 def evaluate(
@@ -55,12 +57,13 @@ def evaluate(
     progress: Callable[[dict], None] | None = None,
     supervisor: str | None = None,
     budget: int | None = None,
+    agent_kwargs: dict | None = None,
 ) -> dict:
     """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``."""
     ids = list(route_ids)
     for rid in ids:
         parse_route_id(rid)
-    jobs = [(rid, agent, seed, supervisor, budget) for rid in ids]
+    jobs = [(rid, agent, seed, supervisor, budget, agent_kwargs) for rid in ids]
     rows: list[dict] = []
     if workers <= 1:
         for j in jobs:

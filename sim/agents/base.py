@@ -39,12 +39,23 @@ def registered_agents() -> list[str]:
     return sorted(_REGISTRY)
 
 
-def make_agent(name: str, seed: int = 0) -> Agent:
-    """Instantiate a registered agent; unknown names raise ``KeyError`` listing the known ones."""
+def make_agent(name: str, seed: int = 0, **kwargs: object) -> Agent:
+    """Instantiate a registered agent, or a plugin given as ``"package.module:factory"`` (how
+    the learned MOBC agent, which lives outside ``sim``, is reached without ``sim`` importing
+    it). Unknown names raise ``KeyError`` listing the known ones."""
+    if ":" in name:
+        import importlib
+
+        mod, attr = name.split(":", 1)
+        try:
+            factory = getattr(importlib.import_module(mod), attr)
+        except (ImportError, AttributeError) as e:
+            raise KeyError(f"cannot load agent plugin {name!r}: {e}") from None
+        return factory(seed=seed, **kwargs)
     _load_builtin()
     if name not in _REGISTRY:
         raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(sorted(_REGISTRY))}")
-    return _REGISTRY[name](seed=seed)
+    return _REGISTRY[name](seed=seed, **kwargs)
 
 
 def _load_builtin() -> None:

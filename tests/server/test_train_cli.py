@@ -12,7 +12,9 @@ from trainer.checkpoint import load_checkpoint
 
 
 def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run([sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=900)
+    p = subprocess.run(
+        [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=900
+    )
     if check:
         assert p.returncode == 0, p.stderr[-2000:]
     return p
@@ -23,16 +25,42 @@ def test_pretrain_then_train_registers_models(tmp_path):
     db = tmp_path / "t.db"
     url = f"sqlite:///{db}"
     _run("collect", "--suite", "tiny-01,tiny-03,tiny-04", "--agent", "expert", "--db", url)
-    _run("collect", "--suite", "tiny-02,tiny-05", "--agent", "weak", "--supervisor", "experienced", "--db", url)
+    _run(
+        "collect",
+        "--suite",
+        "tiny-02,tiny-05",
+        "--agent",
+        "weak",
+        "--supervisor",
+        "experienced",
+        "--db",
+        url,
+    )
     out = tmp_path / "models"
     p = _run("pretrain", "--db", url, "--epochs", "1", "--max-samples", "32", "--out", str(out))
     assert "pi_0, active" in p.stdout
-    p = _run("train", "--db", url, "--init", "active", "--epochs", "1", "--max-samples", "32", "--out", str(out))
+    p = _run(
+        "train",
+        "--db",
+        url,
+        "--init",
+        "active",
+        "--epochs",
+        "1",
+        "--max-samples",
+        "32",
+        "--out",
+        str(out),
+    )
     assert "candidate" in p.stdout and "val DA" in p.stdout
     con = sqlite3.connect(db)
-    rows = con.execute("select id, status, parent_id, checkpoint_path from model_versions order by id").fetchall()
+    rows = con.execute(
+        "select id, status, parent_id, checkpoint_path from model_versions order by id"
+    ).fetchall()
     assert [r[1] for r in rows] == ["active", "candidate"] and rows[1][2] == rows[0][0]
-    rounds = con.execute("select status, model_version_id from training_rounds order by id").fetchall()
+    rounds = con.execute(
+        "select status, model_version_id from training_rounds order by id"
+    ).fetchall()
     assert rounds == [("done", 1), ("done", 2)]
     model, manifest = load_checkpoint(rows[1][3])
     hist = manifest["metrics"]["history"]
@@ -48,3 +76,39 @@ def test_train_on_empty_database_fails_clearly(tmp_path):
     assert p.returncode == 2 and "empty" in p.stderr
     p = _run("train", "--db", url, "--init", "active", check=False)
     assert p.returncode == 2
+
+
+def test_learned_agent_needs_a_model(tmp_path):
+    p = _run("drive", "--route", "tiny-01", "--agent", "learned", check=False)
+    assert p.returncode == 2 and "--model" in p.stderr
+    p = _run(
+        "drive",
+        "--route",
+        "tiny-01",
+        "--agent",
+        "learned",
+        "--model",
+        str(tmp_path / "none"),
+        check=False,
+    )
+    assert p.returncode != 0
+
+
+def test_learned_agent_drives_from_a_checkpoint(tmp_path):
+    from trainer.checkpoint import save_checkpoint
+    from trainer.model import Mobc, MobcConfig
+
+    save_checkpoint(Mobc(MobcConfig()), tmp_path / "m")
+    out = json.loads(
+        _run(
+            "drive",
+            "--route",
+            "tiny-03",
+            "--agent",
+            "learned",
+            "--model",
+            str(tmp_path / "m"),
+            "--json",
+        ).stdout
+    )
+    assert out["agent"] == "learned" and out["steps"] > 0

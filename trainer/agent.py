@@ -1,0 +1,57 @@
+"""The learned base agent: MOBC driving on its own (``--agent learned``).
+
+Loaded by ``sim.agents.make_agent("trainer.agent:learned", model=PATH)`` (the CLI does this for
+``--agent learned --model PATH`` or ``--agent learned --db URL``, which uses that database's
+pi_0). It sees only cameras and the motion state, like a deployed policy.
+"""
+
+from __future__ import annotations
+
+from sim.control import Action
+from sim.routes import BuiltRoute
+from sim.world import Observation
+from trainer.checkpoint import load_checkpoint
+from trainer.policy import MobcPolicy
+
+
+class LearnedAgent:
+    name = "learned"
+    privileged = False
+    needs_cameras = True
+
+    def __init__(self, model: str, seed: int = 0) -> None:
+        net, self.manifest = load_checkpoint(model)
+        self.policy = MobcPolicy(net, threads=1)
+        self.seed = seed
+        self.last_p_to = 0.0
+
+    def reset(self, route: BuiltRoute) -> None:
+        self.policy.reset()
+
+    def act(self, observation: Observation) -> Action:
+        a, self.last_p_to, _ = self.policy.act(observation)
+        return a
+
+
+def learned(seed: int = 0, model: str | None = None) -> LearnedAgent:
+    if not model:
+        raise KeyError(
+            "the learned agent needs a model: --model PATH, or --db URL with a pi_0 (hilobc pretrain)"
+        )
+    return LearnedAgent(model, seed)
+
+
+def pi0_path(url: str) -> str:
+    """The checkpoint path of the database's active pi_0."""
+    from sqlalchemy import select
+
+    from storage.models import ModelVersion
+    from storage.schema import open_database
+
+    engine = open_database(url)
+    with engine.connect() as c:
+        rows = c.execute(select(ModelVersion).order_by(ModelVersion.id.desc())).all()
+    for r in rows:
+        if (r.config or {}).get("role") == "pi0" and r.status == "active":
+            return r.checkpoint_path
+    raise KeyError(f"database {url} has no active pi_0: run `hilobc pretrain --db {url}`")
