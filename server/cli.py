@@ -187,10 +187,9 @@ def _suite_agent_supervisor(args: argparse.Namespace) -> list[str]:
         ids = resolve_suite(args.suite, args.seed)
     except KeyError as e:
         raise _CliError(str(e.args[0])) from None
-    if args.agent not in registered_agents():
-        raise _CliError(
-            f"unknown agent {args.agent!r}; known agents: {', '.join(registered_agents())}"
-        )
+    known = [*registered_agents(), "learned"]
+    if args.agent not in known:
+        raise _CliError(f"unknown agent {args.agent!r}; known agents: {', '.join(known)}")
     if args.supervisor and args.supervisor not in PROFILES:
         raise _CliError(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
     return ids

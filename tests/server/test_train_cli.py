@@ -112,3 +112,14 @@ def test_learned_agent_drives_from_a_checkpoint(tmp_path):
         ).stdout
     )
     assert out["agent"] == "learned" and out["steps"] > 0
+
+
+def test_eval_learned_from_a_checkpoint(tmp_path):
+    from trainer.checkpoint import save_checkpoint
+    from trainer.model import Mobc, MobcConfig
+
+    save_checkpoint(Mobc(MobcConfig()), tmp_path / "m")
+    out = json.loads(
+        _run("eval", "--suite", "tiny-03", "--agent", "learned", "--model", str(tmp_path / "m"), "--json").stdout
+    )
+    assert out["routes"][0]["agent"] == "learned"
