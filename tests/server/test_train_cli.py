@@ -120,6 +120,15 @@ def test_eval_learned_from_a_checkpoint(tmp_path):
 
     save_checkpoint(Mobc(MobcConfig()), tmp_path / "m")
     out = json.loads(
-        _run("eval", "--suite", "tiny-03", "--agent", "learned", "--model", str(tmp_path / "m"), "--json").stdout
+        _run(
+            "eval",
+            "--suite",
+            "tiny-03",
+            "--agent",
+            "learned",
+            "--model",
+            str(tmp_path / "m"),
+            "--json",
+        ).stdout
     )
     assert out["routes"][0]["agent"] == "learned"
