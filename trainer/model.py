@@ -238,7 +238,9 @@ class Mobc(nn.Module):
         if self.cfg.no_state_encoder:
             x = F.adaptive_avg_pool2d(images, (9, 16)).flatten(1)
             return self.vis_proj(x)
-        if images.shape[-2:] != (h, w):
+        if tuple(images.shape[-2:]) == (2 * h, 2 * w):
+            images = F.avg_pool2d(images, 2)  # the default 144x256 -> 72x128: cheap, alias-free
+        elif tuple(images.shape[-2:]) != (h, w):
             images = F.interpolate(
                 images, size=(h, w), mode="bilinear", align_corners=False, antialias=True
             )
