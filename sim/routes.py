@@ -367,10 +367,6 @@ def suite_ids(seed: int = 0, groups: tuple[str, ...] = ("long", "short", "tiny")
     return [route_id(seed, g, i) for g in groups for i in range(GROUPS[g])]
 
 
-def route_time_limit(length_m: float) -> float:
-    return TIME_PER_M * length_m + TIME_BASE
-
-
 __all__ = [
     "BuiltRoute",
     "Instruction",

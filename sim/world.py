@@ -37,10 +37,6 @@ MOTION_FIELDS = (
     "brake",  # executed brake [0, 1]
 )
 """Order of :meth:`MotionState.as_vector`."""
-LATERAL_MOTION_FIELDS = ("lateral", "heading_error", "yaw_rate", "steer")
-"""Motion fields that change sign under a left-right mirror of the scene (``y`` and
-``heading`` are world-frame and mirror about the route, so datasets use the route-relative
-ones)."""
 
 
 def wrap(a: float) -> float:

@@ -11,6 +11,16 @@ import pytest
 from trainer.checkpoint import load_checkpoint
 
 
+@pytest.fixture
+def untrained_checkpoint(tmp_path) -> Path:
+    """A randomly initialised MOBC checkpoint (enough to exercise the learned-agent plumbing)."""
+    from trainer.checkpoint import save_checkpoint
+    from trainer.model import Mobc, MobcConfig
+
+    save_checkpoint(Mobc(MobcConfig()), tmp_path / "m")
+    return tmp_path / "m"
+
+
 def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
     p = subprocess.run(
         [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=900
@@ -94,11 +104,7 @@ def test_learned_agent_needs_a_model(tmp_path):
     assert p.returncode != 0
 
 
-def test_learned_agent_drives_from_a_checkpoint(tmp_path):
-    from trainer.checkpoint import save_checkpoint
-    from trainer.model import Mobc, MobcConfig
-
-    save_checkpoint(Mobc(MobcConfig()), tmp_path / "m")
+def test_learned_agent_drives_from_a_checkpoint(untrained_checkpoint):
     out = json.loads(
         _run(
             "drive",
@@ -107,18 +113,14 @@ def test_learned_agent_drives_from_a_checkpoint(tmp_path):
             "--agent",
             "learned",
             "--model",
-            str(tmp_path / "m"),
+            str(untrained_checkpoint),
             "--json",
         ).stdout
     )
     assert out["agent"] == "learned" and out["steps"] > 0
 
 
-def test_eval_learned_from_a_checkpoint(tmp_path):
-    from trainer.checkpoint import save_checkpoint
-    from trainer.model import Mobc, MobcConfig
-
-    save_checkpoint(Mobc(MobcConfig()), tmp_path / "m")
+def test_eval_learned_from_a_checkpoint(untrained_checkpoint):
     out = json.loads(
         _run(
             "eval",
@@ -127,7 +129,7 @@ def test_eval_learned_from_a_checkpoint(tmp_path):
             "--agent",
             "learned",
             "--model",
-            str(tmp_path / "m"),
+            str(untrained_checkpoint),
             "--json",
         ).stdout
     )
