@@ -375,13 +375,14 @@ def cmd_train(args: argparse.Namespace) -> int:
     except (TrainingError, SchemaError, ValueError) as e:
         return _fail(str(e))
     last = out["history"][-1]
+    da = "n/a (no intervention frames)" if last["val_da"] is None else f"{last['val_da']:.1f} %"
     print(
         f"round {out['round']}: model version {out['model_version']} ({'pi_0, active' if role == 'pi0' else 'candidate'}) "
         f"-> {out['checkpoint']}"
     )
     print(
         f"  last epoch: loss {last['loss']:.3f}  L_act {last['l_act']:.3f}  L_brk {last['l_brk']:.3f}  "
-        f"L_to {last['l_to']:.3f}  val DA {last['val_da']:.1f} %  val action error {last['val_action_error']:.3f}"
+        f"L_to {last['l_to']:.3f}  val DA {da}  val action error {last['val_action_error']:.3f}"
     )
     return 0
 

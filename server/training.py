@@ -87,7 +87,10 @@ def run_training(
         w = cfg.model.window
         res = train_round(
             cfg,
-            (FrameWindowDataset(url, train, w), FrameWindowDataset(url, val, w)),
+            (
+                FrameWindowDataset(url, train, w, image_hw=cfg.model.image_hw),
+                FrameWindowDataset(url, val, w, image_hw=cfg.model.image_hw),
+            ),
             init=init_state,
             progress=progress,
         )

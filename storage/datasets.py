@@ -15,7 +15,7 @@ small angle (+-3 degrees, camera roll); labels unchanged.
 
 :class:`FrameWindowDataset` serves windows of ``window`` consecutive frames of one episode
 (oldest first). It keeps only an index of ``(frame id, episode, index)`` in memory and fetches
-frames from the database in chunks on demand, opening its own engine in each process, so it is
+the frames a batch needs from the database on demand, opening its own engine in each process, so it is
 safe with DataLoader workers (no connection crosses a fork). Train/validation split by episode,
 never by frame (:func:`split_by_episode`).
 """
@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 import torch
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, and_, or_, select
 from torch.utils.data import Dataset
 
 from storage.engine import make_engine
@@ -160,20 +160,40 @@ class FrameWindowDataset(Dataset):
 
     Each item is a dict of tensors:
 
-    * ``images``: (window, 3, 3, H, W) float32 in [0, 1], views in (left, middle, right) order,
-      channels RGB;
+    * ``images``: (window, 3, 3, H, W) **uint8**, views in (left, middle, right) order, channels
+      RGB (the model scales to [0, 1]; uint8 keeps batches 4x smaller between processes);
+      ``(H, W)`` is ``image_hw`` when given, else the stored size (144 x 256 by default);
     * ``motion``: (window, 12) float32 motion states;
     * ``action``: (3,) the label: ``a_human`` on intervention frames, else the executed action;
     * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > 0.5; ``intervention``: () 0/1.
+
+    Reads fetch exactly the frames a sample (or, through ``__getitems__``, a whole DataLoader
+    batch) needs in one query, so random access costs one round trip per batch rather than a
+    chunk per sample. ``image_hw`` at half the stored size decodes the JPEGs at half scale
+    directly (libjpeg's DCT scaling: about 2x faster than a full decode, and a proper low-pass);
+    any other size is resized with area averaging.
     """
 
-    def __init__(self, url: str, refs: list[SampleRef], window: int = 4, chunk: int = 256) -> None:
+    _COLS = ("index", "motion", "a_base", "a_human", "a_exec", "intervention",
+             "img_left", "img_middle", "img_right")  # fmt: skip
+
+    def __init__(
+        self,
+        url: str,
+        refs: list[SampleRef],
+        window: int = 4,
+        image_hw: tuple[int, int] | None = None,
+        cache_frames: int = 2048,
+    ) -> None:
         if window < 1:
             raise ValueError("window must be >= 1")
+        if image_hw is not None and min(image_hw) < 1:
+            raise ValueError("image_hw must be positive")
         self.url = url
         self.refs = refs
         self.window = window
-        self.chunk = chunk
+        self.image_hw = None if image_hw is None else (int(image_hw[0]), int(image_hw[1]))
+        self.cache_frames = cache_frames
         self._pid: int | None = None
         self._engine: Engine | None = None
         self._cache: dict[tuple[int, int], dict] = {}
@@ -189,80 +209,81 @@ class FrameWindowDataset(Dataset):
             self._cache = {}
         return self._engine
 
-    def _load(self, episode_id: int, lo: int, hi: int) -> None:
-        cols = (Frame.index, Frame.motion, Frame.a_base, Frame.a_human, Frame.a_exec, Frame.intervention,
-                Frame.img_left, Frame.img_middle, Frame.img_right)  # fmt: skip
-        with self._eng().connect() as c:
-            rows = c.execute(
-                select(*cols).where(
-                    Frame.episode_id == episode_id, Frame.index >= lo, Frame.index <= hi
-                )
-            ).all()
-        if len(self._cache) > 4 * self.chunk:
-            self._cache.clear()
-        for r in rows:
-            self._cache[(episode_id, r[0])] = dict(
-                zip(
-                    (
-                        "index",
-                        "motion",
-                        "a_base",
-                        "a_human",
-                        "a_exec",
-                        "intervention",
-                        "l",
-                        "m",
-                        "r",
-                    ),
-                    r,
-                    strict=True,
-                )
+    def _window_keys(self, ref: SampleRef) -> list[tuple[int, int]]:
+        return [(ref.episode_id, k) for k in range(max(ref.index - self.window + 1, 0), ref.index + 1)]
+
+    def _fetch(self, refs: list[SampleRef]) -> None:
+        """Load every frame the windows of ``refs`` need that is not cached, in one query."""
+        eng = self._eng()
+        want: dict[int, set[int]] = {}
+        for ref in refs:
+            for key in self._window_keys(ref):
+                if key not in self._cache:
+                    want.setdefault(key[0], set()).add(key[1])
+        if not want:
+            return
+        if len(self._cache) + sum(map(len, want.values())) > self.cache_frames:
+            self._cache.clear()  # cheap bound on memory; windows of one batch always fit
+        cols = [Frame.episode_id, *(getattr(Frame, c) for c in self._COLS)]
+        cond = or_(*(and_(Frame.episode_id == e, Frame.index.in_(sorted(ix))) for e, ix in want.items()))
+        with eng.connect() as c:
+            for r in c.execute(select(*cols).where(cond)).all():
+                self._cache[(r[0], r[1])] = dict(zip(self._COLS, r[1:], strict=True))
+
+    def _views(self, f: dict, ref: SampleRef) -> np.ndarray:
+        if f["img_left"] is None:
+            raise ValueError(
+                f"frame {ref.episode_id}/{f['index']} has no camera views (collected with --no-images)"
             )
+        l_, m_, r_ = (self._decode(f[k]) for k in ("img_left", "img_middle", "img_right"))
+        if ref.flip:
+            l_, m_, r_ = mirror_views(l_, m_, r_)
+        if ref.rotate_deg:
+            l_, m_, r_ = (_rotate(v, ref.rotate_deg) for v in (l_, m_, r_))
+        return np.stack([l_, m_, r_])[..., ::-1]  # BGR -> RGB
 
-    def _frame(self, episode_id: int, index: int) -> dict | None:
-        key = (episode_id, index)
-        if key not in self._cache:
-            base = (index // self.chunk) * self.chunk
-            self._load(episode_id, base - self.window, base + self.chunk)
-        return self._cache.get(key)
+    def _decode(self, data: bytes) -> np.ndarray:
+        if self.image_hw is None:
+            return decode_jpeg(data)
+        img = decode_jpeg(data, reduce=2)
+        if img.shape[:2] != self.image_hw:
+            full = decode_jpeg(data)
+            h, w = self.image_hw
+            img = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
+        return img
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        ref = self.refs[i]
-        last = self._frame(ref.episode_id, ref.index)
+    def _item(self, ref: SampleRef) -> dict[str, torch.Tensor]:
+        last = self._cache.get((ref.episode_id, ref.index))
         if last is None:
             raise IndexError(f"frame {ref.episode_id}/{ref.index} is not in the database")
-        frames = []
-        for k in range(ref.index - self.window + 1, ref.index + 1):
-            f = self._frame(ref.episode_id, max(k, 0)) or last  # pad the start of an episode
-            frames.append(f)
-        views, motion = [], []
-        for f in frames:
-            if f["l"] is None:
-                raise ValueError(
-                    f"frame {ref.episode_id}/{f['index']} has no camera views (collected with --no-images)"
-                )
-            l_, m_, r_ = (decode_jpeg(f[k]) for k in ("l", "m", "r"))
-            if ref.flip:
-                l_, m_, r_ = mirror_views(l_, m_, r_)
-            if ref.rotate_deg:
-                l_, m_, r_ = (_rotate(v, ref.rotate_deg) for v in (l_, m_, r_))
-            views.append(np.stack([v[..., ::-1] for v in (l_, m_, r_)]))  # BGR -> RGB
-            mo = np.asarray(f["motion"], np.float32)
-            motion.append(mirror_motion(mo) if ref.flip else mo)
+        # Pad the start of an episode by repeating its first frame.
+        frames = [self._cache.get(k) or last for k in self._window_keys(ref)]
+        frames = [frames[0]] * (self.window - len(frames)) + frames
+        views = np.stack([self._views(f, ref) for f in frames])  # (T, 3, H, W, 3)
+        motion = np.stack([np.asarray(f["motion"], np.float32) for f in frames])
+        if ref.flip:
+            motion = mirror_motion(motion)
         labelled = last["intervention"] != "none"
         action = np.asarray(last["a_human"] if labelled else last["a_exec"], np.float32)
         a_base = np.asarray(last["a_base"], np.float32)
         if ref.flip:
             action, a_base = mirror_action(action), mirror_action(a_base)
-        imgs = (
-            torch.from_numpy(np.ascontiguousarray(np.stack(views))).permute(0, 1, 4, 2, 3).float()
-            / 255.0
-        )
         return {
-            "images": imgs,
-            "motion": torch.from_numpy(np.stack(motion)),
+            "images": torch.from_numpy(np.ascontiguousarray(views.transpose(0, 1, 4, 2, 3))),
+            "motion": torch.from_numpy(motion),
             "action": torch.from_numpy(action),
             "a_base": torch.from_numpy(a_base),
             "brake": torch.tensor(1.0 if action[2] > 0.5 else 0.0),
             "intervention": torch.tensor(1.0 if labelled else 0.0),
         }
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        ref = self.refs[i]
+        self._fetch([ref])
+        return self._item(ref)
+
+    def __getitems__(self, indices: list[int]) -> list[dict[str, torch.Tensor]]:
+        """A whole batch with one database query (DataLoader and Subset call this)."""
+        refs = [self.refs[i] for i in indices]
+        self._fetch(refs)
+        return [self._item(r) for r in refs]

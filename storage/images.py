@@ -21,9 +21,15 @@ def encode_jpeg(img: np.ndarray, quality: int = DEFAULT_QUALITY) -> bytes:
     return buf.tobytes()
 
 
-def decode_jpeg(data: bytes) -> np.ndarray:
-    """Decode JPEG bytes to (H, W, 3) uint8 BGR."""
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+_REDUCED = {1: cv2.IMREAD_COLOR, 2: cv2.IMREAD_REDUCED_COLOR_2, 4: cv2.IMREAD_REDUCED_COLOR_4}
+
+
+def decode_jpeg(data: bytes, reduce: int = 1) -> np.ndarray:
+    """Decode JPEG bytes to (H, W, 3) uint8 BGR; ``reduce`` 2 or 4 decodes at 1/2 or 1/4 size
+    (libjpeg DCT scaling, faster than a full decode)."""
+    if reduce not in _REDUCED:
+        raise ValueError("reduce must be 1, 2 or 4")
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), _REDUCED[reduce])
     if img is None:
         raise ValueError("not a decodable JPEG")
     return img

@@ -233,8 +233,10 @@ class Mobc(nn.Module):
     # -- encoders --------------------------------------------------------------------------
 
     def encode_views(self, images: torch.Tensor) -> torch.Tensor:
-        """(N, 3, H, W) float in [0, 1] -> (N, d_model) view features."""
+        """(N, 3, H, W) uint8 RGB, or float in [0, 1] -> (N, d_model) view features."""
         h, w = self.cfg.image_hw
+        if images.dtype == torch.uint8:
+            images = images.float() / 255.0
         if self.cfg.no_state_encoder:
             x = F.adaptive_avg_pool2d(images, (9, 16)).flatten(1)
             return self.vis_proj(x)
@@ -287,7 +289,7 @@ class Mobc(nn.Module):
         }
 
     def predict(self, images: torch.Tensor, motion: torch.Tensor) -> dict[str, torch.Tensor]:
-        """images (B, T, 3, 3, H, W) in [0, 1]; motion (B, T, 12) -> the heads."""
+        """images (B, T, 3, 3, H, W) uint8 or float in [0, 1]; motion (B, T, 12) -> the heads."""
         B, T = images.shape[:2]
         v = self.encode_views(images.reshape(B * T * N_VIEWS, *images.shape[-3:])).reshape(
             B, T, N_VIEWS, -1

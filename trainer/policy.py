@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections import deque
 
+import cv2
 import numpy as np
 import torch
 
@@ -33,13 +34,16 @@ class MobcPolicy:
 
         if self.threads:
             torch.set_num_threads(self.threads)
-        imgs = (
-            torch.from_numpy(np.stack([v[..., ::-1] for v in views]).copy())
-            .permute(0, 3, 1, 2)
-            .float()
-            / 255.0
-        )
-        feats = self.model.encode_views(imgs)  # (3, d)
+        h, w = self.model.cfg.image_hw
+        # Downscale in uint8 with area averaging (what training's half-scale JPEG decode
+        # approximates), then one BGR -> RGB copy of the small images: ~10x cheaper than
+        # pooling float tensors of the full-size views.
+        small = [
+            v if v.shape[:2] == (h, w) else cv2.resize(v, (w, h), interpolation=cv2.INTER_AREA)
+            for v in views
+        ]
+        imgs = torch.from_numpy(np.stack(small)[..., ::-1].transpose(0, 3, 1, 2).copy())
+        feats = self.model.encode_views(imgs)  # (3, d) from uint8
         self._views.append(feats)
         self._motion.append(np.asarray(motion, np.float32))
         while len(self._views) < self.model.cfg.window:  # pad the start with the first frame

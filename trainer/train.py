@@ -11,7 +11,8 @@ Pure: no globals; everything it uses comes in through its arguments, and it is s
 * **DA** (spec section 9), on the validation intervention frames: a frame counts as correct
   when the model predicts that intervention is required (P_to > 0.5) *and* the action
   (|steer error| <= 0.1, |throttle error| <= 0.15, and the brake decision right). DA is the
-  percentage of correct frames. Validation action error is the mean absolute (steer, throttle)
+  percentage of correct frames; it is None when the validation split holds no intervention
+  frame (pi_0 on D_Init). Validation action error is the mean absolute (steer, throttle)
   error over all validation frames.
 * CPU: torch threads set to the core count (2 here); CUDA uses AMP (bfloat16 autocast).
 * Warm start: ``init`` is a state dict (e.g. the active model's) loaded before training.
@@ -89,7 +90,10 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
         err_sum += float((e_s + e_t).sum() / 2)
         n += len(a)
     return {
-        "val_da": 100.0 * correct / n_iv if n_iv else float("nan"),
+        # Undefined (None, not NaN: manifests are strict JSON) without intervention frames,
+        # e.g. for pi_0, whose D_Init holds expert drives only.
+        "val_da": 100.0 * correct / n_iv if n_iv else None,
+        "val_intervention_frames": n_iv,
         "val_action_error": err_sum / max(n, 1),
     }
 
@@ -174,9 +178,7 @@ def train_round(
         "train_samples": len(train_ds),
         "val_samples": len(val_ds),
         "final": last,
-        "best_val_da": max(
-            (h["val_da"] for h in history if not math.isnan(h["val_da"])), default=float("nan")
-        ),
+        "best_val_da": max((h["val_da"] for h in history if h["val_da"] is not None), default=None),
         "config": asdict(config) | {"model": config.model.to_dict()},
     }
     return RoundResult(model.cpu(), history, metrics)

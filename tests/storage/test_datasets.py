@@ -84,8 +84,8 @@ def test_dataset_items_and_workers(db):
     refs = d_eh(e)[:64]
     ds = FrameWindowDataset(url, refs, window=4)
     item = ds[0]
-    assert item["images"].shape == (4, 3, 3, 144, 256) and item["images"].dtype == torch.float32
-    assert float(item["images"].min()) >= 0.0 and float(item["images"].max()) <= 1.0
+    assert item["images"].shape == (4, 3, 3, 144, 256) and item["images"].dtype == torch.uint8
+    assert float(item["images"].float().std()) > 5.0  # real camera views, not blank
     assert item["motion"].shape == (4, 12)
     n = 0
     for batch in DataLoader(ds, batch_size=16, num_workers=2):
@@ -93,3 +93,36 @@ def test_dataset_items_and_workers(db):
         n += batch["images"].shape[0]
     assert n == 64
     assert np.isfinite(batch["motion"].numpy()).all()
+
+
+def test_batched_fetch_matches_single_items_and_pads_episode_start(db):
+    url, e = db
+    refs = d_eh(e)
+    ds = FrameWindowDataset(url, refs, window=4)
+    pick = [0, 7, len(refs) // 2, len(refs) - 1]
+    batch = FrameWindowDataset(url, refs, window=4).__getitems__(pick)
+    for i, b in zip(pick, batch, strict=True):
+        a = ds[i]
+        for k in a:
+            assert torch.equal(a[k], b[k]), k
+    # A window at an episode's first frame repeats that frame.
+    first = next(r for r in refs if r.index == 0 and not r.flip and not r.rotate_deg)
+    item = FrameWindowDataset(url, [first], window=4)[0]
+    for t in range(3):
+        assert torch.equal(item["images"][t], item["images"][3])
+        assert torch.equal(item["motion"][t], item["motion"][3])
+
+
+def test_half_scale_decode_matches_area_downscale(db):
+    url, e = db
+    refs = [r for r in d_eh(e) if not r.flip and not r.rotate_deg][:8]
+    full = FrameWindowDataset(url, refs, window=1)
+    half = FrameWindowDataset(url, refs, window=1, image_hw=(72, 128))
+    odd = FrameWindowDataset(url, refs, window=1, image_hw=(60, 100))
+    for i in range(len(refs)):
+        f, h = full[i]["images"], half[i]["images"]
+        assert h.shape == (1, 3, 3, 72, 128) and h.dtype == torch.uint8
+        assert odd[i]["images"].shape == (1, 3, 3, 60, 100)
+        pooled = torch.nn.functional.avg_pool2d(f[0].float(), 2)
+        # libjpeg's half-scale decode is a low-pass downscale: within a few grey levels.
+        assert float((pooled - h[0].float()).abs().mean()) < 4.0
