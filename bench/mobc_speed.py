@@ -1,17 +1,24 @@
 """MOBC speed: act() latency at batch 1 on 1 thread (tiny, resnet18), training throughput in
-samples/s on 2 threads (forward + backward + AdamW step on random batches of the default input
-size), and parameter counts. Prints a table and writes results/mobc_speed.json.
+samples/s on 2 threads (forward + backward + AdamW step on random batches at the model's input
+size), parameter counts, the dataset reader's throughput, and the wall time of one smoke-scale
+training round (``hilobc train --scale smoke``, end to end: D_EH index, split, 4 epochs,
+validation, checkpoint) on a database of ``--frames`` (50K) frames. Prints a table and writes
+results/mobc_speed.json.
 
-Not yet measured here: the time of a smoke-scale training round on 50K frames (needs
-``train_round``, the next part of the mobc issue).
+The round needs a database with that many expert frames: ``--round-db`` (default
+data/bench50k.db) is filled by collecting expert drives of the seed-1 full suite, a few long
+routes at a time, until it holds enough (about 15 minutes on 2 cores, once; reused after).
 
-Run: .venv/bin/python bench/mobc_speed.py
+Run: .venv/bin/python bench/mobc_speed.py [--round-db URL] [--frames 50000] [--no-round]
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import statistics
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -42,9 +49,10 @@ def act_latency(backbone: str, n: int = 200) -> list[float]:
 def train_throughput(batch: int = 32, steps: int = 10) -> float:
     torch.set_num_threads(2)
     m = Mobc(MobcConfig()).train()
+    h, w = m.cfg.image_hw
     opt = torch.optim.AdamW(m.parameters(), lr=7.5e-4)
     b = {
-        "images": torch.rand(batch, 4, 3, 3, 144, 256),
+        "images": torch.randint(0, 256, (batch, 4, 3, 3, h, w), dtype=torch.uint8),
         "motion": torch.randn(batch, 4, 12),
         "action": torch.rand(batch, 3),
         "brake": torch.zeros(batch),
@@ -61,7 +69,73 @@ def train_throughput(batch: int = 32, steps: int = 10) -> float:
     return batch * steps / (time.perf_counter() - t)
 
 
+def _expert_frames(url: str) -> int:
+    from storage.datasets import d_init
+    from storage.schema import open_database
+
+    return len(d_init(open_database(url)))
+
+
+def ensure_round_db(url: str, frames: int) -> int:
+    """Collect expert drives (seed-1 full suite, 4 routes at a time) until ``frames``."""
+    from server.cli import main as cli
+    from sim.routes import suite_ids
+
+    have = _expert_frames(url)
+    ids = suite_ids(seed=1)
+    done = 0
+    while have < frames and done < len(ids):
+        batch = ids[done : done + 4]
+        done += 4
+        print(f"round db has {have} expert frames < {frames}: collecting {', '.join(batch)}")
+        code = 0
+        try:
+            cli(["collect", "--suite", ",".join(batch), "--agent", "expert", "--db", url])
+        except SystemExit as e:
+            code = e.code
+        if code:
+            sys.exit(f"collect failed ({code})")
+        have = _expert_frames(url)
+    return have
+
+
+def reader_throughput(url: str, n: int = 600) -> float:
+    """Samples/s of FrameWindowDataset at the model's input size, random batches of 16."""
+    from storage.datasets import FrameWindowDataset, SampleRef, d_init
+    from storage.schema import open_database
+
+    refs = [SampleRef(r[0], r[1], r[2]) for r in d_init(open_database(url))]
+    ds = FrameWindowDataset(url, refs, window=4, image_hw=MobcConfig().image_hw)
+    idx = np.random.default_rng(0).choice(len(refs), size=n, replace=False).tolist()
+    t = time.perf_counter()
+    for k in range(0, n, 16):
+        ds.__getitems__(idx[k : k + 16])
+    return n / (time.perf_counter() - t)
+
+
+def round_time(url: str, frames: int) -> dict:
+    from server.training import run_training
+
+    with tempfile.TemporaryDirectory() as out:
+        t = time.perf_counter()
+        res = run_training(url, scale="smoke", out_dir=out, max_frames=frames, progress=True)
+        wall = time.perf_counter() - t
+    last = res["history"][-1]
+    return {
+        "frames": frames,
+        "wall_s": round(wall, 1),
+        "epochs": len(res["history"]),
+        "final_loss": round(last["loss"], 4),
+        "val_action_error": round(last["val_action_error"], 4),
+    }
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--round-db", default="sqlite:///data/bench50k.db")
+    ap.add_argument("--frames", type=int, default=50_000)
+    ap.add_argument("--no-round", action="store_true", help="skip the 50K-frame round")
+    args = ap.parse_args()
     rows = {}
     print(f"{'backbone':<10} {'params':>10} {'act p50 ms':>11} {'act p95 ms':>11}")
     for bb in ("tiny", "resnet18"):
@@ -72,14 +146,22 @@ def main() -> None:
         print(f"{bb:<10} {params:>10} {p50:>11.2f} {p95:>11.2f}")
     tput = train_throughput()
     print(f"training throughput (tiny, batch 32, window 4, 2 threads): {tput:.1f} samples/s")
+    result = {"bench": "mobc_speed", "backbones": rows, "train_samples_per_s": round(tput, 1)}
+    if not args.no_round:
+        have = ensure_round_db(args.round_db, args.frames)
+        if have < args.frames:
+            sys.exit(f"only {have} expert frames could be collected (< {args.frames})")
+        rd = reader_throughput(args.round_db)
+        print(f"dataset reader (window 4, {MobcConfig().image_hw}, 1 process): {rd:.0f} samples/s")
+        rt = round_time(args.round_db, args.frames)
+        print(
+            f"smoke round on {rt['frames']} frames: {rt['wall_s']:.0f} s "
+            f"({rt['wall_s'] / 60:.1f} min; goal <= 10 min), final loss {rt['final_loss']}"
+        )
+        result |= {"reader_samples_per_s": round(rd, 1), "smoke_round": rt}
     out = Path("results/mobc_speed.json")
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(
-        json.dumps(
-            {"bench": "mobc_speed", "backbones": rows, "train_samples_per_s": round(tput, 1)},
-            indent=2,
-        )
-    )
+    out.write_text(json.dumps(result, indent=2))
     print(f"wrote {out}")
 
 

@@ -29,6 +29,16 @@ def _positive_int(v: str) -> int:
     return n
 
 
+def _non_negative_int(v: str) -> int:
+    try:
+        n = int(v)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v!r}") from None
+    if n < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v!r}")
+    return n
+
+
 def _nonneg_int(v: str) -> int:
     try:
         n = int(v)
@@ -371,6 +381,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             role=role,
             epochs=args.epochs,
             max_samples=args.max_samples,
+            max_frames=args.max_frames,
+            workers=args.workers,
         )
     except (TrainingError, SchemaError, ValueError) as e:
         return _fail(str(e))
@@ -494,6 +506,15 @@ def build_parser() -> argparse.ArgumentParser:
         )
         tr.add_argument(
             "--max-samples", type=_positive_int, default=None, help="cap training samples per epoch"
+        )
+        tr.add_argument(
+            "--max-frames",
+            type=_positive_int,
+            default=None,
+            help="train on the oldest episodes holding at most this many frames",
+        )
+        tr.add_argument(
+            "--workers", type=_non_negative_int, default=0, help="DataLoader worker processes"
         )
         tr.set_defaults(func=cmd_train)
 

@@ -6,11 +6,11 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from pathlib import Path
 
-from sqlalchemy import select
+from sqlalchemy import Engine, func, select
 
 from storage.datasets import FrameWindowDataset, SampleRef, d_eh, d_init, split_by_episode
 from storage.engine import write_transaction
-from storage.models import ModelVersion, TrainingRound
+from storage.models import Frame, ModelVersion, TrainingRound
 from storage.schema import open_database
 from trainer.checkpoint import load_checkpoint, save_checkpoint
 from trainer.model import MobcConfig
@@ -21,6 +21,26 @@ class TrainingError(RuntimeError):
     """Training could not run (with the reason)."""
 
 
+def _oldest_episodes(engine: Engine, max_frames: int) -> set[int]:
+    """Ids of the oldest episodes whose frames add up to at most ``max_frames`` (>= 1 episode)."""
+    if max_frames < 1:
+        raise TrainingError("max_frames must be >= 1")
+    with engine.connect() as c:
+        rows = c.execute(
+            select(Frame.episode_id, func.count())
+            .group_by(Frame.episode_id)
+            .order_by(Frame.episode_id)
+        ).all()
+    out: set[int] = set()
+    total = 0
+    for ep, n in rows:
+        if out and total + n > max_frames:
+            break
+        out.add(ep)
+        total += n
+    return out
+
+
 def run_training(
     url: str,
     scale: str = "smoke",
@@ -29,16 +49,25 @@ def run_training(
     role: str = "candidate",
     epochs: int | None = None,
     max_samples: int | None = None,
+    max_frames: int | None = None,
+    workers: int = 0,
     seed: int = 0,
     progress: bool = True,
 ) -> dict:
-    """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init)."""
+    """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
+
+    ``max_frames`` restricts the round to the oldest episodes holding at most that many frames
+    (at least one episode), for data-size studies and the benchmark; ``workers`` is the number
+    of DataLoader worker processes."""
     engine = open_database(url)
+    episodes = None if max_frames is None else _oldest_episodes(engine, max_frames)
     if role == "pi0":
         refs = [SampleRef(r[0], r[1], r[2]) for r in d_init(engine)]
+        if episodes is not None:
+            refs = [r for r in refs if r.episode_id in episodes]
         what = "D_Init"
     else:
-        refs = d_eh(engine, seed=seed)
+        refs = d_eh(engine, seed=seed, episodes=episodes)
         what = "D_EH"
     if not refs:
         raise TrainingError(f"{what} is empty in {url}: collect episodes first (hilobc collect)")
@@ -65,7 +94,12 @@ def run_training(
     elif init != "none":
         raise TrainingError("--init must be 'active' or 'none'")
     cfg = TrainConfig(
-        model=MobcConfig(), scale=scale, seed=seed, epochs=epochs, max_samples=max_samples
+        model=MobcConfig(),
+        scale=scale,
+        seed=seed,
+        epochs=epochs,
+        max_samples=max_samples,
+        workers=workers,
     )
     snapshot = {
         "set": what,

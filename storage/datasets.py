@@ -210,7 +210,9 @@ class FrameWindowDataset(Dataset):
         return self._engine
 
     def _window_keys(self, ref: SampleRef) -> list[tuple[int, int]]:
-        return [(ref.episode_id, k) for k in range(max(ref.index - self.window + 1, 0), ref.index + 1)]
+        return [
+            (ref.episode_id, k) for k in range(max(ref.index - self.window + 1, 0), ref.index + 1)
+        ]
 
     def _fetch(self, refs: list[SampleRef]) -> None:
         """Load every frame the windows of ``refs`` need that is not cached, in one query."""
@@ -225,7 +227,9 @@ class FrameWindowDataset(Dataset):
         if len(self._cache) + sum(map(len, want.values())) > self.cache_frames:
             self._cache.clear()  # cheap bound on memory; windows of one batch always fit
         cols = [Frame.episode_id, *(getattr(Frame, c) for c in self._COLS)]
-        cond = or_(*(and_(Frame.episode_id == e, Frame.index.in_(sorted(ix))) for e, ix in want.items()))
+        cond = or_(
+            *(and_(Frame.episode_id == e, Frame.index.in_(sorted(ix))) for e, ix in want.items())
+        )
         with eng.connect() as c:
             for r in c.execute(select(*cols).where(cond)).all():
                 self._cache[(r[0], r[1])] = dict(zip(self._COLS, r[1:], strict=True))

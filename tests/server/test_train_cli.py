@@ -47,8 +47,19 @@ def test_pretrain_then_train_registers_models(tmp_path):
         url,
     )
     out = tmp_path / "models"
-    p = _run("pretrain", "--db", url, "--epochs", "1", "--max-samples", "32", "--out", str(out))
+    # --max-frames keeps the oldest episodes that fit: here exactly the first two.
+    con = sqlite3.connect(db)
+    n12 = con.execute("select count(*) from frames where episode_id in (1, 2)").fetchone()[0]
+    p = _run(
+        "pretrain", "--db", url, "--epochs", "1", "--max-samples", "32", "--out", str(out),
+        "--max-frames", str(n12 + 1), "--workers", "1",
+    )  # fmt: skip
     assert "pi_0, active" in p.stdout
+    # D_Init holds no intervention frame, so DA is undefined, and says so.
+    assert "val DA n/a" in p.stdout
+    pi0_path = con.execute("select checkpoint_path from model_versions").fetchone()[0]
+    snap = load_checkpoint(pi0_path)[1]["dataset"]
+    assert snap["episodes"] == [1, 2] and snap["set"] == "D_Init"
     p = _run(
         "train",
         "--db",
