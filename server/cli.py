@@ -19,34 +19,23 @@ def _fail(msg: str) -> int:
     return EXIT_USAGE
 
 
-def _positive_int(v: str) -> int:
-    try:
-        n = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v!r}") from None
-    if n <= 0:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v!r}")
-    return n
+def _int_at_least(minimum: int, what: str):  # noqa: ANN202
+    """An argparse type: an integer >= ``minimum``."""
+
+    def parse(v: str) -> int:
+        try:
+            n = int(v)
+        except ValueError:
+            n = minimum - 1
+        if n < minimum:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {v!r}")
+        return n
+
+    return parse
 
 
-def _non_negative_int(v: str) -> int:
-    try:
-        n = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {v!r}")
-    return n
-
-
-def _nonneg_int(v: str) -> int:
-    try:
-        n = int(v)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v!r}") from None
-    if n < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {v!r}")
-    return n
+_positive_int = _int_at_least(1, "a positive integer")
+_nonneg_int = _int_at_least(0, "a non-negative integer")
 
 
 def cmd_routes(args: argparse.Namespace) -> int:
@@ -514,7 +503,7 @@ def build_parser() -> argparse.ArgumentParser:
             help="train on the oldest episodes holding at most this many frames",
         )
         tr.add_argument(
-            "--workers", type=_non_negative_int, default=0, help="DataLoader worker processes"
+            "--workers", type=_nonneg_int, default=0, help="DataLoader worker processes"
         )
         tr.set_defaults(func=cmd_train)
 
