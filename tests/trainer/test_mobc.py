@@ -205,3 +205,32 @@ def test_policy_keeps_history_and_resets():
     assert np.array_equal(p._motion[-1], np.ones(12))
     p.reset()
     assert len(p._views) == 0
+
+
+def test_policy_with_cached_features_equals_predict_on_the_window():
+    """act() runs the backbone only on the newest views and reuses past features; its output
+    must equal predict() on the same window, preprocessed the way the dataset does it."""
+    import cv2
+
+    torch.manual_seed(0)
+    m = Mobc(MobcConfig(image_hw=(72, 128), window=3, dropout=0.0)).eval()
+    p = MobcPolicy(m)
+    rng = np.random.default_rng(1)
+    frames = [
+        (tuple(rng.integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3)), rng.normal(size=12))
+        for _ in range(5)
+    ]  # fmt: skip
+
+    def prep(views):  # noqa: ANN001, ANN202  BGR full size -> (3, 3, 72, 128) uint8 RGB
+        small = [cv2.resize(v, (128, 72), interpolation=cv2.INTER_AREA)[..., ::-1] for v in views]
+        return torch.from_numpy(np.stack(small).transpose(0, 3, 1, 2).copy())
+
+    for k, (views, motion) in enumerate(frames):
+        a, p_to, _ = p.act_arrays(views, motion)
+        window = [frames[max(j, 0)] for j in range(k - 2, k + 1)]
+        imgs = torch.stack([prep(v) for v, _ in window])[None]
+        mot = torch.tensor(np.stack([mo for _, mo in window]), dtype=torch.float32)[None]
+        with torch.no_grad():
+            out = m.predict(imgs, mot)
+        assert a.steer == pytest.approx(float(out["steer"][0]), abs=1e-5)
+        assert p_to == pytest.approx(float(torch.sigmoid(out["to_logit"][0])), abs=1e-5)
