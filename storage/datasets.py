@@ -217,15 +217,17 @@ class FrameWindowDataset(Dataset):
     def _fetch(self, refs: list[SampleRef]) -> None:
         """Load every frame the windows of ``refs`` need that is not cached, in one query."""
         eng = self._eng()
+        keys = {key for ref in refs for key in self._window_keys(ref)}
+        if len(self._cache) + len(keys) > self.cache_frames:
+            # Cheap bound on memory. Keep what this batch needs, drop the rest, *then* work
+            # out what to fetch, so no frame of the batch is lost to the eviction.
+            self._cache = {k: v for k, v in self._cache.items() if k in keys}
         want: dict[int, set[int]] = {}
-        for ref in refs:
-            for key in self._window_keys(ref):
-                if key not in self._cache:
-                    want.setdefault(key[0], set()).add(key[1])
+        for e, ix in keys:
+            if (e, ix) not in self._cache:
+                want.setdefault(e, set()).add(ix)
         if not want:
             return
-        if len(self._cache) + sum(map(len, want.values())) > self.cache_frames:
-            self._cache.clear()  # cheap bound on memory; windows of one batch always fit
         cols = [Frame.episode_id, *(getattr(Frame, c) for c in self._COLS)]
         cond = or_(
             *(and_(Frame.episode_id == e, Frame.index.in_(sorted(ix))) for e, ix in want.items())
@@ -260,8 +262,13 @@ class FrameWindowDataset(Dataset):
         last = self._cache.get((ref.episode_id, ref.index))
         if last is None:
             raise IndexError(f"frame {ref.episode_id}/{ref.index} is not in the database")
-        # Pad the start of an episode by repeating its first frame.
-        frames = [self._cache.get(k) or last for k in self._window_keys(ref)]
+        # Pad the start of an episode by repeating its first frame; a frame missing from the
+        # database (a gap) is filled with the nearest earlier one that exists.
+        got = [self._cache.get(k) for k in self._window_keys(ref)]
+        first = next(f for f in got if f is not None)
+        frames = []
+        for f in got:
+            frames.append(f if f is not None else (frames[-1] if frames else first))
         frames = [frames[0]] * (self.window - len(frames)) + frames
         views = np.stack([self._views(f, ref) for f in frames])  # (T, 3, H, W, 3)
         motion = np.stack([np.asarray(f["motion"], np.float32) for f in frames])

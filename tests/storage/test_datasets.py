@@ -126,3 +126,25 @@ def test_half_scale_decode_matches_area_downscale(db):
         pooled = torch.nn.functional.avg_pool2d(f[0].float(), 2)
         # libjpeg's half-scale decode is a low-pass downscale: within a few grey levels.
         assert float((pooled - h[0].float()).abs().mean()) < 4.0
+
+
+def test_small_cache_never_loses_a_batch_frame(db):
+    """Eviction keeps the frames the current batch needs (a tiny cache forces it every batch)."""
+    url, e = db
+    refs = [r for r in d_eh(e) if not r.flip and not r.rotate_deg]
+    ref_ds = FrameWindowDataset(url, refs, window=4)
+    small = FrameWindowDataset(url, refs, window=4, cache_frames=10)
+    rng = np.random.default_rng(0)
+    for _ in range(6):
+        pick = rng.choice(len(refs), size=3, replace=False).tolist()
+        for i, b in zip(pick, small.__getitems__(pick), strict=True):
+            assert torch.equal(b["motion"], ref_ds[i]["motion"])
+    # Consecutive frames of one episode: windows are distinct frames, oldest first.
+    # Overlapping batches: the second needs frames the first cached plus new ones.
+    run = [i for i, r in enumerate(refs) if r.episode_id == refs[0].episode_id][10:14]
+    small = FrameWindowDataset(url, refs, window=4, cache_frames=6)
+    small.__getitems__(run[:2])
+    items = small.__getitems__(run[1:])
+    s_vals = [float(it["motion"][-1, 2]) for it in items]
+    assert torch.equal(items[-1]["motion"][1:, 2], torch.tensor(s_vals))
+    assert len(set(s_vals)) == 3
