@@ -43,6 +43,8 @@ MOTION_FIELDS = (
 LATERAL_MOTION = tuple(
     MOTION_FIELDS.index(f) for f in ("lateral", "heading_error", "yaw_rate", "steer")
 )
+BRAKE_ON = 0.05
+"""A label brakes (``y_brk`` = 1) when its brake exceeds this (0.4 m/s^2; trainer/losses.py)."""
 TARGET_RATIO = 4.0
 """Non-intervention samples per intervention sample in D_EH."""
 
@@ -165,7 +167,7 @@ class FrameWindowDataset(Dataset):
       ``(H, W)`` is ``image_hw`` when given, else the stored size (144 x 256 by default);
     * ``motion``: (window, 12) float32 motion states;
     * ``action``: (3,) the label: ``a_human`` on intervention frames, else the executed action;
-    * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > 0.5; ``intervention``: () 0/1.
+    * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > ``BRAKE_ON``; ``intervention``: () 0/1.
 
     Reads fetch exactly the frames a sample (or, through ``__getitems__``, a whole DataLoader
     batch) needs in one query, so random access costs one round trip per batch rather than a
@@ -284,7 +286,7 @@ class FrameWindowDataset(Dataset):
             "motion": torch.from_numpy(motion),
             "action": torch.from_numpy(action),
             "a_base": torch.from_numpy(a_base),
-            "brake": torch.tensor(1.0 if action[2] > 0.5 else 0.0),
+            "brake": torch.tensor(1.0 if action[2] > BRAKE_ON else 0.0),
             "intervention": torch.tensor(1.0 if labelled else 0.0),
         }
 

@@ -2,11 +2,17 @@
 
     L = 1.0 * MSE(action, a_human) + 0.8 * Focal(brake, y_brk) + 1.2 * Focal(takeover, I_human)
 
-* ``L_act``: mean squared error of (steer, throttle) against the label. **Labels**: on an
-  intervention frame the label is ``a_human``; on a frame without intervention it is the executed
-  (accepted) action, and ``I_human = 0``. ``y_brk`` is 1 when the label's brake > 0.5.
-* ``L_brk`` and ``L_to``: binary focal loss (Lin et al. 2017) with alpha = 0.25 and gamma = 2:
-  ``FL(p_t) = -alpha_t (1 - p_t)^gamma log(p_t)``, averaged over the batch.
+* ``L_act``: mean squared error of (steer, throttle, brake) against the label. **Labels**: on an
+  intervention frame the label is ``a_human``; on a frame without intervention it is the
+  executed (accepted) action, and ``I_human = 0``. ``y_brk`` is 1 when the label brakes at all
+  (brake > ``storage.datasets.BRAKE_ON`` = 0.05, i.e. more than 0.4 m/s^2): the expert's IDM
+  brakes gently (about 3 m/s^2, brake ~0.4) far more often than hard, so a "> 0.5" label would
+  teach coasting where it should brake.
+* ``L_brk`` and ``L_to``: binary focal loss (Lin et al. 2017) with alpha = 0.5 and gamma = 2:
+  ``FL(p_t) = -alpha_t (1 - p_t)^gamma log(p_t)``, averaged over the batch. alpha = 0.5 weighs
+  both classes alike (Lin et al.'s 0.25 down-weights the positives): both probabilities are
+  used against fixed thresholds (brake decision and DA at 0.5; P_to in eq. 4 arbitration), so
+  they must not be biased low; gamma = 2 does the focusing on hard frames.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import torch
 import torch.nn.functional as F
 
 G_ACT, G_BRK, G_TO = 1.0, 0.8, 1.2
-ALPHA, GAMMA = 0.25, 2.0
+ALPHA, GAMMA = 0.5, 2.0
 
 
 def focal_loss(
@@ -34,8 +40,8 @@ def mobc_loss(
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The total loss and its parts (``l_act``, ``l_brk``, ``l_to``)."""
     target = batch["action"]
-    pred = torch.stack([out["steer"], out["throttle"]], dim=1)
-    l_act = F.mse_loss(pred, target[:, :2])
+    pred = torch.stack([out["steer"], out["throttle"], out["brake"]], dim=1)
+    l_act = F.mse_loss(pred, target[:, :3])
     l_brk = focal_loss(out["brake_logit"], batch["brake"])
     l_to = focal_loss(out["to_logit"], batch["intervention"])
     total = G_ACT * l_act + G_BRK * l_brk + G_TO * l_to

@@ -8,14 +8,19 @@ Structure (and the choices we made where the paper is vague):
     (BasicBlocks 2-2-2-2, no torchvision needed) for the paper's backbone ablation; ``timm:<name>``
     uses any timm model (optional extra ``[timm]``; pretrained weights when the user has them).
     Images are resized to ``image_hw`` inside the model.
-  - *Motion branch*: a 1-D CNN over the window's motion-state history (12 fields per frame).
+  - *Motion branch*: a 1-D CNN over the window's motion-state history. Of the 12 stored fields
+    it reads the 8 route-relative ones (``MOTION_INPUT``: speed, accel, lateral, heading_error,
+    yaw_rate and the previous steer/throttle/brake); world ``x``, ``y``, ``heading`` and the
+    arc length ``s`` are left out, so the model cannot memorise routes by position and a
+    horizontal flip (which leaves those unchanged) stays a consistent mirror of the scene.
   - *Fusion*: each view feature and the motion feature are projected to ``d_model``; the state
     token of camera c at frame t is ``proj(vis_c^t) + proj(mot^t)`` (fusion by addition).
 * **Temporal model.** The 3 x window state tokens plus one learnable **action token**, with a
   learned pose embedding (which camera) and temporal embedding (which frame), through
   ``layers`` (4) pre-norm Transformer encoder layers.
-* **Heads** on the action token: steering (tanh) and throttle (sigmoid) regression; a brake
-  logit; a takeover logit giving P_to = sigmoid(logit).
+* **Heads** on the action token: steering (tanh), throttle and brake (sigmoid) regression; a
+  brake logit (the brake *decision*: when it fires the regressed brake is applied and throttle
+  is 0, so the policy can brake gently as well as hard); a takeover logit giving P_to = sigmoid(logit).
 * **Ablations.** ``no_state_encoder``: no CNNs; each view is average-pooled to 9 x 16 and its
   pixels, and the raw motion history, go straight through a linear projection to the tokens.
   ``no_transformer``: the tokens are concatenated and go through a 3-layer MLP instead.
@@ -34,6 +39,10 @@ from torch import nn
 
 N_VIEWS = 3
 MOTION_DIM = 12
+"""Fields per stored motion state (``sim.world.MOTION_FIELDS``)."""
+MOTION_INPUT = (0, 1, 3, 7, 8, 9, 10, 11)
+"""The route-relative fields the model reads: speed, accel, lateral, heading_error, yaw_rate,
+steer, throttle, brake (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -168,7 +177,7 @@ class MotionEncoder(nn.Module):
     def __init__(self) -> None:
         super().__init__()
         self.net = nn.Sequential(
-            nn.Conv1d(MOTION_DIM, 32, 3, padding=1),
+            nn.Conv1d(len(MOTION_INPUT), 32, 3, padding=1),
             nn.ReLU(inplace=True),
             nn.Conv1d(32, 64, 3, padding=1),
             nn.ReLU(inplace=True),
@@ -192,7 +201,7 @@ class Mobc(nn.Module):
         d = cfg.d_model
         if cfg.no_state_encoder:
             self.vis_proj = nn.Linear(3 * 9 * 16, d)
-            self.mot_proj = nn.Linear(MOTION_DIM, d)
+            self.mot_proj = nn.Linear(len(MOTION_INPUT), d)
         else:
             self.backbone = make_backbone(cfg)
             self.vis_proj = nn.Linear(self.backbone.out_dim, d)  # type: ignore[arg-type]
@@ -225,7 +234,7 @@ class Mobc(nn.Module):
             )
             self.encoder = nn.TransformerEncoder(layer, cfg.layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(d)
-        self.head_act = nn.Linear(d, 2)
+        self.head_act = nn.Linear(d, 3)
         self.head_brake = nn.Linear(d, 1)
         self.head_to = nn.Linear(d, 1)
         self.register_buffer("motion_scale", MOTION_SCALE.clone(), persistent=False)
@@ -250,7 +259,7 @@ class Mobc(nn.Module):
 
     def encode_motion(self, motion: torch.Tensor) -> torch.Tensor:
         """(B, T, 12) -> (B, T, d_model)."""
-        m = motion / self.motion_scale
+        m = (motion / self.motion_scale)[..., list(MOTION_INPUT)]
         if self.cfg.no_state_encoder:
             return self.mot_proj(m)
         return self.mot_proj(self.motion(m))
@@ -284,6 +293,7 @@ class Mobc(nn.Module):
         return {
             "steer": torch.tanh(a[:, 0]),
             "throttle": torch.sigmoid(a[:, 1]),
+            "brake": torch.sigmoid(a[:, 2]),
             "brake_logit": self.head_brake(z)[:, 0],
             "to_logit": self.head_to(z)[:, 0],
         }

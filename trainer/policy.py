@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 import torch
 
+from storage.datasets import BRAKE_ON
 from trainer.model import N_VIEWS, Mobc
 
 
@@ -21,6 +22,10 @@ class MobcPolicy:
     def __init__(self, model: Mobc, threads: int | None = 1) -> None:
         self.model = model.eval()
         self.threads = threads
+        if threads:
+            # Process-wide in torch: set once here, not per step (training runs in its own
+            # process, so this does not throttle it).
+            torch.set_num_threads(threads)
         self.reset()
 
     def reset(self) -> None:
@@ -32,8 +37,6 @@ class MobcPolicy:
         """One step from three (H, W, 3) uint8 BGR views and a 12-d motion state."""
         from sim.control import Action
 
-        if self.threads:
-            torch.set_num_threads(self.threads)
         h, w = self.model.cfg.image_hw
         # Downscale in uint8 with area averaging (what training's half-scale JPEG decode
         # approximates), then one BGR -> RGB copy of the small images: ~10x cheaper than
@@ -54,8 +57,11 @@ class MobcPolicy:
         out = self.model.heads(
             self.model.fuse(v.reshape(1, -1, N_VIEWS, v.shape[-1]), self.model.encode_motion(m))
         )
-        brake = float(torch.sigmoid(out["brake_logit"])[0] > 0.5)
-        throttle = 0.0 if brake else float(out["throttle"][0])
+        if float(torch.sigmoid(out["brake_logit"])[0]) > 0.5:
+            # The brake decision fires: apply the regressed brake (at least the label threshold).
+            throttle, brake = 0.0, max(float(out["brake"][0]), BRAKE_ON)
+        else:
+            throttle, brake = float(out["throttle"][0]), 0.0
         a = Action.clipped(float(out["steer"][0]), throttle, brake)
         return a, float(torch.sigmoid(out["to_logit"])[0]), None
 

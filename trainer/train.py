@@ -10,7 +10,8 @@ Pure: no globals; everything it uses comes in through its arguments, and it is s
   validation **DA** and validation action error.
 * **DA** (spec section 9), on the validation intervention frames: a frame counts as correct
   when the model predicts that intervention is required (P_to > 0.5) *and* the action
-  (|steer error| <= 0.1, |throttle error| <= 0.15, and the brake decision right). DA is the
+  (|steer error| <= 0.1, |throttle error| <= 0.15, and the brake decision right, the decision
+  being the brake head's logit > 0 against ``y_brk``). DA is the
   percentage of correct frames; it is None when the validation split holds no intervention
   frame (pi_0 on D_Init). Validation action error is the mean absolute (steer, throttle)
   error over all validation frames.
@@ -82,7 +83,7 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
         a = b["action"]
         e_s = (out["steer"] - a[:, 0]).abs()
         e_t = (out["throttle"] - a[:, 1]).abs()
-        brake_ok = (out["brake_logit"] > 0) == (b["brake"] > 0.5)
+        brake_ok = (out["brake_logit"] > 0) == (b["brake"] > 0.5)  # y_brk is 0/1
         iv = b["intervention"] > 0.5
         ok = iv & (torch.sigmoid(out["to_logit"]) > 0.5) & (e_s <= 0.1) & (e_t <= 0.15) & brake_ok
         n_iv += int(iv.sum())

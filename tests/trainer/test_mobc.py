@@ -67,7 +67,7 @@ def test_default_has_4_transformer_layers():
 def test_loss_matches_the_formula():
     torch.manual_seed(0)
     out = {"steer": torch.tensor([0.2, -0.5]), "throttle": torch.tensor([0.6, 0.1]),
-           "brake_logit": torch.tensor([1.5, -0.3]), "to_logit": torch.tensor([-2.0, 0.7])}  # fmt: skip
+           "brake": torch.tensor([0.05, 0.4]), "brake_logit": torch.tensor([1.5, -0.3]), "to_logit": torch.tensor([-2.0, 0.7])}  # fmt: skip
     batch = {"action": torch.tensor([[0.0, 1.0, 0.0], [-1.0, 0.0, 1.0]]),
              "brake": torch.tensor([0.0, 1.0]), "intervention": torch.tensor([1.0, 0.0])}  # fmt: skip
 
@@ -77,7 +77,8 @@ def test_loss_matches_the_formula():
         at = ALPHA if y == 1 else 1 - ALPHA
         return -at * (1 - pt) ** GAMMA * np.log(pt)
 
-    mse = np.mean([(0.2 - 0.0) ** 2, (0.6 - 1.0) ** 2, (-0.5 + 1.0) ** 2, (0.1 - 0.0) ** 2])
+    mse = np.mean([(0.2 - 0.0) ** 2, (0.6 - 1.0) ** 2, (0.05 - 0.0) ** 2,
+                   (-0.5 + 1.0) ** 2, (0.1 - 0.0) ** 2, (0.4 - 1.0) ** 2])  # fmt: skip
     brk = np.mean([focal(1.5, 0), focal(-0.3, 1)])
     to = np.mean([focal(-2.0, 1), focal(0.7, 0)])
     total, parts = mobc_loss(out, batch)
@@ -234,3 +235,19 @@ def test_policy_with_cached_features_equals_predict_on_the_window():
             out = m.predict(imgs, mot)
         assert a.steer == pytest.approx(float(out["steer"][0]), abs=1e-5)
         assert p_to == pytest.approx(float(torch.sigmoid(out["to_logit"][0])), abs=1e-5)
+
+
+def test_policy_applies_the_regressed_brake_when_the_brake_head_fires():
+    m = Mobc(MobcConfig(**SMALL))
+    views = tuple(np.zeros((24, 32, 3), np.uint8) for _ in range(3))
+    with torch.no_grad():
+        for head in (m.head_brake, m.head_act):
+            head.weight.zero_()
+        m.head_brake.bias.fill_(5.0)  # brake decision: yes
+        m.head_act.bias.copy_(torch.tensor([0.0, 2.0, float(np.log(0.3 / 0.7))]))  # brake 0.3
+    a, _, _ = MobcPolicy(m).act_arrays(views, np.zeros(12))
+    assert a.brake == pytest.approx(0.3, abs=1e-5) and a.throttle == 0.0  # gentle, not 1.0
+    with torch.no_grad():
+        m.head_brake.bias.fill_(-5.0)
+    a, _, _ = MobcPolicy(m).act_arrays(views, np.zeros(12))
+    assert a.brake == 0.0 and a.throttle == pytest.approx(1 / (1 + np.exp(-2.0)), abs=1e-5)
