@@ -488,7 +488,12 @@ def build_parser() -> argparse.ArgumentParser:
         tr.add_argument("--db", default="sqlite:///data/hilobc.db")
         tr.add_argument("--scale", choices=["smoke", "paper"], default="smoke")
         if name == "train":
-            tr.add_argument("--init", choices=["active", "none"], default="none")
+            tr.add_argument(
+                "--init",
+                choices=["active", "none", "auto"],
+                default="auto",
+                help="warm-start from the active model (auto: when there is one)",
+            )
         tr.add_argument("--out", default="data/models")
         tr.add_argument(
             "--epochs", type=_positive_int, default=None, help="override the scale's epochs"

@@ -8,11 +8,17 @@ from pathlib import Path
 
 from sqlalchemy import Engine, func, select
 
-from storage.datasets import FrameWindowDataset, SampleRef, d_eh, d_init, split_by_episode
+from storage.datasets import (
+    FrameWindowDataset,
+    SampleRef,
+    d_eh_split,
+    d_init,
+    split_by_episode,
+)
 from storage.engine import write_transaction
 from storage.models import Frame, ModelVersion, TrainingRound
 from storage.schema import open_database
-from trainer.checkpoint import load_checkpoint, save_checkpoint
+from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.model import MobcConfig
 from trainer.train import TrainConfig, train_round
 
@@ -56,6 +62,9 @@ def run_training(
 ) -> dict:
     """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
 
+    ``init``: 'active' warm-starts from the database's active model (an error if there is
+    none), 'none' starts from scratch, 'auto' warm-starts when there is an active model.
+
     ``max_frames`` restricts the round to the oldest episodes holding at most that many frames
     (at least one episode), for data-size studies and the benchmark; ``workers`` is the number
     of DataLoader worker processes."""
@@ -67,34 +76,45 @@ def run_training(
             refs = [r for r in refs if r.episode_id in episodes]
         what = "D_Init"
     else:
-        refs = d_eh(engine, seed=seed, episodes=episodes)
+        # Split by episode before balancing: validation is never computed on augmented copies.
+        train, val = d_eh_split(engine, 0.2, seed, episodes=episodes)
+        refs = train + val
         what = "D_EH"
     if not refs:
         raise TrainingError(f"{what} is empty in {url}: collect episodes first (hilobc collect)")
-    train, val = split_by_episode(refs, 0.2, seed)
+    if role == "pi0":
+        train, val = split_by_episode(refs, 0.2, seed)
     if not train or not val:
         raise TrainingError(
             f"{what} needs frames from at least two episodes for a train/validation split by episode"
         )
     parent = None
     init_state = None
-    if init == "active":
+    model_cfg = MobcConfig()
+    if init not in ("active", "none", "auto"):
+        raise TrainingError("--init must be 'active', 'none' or 'auto'")
+    if init in ("active", "auto"):
         with engine.connect() as c:
             row = c.execute(
                 select(ModelVersion)
                 .where(ModelVersion.status == "active")
                 .order_by(ModelVersion.id.desc())
             ).first()
-        if row is None:
+        if row is None and init == "active":
             raise TrainingError(
                 "--init active: the database has no active model (run hilobc pretrain)"
             )
-        model, _ = load_checkpoint(row.checkpoint_path)
-        init_state, parent = model.state_dict(), row.id
-    elif init != "none":
-        raise TrainingError("--init must be 'active' or 'none'")
+        if row is not None:
+            try:
+                model, _ = load_checkpoint(row.checkpoint_path)
+            except CheckpointError as e:
+                raise TrainingError(
+                    f"the active model (version {row.id}) cannot be loaded: {e}"
+                ) from None
+            # Warm start keeps the active model's architecture.
+            init_state, parent, model_cfg = model.state_dict(), row.id, model.cfg
     cfg = TrainConfig(
-        model=MobcConfig(),
+        model=model_cfg,
         scale=scale,
         seed=seed,
         epochs=epochs,

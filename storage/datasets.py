@@ -128,6 +128,27 @@ def split_by_episode(
     return train, val
 
 
+def d_eh_split(
+    engine: Engine,
+    val_fraction: float = 0.2,
+    seed: int = 0,
+    ratio: float = TARGET_RATIO,
+    episodes: set[int] | None = None,
+) -> tuple[list[SampleRef], list[SampleRef]]:
+    """D_EH split by episode *before* balancing: the training side is balanced to
+    ``1 : ratio`` with augmented repeats; the validation side holds each frame of D_Init U D_IA
+    of its episodes once, un-augmented, at its natural ratio (so validation numbers are not
+    computed on copies)."""
+    plain = d_eh(engine, seed=seed, ratio=ratio, episodes=episodes)
+    plain = list(
+        {(r.frame_id): SampleRef(r.frame_id, r.episode_id, r.index) for r in plain}.values()
+    )
+    train_plain, val = split_by_episode(plain, val_fraction, seed)
+    train_eps = {r.episode_id for r in train_plain}
+    train = d_eh(engine, seed=seed, ratio=ratio, episodes=train_eps)
+    return train, sorted(val, key=lambda r: r.frame_id)
+
+
 def mirror_views(
     left: np.ndarray, middle: np.ndarray, right: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -167,7 +188,8 @@ class FrameWindowDataset(Dataset):
       ``(H, W)`` is ``image_hw`` when given, else the stored size (144 x 256 by default);
     * ``motion``: (window, 12) float32 motion states;
     * ``action``: (3,) the label: ``a_human`` on intervention frames, else the executed action;
-    * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > ``BRAKE_ON``; ``intervention``: () 0/1.
+    * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > ``BRAKE_ON``; ``intervention``: () 0/1;
+    * ``episode``: () int64, the episode id (validation reports DA per trajectory).
 
     Reads fetch exactly the frames a sample (or, through ``__getitems__``, a whole DataLoader
     batch) needs in one query, so random access costs one round trip per batch rather than a
@@ -288,6 +310,7 @@ class FrameWindowDataset(Dataset):
             "a_base": torch.from_numpy(a_base),
             "brake": torch.tensor(1.0 if action[2] > BRAKE_ON else 0.0),
             "intervention": torch.tensor(1.0 if labelled else 0.0),
+            "episode": torch.tensor(ref.episode_id, dtype=torch.int64),
         }
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import tempfile
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
-from safetensors.torch import load_file, save
+from safetensors.torch import load, save
 
 from trainer.model import Mobc, MobcConfig
 
@@ -42,6 +43,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
     try:
+        os.fchmod(fd, 0o644)  # mkstemp makes 0600; checkpoints are shared with the lab
         with os.fdopen(fd, "wb") as f:
             f.write(data)
             f.flush()
@@ -54,6 +56,21 @@ def _atomic_write(path: Path, data: bytes) -> None:
         raise
 
 
+def _strict_json(obj: object) -> str:
+    """JSON without NaN/Infinity (not JSON): non-finite metrics are written as null."""
+
+    def clean(v: object) -> object:
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, dict):
+            return {k: clean(x) for k, x in v.items()}
+        if isinstance(v, list | tuple):
+            return [clean(x) for x in v]
+        return v
+
+    return json.dumps(clean(obj), indent=2, sort_keys=True, allow_nan=False)
+
+
 def save_checkpoint(
     model: Mobc,
     path: str | Path,
@@ -64,6 +81,10 @@ def save_checkpoint(
     """Write ``path`` (.safetensors) and its manifest (.json); returns the manifest."""
     path = Path(path).with_suffix(".safetensors")
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        # A diverged round must not become a model version that cannot be loaded.
+        raise CheckpointError(f"refusing to save non-finite weights ({', '.join(bad[:3])})")
     blob = save(state)
     sha = hashlib.sha256(blob).hexdigest()
     manifest = {
@@ -76,9 +97,7 @@ def save_checkpoint(
         "metrics": metrics or {},
     }
     _atomic_write(path, blob)
-    _atomic_write(
-        path.with_suffix(".json"), json.dumps(manifest, indent=2, sort_keys=True).encode()
-    )
+    _atomic_write(path.with_suffix(".json"), _strict_json(manifest).encode())
     return manifest
 
 
@@ -100,7 +119,7 @@ def load_checkpoint(path: str | Path) -> tuple[Mobc, dict]:
             f"checkpoint {path} is corrupted or truncated: sha256 {sha[:12]} != manifest {str(manifest.get('sha256'))[:12]}"
         )
     try:
-        state = load_file(str(path))
+        state = load(blob)  # the bytes just verified, not a second read of the file
     except (SafetensorError, OSError) as e:
         raise CheckpointError(f"checkpoint {path} is not a valid safetensors file: {e}") from None
     model = Mobc(cfg)

@@ -38,8 +38,10 @@ def focal_loss(
 def mobc_loss(
     out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The total loss and its parts (``l_act``, ``l_brk``, ``l_to``)."""
-    target = batch["action"]
+    """The total loss and its parts (``l_act``, ``l_brk``, ``l_to``), in fp32 (also under
+    bf16 autocast)."""
+    out = {k: v.float() for k, v in out.items()}
+    target = batch["action"].float()
     pred = torch.stack([out["steer"], out["throttle"], out["brake"]], dim=1)
     l_act = F.mse_loss(pred, target[:, :3])
     l_brk = focal_loss(out["brake_logit"], batch["brake"])

@@ -12,10 +12,15 @@ Pure: no globals; everything it uses comes in through its arguments, and it is s
   when the model predicts that intervention is required (P_to > 0.5) *and* the action
   (|steer error| <= 0.1, |throttle error| <= 0.15, and the brake decision right, the decision
   being the brake head's logit > 0 against ``y_brk``). DA is the
-  percentage of correct frames; it is None when the validation split holds no intervention
+  percentage of correct frames among a trajectory's intervention frames (spec section 9),
+  averaged over the validation episodes that have any (``val_da``; ``val_da_frames`` pools all
+  frames instead); it is None when the validation split holds no intervention
   frame (pi_0 on D_Init). Validation action error is the mean absolute (steer, throttle)
   error over all validation frames.
-* CPU: torch threads set to the core count (2 here); CUDA uses AMP (bfloat16 autocast).
+* CPU: torch threads set to the core count (2 here). Mixed precision (bfloat16 autocast,
+  fp32 master weights and fp32 losses) on CUDA, and on CPUs with native bf16 (AMX /
+  AVX512-BF16, as on this machine): with channels-last convolutions it doubles training
+  throughput here (bench/mobc_speed.py). ``amp="off"`` forces fp32.
 * Warm start: ``init`` is a state dict (e.g. the active model's) loaded before training.
 """
 
@@ -47,10 +52,16 @@ class TrainConfig:
     """Override the scale's epoch count."""
     max_samples: int | None = None
     """Override the scale's cap on training samples per epoch."""
+    max_val_samples: int | None = None
+    """Cap on validation samples (default: all at paper scale, 1000 otherwise)."""
+    amp: str = "auto"
+    """'auto' (bf16 autocast where the device supports it natively) or 'off'."""
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
             raise ValueError(f"unknown scale {self.scale!r}; use {', '.join(SCALES)}")
+        if self.amp not in ("auto", "off"):
+            raise ValueError("amp must be 'auto' or 'off'")
         if self.lr <= 0 or self.batch_size < 1:
             raise ValueError("lr must be > 0 and batch_size >= 1")
 
@@ -63,6 +74,17 @@ class RoundResult:
     metrics: dict
 
 
+def amp_enabled(device: torch.device, mode: str = "auto") -> bool:
+    """Whether bf16 autocast runs natively (CUDA, or a CPU with AMX / AVX512-BF16)."""
+    if mode == "off":
+        return False
+    if device.type == "cuda":
+        return True
+    return bool(
+        torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    )
+
+
 def lr_at(step: int, total: int, warmup: int, base: float) -> float:
     """Linear warm-up for ``warmup`` steps, then cosine decay to 0 at ``total``."""
     if step < warmup:
@@ -73,8 +95,9 @@ def lr_at(step: int, total: int, warmup: int, base: float) -> float:
 
 @torch.no_grad()
 def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
+    """Validation DA (per trajectory, then averaged; and pooled over frames) and action error."""
     model.eval()
-    n_iv = correct = 0
+    per_ep: dict[int, list[int]] = {}  # episode -> [intervention frames, correct]
     err_sum = 0.0
     n = 0
     for b in loader:
@@ -86,14 +109,20 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
         brake_ok = (out["brake_logit"] > 0) == (b["brake"] > 0.5)  # y_brk is 0/1
         iv = b["intervention"] > 0.5
         ok = iv & (torch.sigmoid(out["to_logit"]) > 0.5) & (e_s <= 0.1) & (e_t <= 0.15) & brake_ok
-        n_iv += int(iv.sum())
-        correct += int(ok.sum())
+        eps = b["episode"].tolist() if "episode" in b else [0] * len(a)
+        for ep, i, o in zip(eps, iv.tolist(), ok.tolist(), strict=True):
+            c = per_ep.setdefault(ep, [0, 0])
+            c[0] += int(i)
+            c[1] += int(o)
         err_sum += float((e_s + e_t).sum() / 2)
         n += len(a)
+    with_iv = [c for c in per_ep.values() if c[0]]
+    n_iv = sum(c[0] for c in with_iv)
+    # Undefined (None, not NaN: manifests are strict JSON) without intervention frames,
+    # e.g. for pi_0, whose D_Init holds expert drives only.
     return {
-        # Undefined (None, not NaN: manifests are strict JSON) without intervention frames,
-        # e.g. for pi_0, whose D_Init holds expert drives only.
-        "val_da": 100.0 * correct / n_iv if n_iv else None,
+        "val_da": 100.0 * sum(c[1] / c[0] for c in with_iv) / len(with_iv) if with_iv else None,
+        "val_da_frames": 100.0 * sum(c[1] for c in with_iv) / n_iv if n_iv else None,
         "val_intervention_frames": n_iv,
         "val_action_error": err_sum / max(n, 1),
     }
@@ -116,16 +145,19 @@ def train_round(
     model = Mobc(config.model).to(device)
     if init is not None:
         model.load_state_dict(init)
+    amp = amp_enabled(device, config.amp)
+    model = model.to(memory_format=torch.channels_last)  # faster convolutions, same maths
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     cap = config.max_samples if config.max_samples is not None else cap
     n_train = len(train_ds) if cap is None else min(len(train_ds), cap)
     steps_per_epoch = max(1, math.ceil(n_train / config.batch_size))
     total, warm_steps = epochs * steps_per_epoch, warm * steps_per_epoch
-    # Validation is capped too (at the same size, or 1000 samples), evenly spread.
+    # Validation: every sample at paper scale; at smoke scale (or with a cap on training
+    # samples) at most 1000, evenly spread, so a big database does not make it dominate.
     n_val = (
         len(val_ds)
-        if cap is None
-        else min(len(val_ds), max(cap, 1000) if config.max_samples is None else cap)
+        if (cap is None and config.max_val_samples is None)
+        else min(len(val_ds), config.max_val_samples or 1000)
     )
     val_idx = torch.linspace(0, len(val_ds) - 1, n_val).long().tolist() if n_val else []
     val_loader = DataLoader(
@@ -150,7 +182,7 @@ def train_round(
             b = {k: v.to(device) for k, v in b.items()}
             for pg in opt.param_groups:
                 pg["lr"] = lr_at(step, total, warm_steps, config.lr)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=device.type == "cuda"):
+            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
                 loss, info = model(b)
             opt.zero_grad(set_to_none=True)
             loss.backward()
@@ -173,9 +205,11 @@ def train_round(
     if bar is not None:
         bar.close()
     model.eval()
+    model = model.to(memory_format=torch.contiguous_format)
     last = history[-1] if history else {}
     metrics = {
         "epochs": epochs,
+        "amp_bf16": amp,
         "train_samples": len(train_ds),
         "val_samples": len(val_ds),
         "final": last,

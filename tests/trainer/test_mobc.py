@@ -144,10 +144,19 @@ def test_corrupted_truncated_and_nan_checkpoints_are_refused(tmp_path):
     (tmp_path / "bad.json").write_text(json.dumps(man))
     with pytest.raises(CheckpointError):
         load_checkpoint(tmp_path / "bad")
-    # NaN weights.
+    # NaN weights: never saved, and refused on load when written some other way.
+    from safetensors.torch import save as st_save
+
     with torch.no_grad():
         next(m.parameters()).fill_(float("nan"))
-    save_checkpoint(m, tmp_path / "nan")
+    with pytest.raises(CheckpointError, match="non-finite"):
+        save_checkpoint(m, tmp_path / "nan")
+    assert not (tmp_path / "nan.safetensors").exists()
+    blob = st_save({k: v.contiguous() for k, v in m.state_dict().items()})
+    (tmp_path / "nan.safetensors").write_bytes(blob)
+    man = json.loads((tmp_path / "ok.json").read_text())
+    man["sha256"] = hashlib.sha256(blob).hexdigest()
+    (tmp_path / "nan.json").write_text(json.dumps(man))
     with pytest.raises(CheckpointError, match="non-finite"):
         load_checkpoint(tmp_path / "nan")
     # Shapes that do not fit the config.
