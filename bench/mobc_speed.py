@@ -101,10 +101,10 @@ def ensure_round_db(url: str, frames: int) -> int:
 
 def reader_throughput(url: str, n: int = 600) -> float:
     """Samples/s of FrameWindowDataset at the model's input size, random batches of 16."""
-    from storage.datasets import FrameWindowDataset, SampleRef, d_init
+    from storage.datasets import FrameWindowDataset, d_init, refs_of
     from storage.schema import open_database
 
-    refs = [SampleRef(r[0], r[1], r[2]) for r in d_init(open_database(url))]
+    refs = refs_of(d_init(open_database(url)))
     ds = FrameWindowDataset(url, refs, window=4, image_hw=MobcConfig().image_hw)
     idx = np.random.default_rng(0).choice(len(refs), size=n, replace=False).tolist()
     t = time.perf_counter()

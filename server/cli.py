@@ -19,6 +19,10 @@ def _fail(msg: str) -> int:
     return EXIT_USAGE
 
 
+PRETRAIN_NOISE = 0.15
+"""Steer-noise peak of the D_Init that ``hilobc pretrain`` collects when there is none."""
+
+
 def _int_at_least(minimum: int, what: str):  # noqa: ANN202
     """An argparse type: an integer >= ``minimum``."""
 
@@ -286,13 +290,24 @@ def cmd_collect(args: argparse.Namespace) -> int:
         return _fail(str(e))
     if not 1 <= args.quality <= 100:
         return _fail("--quality must be in 1..100")
+    if not 0.0 <= args.noise <= 1.0:
+        return _fail("--noise must be in [0, 1] (peak steer perturbation)")
     try:
         engine = _open_db(args.db)
     except _CliError as e:
         return _fail(str(e))
     engine.dispose()
     jobs = [
-        (args.db, rid, args.agent, args.supervisor, args.seed, args.quality, not args.no_images)
+        (
+            args.db,
+            rid,
+            args.agent,
+            args.supervisor,
+            args.seed,
+            args.quality,
+            not args.no_images,
+            args.noise,
+        )
         for rid in ids
     ]
     results = []
@@ -346,11 +361,14 @@ def cmd_train(args: argparse.Namespace) -> int:
 
         if not d_init(engine):
             print(
-                "no D_Init in the database yet: collecting expert drives on the smoke suite first"
+                "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, seed 1) first"
             )
+            # Seed 1: training routes disjoint from the fixed evaluation suite (seed 0); with
+            # steering-noise injection, so D_Init shows recoveries (sim/noise.py).
             ns = argparse.Namespace(
                 suite="smoke",
-                seed=0,
+                seed=1,
+                noise=PRETRAIN_NOISE,
                 agent="expert",
                 supervisor=None,
                 db=args.db,
@@ -472,6 +490,12 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--workers", type=_positive_int, default=2)
     co.add_argument("--quality", type=int, default=85, help="JPEG quality of the camera views")
     co.add_argument("--no-images", action="store_true", help="do not render or store camera views")
+    co.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="peak steer perturbation for expert data (DART, sim/noise.py), e.g. 0.15; 0 = none",
+    )
     co.set_defaults(func=cmd_collect)
 
     ex_ = sub.add_parser("export", help="export the database to Parquet")

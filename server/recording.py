@@ -61,10 +61,18 @@ def record_route(
     quality: int = DEFAULT_QUALITY,
     cameras: bool = True,
     mode: str = "headless",
+    noise: float = 0.0,
 ) -> dict:
-    """Drive one route headless and record every frame; returns the episode's result JSON."""
+    """Drive one route headless and record every frame; returns the episode's result JSON.
+
+    ``noise`` > 0 injects steer perturbations of that peak (:mod:`sim.noise`); such an episode
+    is recorded with mode ``'dart'`` and its frames are labelled with the agent's own action."""
+    from sim.noise import SteerNoise
     from sim.supervisors import make_supervisor
 
+    steer_noise = SteerNoise(amplitude=noise, seed=seed) if noise > 0 else None
+    if steer_noise is not None:
+        mode = "dart"
     sup = make_supervisor(supervisor, None, seed) if supervisor else None
 
     def add(s):  # noqa: ANN001, ANN202
@@ -81,7 +89,7 @@ def record_route(
 
     ep_id = write_transaction(engine, add)
     writer = FrameWriter(engine)
-    gen = run_episode(route, agent, supervisor=sup, seed=seed, cameras=cameras)
+    gen = run_episode(route, agent, supervisor=sup, seed=seed, cameras=cameras, noise=steer_noise)
     while True:
         try:
             rec = next(gen)
@@ -108,11 +116,11 @@ def record_route(
 
 
 def _collect_one(args: tuple) -> dict:
-    url, route, agent, supervisor, seed, quality, cameras = args
+    url, route, agent, supervisor, seed, quality, cameras, noise = args
     from storage.engine import make_engine
 
     engine = make_engine(url)
     try:
-        return record_route(engine, route, agent, supervisor, seed, quality, cameras)
+        return record_route(engine, route, agent, supervisor, seed, quality, cameras, noise=noise)
     finally:
         engine.dispose()

@@ -10,9 +10,9 @@ from sqlalchemy import Engine, func, select
 
 from storage.datasets import (
     FrameWindowDataset,
-    SampleRef,
     d_eh_split,
     d_init,
+    refs_of,
     split_by_episode,
 )
 from storage.engine import write_transaction
@@ -71,7 +71,7 @@ def run_training(
     engine = open_database(url)
     episodes = None if max_frames is None else _oldest_episodes(engine, max_frames)
     if role == "pi0":
-        refs = [SampleRef(r[0], r[1], r[2]) for r in d_init(engine)]
+        refs = refs_of(d_init(engine))
         if episodes is not None:
             refs = [r for r in refs if r.episode_id in episodes]
         what = "D_Init"

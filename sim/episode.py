@@ -19,6 +19,7 @@ from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
 from sim.control import Action
+from sim.noise import SteerNoise
 from sim.routes import BuiltRoute, get_route
 from sim.trigger import TriggerValue, from_plan
 from sim.world import Observation, World, WorldConfig, observe
@@ -121,9 +122,12 @@ def run_episode(
     cameras: bool = False,
     max_steps: int | None = None,
     observer: Callable[[World], None] | None = None,
+    noise: SteerNoise | None = None,
 ) -> Generator[FrameRecord, None, EpisodeResult]:
     """Yield a :class:`FrameRecord` per frame; the generator's return value is the result.
-    ``observer`` sees the world before each step (for renderers and viewers; read-only)."""
+    ``observer`` sees the world before each step (for renderers and viewers; read-only).
+    ``noise`` perturbs the executed steer while no human intervenes (expert data collection,
+    :mod:`sim.noise`); ``a_base`` stays the agent's own action."""
     built = get_route(route) if isinstance(route, str) else route
     ag = make_agent(agent, seed=seed) if isinstance(agent, str) else agent
     world = World(built, seed=seed, config=config)
@@ -132,6 +136,8 @@ def run_episode(
         supervisor.reset(built)
     if policy is not None:
         policy.reset()
+    if noise is not None:
+        noise.reset(seed)
     t0 = time.perf_counter()
     steps = 0
     iv_frames: list[int] = []
@@ -153,6 +159,8 @@ def run_episode(
             a_run = blend(a_pol, a_base, p_to)
         iv = supervisor.step(full, a_run, trig) if supervisor is not None else None
         a_exec = iv.action if iv is not None else a_run
+        if noise is not None and iv is None:
+            a_exec = noise(a_exec, world.time, world.dt)
         frame, t = world.frame, world.time
         world.step(a_exec)
         steps += 1

@@ -1,6 +1,8 @@
 """Datasets for DAgger-style training: D_Init, D_IA, D_EH, and a streaming torch Dataset.
 
-* **D_Init**: frames of expert drives (``hilobc collect --agent expert``), no supervisor.
+* **D_Init**: frames of expert drives (``hilobc collect --agent expert``), no supervisor;
+  clean drives, or drives with steering-noise injection (``--noise``, mode ``'dart'``), whose
+  frames are labelled with the expert's own action ``a_base`` (sim/noise.py).
 * **D_IA**: intervention frames (prompt or manual): the corrective pairs.
 * **D_EH** = D_Init U D_IA (DAgger aggregation), balanced so that intervention : non-intervention
   samples are about **1 : 4**: the short side is oversampled, and every repeat of an
@@ -24,7 +26,7 @@ from __future__ import annotations
 
 import os
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -58,26 +60,38 @@ class SampleRef:
     index: int
     flip: bool = False
     rotate_deg: float = 0.0
+    label_base: bool = False
+    """Label a non-intervention frame with ``a_base`` instead of ``a_exec``: frames of
+    noise-injected expert drives (episode mode ``'dart'``), whose executed steer carries a
+    perturbation that is not the expert's."""
 
 
-def _frames_index(engine: Engine, where) -> list[tuple[int, int, int, str]]:  # noqa: ANN001
+def _frames_index(engine: Engine, where) -> list[tuple[int, int, int, str, bool]]:  # noqa: ANN001
     with engine.connect() as c:
         q = (
-            select(Frame.id, Frame.episode_id, Frame.index, Frame.intervention)
+            select(
+                Frame.id, Frame.episode_id, Frame.index, Frame.intervention, Episode.mode == "dart"
+            )
             .join(Episode)
             .where(where)
         )
-        return [tuple(r) for r in c.execute(q.order_by(Frame.id)).all()]
+        return [(r[0], r[1], r[2], r[3], bool(r[4])) for r in c.execute(q.order_by(Frame.id)).all()]
 
 
-def d_init(engine: Engine) -> list[tuple[int, int, int, str]]:
-    """(frame id, episode id, index, intervention) of expert, unsupervised frames."""
+def d_init(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
+    """(frame id, episode id, index, intervention, label_base) of expert, unsupervised frames
+    (clean or noise-injected drives)."""
     return _frames_index(engine, (Episode.agent == "expert") & (Episode.supervisor.is_(None)))
 
 
-def d_ia(engine: Engine) -> list[tuple[int, int, int, str]]:
+def d_ia(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
     """Intervention frames."""
     return _frames_index(engine, Frame.intervention != "none")
+
+
+def refs_of(rows: list[tuple[int, int, int, str, bool]]) -> list[SampleRef]:
+    """Plain (un-augmented) sample refs of index rows."""
+    return [SampleRef(r[0], r[1], r[2], label_base=r[4]) for r in rows]
 
 
 def d_eh(
@@ -91,8 +105,8 @@ def d_eh(
         init = [r for r in init if r[1] in episodes]
         ia = [r for r in ia if r[1] in episodes]
     seen = {r[0] for r in ia}
-    non = [SampleRef(r[0], r[1], r[2]) for r in init if r[0] not in seen and r[3] == "none"]
-    iv = [SampleRef(r[0], r[1], r[2]) for r in ia]
+    non = refs_of([r for r in init if r[0] not in seen and r[3] == "none"])
+    iv = refs_of(ia)
     if not iv or not non:
         return non + iv
     want_iv = int(round(len(non) / ratio))
@@ -104,7 +118,7 @@ def d_eh(
             base = iv[int(rng.integers(len(iv)))]
             flip = bool(k % 2 == 0) or bool(rng.random() < 0.5)
             rot = float(rng.uniform(-3.0, 3.0)) if (k % 2 == 1 or rng.random() < 0.5) else 0.0
-            out.append(SampleRef(base.frame_id, base.episode_id, base.index, flip, rot))
+            out.append(replace(base, flip=flip, rotate_deg=rot))
     else:
         out += iv
         # Too many interventions for the ratio: oversample the non-intervention side.
@@ -299,7 +313,11 @@ class FrameWindowDataset(Dataset):
         if ref.flip:
             motion = mirror_motion(motion)
         labelled = last["intervention"] != "none"
-        action = np.asarray(last["a_human"] if labelled else last["a_exec"], np.float32)
+        if labelled:
+            label = last["a_human"]
+        else:
+            label = last["a_base"] if ref.label_base else last["a_exec"]
+        action = np.asarray(label, np.float32)
         a_base = np.asarray(last["a_base"], np.float32)
         if ref.flip:
             action, a_base = mirror_action(action), mirror_action(a_base)
