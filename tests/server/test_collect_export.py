@@ -75,3 +75,47 @@ def test_collect_bad_input(tmp_path):
     assert p.returncode == 2 and "unknown route" in p.stderr
     p = _run("export", "--db", url, "--out", str(tmp_path / "e"), "--format", "csv", check=False)
     assert p.returncode == 2 and "parquet" in p.stderr
+
+
+def test_noisy_expert_drives_are_labelled_with_the_experts_action(tmp_path):
+    import numpy as np
+
+    from storage.datasets import FrameWindowDataset, d_init, refs_of
+    from storage.schema import open_database
+
+    url = f"sqlite:///{tmp_path / 'n.db'}"
+    _run("collect", "--suite", "tiny-01", "--agent", "expert", "--noise", "0.2", "--db", url)
+    _run("collect", "--suite", "tiny-03", "--agent", "expert", "--db", url)
+    con = sqlite3.connect(tmp_path / "n.db")
+    assert con.execute("select mode from episodes order by id").fetchall() == [
+        ("dart",),
+        ("headless",),
+    ]
+    refs = refs_of(d_init(open_database(url)))
+    assert {r.label_base for r in refs if r.episode_id == 1} == {True}
+    assert {r.label_base for r in refs if r.episode_id == 2} == {False}
+    ds = FrameWindowDataset(url, refs, window=1)
+    rows = {
+        r[0]: (json.loads(r[1]), json.loads(r[2]))
+        for r in con.execute("select id, a_base, a_exec from frames")
+    }
+    perturbed = [i for i, r in enumerate(refs) if rows[r.frame_id][0] != rows[r.frame_id][1]]
+    assert len(perturbed) > 5 and all(refs[i].episode_id == 1 for i in perturbed)
+    for i in perturbed[:10]:
+        a_base, a_exec = rows[refs[i].frame_id]
+        label = ds[i]["action"].numpy()
+        assert np.allclose(label, a_base) and not np.allclose(label, a_exec)
+    # Bad noise values are refused with a reason.
+    p = _run(
+        "collect",
+        "--suite",
+        "tiny-01",
+        "--agent",
+        "expert",
+        "--noise",
+        "2",
+        "--db",
+        url,
+        check=False,
+    )
+    assert p.returncode == 2 and "--noise" in p.stderr
