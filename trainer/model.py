@@ -8,11 +8,20 @@ Structure (and the choices we made where the paper is vague):
     (BasicBlocks 2-2-2-2, no torchvision needed) for the paper's backbone ablation; ``timm:<name>``
     uses any timm model (optional extra ``[timm]``; pretrained weights when the user has them).
     Images are resized to ``image_hw`` inside the model.
-  - *Motion branch*: a 1-D CNN over the window's motion-state history. Of the 12 stored fields
-    it reads the 8 route-relative ones (``MOTION_INPUT``: speed, accel, lateral, heading_error,
-    yaw_rate and the previous steer/throttle/brake); world ``x``, ``y``, ``heading`` and the
-    arc length ``s`` are left out, so the model cannot memorise routes by position and a
-    horizontal flip (which leaves those unchanged) stays a consistent mirror of the scene.
+  - *Motion branch*: a 1-D CNN over the window's motion-state history. The stored state has
+    12 fields (``sim.world.MOTION_FIELDS``); the model reads a route-relative subset chosen by
+    ``motion_inputs``. World ``x``, ``y``, ``heading`` and the arc length ``s`` are never read,
+    so the model cannot memorise routes by position and a horizontal flip (which leaves those
+    unchanged) stays a consistent mirror of the scene.
+
+    - ``"pose"`` (default): speed, lateral offset and heading error (the window gives their
+      rates). The previous control signals are left out on purpose, a deviation from the spec's
+      state: with them, behaviour cloning learns to repeat its last action ("copycat" causal
+      confusion, de Haan et al. 2019; Wen et al. 2020), and accel and yaw rate are the previous
+      throttle/brake and steer in other units. We saw it here: a pi_0 fed them steered on with
+      its last steer and left the road of ``tiny-01`` in 2 s.
+    - ``"full"``: the spec's set: speed, accel, lateral, heading_error, yaw_rate and the current
+      steer, throttle and brake (for the ablation).
   - *Fusion*: each view feature and the motion feature are projected to ``d_model``; the state
     token of camera c at frame t is ``proj(vis_c^t) + proj(mot^t)`` (fusion by addition).
 * **Temporal model.** The 3 x window state tokens plus one learnable **action token**, with a
@@ -40,9 +49,8 @@ from torch import nn
 N_VIEWS = 3
 MOTION_DIM = 12
 """Fields per stored motion state (``sim.world.MOTION_FIELDS``)."""
-MOTION_INPUT = (0, 1, 3, 7, 8, 9, 10, 11)
-"""The route-relative fields the model reads: speed, accel, lateral, heading_error, yaw_rate,
-steer, throttle, brake (see the module docstring)."""
+MOTION_INPUTS = {"pose": (0, 3, 7), "full": (0, 1, 3, 7, 8, 9, 10, 11)}
+"""``motion_inputs`` -> indices into the stored motion state (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -54,6 +62,8 @@ class MobcConfig:
     image_hw: tuple[int, int] = (72, 128)
     window: int = 4
     """Frames of history per sample (the temporal embedding's length)."""
+    motion_inputs: str = "pose"
+    """Motion fields the model reads: 'pose' or 'full' (module docstring)."""
     d_model: int = 128
     layers: int = 4
     heads: int = 4
@@ -71,6 +81,8 @@ class MobcConfig:
             )
         if self.window < 1 or self.layers < 1 or self.d_model % self.heads:
             raise ValueError("window and layers must be >= 1, and d_model divisible by heads")
+        if self.motion_inputs not in MOTION_INPUTS:
+            raise ValueError(f"motion_inputs must be one of {', '.join(MOTION_INPUTS)}")
         if min(self.image_hw) < 16:
             raise ValueError("image_hw must be at least 16 x 16")
         object.__setattr__(self, "image_hw", tuple(int(v) for v in self.image_hw))
@@ -170,14 +182,14 @@ def make_backbone(cfg: MobcConfig) -> nn.Module:
 
 
 class MotionEncoder(nn.Module):
-    """1-D CNN over the motion history: (B, T, 12) -> (B, T, 64)."""
+    """1-D CNN over the motion history: (B, T, n_in) -> (B, T, 64)."""
 
     out_dim = 64
 
-    def __init__(self) -> None:
+    def __init__(self, n_in: int) -> None:
         super().__init__()
         self.net = nn.Sequential(
-            nn.Conv1d(len(MOTION_INPUT), 32, 3, padding=1),
+            nn.Conv1d(n_in, 32, 3, padding=1),
             nn.ReLU(inplace=True),
             nn.Conv1d(32, 64, 3, padding=1),
             nn.ReLU(inplace=True),
@@ -198,14 +210,15 @@ class Mobc(nn.Module):
     def __init__(self, cfg: MobcConfig | None = None) -> None:
         super().__init__()
         self.cfg = cfg = cfg or MobcConfig()
+        self.motion_idx = list(MOTION_INPUTS[cfg.motion_inputs])
         d = cfg.d_model
         if cfg.no_state_encoder:
             self.vis_proj = nn.Linear(3 * 9 * 16, d)
-            self.mot_proj = nn.Linear(len(MOTION_INPUT), d)
+            self.mot_proj = nn.Linear(len(self.motion_idx), d)
         else:
             self.backbone = make_backbone(cfg)
             self.vis_proj = nn.Linear(self.backbone.out_dim, d)  # type: ignore[arg-type]
-            self.motion = MotionEncoder()
+            self.motion = MotionEncoder(len(self.motion_idx))
             self.mot_proj = nn.Linear(MotionEncoder.out_dim, d)
         self.pose = nn.Parameter(torch.zeros(N_VIEWS, d))
         self.temporal = nn.Parameter(torch.zeros(cfg.window, d))
@@ -259,7 +272,7 @@ class Mobc(nn.Module):
 
     def encode_motion(self, motion: torch.Tensor) -> torch.Tensor:
         """(B, T, 12) -> (B, T, d_model)."""
-        m = (motion / self.motion_scale)[..., list(MOTION_INPUT)]
+        m = (motion / self.motion_scale)[..., self.motion_idx]
         if self.cfg.no_state_encoder:
             return self.mot_proj(m)
         return self.mot_proj(self.motion(m))
