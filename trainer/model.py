@@ -14,12 +14,15 @@ Structure (and the choices we made where the paper is vague):
     so the model cannot memorise routes by position and a horizontal flip (which leaves those
     unchanged) stays a consistent mirror of the scene.
 
-    - ``"pose"`` (default): speed, lateral offset and heading error (the window gives their
-      rates). The previous control signals are left out on purpose, a deviation from the spec's
-      state: with them, behaviour cloning learns to repeat its last action ("copycat" causal
-      confusion, de Haan et al. 2019; Wen et al. 2020), and accel and yaw rate are the previous
-      throttle/brake and steer in other units. We saw it here: a pi_0 fed them steered on with
-      its last steer and left the road of ``tiny-01`` in 2 s.
+    - ``"pose"`` (default): speed and heading error (the window gives their rates). Two
+      deliberate deviations from the spec's state, both causal confusion (de Haan et al. 2019)
+      we measured here. (1) The previous control signals: with them behaviour cloning learns
+      to repeat its last action ("copycat", Wen et al. 2020; accel and yaw rate are the
+      previous throttle/brake and steer in other units). (2) The lateral offset: the expert's
+      pure pursuit cuts corners, so in its drives the offset *follows* the steer through the
+      curvature (correlation +0.98 on clean D_Init), and a model fed it learns positive
+      feedback. pi_0s fed either left the road of ``tiny-01`` within 3 s; with ``"pose"`` a
+      6000-sample pi_0 drove it at DS 64. Lateral position comes from the cameras instead.
     - ``"full"``: the spec's set: speed, accel, lateral, heading_error, yaw_rate and the current
       steer, throttle and brake (for the ablation).
   - *Fusion*: each view feature and the motion feature are projected to ``d_model``; the state
@@ -49,7 +52,7 @@ from torch import nn
 N_VIEWS = 3
 MOTION_DIM = 12
 """Fields per stored motion state (``sim.world.MOTION_FIELDS``)."""
-MOTION_INPUTS = {"pose": (0, 3, 7), "full": (0, 1, 3, 7, 8, 9, 10, 11)}
+MOTION_INPUTS = {"pose": (0, 7), "full": (0, 1, 3, 7, 8, 9, 10, 11)}
 """``motion_inputs`` -> indices into the stored motion state (see the module docstring)."""
 
 
