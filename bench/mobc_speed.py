@@ -46,9 +46,13 @@ def act_latency(backbone: str, n: int = 200) -> list[float]:
     return out
 
 
-def train_throughput(batch: int = 32, steps: int = 10) -> float:
+def train_throughput(batch: int = 32, steps: int = 10, amp: bool = False) -> float:
+    """Samples/s of forward + backward + AdamW on random batches; ``amp``: bf16 autocast and
+    channels-last, as ``train_round`` runs where the CPU has native bf16."""
     torch.set_num_threads(2)
     m = Mobc(MobcConfig()).train()
+    if amp:
+        m = m.to(memory_format=torch.channels_last)
     h, w = m.cfg.image_hw
     opt = torch.optim.AdamW(m.parameters(), lr=7.5e-4)
     b = {
@@ -58,14 +62,18 @@ def train_throughput(batch: int = 32, steps: int = 10) -> float:
         "brake": torch.zeros(batch),
         "intervention": torch.zeros(batch),
     }
-    loss, _ = m(b)
-    loss.backward()
-    t = time.perf_counter()
-    for _ in range(steps):
-        loss, _ = m(b)
+
+    def step() -> None:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            loss, _ = m(b)
         opt.zero_grad()
         loss.backward()
         opt.step()
+
+    step()
+    t = time.perf_counter()
+    for _ in range(steps):
+        step()
     return batch * steps / (time.perf_counter() - t)
 
 
@@ -144,9 +152,15 @@ def main() -> None:
         params = parameter_count(Mobc(MobcConfig(backbone=bb)))
         rows[bb] = {"params": params, "act_p50_ms": round(p50, 2), "act_p95_ms": round(p95, 2)}
         print(f"{bb:<10} {params:>10} {p50:>11.2f} {p95:>11.2f}")
+    from trainer.train import amp_enabled
+
     tput = train_throughput()
-    print(f"training throughput (tiny, batch 32, window 4, 2 threads): {tput:.1f} samples/s")
+    print(f"training throughput (tiny, batch 32, window 4, 2 threads, fp32): {tput:.1f} samples/s")
     result = {"bench": "mobc_speed", "backbones": rows, "train_samples_per_s": round(tput, 1)}
+    if amp_enabled(torch.device("cpu")):
+        t16 = train_throughput(amp=True)
+        print(f"training throughput (same, bf16 autocast + channels-last): {t16:.1f} samples/s")
+        result["train_samples_per_s_bf16"] = round(t16, 1)
     if not args.no_round:
         have = ensure_round_db(args.round_db, args.frames)
         if have < args.frames:
