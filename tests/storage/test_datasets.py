@@ -148,3 +148,21 @@ def test_small_cache_never_loses_a_batch_frame(db):
     s_vals = [float(it["motion"][-1, 2]) for it in items]
     assert torch.equal(items[-1]["motion"][1:, 2], torch.tensor(s_vals))
     assert len(set(s_vals)) == 3
+
+
+def test_d_eh_split_balances_training_only_and_never_validates_on_copies(db):
+    from storage.datasets import d_eh_split
+
+    _, e = db
+    n_ia = len(d_ia(e))
+    seen_iv_in_val = False
+    for seed in range(8):
+        train, val = d_eh_split(e, val_fraction=0.5, seed=seed)
+        assert {r.episode_id for r in train}.isdisjoint({r.episode_id for r in val})
+        assert not any(r.flip or r.rotate_deg for r in val)
+        assert len({r.frame_id for r in val}) == len(val)
+        iv_val = {r.frame_id for r in val} & {x[0] for x in d_ia(e)}
+        if iv_val:  # the supervised episode is on the validation side: all of it, once
+            seen_iv_in_val = True
+            assert len(iv_val) == n_ia
+    assert seen_iv_in_val
