@@ -18,7 +18,6 @@ import argparse
 import json
 import statistics
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -124,10 +123,13 @@ def reader_throughput(url: str, n: int = 600) -> float:
 def round_time(url: str, frames: int) -> dict:
     from server.training import run_training
 
-    with tempfile.TemporaryDirectory() as out:
-        t = time.perf_counter()
-        res = run_training(url, scale="smoke", out_dir=out, max_frames=frames, progress=True)
-        wall = time.perf_counter() - t
+    # The round is registered in the database as a candidate like any other, so its
+    # checkpoint is kept (results/bench-models), never left pointing at a deleted file.
+    t = time.perf_counter()
+    res = run_training(
+        url, scale="smoke", out_dir="results/bench-models", max_frames=frames, progress=True
+    )
+    wall = time.perf_counter() - t
     last = res["history"][-1]
     return {
         "frames": frames,
