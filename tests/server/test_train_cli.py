@@ -89,6 +89,10 @@ def test_pretrain_then_train_registers_models(tmp_path):
     assert manifest["parent"] == 1
     json.dumps(manifest)
     assert Path(rows[1][3]).with_suffix(".json").exists()
+    # The default --init is auto: it warm-starts from the active model (pi_0) when there is one.
+    _run("train", "--db", url, "--epochs", "1", "--max-samples", "16", "--out", str(out))
+    parent = con.execute("select parent_id from model_versions order by id desc").fetchone()[0]
+    assert parent == rows[0][0]
 
 
 def test_train_on_empty_database_fails_clearly(tmp_path):
