@@ -94,19 +94,20 @@ def refs_of(rows: list[tuple[int, int, int, str, bool]]) -> list[SampleRef]:
     return [SampleRef(r[0], r[1], r[2], label_base=r[4]) for r in rows]
 
 
-def d_eh(
-    engine: Engine, seed: int = 0, ratio: float = TARGET_RATIO, episodes: set[int] | None = None
-) -> list[SampleRef]:
-    """D_Init U D_IA, balanced to ``1 : ratio`` (intervention : non-intervention)."""
-    rng = np.random.default_rng(seed)
+def _plain(engine: Engine, episodes: set[int] | None) -> tuple[list[SampleRef], list[SampleRef]]:
+    """Un-augmented (non-intervention frames of D_Init, frames of D_IA), each frame once."""
     init = d_init(engine)
     ia = d_ia(engine)
     if episodes is not None:
         init = [r for r in init if r[1] in episodes]
         ia = [r for r in ia if r[1] in episodes]
     seen = {r[0] for r in ia}
-    non = refs_of([r for r in init if r[0] not in seen and r[3] == "none"])
-    iv = refs_of(ia)
+    return refs_of([r for r in init if r[0] not in seen and r[3] == "none"]), refs_of(ia)
+
+
+def _balance(non: list[SampleRef], iv: list[SampleRef], seed: int, ratio: float) -> list[SampleRef]:
+    """``non + iv`` oversampled to ``1 : ratio`` (intervention : non-intervention)."""
+    rng = np.random.default_rng(seed)
     if not iv or not non:
         return non + iv
     want_iv = int(round(len(non) / ratio))
@@ -125,6 +126,13 @@ def d_eh(
         for _ in range(int(len(iv) * ratio) - len(non)):
             out.append(non[int(rng.integers(len(non)))])
     return out
+
+
+def d_eh(
+    engine: Engine, seed: int = 0, ratio: float = TARGET_RATIO, episodes: set[int] | None = None
+) -> list[SampleRef]:
+    """D_Init U D_IA, balanced to ``1 : ratio`` (intervention : non-intervention)."""
+    return _balance(*_plain(engine, episodes), seed, ratio)
 
 
 def split_by_episode(
@@ -153,14 +161,11 @@ def d_eh_split(
     ``1 : ratio`` with augmented repeats; the validation side holds each frame of D_Init U D_IA
     of its episodes once, un-augmented, at its natural ratio (so validation numbers are not
     computed on copies)."""
-    plain = d_eh(engine, seed=seed, ratio=ratio, episodes=episodes)
-    plain = list(
-        {(r.frame_id): SampleRef(r.frame_id, r.episode_id, r.index) for r in plain}.values()
-    )
-    train_plain, val = split_by_episode(plain, val_fraction, seed)
-    train_eps = {r.episode_id for r in train_plain}
-    train = d_eh(engine, seed=seed, ratio=ratio, episodes=train_eps)
-    return train, sorted(val, key=lambda r: r.frame_id)
+    non, iv = _plain(engine, episodes)
+    train_non, val_non = split_by_episode(non, val_fraction, seed)
+    train_iv, val_iv = split_by_episode(iv, val_fraction, seed)
+    train = _balance(train_non, train_iv, seed, ratio)
+    return train, sorted(val_non + val_iv, key=lambda r: r.frame_id)
 
 
 def mirror_views(

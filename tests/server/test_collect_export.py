@@ -93,6 +93,11 @@ def test_noisy_expert_drives_are_labelled_with_the_experts_action(tmp_path):
     ]
     refs = refs_of(d_init(open_database(url)))
     assert {r.label_base for r in refs if r.episode_id == 1} == {True}
+    # The D_EH split keeps the flag on both sides.
+    from storage.datasets import d_eh_split
+
+    for side in d_eh_split(open_database(url), val_fraction=0.5, seed=0):
+        assert all(r.label_base == (r.episode_id == 1) for r in side)
     assert {r.label_base for r in refs if r.episode_id == 2} == {False}
     ds = FrameWindowDataset(url, refs, window=1)
     rows = {
