@@ -96,8 +96,13 @@ def test_noisy_expert_drives_are_labelled_with_the_experts_action(tmp_path):
     # The D_EH split keeps the flag on both sides.
     from storage.datasets import d_eh_split
 
-    for side in d_eh_split(open_database(url), val_fraction=0.5, seed=0):
-        assert all(r.label_base == (r.episode_id == 1) for r in side)
+    val_eps = set()
+    for seed in range(6):
+        train, val = d_eh_split(open_database(url), val_fraction=0.5, seed=seed)
+        val_eps |= {r.episode_id for r in val}
+        for side in (train, val):
+            assert all(r.label_base == (r.episode_id == 1) for r in side)
+    assert 1 in val_eps
     assert {r.label_base for r in refs if r.episode_id == 2} == {False}
     ds = FrameWindowDataset(url, refs, window=1)
     rows = {
