@@ -240,6 +240,8 @@ class FrameWindowDataset(Dataset):
         self._pid: int | None = None
         self._engine: Engine | None = None
         self._cache: dict[tuple[int, int], dict] = {}
+        self._half_scale: bool | None = None
+        """Whether half-scale decoding gives ``image_hw`` (None until the first frame)."""
 
     def __len__(self) -> int:
         return len(self.refs)
@@ -294,12 +296,15 @@ class FrameWindowDataset(Dataset):
     def _decode(self, data: bytes) -> np.ndarray:
         if self.image_hw is None:
             return decode_jpeg(data)
-        img = decode_jpeg(data, reduce=2)
-        if img.shape[:2] != self.image_hw:
-            full = decode_jpeg(data)
-            h, w = self.image_hw
-            img = cv2.resize(full, (w, h), interpolation=cv2.INTER_AREA)
-        return img
+        if self._half_scale is not False:
+            img = decode_jpeg(data, reduce=2)
+            # Views of one database share a size: learn once whether half scale fits, rather
+            # than decoding every frame twice when it does not.
+            self._half_scale = img.shape[:2] == self.image_hw
+            if self._half_scale:
+                return img
+        h, w = self.image_hw
+        return cv2.resize(decode_jpeg(data), (w, h), interpolation=cv2.INTER_AREA)
 
     def _item(self, ref: SampleRef) -> dict[str, torch.Tensor]:
         last = self._cache.get((ref.episode_id, ref.index))
