@@ -1,20 +1,11 @@
 """The hilobc CLI as a real process: routes, drive, render, and its errors."""
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
 
-
-def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run(
-        [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=300
-    )
-    if check:
-        assert p.returncode == 0, p.stderr
-    return p
+from tests.server.helpers import run_cli as _run
 
 
 def test_routes_json_lists_64():

@@ -2,19 +2,10 @@
 
 import json
 import sqlite3
-import subprocess
-import sys
 
 import pyarrow.parquet as pq
 
-
-def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run(
-        [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=600
-    )
-    if check:
-        assert p.returncode == 0, p.stderr
-    return p
+from tests.server.helpers import run_cli as _run
 
 
 def test_collect_then_export_round_trip(tmp_path):

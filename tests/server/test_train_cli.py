@@ -2,12 +2,11 @@
 
 import json
 import sqlite3
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
+from tests.server.helpers import run_cli as _run
 from trainer.checkpoint import load_checkpoint
 
 
@@ -19,15 +18,6 @@ def untrained_checkpoint(tmp_path) -> Path:
 
     save_checkpoint(Mobc(MobcConfig()), tmp_path / "m")
     return tmp_path / "m"
-
-
-def _run(*args: str, check: bool = True) -> subprocess.CompletedProcess:
-    p = subprocess.run(
-        [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=900
-    )
-    if check:
-        assert p.returncode == 0, p.stderr[-2000:]
-    return p
 
 
 @pytest.mark.slow
