@@ -16,7 +16,7 @@ su postgres -c "$BIN/initdb -D $PGROOT/data -A trust -U postgres" >/dev/null
 for PORT in $(seq "${PGPORT:-55432}" $(( ${PGPORT:-55432} + 8 ))); do
   if su postgres -c "$BIN/pg_ctl -D $PGROOT/data -o '-c listen_addresses=127.0.0.1 -p $PORT -k $PGROOT' -l $PGROOT/log -w start" >/dev/null 2>&1; then
     su postgres -c "psql -h 127.0.0.1 -p $PORT -U postgres -c 'CREATE DATABASE hilobc_test'" >/dev/null
-    echo "postgresql+psycopg2://postgres@127.0.0.1:$PORT/hilobc_test" | tee "$PGROOT/url"
+    echo "postgresql://postgres@127.0.0.1:$PORT/hilobc_test" | tee "$PGROOT/url"
     exit 0
   fi
 done

@@ -1,22 +1,58 @@
 """The ``hilobc`` command line.
 
-Commands: ``routes``, ``drive``, ``render``, ``demo``. Bad input (an unknown route, agent or a
-bad argument) prints a clear message and exits with code 2.
+Commands: ``routes``, ``drive``, ``eval``, ``render``, ``db``, ``collect``, ``export``,
+``train``, ``pretrain``, ``demo``. Commands parse, call a service, and print.
+
+Exit codes: 0 success; 1 a job failed at run time (one clear line, e.g. a read-only database);
+2 bad input (an unknown route, agent, checkpoint or argument); 130 / 143 stopped by SIGINT /
+SIGTERM (episodes in progress are marked aborted, committed frames kept; sim/jobs.py);
+141 the output pipe was closed (``| head``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
 EXIT_USAGE = 2
+EXIT_RUNTIME = 1
+MAX_SEED = 2**31 - 1
+"""Seeds are stored in 32-bit integer columns (PostgreSQL ``integer``)."""
 
 
-def _fail(msg: str) -> int:
+def _fail(msg: str, code: int = EXIT_USAGE) -> int:
     print(f"hilobc: error: {msg}", file=sys.stderr)
-    return EXIT_USAGE
+    return code
+
+
+def _console():  # noqa: ANN202
+    """A rich console; into a pipe or file it does not cut lines to 80 columns."""
+    from rich.console import Console
+
+    return Console() if sys.stdout.isatty() else Console(width=1000, no_color=True)
+
+
+def _seed(v: str) -> int:
+    """An argparse type: a seed in 0..2^31-1."""
+    try:
+        n = int(v)
+    except ValueError:
+        n = -1
+    if not 0 <= n <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"expected a seed in 0..{MAX_SEED}, got {v!r}")
+    return n
+
+
+def _nonempty(what: str):  # noqa: ANN202
+    def parse(v: str) -> str:
+        if not v.strip():
+            raise argparse.ArgumentTypeError(f"{what} must not be empty")
+        return v
+
+    return parse
 
 
 PRETRAIN_NOISE = 0.15
@@ -49,7 +85,6 @@ def cmd_routes(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(rows, indent=None))
         return 0
-    from rich.console import Console
     from rich.table import Table
 
     t = Table(title=f"Route suite (seed {args.seed}): {len(rows)} routes")
@@ -77,22 +112,38 @@ def cmd_routes(args: argparse.Namespace) -> int:
             str(r["instructions"]),
             str(r["manoeuvres"]),
         )
-    Console().print(t)
+    _console().print(t)
     return 0
 
 
 def _agent_spec(args: argparse.Namespace) -> tuple[str, dict]:
-    """Map ``--agent learned [--model PATH | --db URL]`` to the plugin spec and its kwargs."""
-    if args.agent != "learned":
-        return args.agent, {}
-    from trainer.agent import pi0_path
-
+    """The agent name and its kwargs. ``--agent learned [--model PATH | --db URL]``: the
+    checkpoint is verified here, in the command's process (against the registry's sha256 for
+    ``--db``), so a bad one is one message and exit 2, never a traceback in a worker."""
     model = getattr(args, "model", None)
+    db = getattr(args, "db", None)
+    if args.agent != "learned":
+        if model:
+            raise _CliError(f"--model applies to --agent learned only (got --agent {args.agent})")
+        return args.agent, {}
+    from trainer.agent import pi0_checkpoint
+    from trainer.checkpoint import CheckpointError, load_checkpoint
+
+    sha = None
     if not model:
-        if not getattr(args, "db", None):
-            raise KeyError("the learned agent needs --model PATH or --db URL (whose pi_0 it loads)")
-        model = pi0_path(args.db)
-    return "trainer.agent:learned", {"model": model}
+        if not db:
+            raise _CliError(
+                "the learned agent needs --model PATH or --db URL (whose pi_0 it loads)"
+            )
+        try:
+            model, sha = pi0_checkpoint(db)
+        except (*_db_errors(), KeyError) as e:
+            raise _CliError(str(e.args[0]) if isinstance(e, KeyError) else str(e)) from None
+    try:
+        load_checkpoint(model, expected_sha256=sha)
+    except CheckpointError as e:
+        raise _CliError(str(e)) from None
+    return "learned", {"model": model, "sha256": sha}
 
 
 def _resolve(route: str, agent: str, args: argparse.Namespace | None = None):  # noqa: ANN202
@@ -109,7 +160,7 @@ def _resolve(route: str, agent: str, args: argparse.Namespace | None = None):  #
 def _supervisor(args: argparse.Namespace):  # noqa: ANN202
     from sim.supervisors import make_supervisor
 
-    if not getattr(args, "supervisor", None):
+    if getattr(args, "supervisor", None) is None:
         return None
     return make_supervisor(args.supervisor, getattr(args, "budget", None), args.seed)
 
@@ -120,6 +171,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
     try:
         built, ag = _resolve(args.route, args.agent, args)
         sup = _supervisor(args)
+    except _CliError as e:
+        return _fail(str(e))
     except (KeyError, ValueError) as e:
         return _fail(str(e.args[0]))
     res = run_route(built, ag, seed=args.seed, supervisor=sup)
@@ -190,10 +243,10 @@ def _suite_agent_supervisor(args: argparse.Namespace) -> list[str]:
         ids = resolve_suite(args.suite, args.seed)
     except KeyError as e:
         raise _CliError(str(e.args[0])) from None
-    known = [*registered_agents(), "learned"]
+    known = registered_agents()
     if args.agent not in known:
         raise _CliError(f"unknown agent {args.agent!r}; known agents: {', '.join(known)}")
-    if args.supervisor and args.supervisor not in PROFILES:
+    if args.supervisor is not None and args.supervisor not in PROFILES:
         raise _CliError(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
     return ids
 
@@ -207,28 +260,30 @@ def cmd_eval(args: argparse.Namespace) -> int:
         return _fail(str(e))
     from tqdm import tqdm
 
+    try:
+        spec, kw = _agent_spec(args)
+    except _CliError as e:
+        return _fail(str(e))
+    workers = _workers(args.workers, len(ids), "routes")
     bar = tqdm(
         total=len(ids), desc=f"eval {args.agent}", unit="route", disable=args.json, file=sys.stderr
     )
     try:
-        spec, kw = _agent_spec(args)
-    except KeyError as e:
-        return _fail(str(e.args[0]))
-    res = evaluate(
-        ids,
-        spec,
-        agent_kwargs=kw,
-        seed=args.seed,
-        workers=args.workers,
-        supervisor=args.supervisor,
-        budget=args.budget,
-        progress=lambda r: bar.update(1),
-    )
-    bar.close()
+        res = evaluate(
+            ids,
+            spec,
+            agent_kwargs=kw,
+            seed=args.seed,
+            workers=workers,
+            supervisor=args.supervisor,
+            budget=args.budget,
+            progress=lambda r: bar.update(1),
+        )
+    finally:
+        bar.close()
     if args.json:
         print(json.dumps(res))
         return 0
-    from rich.console import Console
     from rich.table import Table
 
     title = (
@@ -241,51 +296,108 @@ def cmd_eval(args: argparse.Namespace) -> int:
         t.add_column(col)
     for g, v in res["groups"].items():
         t.add_row(g, str(v["n"]), f"{v['ds']:.1f}", f"{v['rc']:.1f}", f"{v['is']:.3f}")
-    Console().print(t)
+    _console().print(t)
     return 0
 
 
-def _open_db(url: str):  # noqa: ANN202
+def _open_db(url: str, create: bool = True):  # noqa: ANN202
+    """``open_database`` with its errors as one line (``create=False`` for reading commands)."""
+    from storage.engine import DatabaseError, redact_text
     from storage.migrate import SchemaError
     from storage.schema import open_database
 
     try:
-        return open_database(url)
-    except SchemaError as e:
-        raise _CliError(str(e)) from None
-    except Exception as e:  # sqlalchemy ArgumentError / OperationalError: bad URL or unreachable
-        raise _CliError(f"cannot open database {url!r}: {e}") from None
+        return open_database(url, create=create)
+    except (SchemaError, DatabaseError) as e:
+        raise _CliError(redact_text(str(e), url)) from None
 
 
 class _CliError(Exception):
     pass
 
 
+def _db_errors() -> tuple[type[BaseException], ...]:
+    from storage.engine import DatabaseError
+    from storage.migrate import SchemaError
+
+    return (DatabaseError, SchemaError)
+
+
+def _workers(requested: int, n_jobs: int, what: str) -> int:
+    """``--workers`` capped at the work and the cores; says so when it caps."""
+    from sim.jobs import effective_workers
+
+    n = effective_workers(requested, n_jobs)
+    if n < requested:
+        print(
+            f"note: --workers {requested} capped to {n} ({n_jobs} {what}, {os.cpu_count()} cores)",
+            file=sys.stderr,
+        )
+    return n
+
+
 def cmd_db(args: argparse.Namespace) -> int:
-    from storage.engine import make_engine
+    from sqlalchemy.exc import SQLAlchemyError
+
+    from storage.engine import DatabaseError, explain_db_error, make_engine, redact
     from storage.migrate import current_revision, head_revision, upgrade
 
+    where = redact(args.db)
     try:
-        engine = make_engine(args.db)
+        engine = make_engine(args.db, create=args.action == "upgrade")
         if args.action == "upgrade":
             rev = upgrade(engine)
-            print(f"{args.db}: at revision {rev} (head {head_revision()})")
+            print(f"{where}: at revision {rev} (head {head_revision()})")
         else:
-            print(f"{args.db}: revision {current_revision(engine)} (head {head_revision()})")
-    except Exception as e:  # noqa: BLE001
-        return _fail(f"database {args.db!r}: {e}")
+            print(f"{where}: revision {current_revision(engine)} (head {head_revision()})")
+    except DatabaseError as e:
+        return _fail(str(e))
+    except SQLAlchemyError as e:
+        return _fail(explain_db_error(e, args.db))
     return 0
 
 
-def cmd_collect(args: argparse.Namespace) -> int:
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-
+def collect_routes(
+    url: str,
+    ids: list[str],
+    agent: str,
+    agent_kwargs: dict,
+    supervisor: str | None,
+    seed: int,
+    workers: int,
+    quality: int = 85,
+    cameras: bool = True,
+    noise: float = 0.0,
+    desc: str = "collect",
+) -> list[dict]:
+    """Record one episode per route into ``url`` with a pool of workers (sim/jobs.py: a signal
+    stops them, in-progress episodes are marked aborted); the per-episode results."""
     from tqdm import tqdm
 
-    from server.recording import _collect_one
+    from server.recording import collect_one
+    from sim.jobs import run_pool
+
+    jobs = [
+        (url, rid, agent, agent_kwargs, supervisor, seed, quality, cameras, noise) for rid in ids
+    ]
+    frames = 0
+    with tqdm(total=len(jobs), desc=desc, unit="route", file=sys.stderr) as bar:
+
+        def on_result(r: dict) -> None:
+            nonlocal frames
+            frames += r["frames_written"]
+            bar.update(1)
+            bar.set_postfix(frames=frames)
+
+        return run_pool(collect_one, jobs, workers, on_result=on_result, label=lambda j: j[1])
+
+
+def cmd_collect(args: argparse.Namespace) -> int:
+    from storage.engine import redact
 
     try:
         ids = _suite_agent_supervisor(args)
+        spec, kw = _agent_spec(args)
     except _CliError as e:
         return _fail(str(e))
     if not 1 <= args.quality <= 100:
@@ -293,54 +405,46 @@ def cmd_collect(args: argparse.Namespace) -> int:
     if not 0.0 <= args.noise <= 1.0:
         return _fail("--noise must be in [0, 1] (peak steer perturbation)")
     try:
-        engine = _open_db(args.db)
+        _open_db(args.db).dispose()
     except _CliError as e:
         return _fail(str(e))
-    engine.dispose()
-    jobs = [
-        (
-            args.db,
-            rid,
-            args.agent,
-            args.supervisor,
-            args.seed,
-            args.quality,
-            not args.no_images,
-            args.noise,
-        )
-        for rid in ids
-    ]
-    results = []
-    bar = tqdm(total=len(jobs), desc=f"collect {args.agent}", unit="route", file=sys.stderr)
-    with ProcessPoolExecutor(max_workers=args.workers) as ex:
-        futs = [ex.submit(_collect_one, j) for j in jobs]
-        for f in as_completed(futs):
-            r = f.result()
-            results.append(r)
-            bar.update(1)
-            bar.set_postfix(frames=sum(x["frames_written"] for x in results))
-    bar.close()
+    results = collect_routes(
+        args.db,
+        ids,
+        spec,
+        kw,
+        args.supervisor,
+        args.seed,
+        _workers(args.workers, len(ids), "routes"),
+        args.quality,
+        not args.no_images,
+        args.noise,
+        desc=f"collect {args.agent}",
+    )
     frames = sum(r["frames_written"] for r in results)
     iv = sum(r["interventions"]["frames"] for r in results)
     print(
-        f"collected {len(results)} episodes, {frames} frames ({iv} intervention frames) into {args.db}"
+        f"collected {len(results)} episodes, {frames} frames ({iv} intervention frames) "
+        f"into {redact(args.db)}"
     )
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from storage.export import export_parquet
+    from storage.export import ExportError, export_parquet
 
-    if args.format != "parquet":
-        return _fail(f"unknown format {args.format!r}; supported: parquet")
+    if not args.out.strip():
+        return _fail("--out must name a directory")
     try:
-        engine = _open_db(args.db)
+        engine = _open_db(args.db, create=False)
     except _CliError as e:
         return _fail(str(e))
     try:
         counts = export_parquet(engine, args.out)
+    except ExportError as e:
+        return _fail(str(e), EXIT_RUNTIME)
     except OSError as e:
-        return _fail(f"cannot write to {args.out}: {e}")
+        return _fail(f"cannot write to {args.out}: {e}", EXIT_RUNTIME)
     print(
         f"exported {counts['episodes']} episodes, {counts['frames']} frames to {args.out}/frames.parquet"
     )
@@ -349,36 +453,28 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from server.training import TrainingError, run_training
-    from storage.migrate import SchemaError
+    from storage.datasets import d_init
 
     role = "pi0" if args.cmd == "pretrain" else "candidate"
-    if role == "pi0":
-        try:
-            engine = _open_db(args.db)
-        except _CliError as e:
-            return _fail(str(e))
-        from storage.datasets import d_init
+    try:
+        # pretrain may start from an empty database (it collects D_Init); train needs data.
+        engine = _open_db(args.db, create=role == "pi0")
+    except _CliError as e:
+        return _fail(str(e))
+    if role == "pi0" and not d_init(engine):
+        from sim.evaluate import resolve_suite
 
-        if not d_init(engine):
-            print(
-                "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, seed 1) first"
-            )
-            # Seed 1: training routes disjoint from the fixed evaluation suite (seed 0); with
-            # steering-noise injection, so D_Init shows recoveries (sim/noise.py).
-            ns = argparse.Namespace(
-                suite="smoke",
-                seed=1,
-                noise=PRETRAIN_NOISE,
-                agent="expert",
-                supervisor=None,
-                db=args.db,
-                workers=2,
-                quality=85,
-                no_images=False,
-            )
-            code = cmd_collect(ns)
-            if code:
-                return code
+        print(
+            "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, seed 1) first"
+        )
+        # Seed 1: training routes disjoint from the fixed evaluation suite (seed 0); with
+        # steering-noise injection, so D_Init shows recoveries (sim/noise.py).
+        ids = resolve_suite("smoke", 1)
+        collect_routes(
+            args.db, ids, "expert", {}, None, 1, _workers(2, len(ids), "routes"),
+            noise=PRETRAIN_NOISE, desc="collect D_Init",
+        )  # fmt: skip
+    engine.dispose()
     try:
         out = run_training(
             args.db,
@@ -391,10 +487,19 @@ def cmd_train(args: argparse.Namespace) -> int:
             max_frames=args.max_frames,
             workers=args.workers,
         )
-    except (TrainingError, SchemaError, ValueError) as e:
+    except (TrainingError, ValueError) as e:
         return _fail(str(e))
     last = out["history"][-1]
     da = "n/a (no intervention frames)" if last["val_da"] is None else f"{last['val_da']:.1f} %"
+    unscored = {
+        k: v for k, v in out["dataset"].get("episode_status", {}).items() if k != "finished"
+    }
+    if unscored:
+        print(
+            "note: trained on the committed frames of "
+            + ", ".join(f"{n} {k}" for k, n in sorted(unscored.items()))
+            + " episodes too (valid corrective pairs; never scored drives)"
+        )
     print(
         f"round {out['round']}: model version {out['model_version']} ({'pi_0, active' if role == 'pi0' else 'candidate'}) "
         f"-> {out['checkpoint']}"
@@ -426,69 +531,152 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog="hilobc", description="HiL-OBC Lab: human-in-the-loop online behaviour cloning"
-    )
-    sub = p.add_subparsers(dest="cmd", required=True)
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Shows defaults and keeps the examples' line breaks."""
 
-    r = sub.add_parser("routes", help="list the route suite")
-    r.add_argument("--seed", type=_nonneg_int, default=0, help="suite seed (0 = the fixed suite)")
-    r.add_argument("--json", action="store_true")
+
+SMOKE_HELP = "smoke = the fixed 6-route subset (long-00/01, short-00/01, tiny-00/01)"
+SUITE_HELP = (
+    f"smoke | full | long | short | tiny | comma-separated route ids ({SMOKE_HELP}; "
+    "full = all 64 routes)"
+)
+BUDGET_HELP = (
+    "cap on the simulated supervisor's intervention frames per episode (15 Hz frames; "
+    "0 = never intervene; default unlimited)"
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from importlib.metadata import PackageNotFoundError, version
+
+    from sim.agents import registered_agents
+    from sim.supervisors import PROFILES
+
+    try:
+        ver = version("hilobc-lab")
+    except PackageNotFoundError:
+        ver = "unknown (not installed)"
+    agents = registered_agents()
+    sups = list(PROFILES)
+    p = argparse.ArgumentParser(
+        prog="hilobc",
+        description="HiL-OBC Lab: human-in-the-loop online behaviour cloning",
+        epilog="Ctrl-C or SIGTERM stops any command cleanly (exit 130 / 143): episodes in "
+        "progress are marked aborted and every committed frame is kept.",
+    )
+    p.add_argument("--version", action="version", version=f"hilobc {ver}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="COMMAND")
+
+    def cmd(name: str, helptext: str, example: str) -> argparse.ArgumentParser:
+        return sub.add_parser(
+            name,
+            help=helptext,
+            description=helptext,
+            epilog=f"example:\n  {example}",
+            formatter_class=_Help,
+        )
+
+    def agent_arg(q: argparse.ArgumentParser, required: bool) -> None:
+        kw: dict = {"required": True} if required else {"default": "expert"}
+        q.add_argument(
+            "--agent", metavar="AGENT", help=f"one of: {', '.join(agents)}", **kw
+        )
+
+    def sup_arg(q: argparse.ArgumentParser) -> None:
+        q.add_argument(
+            "--supervisor", default=None, metavar="SUPERVISOR",
+            help=f"simulated supervisor: {' | '.join(sups)} (default: none)",
+        )  # fmt: skip
+
+    def model_args(q: argparse.ArgumentParser) -> None:
+        q.add_argument(
+            "--model", default=None, help="--agent learned: a MOBC checkpoint (.safetensors)"
+        )
+        q.add_argument(
+            "--db", default=None, help="--agent learned: use this database's active pi_0"
+        )
+
+    def db_arg(q: argparse.ArgumentParser) -> None:
+        q.add_argument(
+            "--db", default="sqlite:///data/hilobc.db",
+            help="a SQLite path (data/x.db) or URL (sqlite:///data/x.db, postgresql://user@host/db)",
+        )  # fmt: skip
+
+    r = cmd("routes", "list the route suite", "hilobc routes --seed 7 --json | head -c 300")
+    r.add_argument("--seed", type=_seed, default=0, help="suite seed (0 = the fixed suite)")
+    r.add_argument("--json", action="store_true", help="print JSON instead of a table")
     r.set_defaults(func=cmd_routes)
 
-    d = sub.add_parser("drive", help="drive one route headless and print its score")
-    d.add_argument("--route", required=True, help="route id, e.g. tiny-03 or s777/long-03")
-    d.add_argument("--agent", default="expert")
-    d.add_argument("--seed", type=_nonneg_int, default=0, help="episode seed (traffic)")
-    d.add_argument("--model", default=None, help="--agent learned: a MOBC checkpoint")
-    d.add_argument("--db", default=None, help="--agent learned: use this database's pi_0")
+    d = cmd(
+        "drive", "drive one route headless and print its score",
+        "hilobc drive --route tiny-02 --agent weak --supervisor experienced --json",
+    )  # fmt: skip
     d.add_argument(
-        "--supervisor", default=None, help="simulated supervisor: experienced | inexperienced"
-    )
-    d.add_argument(
-        "--budget",
-        type=_nonneg_int,
-        default=None,
-        help="intervention frame budget (default unlimited)",
-    )
-    d.add_argument("--json", action="store_true")
+        "--route", required=True, type=_nonempty("--route"),
+        help="route id, e.g. tiny-03 or s777/long-03",
+    )  # fmt: skip
+    agent_arg(d, required=False)
+    d.add_argument("--seed", type=_seed, default=0, help="episode seed (traffic)")
+    model_args(d)
+    sup_arg(d)
+    d.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
+    d.add_argument("--json", action="store_true", help="print the result as JSON")
     d.set_defaults(func=cmd_drive)
 
-    ev = sub.add_parser("eval", help="evaluate an agent on a suite (parallel processes)")
-    ev.add_argument("--suite", default="smoke", help="smoke | full | long | short | tiny")
-    ev.add_argument("--seed", type=_nonneg_int, default=0, help="draw the suite from this seed")
-    ev.add_argument("--agent", required=True)
-    ev.add_argument("--supervisor", default=None)
-    ev.add_argument("--model", default=None, help="--agent learned: a MOBC checkpoint")
-    ev.add_argument("--db", default=None, help="--agent learned: use this database's pi_0")
-    ev.add_argument("--budget", type=_nonneg_int, default=None)
-    ev.add_argument("--workers", type=_positive_int, default=2)
-    ev.add_argument("--json", action="store_true")
+    ev = cmd(
+        "eval", "evaluate an agent on a suite (parallel processes)",
+        "hilobc eval --suite smoke --agent greedy --workers 2",
+    )  # fmt: skip
+    ev.add_argument("--suite", default="smoke", type=_nonempty("--suite"), help=SUITE_HELP)
+    ev.add_argument("--seed", type=_seed, default=0, help="draw the suite from this seed")
+    agent_arg(ev, required=True)
+    sup_arg(ev)
+    model_args(ev)
+    ev.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
+    ev.add_argument(
+        "--workers", type=_positive_int, default=2,
+        help="worker processes (capped at the routes and the cores)",
+    )  # fmt: skip
+    ev.add_argument("--json", action="store_true", help="print the result as JSON")
     ev.set_defaults(func=cmd_eval)
 
-    rn = sub.add_parser("render", help="write PNGs of the three views and a bird's-eye view")
-    rn.add_argument("--route", required=True)
-    rn.add_argument("--frames", type=_positive_int, default=10)
+    rn = cmd(
+        "render", "write PNGs of the three views and a bird's-eye view",
+        "hilobc render --route tiny-00 --frames 3 --out results/render",
+    )  # fmt: skip
+    rn.add_argument("--route", required=True, type=_nonempty("--route"))
+    rn.add_argument("--frames", type=_positive_int, default=10, help="frames to save")
     rn.add_argument("--every", type=_positive_int, default=1, help="save every N-th step")
-    rn.add_argument("--out", required=True)
-    rn.add_argument("--agent", default="expert")
-    rn.add_argument("--seed", type=_nonneg_int, default=0)
+    rn.add_argument("--out", required=True, type=_nonempty("--out"), help="output directory")
+    agent_arg(rn, required=False)
+    rn.add_argument("--seed", type=_seed, default=0)
     rn.set_defaults(func=cmd_render)
 
-    db = sub.add_parser("db", help="database schema: upgrade (Alembic) or show the revision")
+    db = cmd(
+        "db", "database schema: upgrade (Alembic) or show the revision",
+        "hilobc db upgrade --db data/hilobc.db",
+    )  # fmt: skip
     db.add_argument("action", choices=["upgrade", "revision"])
-    db.add_argument("--db", default="sqlite:///data/hilobc.db")
+    db_arg(db)
     db.set_defaults(func=cmd_db)
 
-    co = sub.add_parser("collect", help="run headless episodes into the database")
-    co.add_argument("--suite", default="smoke")
-    co.add_argument("--seed", type=_nonneg_int, default=0)
-    co.add_argument("--agent", required=True)
-    co.add_argument("--supervisor", default=None)
-    co.add_argument("--db", default="sqlite:///data/hilobc.db")
-    co.add_argument("--workers", type=_positive_int, default=2)
-    co.add_argument("--quality", type=int, default=85, help="JPEG quality of the camera views")
+    co = cmd(
+        "collect", "run headless episodes into the database",
+        "hilobc collect --suite smoke --agent weak --supervisor experienced --db data/x.db",
+    )  # fmt: skip
+    co.add_argument("--suite", default="smoke", type=_nonempty("--suite"), help=SUITE_HELP)
+    co.add_argument("--seed", type=_seed, default=0, help="suite and episode seed")
+    agent_arg(co, required=True)
+    sup_arg(co)
+    co.add_argument("--model", default=None, help="--agent learned: a MOBC checkpoint")
+    db_arg(co)
+    co.add_argument(
+        "--workers", type=_positive_int, default=2,
+        help="worker processes (capped at the routes and the cores)",
+    )  # fmt: skip
+    co.add_argument(
+        "--quality", type=int, default=85, help="JPEG quality of the camera views (1..100)"
+    )
     co.add_argument("--no-images", action="store_true", help="do not render or store camera views")
     co.add_argument(
         "--noise",
@@ -498,19 +686,34 @@ def build_parser() -> argparse.ArgumentParser:
     )
     co.set_defaults(func=cmd_collect)
 
-    ex_ = sub.add_parser("export", help="export the database to Parquet")
-    ex_.add_argument("--db", default="sqlite:///data/hilobc.db")
-    ex_.add_argument("--out", required=True)
-    ex_.add_argument("--format", default="parquet")
+    ex_ = cmd(
+        "export", "export the database to Parquet (atomic: a failed export changes nothing)",
+        "hilobc export --db data/hilobc.db --out results/export",
+    )  # fmt: skip
+    db_arg(ex_)
+    ex_.add_argument(
+        "--out", required=True, help="output directory (frames.parquet, episodes.parquet)"
+    )
+    ex_.add_argument("--format", default="parquet", choices=["parquet"], help="output format")
     ex_.set_defaults(func=cmd_export)
 
-    for name, helptext in (
-        ("train", "one MOBC training round on D_EH; registers a candidate"),
-        ("pretrain", "train pi_0 on D_Init (collects it first if missing)"),
-    ):
-        tr = sub.add_parser(name, help=helptext)
-        tr.add_argument("--db", default="sqlite:///data/hilobc.db")
-        tr.add_argument("--scale", choices=["smoke", "paper"], default="smoke")
+    for name, helptext, example in (
+        (
+            "train", "one MOBC training round on D_EH; registers a candidate",
+            "hilobc train --db data/hilobc.db --scale smoke --epochs 2",
+        ),
+        (
+            "pretrain", "train pi_0 on D_Init (collects it first if missing)",
+            "hilobc pretrain --db data/hilobc.db --scale smoke",
+        ),
+    ):  # fmt: skip
+        tr = cmd(name, helptext, example)
+        db_arg(tr)
+        tr.add_argument(
+            "--scale", choices=["smoke", "paper"], default="smoke",
+            help="smoke = a few epochs on a capped sample count (minutes on a CPU); "
+            "paper = the paper's schedule",
+        )  # fmt: skip
         if name == "train":
             tr.add_argument(
                 "--init",
@@ -518,7 +721,7 @@ def build_parser() -> argparse.ArgumentParser:
                 default="auto",
                 help="warm-start from the active model (auto: when there is one)",
             )
-        tr.add_argument("--out", default="data/models")
+        tr.add_argument("--out", default="data/models", help="checkpoint directory")
         tr.add_argument(
             "--epochs", type=_positive_int, default=None, help="override the scale's epochs"
         )
@@ -536,19 +739,41 @@ def build_parser() -> argparse.ArgumentParser:
         )
         tr.set_defaults(func=cmd_train)
 
-    dm = sub.add_parser("demo", help="headless demo drive (what `make run` starts)")
-    dm.add_argument("--route", default="short-01")
+    dm = cmd("demo", "headless demo drive (what `make run` starts)", "hilobc demo --route short-01")
+    dm.add_argument("--route", default="short-01", type=_nonempty("--route"))
     dm.set_defaults(func=cmd_demo)
     return p
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    from sim.jobs import JobError, JobStopped, install_stop_handlers
+
+    install_stop_handlers()
     try:
-        code = args.func(args)
-    except KeyError as e:
-        code = _fail(str(e.args[0]))
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        try:
+            code = args.func(args)
+        except KeyError as e:
+            code = _fail(str(e.args[0]))
+        except JobError as e:
+            code = _fail(str(e), EXIT_RUNTIME)
+        except _CliError as e:
+            code = _fail(str(e))
+        sys.stdout.flush()
+    except JobStopped as e:
+        print(
+            f"hilobc: {e} (exit {e.exit_code}); episodes in progress were marked aborted, "
+            "committed frames are kept",
+            file=sys.stderr,
+        )
+        code = e.exit_code
+    except BrokenPipeError:
+        # The reader (| head) went away: no traceback; stdout is pointed at /dev/null so the
+        # interpreter's final flush does not fail again.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        code = 141
     raise SystemExit(code)
 
 

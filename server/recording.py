@@ -1,17 +1,23 @@
 """Recording episodes into the database: sim frame records -> storage rows.
 
-This is where ``sim`` and ``storage`` meet (neither imports the other).
+This is where ``sim`` and ``storage`` meet (neither imports the other). An episode is
+``running`` while recorded and ends ``finished`` (scored), ``aborted`` (stopped: a signal, the
+stop flag, or found orphaned at the next start) or ``failed`` (an error); the frames committed
+before an abort are kept.
 """
 
 from __future__ import annotations
 
+import threading
 from datetime import UTC, datetime
 
 from sqlalchemy import Engine
 
-from sim.episode import FrameRecord, run_episode
+from sim.episode import EpisodeResult, EpisodeStopped, FrameRecord, drive, run_episode
+from sim.jobs import JobError, JobStopped, stop_requested
 from storage.engine import write_transaction
 from storage.images import DEFAULT_QUALITY, encode_jpeg
+from storage.lifecycle import owner_token
 from storage.models import Episode
 from storage.writer import FrameRow, FrameWriter
 
@@ -52,6 +58,72 @@ def frame_row(
     )
 
 
+class EpisodeRecorder:
+    """One episode's rows: :meth:`begin` inserts the episode (``running``, owned by this
+    process), :meth:`submit` hands frame rows to a :class:`FrameWriter` (never blocks),
+    :meth:`finish` flushes and stores the score (``finished``), :meth:`abort` flushes what was
+    submitted and marks the episode ``aborted`` or ``failed`` (no score: it is not a drive)."""
+
+    def __init__(self, engine: Engine, flush_timeout: float = 120.0) -> None:
+        self.engine = engine
+        self.flush_timeout = flush_timeout
+        self.episode_id: int | None = None
+        self.writer: FrameWriter | None = None
+
+    def begin(self, **episode: object) -> int:
+        owner = owner_token()
+
+        def add(s):  # noqa: ANN001, ANN202
+            e = Episode(status="running", owner=owner, **episode)
+            s.add(e)
+            s.flush()
+            return e.id
+
+        self.episode_id = write_transaction(self.engine, add)
+        self.writer = FrameWriter(self.engine)
+        return self.episode_id
+
+    def submit(self, row: FrameRow) -> bool:
+        assert self.writer is not None, "begin() first"
+        return self.writer.submit(row)
+
+    @property
+    def written(self) -> int:
+        return self.writer.stats.written if self.writer is not None else 0
+
+    def _close_writer(self, timeout: float) -> None:
+        if self.writer is not None and not self.writer.close(timeout=timeout):
+            raise RuntimeError(
+                f"frame writer could not commit episode {self.episode_id}: "
+                f"{self.writer.stats.last_error}"
+            )
+
+    def finish(self, result: EpisodeResult) -> None:
+        self._close_writer(self.flush_timeout)
+
+        def done(s):  # noqa: ANN001, ANN202
+            e = s.get(Episode, self.episode_id)
+            e.status, e.ended_at = "finished", datetime.now(UTC)
+            e.ds, e.rc, e.is_, e.failure = result.ds, result.rc, result.is_, result.failure
+            e.infractions = result.infractions
+
+        write_transaction(self.engine, done)
+
+    def abort(self, status: str = "aborted", reason: str | None = None) -> None:
+        """Flush the submitted frames (they are valid corrective pairs) and mark the episode."""
+        if self.episode_id is None:
+            return
+        try:
+            self._close_writer(min(self.flush_timeout, 10.0))
+        finally:
+
+            def mark(s):  # noqa: ANN001, ANN202
+                e = s.get(Episode, self.episode_id)
+                e.status, e.ended_at, e.failure = status, datetime.now(UTC), reason
+
+            write_transaction(self.engine, mark)
+
+
 def record_route(
     engine: Engine,
     route: str,
@@ -62,65 +134,70 @@ def record_route(
     cameras: bool = True,
     mode: str = "headless",
     noise: float = 0.0,
+    stop: threading.Event | None = None,
+    agent_kwargs: dict | None = None,
 ) -> dict:
-    """Drive one route headless and record every frame; returns the episode's result JSON.
+    """Drive one route headless and record every frame; returns the episode's result JSON
+    (``status`` 'finished', or 'aborted' when ``stop`` was set before the route ended).
 
     ``noise`` > 0 injects steer perturbations of that peak (:mod:`sim.noise`); such an episode
-    is recorded with mode ``'dart'`` and its frames are labelled with the agent's own action."""
+    is recorded with mode ``'dart'`` and its frames are labelled with the agent's own action.
+    An exception (or a signal's :class:`sim.jobs.JobStopped`) marks the episode aborted or
+    failed, after its submitted frames are committed, and propagates."""
+    from sim.agents import make_agent
     from sim.noise import SteerNoise
     from sim.supervisors import make_supervisor
 
+    driver = make_agent(agent, seed=seed, **(agent_kwargs or {}))
     steer_noise = SteerNoise(amplitude=noise, seed=seed) if noise > 0 else None
     if steer_noise is not None:
         mode = "dart"
     sup = make_supervisor(supervisor, None, seed) if supervisor else None
-
-    def add(s):  # noqa: ANN001, ANN202
-        e = Episode(
-            route=route,
-            agent=agent,
-            supervisor=f"sim:{supervisor}" if supervisor else None,
-            mode=mode,
-            seed=seed,
-        )
-        s.add(e)
-        s.flush()
-        return e.id
-
-    ep_id = write_transaction(engine, add)
-    writer = FrameWriter(engine)
-    gen = run_episode(route, agent, supervisor=sup, seed=seed, cameras=cameras, noise=steer_noise)
-    while True:
-        try:
-            rec = next(gen)
-        except StopIteration as stop:
-            result = stop.value
-            break
-        writer.submit(frame_row(rec, ep_id, quality))
-    if not writer.close(timeout=120):
-        raise RuntimeError(
-            f"frame writer could not commit episode {ep_id}: {writer.stats.last_error}"
-        )
-
-    def finish(s):  # noqa: ANN001, ANN202
-        e = s.get(Episode, ep_id)
-        e.ended_at = datetime.now(UTC)
-        e.ds, e.rc, e.is_, e.failure = result.ds, result.rc, result.is_, result.failure
-        e.infractions = result.infractions
-
-    write_transaction(engine, finish)
+    rec = EpisodeRecorder(engine)
+    ep_id = rec.begin(
+        route=route,
+        agent=agent,
+        supervisor=f"sim:{supervisor}" if supervisor else None,
+        mode=mode,
+        seed=seed,
+    )
+    gen = run_episode(route, driver, supervisor=sup, seed=seed, cameras=cameras, noise=steer_noise)
+    try:
+        result = drive(gen, lambda r: rec.submit(frame_row(r, ep_id, quality)), stop)
+    except EpisodeStopped:
+        rec.abort("aborted", "stopped")
+        return {"route": route, "agent": agent, "status": "aborted", "episode_id": ep_id,
+                "frames_written": rec.written, "interventions": {"frames": 0}}  # fmt: skip
+    except (KeyboardInterrupt, JobStopped, SystemExit):
+        rec.abort("aborted", "stopped")
+        raise
+    except BaseException as e:
+        rec.abort("failed", type(e).__name__[:32])
+        raise
+    rec.finish(result)
     out = result.to_json()
-    out["episode_id"] = ep_id
-    out["frames_written"] = writer.stats.written
+    out.update(status="finished", episode_id=ep_id, frames_written=rec.written)
     return out
 
 
-def _collect_one(args: tuple) -> dict:
-    url, route, agent, supervisor, seed, quality, cameras, noise = args
-    from storage.engine import make_engine
+def collect_one(args: tuple) -> dict | None:
+    """A pool job of ``hilobc collect``: record one route (worker side; see sim/jobs.py).
+    Database errors become one clear line (:class:`sim.jobs.JobError`)."""
+    url, route, agent, agent_kwargs, supervisor, seed, quality, cameras, noise = args
+    from sqlalchemy.exc import SQLAlchemyError
 
-    engine = make_engine(url)
+    from storage.engine import DatabaseError, explain_db_error, make_engine
+
     try:
-        return record_route(engine, route, agent, supervisor, seed, quality, cameras, noise=noise)
+        engine = make_engine(url)
+    except DatabaseError as e:
+        raise JobError(str(e)) from None
+    try:
+        return record_route(
+            engine, route, agent, supervisor, seed, quality, cameras, noise=noise,
+            stop=stop_requested(), agent_kwargs=agent_kwargs,
+        )  # fmt: skip
+    except SQLAlchemyError as e:
+        raise JobError(explain_db_error(e, url)) from None
     finally:
         engine.dispose()

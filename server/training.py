@@ -8,6 +8,7 @@ from pathlib import Path
 
 from sqlalchemy import Engine, func, select
 
+from sim.jobs import JobStopped
 from storage.datasets import (
     FrameWindowDataset,
     d_eh_split,
@@ -16,7 +17,8 @@ from storage.datasets import (
     split_by_episode,
 )
 from storage.engine import write_transaction
-from storage.models import Frame, ModelVersion, TrainingRound
+from storage.lifecycle import owner_token
+from storage.models import Episode, Frame, ModelVersion, TrainingRound
 from storage.schema import open_database
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.model import MobcConfig
@@ -106,7 +108,7 @@ def run_training(
             )
         if row is not None:
             try:
-                model, _ = load_checkpoint(row.checkpoint_path)
+                model, _ = load_checkpoint(row.checkpoint_path, expected_sha256=row.sha256)
             except CheckpointError as e:
                 raise TrainingError(
                     f"the active model (version {row.id}) cannot be loaded: {e}"
@@ -121,8 +123,19 @@ def run_training(
         max_samples=max_samples,
         workers=workers,
     )
+    with engine.connect() as c:
+        statuses = dict(
+            c.execute(
+                select(Episode.status, func.count())
+                .where(Episode.id.in_(sorted({r.episode_id for r in refs})))
+                .group_by(Episode.status)
+            ).all()
+        )
     snapshot = {
         "set": what,
+        # Aborted/failed episodes' committed frames are valid corrective pairs (kept, counted
+        # here so the round says so); they are never scored drives.
+        "episode_status": statuses,
         "samples": len(refs),
         "train_samples": len(train),
         "val_samples": len(val),
@@ -130,8 +143,12 @@ def run_training(
         "max_frame_id": max(r.frame_id for r in refs),
     }
 
+    owner = owner_token()
+
     def add_round(s):  # noqa: ANN001, ANN202
-        r = TrainingRound(status="running", trigger="request", dataset_snapshot=snapshot)
+        r = TrainingRound(
+            status="running", owner=owner, trigger="request", dataset_snapshot=snapshot
+        )
         s.add(r)
         s.flush()
         return r.id
@@ -156,40 +173,45 @@ def run_training(
             dataset=snapshot,
             metrics={"history": res.history, **res.metrics},
         )
-    except Exception as e:
-        msg = f"{type(e).__name__}: {e}"
+
+        def register(s):  # noqa: ANN001, ANN202
+            mv = ModelVersion(
+                checkpoint_path=str(path.resolve()),
+                sha256=manifest["sha256"],
+                config=cfg.model.to_dict() | {"role": role},
+                parent_id=parent,
+                metrics={"final": res.history[-1], "best_val_da": res.metrics["best_val_da"]},
+                status="active" if role == "pi0" else "candidate",
+            )
+            if role == "pi0":
+                for old in s.scalars(select(ModelVersion).where(ModelVersion.status == "active")):
+                    old.status = "retired"
+            s.add(mv)
+            s.flush()
+            r = s.get(TrainingRound, round_id)
+            r.status, r.model_version_id, r.finished_at = "finished", mv.id, datetime.now(UTC)
+            r.metrics = {"history": res.history}
+            return mv.id
+
+        mv_id = write_transaction(engine, register)
+    except BaseException as e:
+        # BaseException: Ctrl-C (KeyboardInterrupt) and SIGTERM (sim.jobs.JobStopped) end a
+        # round as much as an error does; no round stays 'running' behind its process.
+        stopped = isinstance(e, KeyboardInterrupt | SystemExit | JobStopped)
+        status = "aborted" if stopped else "failed"
+        msg = str(e) if stopped else f"{type(e).__name__}: {e}"
 
         def fail(s):  # noqa: ANN001, ANN202
             r = s.get(TrainingRound, round_id)
-            r.status, r.error, r.finished_at = "failed", msg, datetime.now(UTC)
+            r.status, r.error, r.finished_at = status, msg[:2000], datetime.now(UTC)
 
         write_transaction(engine, fail)
         raise
-
-    def register(s):  # noqa: ANN001, ANN202
-        mv = ModelVersion(
-            checkpoint_path=str(path.resolve()),
-            sha256=manifest["sha256"],
-            config=cfg.model.to_dict() | {"role": role},
-            parent_id=parent,
-            metrics={"final": res.history[-1], "best_val_da": res.metrics["best_val_da"]},
-            status="active" if role == "pi0" else "candidate",
-        )
-        if role == "pi0":
-            for old in s.scalars(select(ModelVersion).where(ModelVersion.status == "active")):
-                old.status = "retired"
-        s.add(mv)
-        s.flush()
-        r = s.get(TrainingRound, round_id)
-        r.status, r.model_version_id, r.finished_at = "done", mv.id, datetime.now(UTC)
-        r.metrics = {"history": res.history}
-        return mv.id
-
-    mv_id = write_transaction(engine, register)
     return {
         "round": round_id,
         "model_version": mv_id,
         "checkpoint": str(path),
         "history": res.history,
         "role": role,
+        "dataset": snapshot,
     }

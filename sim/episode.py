@@ -12,6 +12,7 @@ overrides both (``a_exec = a_human``).
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Generator
 from dataclasses import asdict, dataclass
@@ -213,16 +214,25 @@ def _unprivileged(obs: Observation) -> Observation:
     return replace(obs, privileged=None)
 
 
+class EpisodeStopped(Exception):
+    """The episode was stopped before it ended (its ``stop`` event was set)."""
+
+
 def drive(
     gen: Generator[FrameRecord, None, EpisodeResult],
     on_frame: Callable[[FrameRecord], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> EpisodeResult:
-    """Consume an episode generator and return its result."""
+    """Consume an episode generator and return its result. ``stop`` is checked before every
+    frame; once it is set the episode is closed and :class:`EpisodeStopped` raised."""
     while True:
+        if stop is not None and stop.is_set():
+            gen.close()
+            raise EpisodeStopped("the episode was stopped before it ended")
         try:
             rec = next(gen)
-        except StopIteration as stop:
-            return stop.value
+        except StopIteration as done:
+            return done.value
         if on_frame is not None:
             on_frame(rec)
 
@@ -237,8 +247,10 @@ def run_route(
     max_steps: int | None = None,
     cameras: bool = False,
     observer: Callable[[World], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> EpisodeResult:
-    """Drive ``route`` with ``agent`` (optionally supervised) until it ends."""
+    """Drive ``route`` with ``agent`` (optionally supervised) until it ends (or ``stop`` is set:
+    :class:`EpisodeStopped`)."""
     gen = run_episode(
         route,
         agent,
@@ -249,4 +261,4 @@ def run_route(
         cameras=cameras,
         observer=observer,
     )
-    return drive(gen, on_frame)
+    return drive(gen, on_frame, stop)

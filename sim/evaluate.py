@@ -6,13 +6,12 @@ reports them.
 
 from __future__ import annotations
 
-import os
 from collections.abc import Callable, Iterable
-from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import numpy as np
 
-from sim.routes import GROUPS, parse_route_id, suite_ids
+from sim.jobs import effective_workers, run_pool
+from sim.routes import GROUPS, parse_route_id, route_id, suite_ids
 
 SMOKE = ("long-00", "long-01", "short-00", "short-01", "tiny-00", "tiny-01")
 """The fixed smoke subset: 2 routes per group."""
@@ -29,10 +28,8 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
     if suite == "smoke":
         return [rid if seed == 0 else f"s{seed}/{rid}" for rid in SMOKE]
     if "-" in suite:  # an explicit comma-separated list of route ids
-        ids = [r.strip() for r in suite.split(",") if r.strip()]
-        for rid in ids:
-            parse_route_id(rid)
-        return ids
+        # Canonical ids ('s007/long-00' -> 's7/long-00'), so one route is stored under one name.
+        return [route_id(*parse_route_id(r)) for r in suite.split(",") if r.strip()]
     raise KeyError(
         f"unknown suite {suite!r}; use smoke, full, long, short, tiny or route ids (a,b,...)"
     )
@@ -41,12 +38,16 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
 def _run_one(args: tuple) -> dict:
     rid, agent, seed, supervisor, budget, agent_kwargs = args
     from sim.agents.base import make_agent
-    from sim.episode import run_route
+    from sim.episode import EpisodeStopped, run_route
+    from sim.jobs import stop_requested
     from sim.supervisors import make_supervisor
 
     sup = make_supervisor(supervisor, budget, seed) if supervisor else None
     ag = make_agent(agent, seed=seed, **(agent_kwargs or {}))
-    return run_route(rid, ag, seed=seed, supervisor=sup).to_json()
+    try:
+        return run_route(rid, ag, seed=seed, supervisor=sup, stop=stop_requested()).to_json()
+    except EpisodeStopped:
+        return None  # stopped: an unfinished drive is not a score
 
 
 def evaluate(
@@ -64,23 +65,15 @@ def evaluate(
     for rid in ids:
         parse_route_id(rid)
     jobs = [(rid, agent, seed, supervisor, budget, agent_kwargs) for rid in ids]
-    rows: list[dict] = []
-    if workers <= 1:
-        for j in jobs:
-            r = _run_one(j)
-            rows.append(r)
-            if progress:
-                progress(r)
-    else:
-        # Each worker is its own process (own GIL); torch/numpy threads are pinned to 1 there.
-        os.environ.setdefault("OMP_NUM_THREADS", "1")
-        with ProcessPoolExecutor(max_workers=workers) as ex:
-            futs = [ex.submit(_run_one, j) for j in jobs]
-            for f in as_completed(futs):
-                r = f.result()
-                rows.append(r)
-                if progress:
-                    progress(r)
+    # Each worker is its own process (own GIL), with torch/numpy pinned to 1 thread there;
+    # a signal stops them all (sim/jobs.py).
+    rows = run_pool(
+        _run_one,
+        jobs,
+        effective_workers(workers, len(jobs)),
+        on_result=progress,
+        label=lambda j: j[0],
+    )
     order = {rid: i for i, rid in enumerate(ids)}
     rows.sort(key=lambda r: order[r["route"]])
     return {

@@ -43,7 +43,8 @@ TIME_PER_M = 0.8
 """Time limit slope [s/m] (limit = 0.8 s/m x length + 5 s)."""
 TIME_BASE = 5.0
 
-_ID = re.compile(r"^(?:s(?P<seed>\d+)/)?(?P<group>long|short|tiny)-(?P<idx>\d{2})$")
+# ASCII digits only: ``\d`` would also match other scripts' digits ('tiny-٠٠' == 'tiny-00').
+_ID = re.compile(r"^(?:s(?P<seed>[0-9]+)/)?(?P<group>long|short|tiny)-(?P<idx>[0-9]{2})$")
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,13 @@ small angle (+-3 degrees, camera roll); labels unchanged.
 the frames a batch needs from the database on demand, opening its own engine in each process, so it is
 safe with DataLoader workers (no connection crosses a fork). Train/validation split by episode,
 never by frame (:func:`split_by_episode`).
+
+**Aborted and failed episodes** (``Episode.status``, :mod:`storage.lifecycle`): their committed
+frames are kept in every set above: each is a complete, valid (state, action) pair, and a
+correction a human made before a crash is still a correction. They are never *scored drives*:
+their ds/rc/is stay null, evaluation and benchmarks read only ``finished`` episodes
+(:func:`scored_episodes`), and a training round records in its dataset snapshot how many
+episodes of each status it used (``episode_status``).
 """
 
 from __future__ import annotations
@@ -87,6 +94,17 @@ def d_init(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
 def d_ia(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
     """Intervention frames."""
     return _frames_index(engine, Frame.intervention != "none")
+
+
+def scored_episodes(engine: Engine) -> list[tuple[int, str, str, float, float, float]]:
+    """``(id, route, agent, ds, rc, is)`` of the finished episodes: the only scored drives."""
+    with engine.connect() as c:
+        q = (
+            select(Episode.id, Episode.route, Episode.agent, Episode.ds, Episode.rc, Episode.is_)
+            .where(Episode.status == "finished")
+            .order_by(Episode.id)
+        )
+        return [tuple(r) for r in c.execute(q).all()]  # type: ignore[misc]
 
 
 def refs_of(rows: list[tuple[int, int, int, str, bool]]) -> list[SampleRef]:

@@ -13,32 +13,125 @@ SQLite settings, per connection:
 Transactions that read then write use ``BEGIN IMMEDIATE`` (:func:`write_transaction`), taking
 the write lock up front so two writers cannot both read and then deadlock on upgrade; the whole
 transaction is retried on ``database is locked``.
+
+**URLs as users type them** (:func:`normalize_url`): a plain path (``data/x.db``) is a SQLite
+file; ``postgresql://user@host/db`` uses psycopg 3 (SQLAlchemy 2.1's default driver, the one
+the project depends on). A reading command opens with ``create=False`` and never creates a
+database or its directory; a mistyped path is an error. Messages never show a password
+(:func:`redact`).
 """
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import TypeVar
+from urllib.parse import unquote, urlsplit
 
-from sqlalchemy import Engine, create_engine, event
-from sqlalchemy.exc import OperationalError
+from sqlalchemy import URL, Engine, create_engine, event, make_url
+from sqlalchemy.exc import ArgumentError, NoSuchModuleError, OperationalError
 from sqlalchemy.orm import Session
 
 DEFAULT_URL = "sqlite:///data/hilobc.db"
 T = TypeVar("T")
 
 
-def make_engine(url: str = DEFAULT_URL, echo: bool = False) -> Engine:
-    """An engine for ``url`` with the settings above (SQLite) or plain pooling (PostgreSQL)."""
-    if url.startswith("sqlite"):
-        path = url.split("///", 1)[1] if "///" in url else ""
-        if path and path != ":memory:":
-            Path(path).parent.mkdir(parents=True, exist_ok=True)
+class DatabaseError(RuntimeError):
+    """A database that cannot be opened or used; the message says why (never a password)."""
+
+
+def normalize_url(url: str) -> str:
+    """``url`` as SQLAlchemy reads it: a plain path (no ``://``) is a SQLite file."""
+    if not isinstance(url, str) or not url.strip():
+        raise DatabaseError("the database URL is empty: give a path (data/x.db) or a URL")
+    url = url.strip()
+    if "://" not in url:
+        return f"sqlite:///{url}"
+    return url
+
+
+def redact(url: str | URL) -> str:
+    """``url`` with its password replaced by ``***`` (for messages and logs)."""
+    try:
+        return make_url(url).render_as_string(hide_password=True)
+    except (ArgumentError, ValueError, TypeError):
+        return re.sub(r"(://[^:/@]*:)[^@]*@", r"\1***@", str(url))
+
+
+def redact_text(msg: str, url: str | URL) -> str:
+    """``msg`` with any occurrence of ``url``'s password replaced by ``***``."""
+    try:
+        pw = make_url(url).password
+    except (ArgumentError, ValueError, TypeError):
+        pw = None
+    if pw:
+        for form in {str(pw), unquote(str(pw))}:
+            msg = msg.replace(form, "***")
+    return re.sub(r"(://[^:/@\s]*:)[^@\s]*@", r"\1***@", msg)
+
+
+def sqlite_path(url: str | URL) -> Path | None:
+    """The file of a SQLite URL (``None`` for in-memory), also for the URI form
+    ``sqlite:///file:PATH?mode=ro&uri=true``."""
+    u = make_url(url)
+    db = u.database or ""
+    if db in ("", ":memory:"):
+        return None
+    if str(u.query.get("uri", "")).lower() in ("true", "1") and db.startswith("file:"):
+        parts = urlsplit(db)
+        if parts.query and "memory" in parts.query:
+            return None
+        return Path(unquote(parts.path)) if parts.path else None
+    return Path(db)
+
+
+def explain_db_error(e: BaseException, url: str | URL) -> str:
+    """One clear, password-free line for a database error."""
+    orig = getattr(e, "orig", None)
+    msg = str(orig if orig is not None else e).strip().splitlines()[0] if str(e).strip() else ""
+    low = msg.lower()
+    where = redact(url)
+    if "readonly" in low or "read-only" in low or "read only" in low:
+        return f"database {where} is read-only ({msg})"
+    if "disk" in low and "full" in low or "no space" in low:
+        return f"the disk holding database {where} is full ({msg})"
+    if "unable to open database" in low:
+        return f"cannot open database {where}: {msg}"
+    return redact_text(f"database {where}: {type(e).__name__}: {msg}", url)
+
+
+def make_engine(url: str = DEFAULT_URL, echo: bool = False, create: bool = True) -> Engine:
+    """An engine for ``url`` with the settings above (SQLite) or plain pooling (PostgreSQL).
+
+    ``create=False`` (reading commands): a SQLite file that does not exist is a
+    :class:`DatabaseError`, and no directory is made. Raises :class:`DatabaseError` for URLs
+    that cannot be parsed or whose driver is missing."""
+    url = normalize_url(url)
+    try:
+        u = make_url(url)
+    except ArgumentError:
+        raise DatabaseError(
+            f"cannot read database URL {redact(url)!r}: give a path (data/x.db) or a URL "
+            "such as sqlite:///data/x.db or postgresql://user@host:5432/dbname"
+        ) from None
+    if u.get_backend_name() == "sqlite":
+        path = sqlite_path(u)
+        if path is not None:
+            if create:
+                try:
+                    path.parent.mkdir(parents=True, exist_ok=True)
+                except OSError as e:
+                    raise DatabaseError(f"cannot create the directory of {path}: {e}") from None
+            elif not path.is_file():
+                raise DatabaseError(
+                    f"database {path} does not exist (check the path; reading commands never "
+                    "create a database)"
+                )
         engine = create_engine(
-            url, echo=echo, connect_args={"timeout": 5.0, "check_same_thread": False}
+            u, echo=echo, connect_args={"timeout": 5.0, "check_same_thread": False}
         )
 
         @event.listens_for(engine, "connect")
@@ -46,9 +139,10 @@ def make_engine(url: str = DEFAULT_URL, echo: bool = False) -> Engine:
             # pysqlite's own transaction handling would defer BEGIN; we issue BEGIN ourselves.
             dbapi_conn.isolation_level = None
             cur = dbapi_conn.cursor()
+            # busy_timeout first: switching a new file to WAL needs a lock another opener may hold.
+            cur.execute("PRAGMA busy_timeout=5000")
             cur.execute("PRAGMA journal_mode=WAL")
             cur.execute("PRAGMA synchronous=FULL")
-            cur.execute("PRAGMA busy_timeout=5000")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.close()
 
@@ -58,7 +152,13 @@ def make_engine(url: str = DEFAULT_URL, echo: bool = False) -> Engine:
             conn.exec_driver_sql(f"BEGIN {mode}")
 
         return engine
-    return create_engine(url, echo=echo, pool_pre_ping=True)
+    try:
+        return create_engine(u, echo=echo, pool_pre_ping=True)
+    except (NoSuchModuleError, ImportError) as e:
+        raise DatabaseError(
+            f"no driver for {redact(u)} ({e}); PostgreSQL URLs use psycopg 3: "
+            "write postgresql://user@host:5432/dbname"
+        ) from None
 
 
 def is_sqlite(engine: Engine) -> bool:

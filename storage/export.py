@@ -16,21 +16,38 @@
 | model_version_id | int64 | model that ran (null for rule-based agents) |
 | img_left, img_middle, img_right | binary | JPEG bytes of the three views (null if not recorded) |
 
-``episodes.parquet`` holds one row per episode (route, agent, supervisor, mode, seed, ds, rc,
-is, failure, infractions as JSON text). Frames are streamed in chunks, never all in memory.
+``episodes.parquet`` holds one row per episode (route, agent, supervisor, mode, seed,
+**status** (running / finished / aborted / failed), started_at, ended_at, ds, rc, is, failure,
+infractions as JSON text). Only ``finished`` episodes are scored drives; an aborted episode's
+frames are valid corrective pairs, and its ds/rc/is are null. Frames are streamed in chunks,
+never all in memory; each frame row carries its episode's ``episode_status``.
+
+**Atomic.** Both files are written to temporary files in the output directory, fsynced, and
+renamed over the old ones only when the whole export succeeded: a kill or a database error
+mid-export leaves the previous export intact (and no partial file). Database errors become
+:class:`ExportError` with one clear line.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
 from sqlalchemy import Engine, select
+from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from storage.engine import explain_db_error
 from storage.models import Episode, Frame
+
+
+class ExportError(RuntimeError):
+    """The export could not be completed (the previous files, if any, are untouched)."""
+
 
 FRAME_SCHEMA = pa.schema(
     [
@@ -39,6 +56,7 @@ FRAME_SCHEMA = pa.schema(
         ("route", pa.string()),
         ("agent", pa.string()),
         ("supervisor", pa.string()),
+        ("episode_status", pa.string()),
         ("time", pa.float64()),
         ("motion", pa.list_(pa.float64())),
         ("a_base", pa.list_(pa.float64())),
@@ -59,36 +77,81 @@ FRAME_SCHEMA = pa.schema(
         ("img_right", pa.binary()),
     ]
 )
-_FRAME_COLS = [f.name for f in FRAME_SCHEMA if f.name not in ("route", "agent", "supervisor")]
+_EPISODE_COLS = ("route", "agent", "supervisor", "episode_status")
+_FRAME_COLS = [f.name for f in FRAME_SCHEMA if f.name not in _EPISODE_COLS]
 
 
 def export_parquet(engine: Engine, out_dir: str | Path, chunk: int = 1000) -> dict:
-    """Write ``frames.parquet`` and ``episodes.parquet`` to ``out_dir``; returns counts."""
+    """Write ``frames.parquet`` and ``episodes.parquet`` to ``out_dir`` atomically; returns
+    counts. Raises :class:`ExportError` (database) or ``OSError`` (output directory)."""
+    if not str(out_dir).strip():
+        raise ExportError("the output directory is empty: give --out DIR")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    tmps: list[Path] = []
+    try:
+        ep_tmp = _tmp(out, "episodes.parquet", tmps)
+        fr_tmp = _tmp(out, "frames.parquet", tmps)
+        counts = _write(engine, ep_tmp, fr_tmp, chunk)
+        for p in (ep_tmp, fr_tmp):
+            _fsync(p)
+        # frames first: a reader that sees the new episodes file also sees the new frames.
+        os.replace(fr_tmp, out / "frames.parquet")
+        os.replace(ep_tmp, out / "episodes.parquet")
+        _fsync(out)
+        return counts
+    except SQLAlchemyError as e:
+        raise ExportError(
+            f"export failed, nothing written: {explain_db_error(e, engine.url)}"
+        ) from None
+    finally:
+        for p in tmps:
+            p.unlink(missing_ok=True)
+
+
+def _tmp(out: Path, name: str, tmps: list[Path]) -> Path:
+    fd, path = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=out)
+    os.close(fd)
+    os.chmod(path, 0o644)
+    tmps.append(Path(path))
+    return Path(path)
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _write(engine: Engine, ep_path: Path, fr_path: Path, chunk: int) -> dict:
     with Session(engine) as s:
         eps = list(s.scalars(select(Episode).order_by(Episode.id)))
         s.expunge_all()
     meta = {e.id: e for e in eps}
     ep_table = pa.table(
         {
-            "episode_id": [e.id for e in eps],
-            "route": [e.route for e in eps],
-            "agent": [e.agent for e in eps],
-            "supervisor": [e.supervisor for e in eps],
-            "mode": [e.mode for e in eps],
-            "seed": [e.seed for e in eps],
-            "ds": [e.ds for e in eps],
-            "rc": [e.rc for e in eps],
-            "is": [e.is_ for e in eps],
-            "failure": [e.failure for e in eps],
-            "infractions": [json.dumps(e.infractions or []) for e in eps],
+            "episode_id": pa.array([e.id for e in eps], pa.int64()),
+            "route": pa.array([e.route for e in eps], pa.string()),
+            "agent": pa.array([e.agent for e in eps], pa.string()),
+            "supervisor": pa.array([e.supervisor for e in eps], pa.string()),
+            "mode": pa.array([e.mode for e in eps], pa.string()),
+            "seed": pa.array([e.seed for e in eps], pa.int64()),
+            "status": pa.array([e.status for e in eps], pa.string()),
+            "started_at": pa.array([e.started_at for e in eps], pa.timestamp("us", tz="UTC")),
+            "ended_at": pa.array([e.ended_at for e in eps], pa.timestamp("us", tz="UTC")),
+            "ds": pa.array([e.ds for e in eps], pa.float64()),
+            "rc": pa.array([e.rc for e in eps], pa.float64()),
+            "is": pa.array([e.is_ for e in eps], pa.float64()),
+            "failure": pa.array([e.failure for e in eps], pa.string()),
+            "infractions": pa.array([json.dumps(e.infractions or []) for e in eps], pa.string()),
         }
     )
-    pq.write_table(ep_table, out / "episodes.parquet")
+    pq.write_table(ep_table, ep_path)
     n = 0
     cols = [getattr(Frame, k) for k in _FRAME_COLS]
-    with pq.ParquetWriter(out / "frames.parquet", FRAME_SCHEMA) as writer, engine.connect() as c:
+    with pq.ParquetWriter(fr_path, FRAME_SCHEMA) as writer, engine.connect() as c:
         last_id = 0
         while True:
             rows = c.execute(
@@ -104,6 +167,7 @@ def export_parquet(engine: Engine, out_dir: str | Path, chunk: int = 1000) -> di
                 rec["route"] = e.route if e else None
                 rec["agent"] = e.agent if e else None
                 rec["supervisor"] = e.supervisor if e else None
+                rec["episode_status"] = e.status if e else None
                 for k in FRAME_SCHEMA.names:
                     data[k].append(rec[k])
             writer.write_table(pa.table(data, schema=FRAME_SCHEMA))

@@ -38,12 +38,25 @@ def current_revision(engine: Engine) -> str | None:
         return MigrationContext.configure(conn).get_current_revision()
 
 
+MIGRATION_LOCK = 0x48494C4F  # "HILO": the PostgreSQL advisory lock key of schema changes
+
+
 def upgrade(engine: Engine, revision: str = "head") -> str:
-    """Upgrade the database to ``revision`` (default: the latest); returns the new revision."""
+    """Upgrade the database to ``revision`` (default: the latest); returns the new revision.
+
+    The write lock is taken *before* Alembic reads the current revision (``BEGIN IMMEDIATE`` on
+    SQLite, a transaction-scoped advisory lock on PostgreSQL): two processes opening a new
+    database at once then run the migration one after the other, and the second finds the
+    schema at head and does nothing."""
     cfg = alembic_config(engine.url.render_as_string(hide_password=False))
-    with engine.begin() as conn:
-        cfg.attributes["connection"] = conn
-        command.upgrade(cfg, revision)
+    with engine.connect() as conn:
+        if conn.dialect.name == "sqlite":
+            conn.info["begin_mode"] = "IMMEDIATE"
+        with conn.begin():
+            if conn.dialect.name == "postgresql":
+                conn.exec_driver_sql(f"SELECT pg_advisory_xact_lock({MIGRATION_LOCK})")
+            cfg.attributes["connection"] = conn
+            command.upgrade(cfg, revision)
     return current_revision(engine) or ""
 
 

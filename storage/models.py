@@ -30,7 +30,12 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 INTERVENTIONS = ("none", "prompt", "manual")
-ROUND_STATUS = ("queued", "running", "done", "failed", "cancelled")
+EPISODE_STATUS = ("running", "finished", "aborted", "failed")
+"""``running`` while recorded; ``finished`` when scored; ``aborted`` when stopped early (a
+signal, a dead owner found by :func:`storage.lifecycle.recover`); ``failed`` on an error. Only
+``finished`` episodes are scored drives; the committed frames of all of them are valid
+corrective pairs (:mod:`storage.datasets`)."""
+ROUND_STATUS = ("queued", "running", "finished", "failed", "aborted", "cancelled")
 ROUND_TRIGGER = ("capacity", "bottleneck", "request")
 MODEL_STATUS = ("candidate", "active", "retired", "rejected")
 
@@ -53,7 +58,11 @@ class Episode(Base):
     """Human user name, or a simulated profile (``sim:experienced``)."""
     model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"))
     mode: Mapped[str] = mapped_column(String(16))
-    """'live' | 'headless'."""
+    """'live' | 'headless' | 'dart'."""
+    status: Mapped[str] = mapped_column(String(16), default="running", index=True)
+    """One of ``EPISODE_STATUS``."""
+    owner: Mapped[str | None] = mapped_column(String(128))
+    """The recording process (``host:pid:start``, :func:`storage.lifecycle.owner_token`)."""
     seed: Mapped[int] = mapped_column(Integer, default=0)
     started_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
@@ -126,6 +135,9 @@ class TrainingRound(Base):
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     status: Mapped[str] = mapped_column(String(16), default="queued")
+    """One of ``ROUND_STATUS``."""
+    owner: Mapped[str | None] = mapped_column(String(128))
+    """The process running the round (``host:pid:start``)."""
     trigger: Mapped[str] = mapped_column(String(16))
     dataset_snapshot: Mapped[dict] = mapped_column(JSON, default=dict)
     """What the round trained on: episode ids, frame counts, max frame id."""

@@ -1,8 +1,10 @@
 """The learned base agent: MOBC driving on its own (``--agent learned``).
 
-Loaded by ``sim.agents.make_agent("trainer.agent:learned", model=PATH)`` (the CLI does this for
-``--agent learned --model PATH`` or ``--agent learned --db URL``, which uses that database's
-pi_0). It sees only cameras and the motion state, like a deployed policy.
+Loaded by ``sim.agents.make_agent("learned", model=PATH)`` (``learned`` is in
+``sim.agents.base.PLUGINS``; the CLI does this for ``--agent learned --model PATH`` or
+``--agent learned --db URL``, which uses that database's pi_0 and checks the file against the
+sha256 the registry recorded). It sees only cameras and the motion state, like a deployed
+policy.
 """
 
 from __future__ import annotations
@@ -19,8 +21,8 @@ class LearnedAgent:
     privileged = False
     needs_cameras = True
 
-    def __init__(self, model: str, seed: int = 0) -> None:
-        net, self.manifest = load_checkpoint(model)
+    def __init__(self, model: str, seed: int = 0, sha256: str | None = None) -> None:
+        net, self.manifest = load_checkpoint(model, expected_sha256=sha256)
         self.policy = MobcPolicy(net, threads=1)
         self.seed = seed
         self.last_p_to = 0.0
@@ -33,25 +35,30 @@ class LearnedAgent:
         return a
 
 
-def learned(seed: int = 0, model: str | None = None) -> LearnedAgent:
+def learned(seed: int = 0, model: str | None = None, sha256: str | None = None) -> LearnedAgent:
     if not model:
         raise KeyError(
             "the learned agent needs a model: --model PATH, or --db URL with a pi_0 (hilobc pretrain)"
         )
-    return LearnedAgent(model, seed)
+    return LearnedAgent(model, seed, sha256)
 
 
-def pi0_path(url: str) -> str:
-    """The checkpoint path of the database's active pi_0."""
+def pi0_checkpoint(url: str) -> tuple[str, str]:
+    """``(path, sha256)`` of the database's active pi_0, as the registry recorded them."""
     from sqlalchemy import select
 
+    from storage.engine import redact
     from storage.models import ModelVersion
     from storage.schema import open_database
 
-    engine = open_database(url)
-    with engine.connect() as c:
-        rows = c.execute(select(ModelVersion).order_by(ModelVersion.id.desc())).all()
+    engine = open_database(url, create=False)
+    try:
+        with engine.connect() as c:
+            rows = c.execute(select(ModelVersion).order_by(ModelVersion.id.desc())).all()
+    finally:
+        engine.dispose()
     for r in rows:
         if (r.config or {}).get("role") == "pi0" and r.status == "active":
-            return r.checkpoint_path
-    raise KeyError(f"database {url} has no active pi_0: run `hilobc pretrain --db {url}`")
+            return r.checkpoint_path, r.sha256
+    where = redact(url)
+    raise KeyError(f"database {where} has no active pi_0: run `hilobc pretrain --db {where}`")

@@ -18,13 +18,14 @@ import json
 import math
 import os
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load, save
 
-from trainer.model import Mobc, MobcConfig
+from trainer.model import MAX_PARAMS, Mobc, MobcConfig
 
 
 class CheckpointError(ValueError):
@@ -101,22 +102,45 @@ def save_checkpoint(
     return manifest
 
 
-def load_checkpoint(path: str | Path) -> tuple[Mobc, dict]:
-    """Load and verify a checkpoint; returns the model (eval mode) and its manifest."""
+def load_checkpoint(path: str | Path, expected_sha256: str | None = None) -> tuple[Mobc, dict]:
+    """Load and verify a checkpoint; returns the model (eval mode) and its manifest.
+
+    Checked, in order, before anything is built: the manifest's config (types, ranges, and the
+    parameter count on the meta device, :data:`trainer.model.MAX_PARAMS`); the file's sha256
+    against the manifest and, when given, against ``expected_sha256`` (the registry's record:
+    the manifest sits beside the file it vouches for and can be rewritten with it); then every
+    tensor's name, shape, dtype and finiteness against the model the config builds. A
+    manifest's ``pretrained`` flag is ignored: the weights are the checkpoint's."""
     path = Path(path).with_suffix(".safetensors")
     man_path = path.with_suffix(".json")
     if not path.is_file() or not man_path.is_file():
         raise CheckpointError(f"checkpoint {path} or its manifest {man_path.name} is missing")
     try:
         manifest = json.loads(man_path.read_text())
-        cfg = MobcConfig.from_dict(manifest["config"])
+        if not isinstance(manifest, dict):
+            raise ValueError("the manifest is not a JSON object")
+        cfg = replace(MobcConfig.from_dict(manifest["config"]), pretrained=False)
     except (ValueError, KeyError, TypeError) as e:
-        raise CheckpointError(f"manifest {man_path} is unreadable: {e}") from None
+        raise CheckpointError(f"manifest {man_path} is unreadable or invalid: {e}") from None
+    try:
+        n_params = cfg.parameter_count()
+    except Exception as e:  # noqa: BLE001  (e.g. an unknown timm model name)
+        raise CheckpointError(f"manifest {man_path}: the model cannot be built: {e}") from None
+    if n_params > MAX_PARAMS:
+        raise CheckpointError(
+            f"manifest {man_path} describes a model of {n_params:,} parameters, over the "
+            f"{MAX_PARAMS:,} limit"
+        )
     blob = path.read_bytes()
     sha = hashlib.sha256(blob).hexdigest()
     if sha != manifest.get("sha256"):
         raise CheckpointError(
             f"checkpoint {path} is corrupted or truncated: sha256 {sha[:12]} != manifest {str(manifest.get('sha256'))[:12]}"
+        )
+    if expected_sha256 is not None and sha != expected_sha256:
+        raise CheckpointError(
+            f"checkpoint {path} changed since it was registered: sha256 {sha[:12]} != "
+            f"registry {expected_sha256[:12]}"
         )
     try:
         state = load(blob)  # the bytes just verified, not a second read of the file
@@ -134,6 +158,10 @@ def load_checkpoint(path: str | Path) -> tuple[Mobc, dict]:
         if v.shape != expected[k].shape:
             raise CheckpointError(
                 f"checkpoint {path}: tensor {k} has shape {tuple(v.shape)}, config needs {tuple(expected[k].shape)}"
+            )
+        if v.dtype != expected[k].dtype:
+            raise CheckpointError(
+                f"checkpoint {path}: tensor {k} has dtype {v.dtype}, config needs {expected[k].dtype}"
             )
         if v.is_floating_point() and not torch.isfinite(v).all():
             raise CheckpointError(f"checkpoint {path}: tensor {k} has non-finite values")

@@ -43,7 +43,7 @@ Structure (and the choices we made where the paper is vague):
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields, replace
 
 import torch
 import torch.nn.functional as F
@@ -53,6 +53,11 @@ N_VIEWS = 3
 MOTION_DIM = 12
 """Fields per stored motion state (``sim.world.MOTION_FIELDS``)."""
 MOTION_INPUTS = {"pose": (0, 7), "full": (0, 1, 3, 7, 8, 9, 10, 11)}
+MAX_WINDOW = 64
+"""Longest history a config may ask for (the paper uses 4)."""
+MAX_IMAGE_SIDE = 512
+MAX_PARAMS = 200_000_000
+"""Largest model a checkpoint may describe (0.8 GB of fp32 weights); checked before building."""
 """``motion_inputs`` -> indices into the stored motion state (see the module docstring)."""
 
 
@@ -78,26 +83,69 @@ class MobcConfig:
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        # A config also arrives from checkpoint manifests, which are files from elsewhere:
+        # check types and ranges before anything is built (a window of 10**9 or a d_model of
+        # -4 must be a clear refusal, not a traceback or a huge allocation).
+        def need(ok: bool, what: str) -> None:
+            if not ok:
+                raise ValueError(f"MOBC config: {what}")
+
+        def is_int(v: object) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        need(isinstance(self.backbone, str), f"backbone must be a string, got {self.backbone!r}")
         if not (self.backbone in ("tiny", "resnet18") or self.backbone.startswith("timm:")):
             raise ValueError(
                 f"unknown backbone {self.backbone!r}; use tiny, resnet18 or timm:<name>"
             )
-        if self.window < 1 or self.layers < 1 or self.d_model % self.heads:
-            raise ValueError("window and layers must be >= 1, and d_model divisible by heads")
+        hw = self.image_hw
+        need(
+            isinstance(hw, list | tuple) and len(hw) == 2 and all(is_int(v) for v in hw),
+            f"image_hw must be two integers [height, width], got {hw!r}",
+        )
+        need(
+            all(16 <= v <= MAX_IMAGE_SIDE for v in hw), f"image_hw must be in 16..{MAX_IMAGE_SIDE}"
+        )
+        object.__setattr__(self, "image_hw", (int(hw[0]), int(hw[1])))
+        for name, lo, hi in (
+            ("window", 1, MAX_WINDOW),
+            ("d_model", 8, 2048),
+            ("layers", 1, 32),
+            ("heads", 1, 64),
+        ):
+            v = getattr(self, name)
+            need(is_int(v) and lo <= v <= hi, f"{name} must be an integer in {lo}..{hi}, got {v!r}")
+        need(self.d_model % self.heads == 0, "d_model must be divisible by heads")
+        need(
+            isinstance(self.dropout, int | float)
+            and not isinstance(self.dropout, bool)
+            and 0.0 <= self.dropout < 1.0,
+            f"dropout must be a number in [0, 1), got {self.dropout!r}",
+        )
+        for name in ("no_state_encoder", "no_transformer", "pretrained"):
+            need(isinstance(getattr(self, name), bool), f"{name} must be true or false")
         if self.motion_inputs not in MOTION_INPUTS:
             raise ValueError(f"motion_inputs must be one of {', '.join(MOTION_INPUTS)}")
-        if min(self.image_hw) < 16:
-            raise ValueError("image_hw must be at least 16 x 16")
-        object.__setattr__(self, "image_hw", tuple(int(v) for v in self.image_hw))
+        need(isinstance(self.extra, dict), "extra must be a mapping")
 
     def to_dict(self) -> dict:
         return asdict(self)
 
     @classmethod
     def from_dict(cls, d: dict) -> MobcConfig:
-        d = dict(d)
-        d["image_hw"] = tuple(d.get("image_hw", (72, 128)))
+        if not isinstance(d, dict):
+            raise ValueError(f"MOBC config must be a mapping, got {type(d).__name__}")
+        unknown = set(d) - {f.name for f in fields(cls)}
+        if unknown:
+            raise ValueError(f"MOBC config: unknown fields {sorted(unknown)}")
         return cls(**d)
+
+    def parameter_count(self) -> int:
+        """Parameters of the model this config builds, counted on the meta device (nothing is
+        allocated), so a manifest cannot make the loader allocate a huge model."""
+        with torch.device("meta"):
+            m = Mobc(replace(self, pretrained=False))
+        return sum(p.numel() for p in m.parameters())
 
 
 def _conv(cin: int, cout: int, k: int, s: int) -> nn.Sequential:

@@ -34,27 +34,28 @@ def register(name: str) -> Callable[[Callable[..., Agent]], Callable[..., Agent]
     return deco
 
 
+PLUGINS: dict[str, tuple[str, str]] = {"learned": ("trainer.agent", "learned")}
+"""Agents that live outside ``sim`` (which imports nothing of ours): name -> (module, factory).
+A fixed table: a name typed on the command line can only select one of these, never import an
+arbitrary module."""
+
+
 def registered_agents() -> list[str]:
     _load_builtin()
-    return sorted(_REGISTRY)
+    return sorted([*_REGISTRY, *PLUGINS])
 
 
 def make_agent(name: str, seed: int = 0, **kwargs: object) -> Agent:
-    """Instantiate a registered agent, or a plugin given as ``"package.module:factory"`` (how
-    the learned MOBC agent, which lives outside ``sim``, is reached without ``sim`` importing
-    it). Unknown names raise ``KeyError`` listing the known ones."""
-    if ":" in name:
+    """Instantiate a registered agent by name (built-in, or one of :data:`PLUGINS`, such as the
+    learned MOBC agent). Unknown names raise ``KeyError`` listing the known ones."""
+    _load_builtin()
+    if name in PLUGINS:
         import importlib
 
-        mod, attr = name.split(":", 1)
-        try:
-            factory = getattr(importlib.import_module(mod), attr)
-        except (ImportError, AttributeError) as e:
-            raise KeyError(f"cannot load agent plugin {name!r}: {e}") from None
-        return factory(seed=seed, **kwargs)
-    _load_builtin()
+        mod, attr = PLUGINS[name]
+        return getattr(importlib.import_module(mod), attr)(seed=seed, **kwargs)
     if name not in _REGISTRY:
-        raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(sorted(_REGISTRY))}")
+        raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(registered_agents())}")
     return _REGISTRY[name](seed=seed, **kwargs)
 
 

@@ -72,7 +72,7 @@ def test_pretrain_then_train_registers_models(tmp_path):
     rounds = con.execute(
         "select status, model_version_id from training_rounds order by id"
     ).fetchall()
-    assert rounds == [("done", 1), ("done", 2)]
+    assert rounds == [("finished", 1), ("finished", 2)]
     model, manifest = load_checkpoint(rows[1][3])
     hist = manifest["metrics"]["history"]
     assert {"loss", "l_act", "l_brk", "l_to", "val_da", "val_action_error"} <= set(hist[0])

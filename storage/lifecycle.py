@@ -1,0 +1,93 @@
+"""Who owns a running episode or training round, and the recovery pass at the next start.
+
+A row is ``running`` while a process records or trains it. That process writes its
+:func:`owner_token` (``host:pid:start``) on the row and sets the final status in a ``finally``.
+A process that dies without running its ``finally`` (SIGKILL, power loss) leaves the row
+``running``; :func:`recover`, run whenever a database is opened for work
+(:func:`storage.schema.open_database`), marks such rows ``aborted`` when their owner is gone.
+
+The start time (clock ticks since boot, ``/proc/PID/stat`` field 22) makes the token immune to
+pid reuse. Rows owned by another host are left alone: their liveness cannot be seen from here.
+"""
+
+from __future__ import annotations
+
+import os
+import socket
+from datetime import UTC, datetime
+
+from sqlalchemy import Engine, select
+from sqlalchemy.exc import SQLAlchemyError
+
+from storage.engine import write_transaction
+from storage.models import Episode, TrainingRound
+
+RECOVERED = "its process ended without finishing (marked aborted at the next start)"
+
+
+def _start_ticks(pid: int) -> str | None:
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            stat = f.read().decode(errors="replace")
+    except OSError:
+        return None
+    # The command name (field 2) may hold spaces and parentheses: split after its last ')'.
+    return stat.rsplit(")", 1)[1].split()[19]
+
+
+def owner_token(pid: int | None = None) -> str:
+    """``host:pid:start`` of this process (or of ``pid``)."""
+    pid = os.getpid() if pid is None else pid
+    return f"{socket.gethostname()}:{pid}:{_start_ticks(pid) or '?'}"
+
+
+def owner_alive(token: str | None) -> bool:
+    """Whether the process named by ``token`` still runs (True when it cannot be told)."""
+    if not token:
+        return False
+    try:
+        host, pid_s, start = token.rsplit(":", 2)
+        pid = int(pid_s)
+    except ValueError:
+        return False
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass  # exists, owned by another user
+    return start == "?" or _start_ticks(pid) == start
+
+
+def recover(engine: Engine) -> dict[str, int]:
+    """Mark ``running`` episodes and rounds whose owner is gone as ``aborted``; returns the
+    counts. A database that cannot be written (read-only) is left as it is."""
+
+    def fix(s):  # noqa: ANN001, ANN202
+        now = datetime.now(UTC)
+        n_ep = n_rd = 0
+        for e in s.scalars(select(Episode).where(Episode.status == "running")):
+            if not owner_alive(e.owner):
+                e.status, e.ended_at = "aborted", now
+                n_ep += 1
+        for r in s.scalars(select(TrainingRound).where(TrainingRound.status == "running")):
+            if not owner_alive(r.owner):
+                r.status, r.finished_at, r.error = "aborted", now, RECOVERED
+                n_rd += 1
+        return {"episodes": n_ep, "rounds": n_rd}
+
+    with engine.connect() as c:
+        stale = (
+            c.execute(select(Episode.owner).where(Episode.status == "running").limit(1000)).all()
+            + c.execute(
+                select(TrainingRound.owner).where(TrainingRound.status == "running").limit(1000)
+            ).all()
+        )
+    if all(owner_alive(r[0]) for r in stale):
+        return {"episodes": 0, "rounds": 0}  # nothing to write: no write lock taken
+    try:
+        return write_transaction(engine, fix)
+    except SQLAlchemyError:
+        return {"episodes": 0, "rounds": 0}
