@@ -531,8 +531,15 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Shows defaults and keeps the examples' line breaks."""
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """Shows meaningful defaults (not None/False) and keeps the examples' line breaks."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        h = action.help or ""
+        d = action.default
+        if d is None or d is False or d is argparse.SUPPRESS or "default" in h or action.required:
+            return h
+        return f"{h} (default: {d})"
 
 
 SMOKE_HELP = "smoke = the fixed 6-route subset (long-00/01, short-00/01, tiny-00/01)"
@@ -578,9 +585,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def agent_arg(q: argparse.ArgumentParser, required: bool) -> None:
         kw: dict = {"required": True} if required else {"default": "expert"}
-        q.add_argument(
-            "--agent", metavar="AGENT", help=f"one of: {', '.join(agents)}", **kw
-        )
+        q.add_argument("--agent", metavar="AGENT", help=f"one of: {', '.join(agents)}", **kw)
 
     def sup_arg(q: argparse.ArgumentParser) -> None:
         q.add_argument(

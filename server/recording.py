@@ -10,16 +10,19 @@ from __future__ import annotations
 
 import threading
 from datetime import UTC, datetime
+from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine
 
-from sim.episode import EpisodeResult, EpisodeStopped, FrameRecord, drive, run_episode
 from sim.jobs import JobError, JobStopped, stop_requested
 from storage.engine import write_transaction
 from storage.images import DEFAULT_QUALITY, encode_jpeg
 from storage.lifecycle import owner_token
 from storage.models import Episode
 from storage.writer import FrameRow, FrameWriter
+
+if TYPE_CHECKING:  # the simulator is imported where episodes run, not by every recorder user
+    from sim.episode import EpisodeResult, FrameRecord
 
 
 def frame_row(
@@ -145,6 +148,7 @@ def record_route(
     An exception (or a signal's :class:`sim.jobs.JobStopped`) marks the episode aborted or
     failed, after its submitted frames are committed, and propagates."""
     from sim.agents import make_agent
+    from sim.episode import EpisodeStopped, drive, run_episode
     from sim.noise import SteerNoise
     from sim.supervisors import make_supervisor
 

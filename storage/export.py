@@ -88,6 +88,7 @@ def export_parquet(engine: Engine, out_dir: str | Path, chunk: int = 1000) -> di
         raise ExportError("the output directory is empty: give --out DIR")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    _remove_stale_tmps(out)
     tmps: list[Path] = []
     try:
         ep_tmp = _tmp(out, "episodes.parquet", tmps)
@@ -109,8 +110,20 @@ def export_parquet(engine: Engine, out_dir: str | Path, chunk: int = 1000) -> di
             p.unlink(missing_ok=True)
 
 
+def _remove_stale_tmps(out: Path) -> None:
+    """Temporary files of killed exports (``.NAME.PID.*.tmp`` whose PID is gone)."""
+    for p in out.glob(".*.parquet.*.tmp"):
+        try:
+            pid = int(p.name.split(".parquet.", 1)[1].split(".", 1)[0])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            p.unlink(missing_ok=True)
+        except (ValueError, IndexError, PermissionError):
+            continue
+
+
 def _tmp(out: Path, name: str, tmps: list[Path]) -> Path:
-    fd, path = tempfile.mkstemp(prefix=f".{name}.", suffix=".tmp", dir=out)
+    fd, path = tempfile.mkstemp(prefix=f".{name}.{os.getpid()}.", suffix=".tmp", dir=out)
     os.close(fd)
     os.chmod(path, 0o644)
     tmps.append(Path(path))

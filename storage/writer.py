@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from sqlalchemy import Engine, insert
 from sqlalchemy.exc import SQLAlchemyError
 
+from storage.engine import explain_db_error
 from storage.models import INTERVENTIONS, Frame
 
 
@@ -258,7 +259,7 @@ class FrameWriter:
             except SQLAlchemyError as e:
                 with self._lock:
                     self.stats.errors += 1
-                    self.stats.last_error = _explain(e)
+                    self.stats.last_error = _explain(e, self.engine)
                 if self._stop.is_set() and backoff > 2.0:
                     return  # shutting down and the database stays unwritable: give up, rows kept
                 time.sleep(backoff)
@@ -279,11 +280,5 @@ class FrameWriter:
             return self._pending
 
 
-def _explain(e: SQLAlchemyError) -> str:
-    msg = str(getattr(e, "orig", None) or e).strip()
-    low = msg.lower()
-    if "readonly" in low or "read-only" in low or "read only" in low:
-        return f"database is read-only; frames are kept in memory and retried ({msg})"
-    if "disk" in low and "full" in low or "no space" in low:
-        return f"disk is full; frames are kept in memory and retried ({msg})"
-    return f"database write failed; frames are kept in memory and retried ({msg})"
+def _explain(e: SQLAlchemyError, engine: Engine) -> str:
+    return f"{explain_db_error(e, engine.url)}; frames are kept in memory and retried"

@@ -1,0 +1,120 @@
+"""Opening databases as users type them: races on a new file, paths that must not be created,
+URL forms, drivers, and passwords kept out of messages."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from storage.engine import DatabaseError, make_engine, normalize_url, redact, redact_text
+from storage.migrate import SchemaError, head_revision
+from storage.schema import open_database
+from tests.storage.conftest import NO_PG, PG_URL
+
+ROOT = Path(__file__).resolve().parents[2]
+
+_OPENER = """
+import sys, time
+t = float(sys.argv[2])
+while time.time() < t:
+    time.sleep(0.001)
+from storage.schema import open_database
+open_database(sys.argv[1])
+print("ok")
+"""
+
+
+def test_processes_opening_a_new_database_at_once_all_succeed(tmp_path):
+    # Six processes released at the same instant onto a database that does not exist yet.
+    for attempt in range(3):
+        db = tmp_path / f"race{attempt}.db"
+        start = time.time() + 3.0  # after every interpreter has imported sqlalchemy
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-c", _OPENER, f"sqlite:///{db}", str(start)],
+                cwd=ROOT,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )  # fmt: skip
+            for _ in range(6)
+        ]
+        results = [p.communicate(timeout=60) for p in procs]
+        failed = [err for (out, err), p in zip(results, procs, strict=True) if p.returncode]
+        assert not failed, f"attempt {attempt}: {len(failed)} of 6 failed: {failed[0][-500:]}"
+        engine = make_engine(f"sqlite:///{db}", create=False)
+        from storage.migrate import current_revision
+
+        assert current_revision(engine) == head_revision()
+
+
+def test_reading_never_creates_a_database(tmp_path):
+    missing = tmp_path / "no" / "such" / "dir" / "x.db"
+    with pytest.raises(DatabaseError, match="does not exist"):
+        open_database(f"sqlite:///{missing}", create=False)
+    assert not (tmp_path / "no").exists()
+    empty = tmp_path / "empty.db"
+    empty.touch()
+    with pytest.raises(SchemaError, match="no HiL-OBC schema"):
+        open_database(str(empty), create=False)
+
+
+def test_uri_form_makes_no_stray_directory(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    open_database(str(tmp_path / "real.db")).dispose()
+    e = open_database(f"sqlite:///file:{tmp_path / 'real.db'}?mode=ro&uri=true", create=False)
+    e.dispose()
+    with pytest.raises(DatabaseError, match="does not exist"):
+        make_engine("sqlite:///file:sub/none.db?mode=ro&uri=true", create=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["real.db", "real.db-shm", "real.db-wal"]
+
+
+def test_a_plain_path_is_sqlite(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert normalize_url("data/x.db") == "sqlite:///data/x.db"
+    open_database("data/x.db").dispose()
+    assert (tmp_path / "data" / "x.db").is_file()
+    with pytest.raises(DatabaseError, match="empty"):
+        normalize_url("  ")
+
+
+def test_passwords_are_redacted():
+    url = "postgresql://lab:s3cr%40t@db.example:5432/hilobc"
+    assert "s3cr" not in redact(url) and "***" in redact(url)
+    msg = redact_text("connection to postgresql://lab:s3cr%40t@db.example failed for s3cr@t", url)
+    assert "s3cr" not in msg
+    with pytest.raises(DatabaseError) as e:
+        open_database("postgresql://lab:s3cret@127.0.0.1:1/none")
+    assert "s3cret" not in str(e.value) and "127.0.0.1" in str(e.value)
+
+
+def test_a_missing_driver_is_one_clear_message():
+    with pytest.raises(DatabaseError, match="psycopg 3"):
+        make_engine("postgresql+pg8000://u@127.0.0.1/x")
+
+
+@pytest.mark.skipif(not PG_URL, reason=NO_PG)
+def test_plain_postgresql_url_works_against_the_real_server():
+    from sqlalchemy import make_url
+
+    u = make_url(PG_URL)
+    plain = u.set(drivername="postgresql").render_as_string(hide_password=False)
+    assert plain.startswith("postgresql://")
+    e = make_engine(plain)
+    assert e.dialect.driver == "psycopg"
+    with e.connect() as c:
+        assert c.exec_driver_sql("select 1").scalar() == 1
+    e.dispose()
+
+
+def test_env_pg_url_is_the_plain_form():
+    # CI exports the URL as users write it (.ci/pg.sh); the driver suffix must not be needed.
+    if PG_URL:
+        assert PG_URL.startswith("postgresql://"), PG_URL
+    assert "psycopg2" not in (ROOT / ".ci" / "pg.sh").read_text()
+    assert os.path.exists(ROOT / ".ci" / "pg.sh")
