@@ -12,8 +12,18 @@ Quantities (all SI units):
 * desired speed ``v*(s)`` [m/s]: the lane speed limit, capped so that lateral acceleration on
   curves stays below :data:`A_LAT_MAX`, and smoothed backwards so the ego can brake into
   curves at :data:`B_PLAN` (it ignores traffic and lights; the world adds those);
-* distance to the nearest obstacle along a trajectory [m]: the bumper-to-bumper distance along
-  the trajectory to the first vehicle whose footprint enters a corridor of the ego's width.
+* **clearance** of a trajectory [m] (:func:`min_clearance`): over a 4 s horizon, the smallest
+  bumper-to-bumper gap between the ego moving along the trajectory and any vehicle (predicted
+  at constant velocity) that overlaps the ego's width in the ego's frame at that moment. Two
+  trajectories are compared (the takeover trigger's obstacle term, eq. 3):
+
+  - the **desired trajectory** (:func:`desired_trajectory`) follows the planned path with the
+    plan's speed profile *and* stops for traffic and lights: IDM toward the desired speed,
+    behind the nearest vehicle on the path, with a standstill gap of :data:`DESIRED_GAP`. It
+    keeps its clearance;
+  - the **current trajectory** (:func:`current_trajectory`) continues the present motion:
+    constant yaw rate and constant acceleration (CTRA; speed never below 0). Heading into a
+    stopped car, its clearance falls to zero while the desired one stays at the standstill gap.
 """
 
 from __future__ import annotations
@@ -205,48 +215,135 @@ def _has_lane(net: RoadNetwork, road: tuple[str, str], lane_id: int) -> bool:
     return lane_id < len(net.graph[road[0]][road[1]])
 
 
-def nearest_obstacle_along(
-    traj: np.ndarray,
-    traj_s: np.ndarray,
-    obstacles: np.ndarray,
-    corridor: float = VEHICLE_WIDTH,
-) -> float:
-    """Bumper-to-bumper distance [m] along a trajectory (points ``traj`` at arc lengths
-    ``traj_s``, starting at the ego's centre) to the first obstacle centre within
-    ``corridor`` of it laterally; ``inf`` if none. Obstacles are (N, 2) world centres."""
-    if len(obstacles) == 0 or len(traj) == 0:
-        return math.inf
-    d = np.linalg.norm(obstacles[:, None, :] - traj[None, :, :], axis=2)  # (N, M)
-    hits = d < corridor
-    if not hits.any():
-        return math.inf
-    first = np.where(hits.any(axis=1), hits.argmax(axis=1), -1)
-    along = traj_s[first[first >= 0]] - traj_s[0]
-    return float(max(0.0, along.min() - VEHICLE_LENGTH))
+HORIZON_S = 4.0
+"""Prediction horizon of both trajectories [s]."""
+HORIZON_DT = 0.2
+"""Time step of the predictions [s]."""
+CLEARANCE_CAP = 10.0
+"""Clearances are clipped to this [m]: beyond it nothing is near."""
+DESIRED_GAP = 4.0
+"""Standstill gap the desired trajectory keeps behind a stopped vehicle [m]."""
 
 
-def constant_turn_trajectory(
-    x: float,
-    y: float,
-    heading: float,
-    speed: float,
-    yaw_rate: float,
-    horizon_s: float = 4.0,
-    min_length: float = 20.0,
+def idm(
+    v: float, v0: float, gap: float | None, v_lead: float, a_max: float = 2.5, b: float = 3.0,
+    s0: float = 2.5,
+) -> float:  # fmt: skip
+    """IDM acceleration [m/s^2] (T = 1.2 s, standstill gap ``s0``, delta = 4)."""
+    v0 = max(v0, 0.1)
+    acc = a_max * (1.0 - (max(v, 0.0) / v0) ** 4)
+    if gap is not None:
+        s_star = s0 + v * 1.2 + v * (v - v_lead) / (2 * math.sqrt(a_max * b))
+        acc -= a_max * (max(s_star, 0.0) / max(gap, 0.1)) ** 2
+    return acc
+
+
+def horizon_times() -> np.ndarray:
+    return np.arange(0.0, HORIZON_S + 1e-9, HORIZON_DT)
+
+
+def current_trajectory(
+    x: float, y: float, heading: float, speed: float, accel: float, yaw_rate: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The ego's current trajectory: constant speed and yaw rate over ``horizon_s`` seconds (at
-    least ``min_length`` metres, so a stopped ego still looks ahead), sampled every metre.
-    Returns points and arc lengths."""
-    v = max(speed, 1e-3)
-    length = max(v * horizon_s, min_length)
-    d = np.arange(0.0, length + 1e-9, 1.0)
-    k = yaw_rate / v  # path curvature [1/m]
-    h = heading + k * d
-    if abs(k) < 1e-5:
-        px = x + d * math.cos(heading)
-        py = y + d * math.sin(heading)
+    """The present motion continued (CTRA): points (K, 2) and headings (K,) at
+    :func:`horizon_times`. The yaw rate is applied as a curvature, so a stopped car does not
+    turn on the spot."""
+    t = horizon_times()
+    a = float(np.clip(accel, -8.0, 4.0))
+    # Distance travelled, with the speed floored at 0 (braking to a stop, then standing).
+    t_stop = -speed / a if a < 0 else math.inf
+    tt = np.minimum(t, t_stop)
+    dist = speed * tt + 0.5 * a * tt * tt
+    k = yaw_rate / max(speed, 1.0)  # curvature [1/m]
+    h = heading + k * dist
+    pts = np.empty((len(t), 2))
+    if abs(k) < 1e-6:
+        pts[:, 0] = x + dist * math.cos(heading)
+        pts[:, 1] = y + dist * math.sin(heading)
     else:
-        R = 1.0 / k
-        px = x + R * (np.sin(h) - math.sin(heading))
-        py = y - R * (np.cos(h) - math.cos(heading))
-    return np.stack([px, py], axis=1), d
+        pts[:, 0] = x + (np.sin(h) - math.sin(heading)) / k
+        pts[:, 1] = y - (np.cos(h) - math.cos(heading)) / k
+    return pts, h
+
+
+def path_leader(
+    plan: RoutePlan, s: float, obstacles: np.ndarray, velocities: np.ndarray, horizon: float = 80.0
+) -> tuple[float | None, float]:
+    """Arc length [m] of the rear bumper of the nearest vehicle on the path ahead of ``s``
+    (its centre within the ego's width of the path) and its speed along the path [m/s]."""
+    if len(obstacles) == 0:
+        return None, 0.0
+    pts, ss = plan.samples_ahead(s, horizon)
+    if len(pts) < 2:
+        return None, 0.0
+    d = np.linalg.norm(obstacles[:, None, :] - pts[None, :, :], axis=2)  # (N, M)
+    k = d.argmin(axis=1)
+    on = d[np.arange(len(obstacles)), k] < VEHICLE_WIDTH
+    if not on.any():
+        return None, 0.0
+    idx = np.where(on)[0]
+    j = idx[np.argmin(ss[k[idx]])]
+    h = plan.heading[plan.index(ss[k[j]])]
+    v_along = float(velocities[j] @ np.array([math.cos(h), math.sin(h)]))
+    return float(ss[k[j]] - VEHICLE_LENGTH / 2), v_along
+
+
+def desired_trajectory(
+    plan: RoutePlan,
+    s: float,
+    speed: float,
+    desired_speed: float,
+    leader: tuple[float | None, float],
+    stop_at: float | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The plan's trajectory from arc length ``s``: along the path, IDM toward the desired speed
+    (``desired_speed`` now, the profile ahead), behind ``leader`` (rear-bumper arc length and
+    path speed, from :func:`path_leader`) and stopping at ``stop_at`` (a stop line's arc length)
+    with :data:`DESIRED_GAP`. Points (K, 2) and headings (K,) at :func:`horizon_times`."""
+    t = horizon_times()
+    s_lead, v_lead = leader
+    ss = np.empty(len(t))
+    cur_s, v = s, max(speed, 0.0)
+    front = VEHICLE_LENGTH / 2
+    for i in range(len(t)):
+        ss[i] = cur_s
+        if i == len(t) - 1:
+            break
+        v0 = min(desired_speed, plan.desired_speed(cur_s)) if i else desired_speed
+        gap, vl = None, 0.0
+        if s_lead is not None:
+            gap, vl = s_lead + v_lead * t[i] - (cur_s + front), v_lead
+        if stop_at is not None and (gap is None or stop_at - (cur_s + front) < gap):
+            gap, vl = stop_at - (cur_s + front) + DESIRED_GAP - 1.0, 0.0
+        a = idm(v, max(v0, 0.5), None if gap is None else max(gap, 0.05), vl, s0=DESIRED_GAP)
+        v_next = max(v + a * HORIZON_DT, 0.0)
+        cur_s += 0.5 * (v + v_next) * HORIZON_DT
+        v = v_next
+    idx = np.clip(np.searchsorted(plan.s, ss, side="right") - 1, 0, len(plan.s) - 1)
+    nxt = np.minimum(idx + 1, len(plan.s) - 1)
+    seg = np.maximum(plan.s[nxt] - plan.s[idx], 1e-9)
+    w = np.clip((np.clip(ss, 0, plan.length) - plan.s[idx]) / seg, 0.0, 1.0)[:, None]
+    pts = (1 - w) * plan.points[idx] + w * plan.points[nxt]
+    return pts, plan.heading[idx]
+
+
+def min_clearance(
+    pts: np.ndarray, headings: np.ndarray, obstacles: np.ndarray, velocities: np.ndarray
+) -> float:
+    """Smallest bumper-to-bumper gap [m] over the horizon between the ego following
+    ``pts``/``headings`` and the obstacles (centres (N, 2), velocities (N, 2), predicted at
+    constant velocity) that overlap the ego's width in its frame; 0 means contact. Clipped to
+    :data:`CLEARANCE_CAP`."""
+    if len(obstacles) == 0:
+        return CLEARANCE_CAP
+    t = horizon_times()[: len(pts)]
+    o = obstacles[:, None, :] + velocities[:, None, :] * t[None, :, None]  # (N, K, 2)
+    rel = o - pts[None, :, :]
+    c, s_ = np.cos(headings)[None, :], np.sin(headings)[None, :]
+    dx = rel[..., 0] * c + rel[..., 1] * s_
+    dy = -rel[..., 0] * s_ + rel[..., 1] * c
+    relevant = (np.abs(dy) < VEHICLE_WIDTH) & (dx > -VEHICLE_LENGTH)
+    if not relevant.any():
+        return CLEARANCE_CAP
+    gap = np.maximum(np.abs(dx[relevant]) - VEHICLE_LENGTH, 0.0)
+    return float(min(gap.min(), CLEARANCE_CAP))

@@ -6,7 +6,9 @@ cameras and the map would judge the scene) and intervenes:
 
 * **when**: the trigger T exceeds its threshold, or it foresees an infraction: a red light it
   will not stop for, a manoeuvre being missed (the car is leaving the planned path), or a
-  collision (an obstacle on the current trajectory closer than a 1.5 s + 4 m margin);
+  collision (the current trajectory's clearance over the 4 s horizon falls below 1 m while the
+  desired trajectory's stays at least 2 m larger; the same clearances as the trigger, so a
+  stopped car on the planned lane is seen as well as one off it);
 * **after** its reaction time (experienced ~0.3 s, inexperienced ~0.8 s);
 * **how**: a *prompt* (a high-level command executed by the command-following controller) when a
   manoeuvre instruction is about to be missed and there is still room to make it, otherwise
@@ -27,11 +29,14 @@ import numpy as np
 from sim.agents.controller import BRANCH_COMMANDS, CommandController
 from sim.agents.expert import ExpertAgent
 from sim.control import Action
+from sim.plan import CLEARANCE_CAP
 from sim.routes import BuiltRoute
 from sim.trigger import TriggerValue
 from sim.world import Observation
 
 BUDGETS = (0, 1500, 3000, 4500, None)
+COLLISION_CLEARANCE = 1.0
+"""A collision is foreseen when the current trajectory's clearance falls below this [m]."""
 
 
 @dataclass(frozen=True)
@@ -53,6 +58,18 @@ PROFILES = {
     "experienced": SupervisorProfile("experienced", 0.3, 0.6, 0.02, 0.03, 0.6),
     "inexperienced": SupervisorProfile("inexperienced", 0.8, 0.9, 0.08, 0.10, 1.8),
 }
+
+
+@dataclass(frozen=True)
+class SupervisorEvent:
+    """What the supervisor noticed or did, and when (for tests and logs)."""
+
+    time: float
+    """Simulation time [s]."""
+    kind: str
+    """'concern' (it noticed something), 'takeover' or 'release'."""
+    detail: str
+    """The concern ('trigger', 'collision', 'red_light', ...), the mode, or why it released."""
 
 
 @dataclass(frozen=True)
@@ -102,6 +119,7 @@ class SimulatedSupervisor:
         self._concern_since: float | None = None
         self._resolved_since: float | None = None
         self._active_since = 0.0
+        self.events: list[SupervisorEvent] = []
 
     # -- judgement ---------------------------------------------------------------------
 
@@ -116,9 +134,16 @@ class SimulatedSupervisor:
                 return "red_light"
         if abs(q.e_path) > 1.8 or abs(q.heading_error) > 0.5 and v > 2.0:
             return "off_route"
-        if q.d < 1.5 * v + 4.0 and q.d < q.d_min - 3.0:
+        # The present motion makes contact within the horizon while the plan's trajectory keeps
+        # its distance (sim/plan.py): on the planned lane or off it.
+        if q.d < COLLISION_CLEARANCE and q.d_min - q.d >= 2.0:
             return "collision"
-        if w is not None and w.ego.speed < 0.2 and q.desired_speed > 3.0 and q.d > 10.0:
+        if (
+            w is not None
+            and w.ego.speed < 0.2
+            and q.desired_speed > 3.0
+            and q.d_min >= CLEARANCE_CAP
+        ):
             return "stalled"
         return None
 
@@ -149,7 +174,9 @@ class SimulatedSupervisor:
                 return None
             if self._concern_since is None:
                 self._concern_since = t
-            if t - self._concern_since < p.reaction_s:
+                self.events.append(SupervisorEvent(t, "concern", concern))
+            # A frame is 1/15 s: the takeover lands on the first frame at least reaction_s later.
+            if t - self._concern_since < p.reaction_s - 1e-9:
                 return None
             cmd = (
                 self._pending_manoeuvre(obs)
@@ -165,6 +192,7 @@ class SimulatedSupervisor:
                 self._mode, self._prompt = "manual", None
             self._active_since = t
             self._resolved_since = None
+            self.events.append(SupervisorEvent(t, "takeover", self._mode))
         # Intervening: act, then decide whether to release.
         if self._mode == "prompt":
             m = obs.motion
@@ -195,10 +223,18 @@ class SimulatedSupervisor:
             self.active = None
             self._mode = None
             self._concern_since = None
+            self.events.append(SupervisorEvent(t, "release", "resolved" if resolved else "done"))
             return None
         self.active = iv
         self.frames_used += 1
         return iv
 
 
-__all__ = ["BUDGETS", "PROFILES", "Intervention", "SimulatedSupervisor", "make_supervisor"]
+__all__ = [
+    "BUDGETS",
+    "PROFILES",
+    "Intervention",
+    "SimulatedSupervisor",
+    "SupervisorEvent",
+    "make_supervisor",
+]

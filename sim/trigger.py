@@ -4,11 +4,19 @@
 
 Every term comes from the world's route-plan quantities (:class:`sim.world.PlanQuantities`):
 
-* ``d_min``: distance to the nearest obstacle along the *desired* trajectory, and ``d`` along the
-  *current* one (constant speed and yaw rate, 4 s). Both are clipped to :data:`D_HORIZON` (60 m,
-  also standing in for "no obstacle") and expressed in units of :data:`D_SCALE` (10 m), so the
-  obstacle term is ReLU(d_min - d) / 10 m: it grows when the current motion heads into something
-  sooner than the plan would (a collision course, a missed stop behind traffic).
+* ``d_min`` and ``d``: the distance to the nearest obstacle kept by the *desired* and by the
+  *current* trajectory, read as each trajectory's **minimum clearance over a 4 s horizon**
+  (:func:`sim.plan.min_clearance`; vehicles predicted at constant velocity). The desired
+  trajectory follows the plan's path and speed profile and stops for traffic and red lights
+  (IDM, standstill gap 4 m), so it keeps its clearance; the current one continues the present
+  motion (constant yaw rate and acceleration). Heading into a stopped car, on the planned lane
+  or off it, ``d`` falls to 0 while ``d_min`` stays >= 4 m, so ReLU(d_min - d) grows exactly
+  when a collision is coming. (The older reading, distances *along* each path to where the
+  obstacle sits, is equal for both when the obstacle is on the plan: T stayed at 0.26 while
+  greedy drove into a stopped car on its planned lane.) Both are clipped to
+  :data:`D_HORIZON` (10 m: nothing nearer matters more than that) and expressed in units of
+  :data:`D_SCALE` (1 m), so an imminent collision alone (a deficit of >= 3 m) crosses the
+  threshold: 0.2 x 4 m / 1 m = 0.8 > 0.6.
 * ``e_path``: the path-tracking error (lateral offset from the desired path) in units of
   :data:`E_SCALE` (2 m, half a lane width): a missed turn or exit makes it grow quickly.
 * ``cos(s, s_hat)``: cosine similarity of the current and desired driving states, each a vector
@@ -26,8 +34,10 @@ import math
 from dataclasses import dataclass
 
 W_OBSTACLE, W_PATH, W_STATE = 0.2, 0.4, 0.4
-D_HORIZON = 60.0
-D_SCALE = 10.0
+D_HORIZON = 10.0
+"""Clearances are clipped to this [m] (``sim.plan.CLEARANCE_CAP``)."""
+D_SCALE = 1.0
+"""Unit of the obstacle term [m]."""
 E_SCALE = 2.0
 STATE_BIAS = 5.0
 DEFAULT_THRESHOLD = 0.6

@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.control import Action, to_dynamics
-from sim.plan import constant_turn_trajectory, nearest_obstacle_along
+from sim.plan import current_trajectory, desired_trajectory, min_clearance, path_leader
 from sim.routes import BuiltRoute, Instruction, get_route
 from sim.scoring import LAYOUT_MARGIN, RouteScore, Scorer
 from sim.traffic import BackgroundVehicle, EgoVehicle, TrafficManager, TrafficRoad
@@ -64,6 +64,10 @@ class MotionState:
         return np.array([getattr(self, f) for f in MOTION_FIELDS], dtype=np.float32)
 
 
+YAW_TAU = 0.4
+"""Time constant [s] of the yaw rate the current trajectory is predicted with."""
+
+
 @dataclass(frozen=True)
 class PlanQuantities:
     """Route-plan quantities at one step, for the takeover trigger and the agents."""
@@ -81,10 +85,11 @@ class PlanQuantities:
     """Desired speed now [m/s]: the plan profile, reduced to stop at a red (or stoppable yellow)
     light on the route."""
     d_min: float
-    """Distance to the nearest obstacle along the desired trajectory [m] (inf if none in 60 m)."""
+    """Minimum clearance over the 4 s horizon along the *desired* trajectory (the plan's path
+    and speed, stopping for traffic and lights) [m], clipped to 10 m (``sim.plan``)."""
     d: float
-    """Distance to the nearest obstacle along the current trajectory (constant speed and yaw
-    rate, 4 s, at least 20 m) [m] (inf if none)."""
+    """Minimum clearance over the horizon along the *current* trajectory (constant yaw rate and
+    acceleration) [m], clipped to 10 m; 0 = the present motion runs into something."""
     light_ahead: str | None
     """State of the next traffic light on the route within 80 m, if any."""
     light_distance: float
@@ -184,6 +189,7 @@ class World:
         self._prev_heading = self.ego.heading
         self._prev_speed = self.ego.speed
         self._accel = 0.0
+        self._yaw_smooth = 0.0
         self._approach: tuple[tuple[str, str], float] | None = None
         self._layout_armed = True
         self._stop_lines = self._route_stop_lines()
@@ -344,20 +350,32 @@ class World:
         yaw_rate = wrap(ego.heading - self._prev_heading) / self.dt
         self._accel = (ego.speed - self._prev_speed) / self.dt if self.frame > 0 else 0.0
         self._prev_heading, self._prev_speed = ego.heading, ego.speed
+        # The current trajectory bends with a low-passed yaw rate (time constant YAW_TAU): per
+        # frame steering jitter would swing its end, 60 m out, by metres.
+        alpha = min(1.0, self.dt / YAW_TAU) if self.frame > 0 else 1.0
+        self._yaw_smooth += alpha * (yaw_rate - self._yaw_smooth)
         v_des = p.speed
         light, d_light, _ = self.next_light()
+        stop_at = None
         if light in ("red", "yellow"):
             stop_gap = d_light - 3.0
             can_stop = light == "red" or stop_gap > ego.speed**2 / (2 * 4.0)
             if can_stop:
                 v_des = min(v_des, math.sqrt(2 * 2.5 * max(stop_gap, 0.0)))
-        obstacles = self.obstacle_positions(100.0)
-        path_pts, path_s = plan.samples_ahead(self._s, 60.0)
-        d_min = nearest_obstacle_along(path_pts, path_s, obstacles)
-        traj, traj_s = constant_turn_trajectory(
-            float(ego.position[0]), float(ego.position[1]), ego.heading, ego.speed, yaw_rate
-        )
-        d_cur = nearest_obstacle_along(traj, traj_s, obstacles)
+                stop_at = self._s + d_light
+        # Eq. 3's obstacle distances: the minimum clearance over the horizon along the desired
+        # trajectory (which stops for traffic and lights) and along the current one (sim/plan.py).
+        obstacles, velocities = self.obstacle_states(100.0)
+        desired = desired_trajectory(
+            plan, self._s, ego.speed, v_des, path_leader(plan, self._s, obstacles, velocities),
+            stop_at,
+        )  # fmt: skip
+        current = current_trajectory(
+            float(ego.position[0]), float(ego.position[1]), ego.heading, ego.speed,
+            self._accel, self._yaw_smooth,
+        )  # fmt: skip
+        d_min = min_clearance(*desired, obstacles, velocities)
+        d_cur = min_clearance(*current, obstacles, velocities)
         self.plan_q = PlanQuantities(
             s=self._s,
             e_path=lateral,
@@ -388,13 +406,16 @@ class World:
         )
         self.motion_history.append(self.motion)
 
-    def obstacle_positions(self, radius: float) -> np.ndarray:
-        """World centres (N, 2) of background vehicles within ``radius`` of the ego."""
-        vs = [v.position for v in self.road.vehicles if v is not self.ego]
+    def obstacle_states(self, radius: float) -> tuple[np.ndarray, np.ndarray]:
+        """World centres (N, 2) and velocities (N, 2) [m/s] of background vehicles within
+        ``radius`` of the ego."""
+        vs = [v for v in self.road.vehicles if v is not self.ego]
         if not vs:
-            return np.zeros((0, 2))
-        P = np.asarray(vs)
-        return P[np.sum((P - self.ego.position) ** 2, axis=1) < radius * radius]
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        P = np.asarray([v.position for v in vs], dtype=np.float64)
+        V = np.asarray([[v.speed * math.cos(v.heading), v.speed * math.sin(v.heading)] for v in vs])
+        near = np.sum((P - self.ego.position) ** 2, axis=1) < radius * radius
+        return P[near], V[near]
 
     @property
     def instruction(self) -> Instruction:

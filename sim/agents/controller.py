@@ -26,11 +26,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.agents.expert import HALF_WB, accel_to_action, idm, pursuit_steer
+from sim.agents.expert import HALF_WB, accel_to_action, pursuit_steer
 from sim.control import Action
 from sim.network import LaneGrid, LaneIndex
 from sim.perception import Perception
-from sim.plan import A_LAT_MAX
+from sim.plan import A_LAT_MAX, idm
 from sim.routes import BuiltRoute
 from sim.world import wrap
 

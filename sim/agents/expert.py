@@ -22,6 +22,7 @@ import numpy as np
 
 from sim.agents.base import register
 from sim.control import BRAKE_DECEL, STEER_MAX_RAD, THROTTLE_ACCEL, Action
+from sim.plan import idm
 from sim.routes import BuiltRoute
 from sim.traffic import ring_busy
 from sim.world import Observation, World, wrap
@@ -38,18 +39,6 @@ def pursuit_steer(ex: float, ey: float, heading: float, tx: float, ty: float) ->
     beta = math.asin(float(np.clip(kappa * HALF_WB, -0.99, 0.99)))
     delta = math.atan(2.0 * math.tan(beta))
     return float(np.clip(delta / STEER_MAX_RAD, -1.0, 1.0))
-
-
-def idm(
-    v: float, v0: float, gap: float | None, v_lead: float, a_max: float = 2.5, b: float = 3.0
-) -> float:
-    """IDM acceleration [m/s^2] (T = 1.2 s, s0 = 2.5 m, delta = 4)."""
-    v0 = max(v0, 0.1)
-    acc = a_max * (1.0 - (max(v, 0.0) / v0) ** 4)
-    if gap is not None:
-        s_star = 2.5 + v * 1.2 + v * (v - v_lead) / (2 * math.sqrt(a_max * b))
-        acc -= a_max * (max(s_star, 0.0) / max(gap, 0.1)) ** 2
-    return acc
 
 
 def accel_to_action(steer: float, accel: float) -> Action:

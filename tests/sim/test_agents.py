@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from sim.agents import make_agent, registered_agents
@@ -81,13 +82,33 @@ def test_experienced_supervisor_rescues_the_weak_agent(rid):
     assert kinds & {"manual", "prompt"}
 
 
-def test_reaction_time_and_release():
-    res, frames = _interventions("tiny-02", "weak", make_supervisor("inexperienced"))
-    iv = [f for f in frames if f.intervention != "none"]
-    assert iv, "expected an intervention"
-    # It hands control back: not every frame after the first intervention is intervened.
-    after = frames[frames.index(iv[0]) :]
-    assert any(f.intervention == "none" for f in after) or res.completed
+@pytest.mark.parametrize(("profile", "frames"), [("experienced", 5), ("inexperienced", 12)])
+def test_reaction_time_and_release(profile, frames):
+    """Each takeover lands ``reaction_s`` (0.3 / 0.8 s = 5 / 12 frames at 15 Hz) after the
+    concern that caused it; control returns once the situation stays resolved for
+    ``release_s``, and the agent then drives again."""
+    sup = make_supervisor(profile)
+    res, recs = _interventions("short-07", "weak", sup)
+    ev = sup.events
+    takeovers = [i for i, e in enumerate(ev) if e.kind == "takeover"]
+    releases = [e for e in ev if e.kind == "release"]
+    assert takeovers and releases, ev
+    for i in takeovers:
+        concern = next(e for e in reversed(ev[:i]) if e.kind == "concern")
+        assert round((ev[i].time - concern.time) * 15) == frames, (concern, ev[i])
+    # The first intervened frame is the one the first takeover names.
+    first_iv = next(r for r in recs if r.intervention != "none")
+    assert first_iv.time == pytest.approx(ev[takeovers[0]].time)
+    by_time = {round(r.time, 4): k for k, r in enumerate(recs)}
+    hold = round(sup.profile.release_s * 15)
+    for rel in releases:
+        k = by_time[round(rel.time, 4)]
+        assert recs[k].intervention == "none"  # the agent drives the release frame
+        # The last release_s before it were intervened and resolved (T under half the threshold).
+        before = recs[k - hold : k]
+        assert all(r.intervention != "none" for r in before)
+        assert all(0.5 * sup.profile.threshold > r.trigger.T for r in before)
+    assert sum(r.intervention == "none" for r in recs[by_time[round(releases[0].time, 4)] :]) > 15
 
 
 def test_budget_caps_intervention_frames():
@@ -95,3 +116,47 @@ def test_budget_caps_intervention_frames():
     assert none.intervention_frames == []
     capped = run_route("short-07", "weak", supervisor=make_supervisor("experienced", budget=20))
     assert 0 < len(capped.intervention_frames) <= 20
+
+
+class _ConstPolicy:
+    """A learned policy that always proposes ``action`` with takeover probability ``p_to``."""
+
+    def __init__(self, action: Action, p_to: float) -> None:
+        self.action, self.p_to, self.resets, self.calls = action, p_to, 0, 0
+
+    def reset(self) -> None:
+        self.resets += 1
+
+    def act(self, observation):  # noqa: ANN001, ANN201
+        assert observation.cameras is not None and observation.privileged is None
+        self.calls += 1
+        return self.action, self.p_to, 0.25
+
+
+@pytest.mark.parametrize("p_to", [0.0, 0.3, 1.0])
+def test_run_episode_arbitrates_base_and_policy_by_eq4(p_to):
+    pol = _ConstPolicy(Action(-0.4, 0.0, 0.8), p_to)
+    recs = []
+    gen = run_episode("tiny-03", "greedy", policy=pol, max_steps=40)
+    res = drive_all(gen, recs)
+    assert pol.resets == 1 and pol.calls == len(recs) == res.steps == 40
+    for r in recs:
+        assert r.p_to == p_to and r.uncertainty == 0.25
+        want = blend(pol.action, r.a_base, p_to)
+        assert np.allclose(r.a_exec.as_array(), want.as_array(), atol=1e-6)
+    if p_to == 1.0:  # MOBC alone: it brakes hard, so the car slows whatever greedy wants
+        assert recs[-1].observation.motion.speed < recs[0].observation.motion.speed
+
+
+def test_a_supervisor_overrides_both_base_and_policy():
+    pol = _ConstPolicy(Action(0.0, 1.0, 0.0), 1.0)
+    recs = []
+    drive_all(
+        run_episode("tiny-02", "weak", supervisor=make_supervisor("experienced"), policy=pol), recs
+    )
+    iv = [r for r in recs if r.intervention != "none"]
+    assert iv and all(r.a_exec == r.a_human for r in iv)
+
+
+def drive_all(gen, recs):  # noqa: ANN001, ANN201
+    return drive(gen, recs.append)

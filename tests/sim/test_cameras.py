@@ -1,7 +1,5 @@
 """Camera render tests: frames are non-blank, deterministic and geometrically right."""
 
-import math
-
 import numpy as np
 import pytest
 
@@ -127,31 +125,24 @@ def test_frames_are_deterministic_for_a_seed():
         assert np.array_equal(x, y)
 
 
+def _frame_in(cond_name: str, rid: str = "tiny-02", empty: bool = True) -> np.ndarray:
+    """The middle view of ``rid``'s first frame under another weather condition."""
+    from sim.conditions import condition_by_name
+    from sim.routes import BuiltRoute
+
+    base = get_route(rid)
+    spec = base.spec.__class__(**{**base.spec.__dict__, "condition": condition_by_name(cond_name)})
+    r = BuiltRoute(
+        spec, base.builder, base.legs, base.manoeuvres, base.plan, base.instructions, base.scenarios
+    )
+    return World(r, config=EMPTY if empty else None).render().middle
+
+
 @pytest.mark.parametrize(
     ("bright", "dark"), [("ClearNoon", "ClearNight"), ("ClearNoon", "HardRainNight")]
 )
 def test_daylight_and_weather_change_the_look(bright, dark):
-    from sim.conditions import condition_by_name
-    from sim.routes import BuiltRoute
-
-    base = get_route("tiny-02")
-
-    def frame(cond_name: str) -> np.ndarray:
-        spec = base.spec.__class__(
-            **{**base.spec.__dict__, "condition": condition_by_name(cond_name)}
-        )
-        r = BuiltRoute(
-            spec,
-            base.builder,
-            base.legs,
-            base.manoeuvres,
-            base.plan,
-            base.instructions,
-            base.scenarios,
-        )
-        w = World(r, config=EMPTY)
-        return w.render().middle
-
+    frame = _frame_in
     a, b = frame(bright), frame(dark)
     assert a.mean() > b.mean() + 40  # night is darker
     if "Rain" in dark:
@@ -163,13 +154,28 @@ def test_fog_fades_distant_ground_toward_the_fog_colour():
     from sim.cameras import look_for
     from sim.conditions import condition_by_name
 
-    look = look_for(condition_by_name("HardRainNoon"))
+    foggy = "HardRainNoon"
+    look = look_for(condition_by_name(foggy))
     assert look.fog_density > look_for(condition_by_name("ClearNoon")).fog_density
-    r = CameraRenderer(get_route("tiny-02"))
-    cam = r.cams[1]
-    # Depth grows toward the horizon: the row just under it is farther than the bottom row.
-    assert cam.row_depth[cam.v0] > 10 * cam.row_depth[-1]
-    assert math.isfinite(cam.row_depth[-1])
+    cam = CameraRenderer(get_route("tiny-02")).cams[1]
+    fog_col = np.array(look.fog, np.float32)
+
+    def to_fog(img: np.ndarray, rows: slice) -> float:
+        # Mean colour distance to the fog colour over ground rows (rain streaks are thin:
+        # the median per row resists them).
+        px = img[rows].astype(np.float32)
+        return float(np.median(np.linalg.norm(px - fog_col, axis=2)))
+
+    far = slice(cam.v0 + 1, cam.v0 + 4)  # just under the horizon: hundreds of metres away
+    near = slice(-6, None)  # the bottom rows: a few metres ahead
+    fogged = _frame_in(foggy)
+    clear = _frame_in("ClearNoon")
+    # Under fog the distant ground has nearly become the fog colour, the near ground has not.
+    assert to_fog(fogged, far) < 0.5 * to_fog(fogged, near)
+    # And it is fog, not the scene: in clear weather distant ground keeps its contrast.
+    assert to_fog(fogged, far) / to_fog(fogged, near) < 0.5 * to_fog(clear, far) / to_fog(
+        clear, near
+    )
 
 
 def test_camera_config_is_validated():

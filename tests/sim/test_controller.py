@@ -4,8 +4,9 @@ import numpy as np
 import pytest
 
 from sim.agents.controller import CommandController
+from sim.control import Action
 from sim.world import World, observe
-from tests.sim.helpers import EMPTY, route_of
+from tests.sim.helpers import EMPTY, place_ego, route_of
 
 
 def _route(kind, **want):
@@ -26,20 +27,35 @@ def _cmd(w, ctrl, cmd):
     return ctrl.command(cmd, ctrl.lane_of(m.x, m.y, m.heading), (m.x, m.y))
 
 
-def test_lane_change_left_is_done_and_impossible_at_the_edge():
+@pytest.mark.parametrize(("cmd", "to"), [("change_lane_left", 0), ("change_lane_right", 2)])
+def test_lane_changes_from_the_middle_lane_are_done(cmd, to):
     r = _route("highway")
     w = World(r, config=EMPTY)
+    road = w.ego.lane_index[:2]
+    assert len(w.road.network.graph[road[0]][road[1]]) == 3, "a 3-lane highway"
+    place_ego(w, (*road, 1), 5.0, speed=10.0)
+    w.step(Action(0.0, 0.3, 0.0))  # refresh the motion state at the new place
     ctrl = CommandController(r)
-    start = w.ego.lane_index[2]
-    if start == 0:
-        st = _cmd(w, ctrl, "change_lane_left")
-        assert st.status == "impossible" and "no lane to the left" in st.message
-        return
-    st = _cmd(w, ctrl, "change_lane_left")
-    assert st.status == "active"
-    _drive(w, ctrl, 150, until=lambda w: st.status == "done")
+    st = _cmd(w, ctrl, cmd)
+    assert st.status == "active", st.message
+    _drive(w, ctrl, 200, until=lambda w: st.status == "done")
     assert st.status == "done"
-    assert w.ego.lane_index[2] == start - 1
+    assert w.ego.lane_index[2] == to
+    lane = w.road.network.get_lane(w.ego.lane_index)
+    assert abs(lane.local_coordinates(w.ego.position)[1]) < 0.5  # centred in the new lane
+
+
+@pytest.mark.parametrize(
+    ("cmd", "lane", "side"), [("change_lane_left", 0, "left"), ("change_lane_right", 2, "right")]
+)
+def test_lane_change_at_the_edge_is_impossible(cmd, lane, side):
+    r = _route("highway")
+    w = World(r, config=EMPTY)
+    place_ego(w, (*w.ego.lane_index[:2], lane), 5.0, speed=10.0)
+    w.step(Action(0.0, 0.3, 0.0))
+    ctrl = CommandController(r)
+    st = _cmd(w, ctrl, cmd)
+    assert st.status == "impossible" and f"no lane to the {side}" in st.message
 
 
 @pytest.mark.parametrize(

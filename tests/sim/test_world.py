@@ -136,14 +136,24 @@ def test_plan_quantities_track_the_route():
         w.step(Action(0.0, 0.5, 0.0))
     assert w.motion.s > x0 + 10
     assert w.motion_array().shape == (w.config.history, len(MOTION_FIELDS))
-    # Obstacle distances: a car parked 30 m ahead on the path is ~25 m bumper to bumper.
+    # Clearances over the 4 s horizon: a car stopped 30 m ahead on the path. Coasting toward it
+    # at ~8 m/s the current trajectory reaches it; the desired one stops 4 m behind it.
     w2 = World("tiny-01", config=EMPTY)
     lane_idx = w2.route.legs[0].lane
     lon = w2.road.network.get_lane(lane_idx).local_coordinates(w2.ego.position)[0]
-    w2.traffic.spawn_at(lane_idx, lon + 30.0)
-    w2.step(Action(0.0, 0.0, 0.0))
-    assert 20.0 < w2.plan_q.d_min < 30.0
-    assert 20.0 < w2.plan_q.d < 30.0
+    car = w2.traffic.spawn_at(lane_idx, lon + 30.0, speed=0.0)
+    car.target_speed = 0.0
+    w2.ego.speed = 8.0
+    for _ in range(2):  # the second step measures a coasting acceleration, not the jump to 8
+        w2.step(Action(0.0, 0.0, 0.0))
+    assert w2.plan_q.d == 0.0
+    assert 3.0 < w2.plan_q.d_min < 10.0
+    # Standing still, nothing closes in: both keep the same clearance (25 m: clipped at 10).
+    w3 = World("tiny-01", config=EMPTY)
+    w3.traffic.spawn_at(lane_idx, lon + 30.0, speed=0.0).target_speed = 0.0
+    w3.ego.speed = 0.0
+    w3.step(Action(0.0, 0.0, 1.0))
+    assert w3.plan_q.d == w3.plan_q.d_min == 10.0
 
 
 def test_step_rejects_bad_actions():
@@ -165,7 +175,7 @@ def test_expert_completes_tiny_routes_cleanly(rid):
 
     res = run_route(rid, "expert")
     assert res.rc == 100.0 and res.completed
-    assert res.ds >= 60.0
+    assert res.infractions == [] and res.ds == 100.0  # cleanly: no collision, no infraction
 
 
 def test_observation_hides_privileged_state_unless_asked():

@@ -17,11 +17,18 @@ from storage.datasets import (
 )
 from storage.engine import make_engine
 from storage.migrate import upgrade
+from tests.storage.conftest import NO_PG, PG_URL, _fresh_pg
 
 
-@pytest.fixture(scope="module")
-def db(tmp_path_factory):
-    url = f"sqlite:///{tmp_path_factory.mktemp('ds') / 'ds.db'}"
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def db(request, tmp_path_factory):
+    """The same recorded drives in SQLite and in the real PostgreSQL (.ci/run starts one)."""
+    if request.param == "postgresql":
+        if not PG_URL:
+            pytest.skip(NO_PG)
+        url = _fresh_pg()
+    else:
+        url = f"sqlite:///{tmp_path_factory.mktemp('ds') / 'ds.db'}"
     e = make_engine(url)
     upgrade(e)
     for rid in ("tiny-01", "tiny-03", "tiny-04"):
@@ -166,3 +173,26 @@ def test_d_eh_split_balances_training_only_and_never_validates_on_copies(db):
             seen_iv_in_val = True
             assert len(iv_val) == n_ia
     assert seen_iv_in_val
+
+
+def test_a_smoke_training_round_reads_this_database(db, tmp_path):
+    """The whole read path (index queries, batched window fetches, JPEG decode) under a real
+    round, on SQLite and on PostgreSQL; the round and its model are registered."""
+    from sqlalchemy import select
+
+    from server.training import run_training
+    from storage.models import ModelVersion, TrainingRound
+
+    url, e = db
+    out = run_training(
+        url, role="pi0", epochs=1, max_samples=32, out_dir=str(tmp_path), progress=False
+    )
+    assert out["history"][0]["loss"] > 0 and out["dataset"]["set"] == "D_Init"
+    with e.connect() as c:
+        st = c.execute(
+            select(TrainingRound.status).where(TrainingRound.id == out["round"])
+        ).scalar()
+        mv = c.execute(
+            select(ModelVersion.status).where(ModelVersion.id == out["model_version"])
+        ).scalar()
+    assert st == "finished" and mv == "active"

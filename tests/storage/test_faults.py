@@ -75,6 +75,7 @@ def test_writer_and_trainer_contend_30s_without_lock_errors(url):
     last_t = out_t.strip().splitlines()[-1]
     assert last_w.startswith("done") and last_t.startswith("done")
     assert "locked=0" in last_t, last_t
+    assert "locked=0" in last_w, last_w  # the writer never failed a commit either
     rounds = int(last_t.split("rounds=")[1].split()[0])
     assert rounds > 100
     frames = sum(1 for ln in out_w.splitlines() if ln.startswith("committed"))

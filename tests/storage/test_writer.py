@@ -208,3 +208,37 @@ def test_intervention_segments_are_queryable(engine):
         ("manual", 14, 16),
     ]
     assert segs[0].frames == 4
+
+
+def test_write_transaction_retries_the_whole_transaction_once_on_busy(engine):
+    """One injected 'database is locked' mid-transaction: two attempts, the first rolled back
+    (its insert is gone), exactly one commit."""
+    import sqlite3
+
+    from sqlalchemy import func, select
+    from sqlalchemy.exc import OperationalError
+
+    from storage.engine import write_transaction
+    from storage.models import Episode
+
+    attempts = []
+
+    def add(s):
+        attempts.append(1)
+        s.add(Episode(route=f"tiny-0{len(attempts)}", agent="weak", mode="headless"))
+        s.flush()
+        if len(attempts) == 1:
+            raise OperationalError("INSERT", {}, sqlite3.OperationalError("database is locked"))
+        return len(attempts)
+
+    assert write_transaction(engine, add, backoff=0.001) == 2
+    assert len(attempts) == 2
+    with engine.connect() as c:
+        routes = c.execute(select(Episode.route)).scalars().all()
+    assert routes == ["tiny-02"]  # the first attempt's row was rolled back
+    # With no retries allowed the same failure surfaces, and nothing is committed.
+    attempts.clear()
+    with pytest.raises(OperationalError, match="locked"):
+        write_transaction(engine, add, retries=0)
+    with engine.connect() as c:
+        assert c.execute(select(func.count()).select_from(Episode)).scalar_one() == 1

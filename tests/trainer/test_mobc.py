@@ -185,6 +185,7 @@ def _mirror(b):
 def test_flip_symmetry_after_training_on_both():
     torch.manual_seed(2)
     m = Mobc(MobcConfig(**SMALL)).train()
+    untrained = Mobc(MobcConfig(**SMALL)).eval()
     b = _batch(32, seed=3)
     mb = _mirror(b)
     both = {k: torch.cat([b[k], mb[k]]) for k in b}
@@ -195,11 +196,18 @@ def test_flip_symmetry_after_training_on_both():
         loss.backward()
         opt.step()
     m.eval()
+    # Scored on held-out samples: the symmetry must generalise, not be memorised.
+    h = _batch(64, seed=99)
+    mh = _mirror(h)
     with torch.no_grad():
-        s = m.predict(b["images"], b["motion"])["steer"]
-        sm = m.predict(mb["images"], mb["motion"])["steer"]
-    assert torch.corrcoef(torch.stack([s, -sm]))[0, 1] > 0.9
-    assert float((s + sm).abs().mean()) < 0.15
+        s = m.predict(h["images"], h["motion"])["steer"]
+        sm = m.predict(mh["images"], mh["motion"])["steer"]
+        s0 = untrained.predict(h["images"], h["motion"])["steer"]
+        sm0 = untrained.predict(mh["images"], mh["motion"])["steer"]
+    # Mirrored inputs give mirrored steering on samples it never saw, far more than an
+    # untrained network does (whose outputs also move with the mirrored brightness).
+    assert torch.corrcoef(torch.stack([s, -sm]))[0, 1] > 0.85
+    assert float((s + sm).abs().mean()) < 0.6 * float((s0 + sm0).abs().mean())
 
 
 def test_policy_keeps_history_and_resets():
