@@ -123,7 +123,16 @@ def main() -> None:
     from rich.table import Table
 
     t = Table(title=f"T > {thr} under the expert ({args.suite} suite, seed 0)")
-    for col in ("group", "routes", "minutes", "alarms", "per min", "% frames over", "p95 T (median)", "causes"):
+    for col in (
+        "group",
+        "routes",
+        "minutes",
+        "alarms",
+        "per min",
+        "% frames over",
+        "p95 T (median)",
+        "causes",
+    ):
         t.add_column(col)
     for g, v in [*groups.items(), ("all", res["all"])]:
         t.add_row(

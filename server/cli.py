@@ -126,7 +126,7 @@ def _agent_spec(args: argparse.Namespace) -> tuple[str, dict]:
         if model:
             raise _CliError(f"--model applies to --agent learned only (got --agent {args.agent})")
         return args.agent, {}
-    from trainer.agent import pi0_checkpoint
+    from trainer.agent import active_checkpoint
     from trainer.checkpoint import CheckpointError, load_checkpoint
 
     sha = None
@@ -136,7 +136,7 @@ def _agent_spec(args: argparse.Namespace) -> tuple[str, dict]:
                 "the learned agent needs --model PATH or --db URL (whose pi_0 it loads)"
             )
         try:
-            model, sha = pi0_checkpoint(db)
+            model, sha, _ = active_checkpoint(db)
         except (*_db_errors(), KeyError) as e:
             raise _CliError(str(e.args[0]) if isinstance(e, KeyError) else str(e)) from None
     try:
@@ -511,6 +511,70 @@ def cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_models(args: argparse.Namespace) -> int:
+    from storage import registry
+
+    try:
+        engine = _open_db(args.db, create=False)
+    except _CliError as e:
+        return _fail(str(e))
+    try:
+        if args.action == "activate":
+            if args.id is None:
+                return _fail("models activate needs a version id: hilobc models activate ID")
+            rec = registry.promote(engine, args.id, reason="activate")
+            print(f"model version {rec.id} is active ({rec.checkpoint_path})")
+            return 0
+        if args.action == "rollback":
+            rec = registry.rollback(engine)
+            print(f"rolled back: model version {rec.id} is active again ({rec.checkpoint_path})")
+            return 0
+    except registry.RegistryError as e:
+        return _fail(str(e))
+    rows = registry.list_versions(engine)
+    if args.json:
+        print(
+            json.dumps(
+                [
+                    {
+                        "id": r.id, "status": r.status, "role": r.role, "parent": r.parent_id,
+                        "checkpoint": r.checkpoint_path, "sha256": r.sha256,
+                        "created_at": r.created_at.isoformat(), "metrics": r.metrics,
+                    }
+                    for r in rows
+                ]
+            )
+        )  # fmt: skip
+        return 0
+    if not rows:
+        print("no model versions yet: hilobc pretrain --db URL trains pi_0")
+        return 0
+    from rich.table import Table
+
+    t = Table(title=f"model versions in {args.db}")
+    for col in (
+        "id",
+        "status",
+        "role",
+        "parent",
+        "best val DA",
+        "last loss",
+        "created",
+        "checkpoint",
+    ):
+        t.add_column(col)
+    for r in rows:
+        da = r.metrics.get("best_val_da")
+        loss = (r.metrics.get("final") or {}).get("loss")
+        t.add_row(
+            str(r.id), r.status, r.role, "" if r.parent_id is None else str(r.parent_id),
+            "n/a" if da is None else f"{da:.1f} %", "" if loss is None else f"{loss:.3f}",
+            r.created_at.strftime("%Y-%m-%d %H:%M"), r.checkpoint_path,
+        )  # fmt: skip
+    _console().print(t)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from sim.episode import run_route
     from sim.routes import get_route
@@ -743,6 +807,16 @@ def build_parser() -> argparse.ArgumentParser:
             "--workers", type=_nonneg_int, default=0, help="DataLoader worker processes"
         )
         tr.set_defaults(func=cmd_train)
+
+    mo = cmd(
+        "models", "list model versions; activate one; roll back to the previous one",
+        "hilobc models --db data/hilobc.db   |   hilobc models activate 3   |   hilobc models rollback",
+    )  # fmt: skip
+    mo.add_argument("action", nargs="?", choices=["list", "activate", "rollback"], default="list")
+    mo.add_argument("id", nargs="?", type=_positive_int, default=None, help="version id (activate)")
+    db_arg(mo)
+    mo.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    mo.set_defaults(func=cmd_models)
 
     dm = cmd("demo", "headless demo drive (what `make run` starts)", "hilobc demo --route short-01")
     dm.add_argument("--route", default="short-01", type=_nonempty("--route"))

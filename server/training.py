@@ -9,6 +9,7 @@ from pathlib import Path
 from sqlalchemy import Engine, func, select
 
 from sim.jobs import JobStopped
+from storage import registry
 from storage.datasets import (
     FrameWindowDataset,
     d_eh_split,
@@ -18,7 +19,7 @@ from storage.datasets import (
 )
 from storage.engine import write_transaction
 from storage.lifecycle import owner_token
-from storage.models import Episode, Frame, ModelVersion, TrainingRound
+from storage.models import Episode, Frame, TrainingRound
 from storage.schema import open_database
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.model import MobcConfig
@@ -96,12 +97,7 @@ def run_training(
     if init not in ("active", "none", "auto"):
         raise TrainingError("--init must be 'active', 'none' or 'auto'")
     if init in ("active", "auto"):
-        with engine.connect() as c:
-            row = c.execute(
-                select(ModelVersion)
-                .where(ModelVersion.status == "active")
-                .order_by(ModelVersion.id.desc())
-            ).first()
+        row = registry.active(engine)
         if row is None and init == "active":
             raise TrainingError(
                 "--init active: the database has no active model (run hilobc pretrain)"
@@ -175,23 +171,19 @@ def run_training(
         )
 
         def register(s):  # noqa: ANN001, ANN202
-            mv = ModelVersion(
-                checkpoint_path=str(path.resolve()),
-                sha256=manifest["sha256"],
-                config=cfg.model.to_dict() | {"role": role},
+            mv_id = registry.register_in(
+                s,
+                str(path.resolve()),
+                manifest["sha256"],
+                cfg.model.to_dict(),
+                role=role,
                 parent_id=parent,
                 metrics={"final": res.history[-1], "best_val_da": res.metrics["best_val_da"]},
-                status="active" if role == "pi0" else "candidate",
             )
-            if role == "pi0":
-                for old in s.scalars(select(ModelVersion).where(ModelVersion.status == "active")):
-                    old.status = "retired"
-            s.add(mv)
-            s.flush()
             r = s.get(TrainingRound, round_id)
-            r.status, r.model_version_id, r.finished_at = "finished", mv.id, datetime.now(UTC)
+            r.status, r.model_version_id, r.finished_at = "finished", mv_id, datetime.now(UTC)
             r.metrics = {"history": res.history}
-            return mv.id
+            return mv_id
 
         mv_id = write_transaction(engine, register)
     except BaseException as e:

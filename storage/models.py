@@ -4,7 +4,8 @@
 * ``Frame``: one control step: motion state, ``a_base`` / ``a_human`` / ``a_exec``, intervention
   type and prompt, T and its terms, P_to, uncertainty, model version, and the three camera views
   as JPEG bytes.
-* ``TrainingRound`` and ``ModelVersion``: the trainer's rounds and the models they produce.
+* ``TrainingRound`` and ``ModelVersion``: the trainer's rounds and the models they produce;
+  ``ModelActivation``: every activation of a version, the undo stack of roll back.
 * ``Evaluation``: a suite run with per-route results.
 
 Intervention segments (contiguous runs of intervention frames) are queried from ``Frame`` by
@@ -127,7 +128,22 @@ class ModelVersion(Base):
     parent_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"))
     metrics: Mapped[dict] = mapped_column(JSON, default=dict)
     status: Mapped[str] = mapped_column(String(16), default="candidate")
+    """One of ``MODEL_STATUS``; exactly one version is ``active`` at a time."""
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class ModelActivation(Base):
+    """One activation of a model version (the registry's undo stack, ``storage.registry``)."""
+
+    __tablename__ = "model_activations"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    model_version_id: Mapped[int] = mapped_column(ForeignKey("model_versions.id"), index=True)
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    reason: Mapped[str] = mapped_column(String(32))
+    """'pretrain' | 'promote' | 'activate'."""
+    undone: Mapped[bool] = mapped_column(default=False)
+    """Set when a roll back undid this activation."""
 
 
 class TrainingRound(Base):

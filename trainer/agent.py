@@ -2,8 +2,8 @@
 
 Loaded by ``sim.agents.make_agent("learned", model=PATH)`` (``learned`` is in
 ``sim.agents.base.PLUGINS``; the CLI does this for ``--agent learned --model PATH`` or
-``--agent learned --db URL``, which uses that database's pi_0 and checks the file against the
-sha256 the registry recorded). It sees only cameras and the motion state, like a deployed
+``--agent learned --db URL``, which uses that database's active model and checks the file
+against the sha256 the registry recorded). It sees only cameras and the motion state, like a deployed
 policy.
 """
 
@@ -43,22 +43,19 @@ def learned(seed: int = 0, model: str | None = None, sha256: str | None = None) 
     return LearnedAgent(model, seed, sha256)
 
 
-def pi0_checkpoint(url: str) -> tuple[str, str]:
-    """``(path, sha256)`` of the database's active pi_0, as the registry recorded them."""
-    from sqlalchemy import select
-
+def active_checkpoint(url: str) -> tuple[str, str, int]:
+    """``(path, sha256, version id)`` of the database's active model, as the registry
+    recorded them (``storage.registry``)."""
+    from storage import registry
     from storage.engine import redact
-    from storage.models import ModelVersion
     from storage.schema import open_database
 
     engine = open_database(url, create=False)
     try:
-        with engine.connect() as c:
-            rows = c.execute(select(ModelVersion).order_by(ModelVersion.id.desc())).all()
+        rec = registry.active(engine)
     finally:
         engine.dispose()
-    for r in rows:
-        if (r.config or {}).get("role") == "pi0" and r.status == "active":
-            return r.checkpoint_path, r.sha256
-    where = redact(url)
-    raise KeyError(f"database {where} has no active pi_0: run `hilobc pretrain --db {where}`")
+    if rec is None:
+        where = redact(url)
+        raise KeyError(f"database {where} has no active model: run `hilobc pretrain --db {where}`")
+    return rec.checkpoint_path, rec.sha256, rec.id

@@ -151,3 +151,34 @@ def test_help_lists_choices_defaults_and_an_example():
         assert needle in h, needle
     assert "intervention frames" in run_cli("eval", "--help").stdout  # what --budget means
     assert "parquet" in run_cli("export", "--help").stdout
+
+
+def test_models_command_lists_activates_and_rolls_back(tmp_path):
+    import json as _json
+
+    from storage import registry
+    from storage.engine import write_transaction
+    from storage.schema import open_database
+
+    url = f"sqlite:///{tmp_path / 'm.db'}"
+    e = open_database(url)
+    ids = [
+        write_transaction(
+            e,
+            lambda s, r=role, i=i: registry.register_in(
+                s, f"/m/{i}.safetensors", "cd" * 32, {}, role=r
+            ),
+        )
+        for i, role in enumerate(["pi0", "candidate"])
+    ]
+    rows = _json.loads(run_cli("models", "--db", url, "--json").stdout)
+    assert [(r["id"], r["status"]) for r in rows] == [(ids[0], "active"), (ids[1], "candidate")]
+    assert "active" in run_cli("models", "activate", str(ids[1]), "--db", url).stdout
+    assert registry.active(e).id == ids[1]
+    assert f"version {ids[0]} is active again" in run_cli("models", "rollback", "--db", url).stdout
+    _one_error(
+        run_cli("models", "activate", "42", "--db", url, check=False), 2, "no model version 42"
+    )
+    _one_error(run_cli("models", "rollback", "--db", url, check=False), 2, "first one activated")
+    table = run_cli("models", "--db", url).stdout
+    assert "rejected" in table and "pi0" in table
