@@ -116,45 +116,65 @@ def cmd_routes(args: argparse.Namespace) -> int:
     return 0
 
 
-def _agent_spec(args: argparse.Namespace) -> tuple[str, dict]:
-    """The agent name and its kwargs. ``--agent learned [--model PATH | --db URL]``: the
-    checkpoint is verified here, in the command's process (against the registry's sha256 for
-    ``--db``), so a bad one is one message and exit 2, never a traceback in a worker."""
-    model = getattr(args, "model", None)
-    db = getattr(args, "db", None)
-    if args.agent != "learned":
-        if model:
-            raise _CliError(f"--model applies to --agent learned only (got --agent {args.agent})")
-        return args.agent, {}
-    from trainer.agent import active_checkpoint
+def _agent_spec(args: argparse.Namespace) -> tuple[str, dict, tuple[str, dict] | None]:
+    """The agent name, its kwargs, and the learned policy that drives beside it (eq. 4).
+
+    * ``--agent A --model M``: base agent A together with MOBC M through eq. 4;
+    * ``--agent learned --model M`` (or ``--db URL`` alone: its active model): MOBC alone;
+    * M is a checkpoint path, ``active`` or a version id (with ``--db``).
+
+    The checkpoint is verified here, in the command's process (against the registry's sha256
+    when it comes from ``--db``), so a bad one is one message and exit 2, never a traceback in
+    a worker, and ``--model`` is never silently ignored."""
+    from trainer.agent import resolve_model
     from trainer.checkpoint import CheckpointError, load_checkpoint
 
-    sha = None
-    if not model:
-        if not db:
+    spec = getattr(args, "model", None)
+    db = getattr(args, "db", None)
+    if spec is None and args.agent != "learned":
+        return args.agent, {}, None
+    if spec is None:
+        spec = "active" if db else None
+        if spec is None:
             raise _CliError(
-                "the learned agent needs --model PATH or --db URL (whose pi_0 it loads)"
+                "the learned agent needs --model PATH or --db URL (whose active model it loads)"
             )
-        try:
-            model, sha, _ = active_checkpoint(db)
-        except (*_db_errors(), KeyError) as e:
-            raise _CliError(str(e.args[0]) if isinstance(e, KeyError) else str(e)) from None
     try:
-        load_checkpoint(model, expected_sha256=sha)
+        ref = resolve_model(spec, db)
+    except (*_db_errors(), KeyError) as e:
+        raise _CliError(str(e.args[0]) if isinstance(e, KeyError) else str(e)) from None
+    try:
+        load_checkpoint(ref.path, expected_sha256=ref.sha256)
     except CheckpointError as e:
         raise _CliError(str(e)) from None
-    return "learned", {"model": model, "sha256": sha}
+    kw = {"model": ref.path, "sha256": ref.sha256, "version": ref.version}
+    if args.agent == "learned":
+        return "learned", kw, None
+    return (
+        args.agent,
+        {},
+        ("mobc", {"path": ref.path, "sha256": ref.sha256, "version": ref.version}),
+    )
 
 
-def _resolve(route: str, agent: str, args: argparse.Namespace | None = None):  # noqa: ANN202
+def _model_json(kw: dict, policy: tuple[str, dict] | None) -> dict | None:
+    """What the JSON of drive/eval says about the model that drove (None without one)."""
+    src = policy[1] if policy else (kw if "model" in kw else None)
+    if src is None:
+        return None
+    return {
+        "path": src.get("path") or src.get("model"),
+        "version": src.get("version"),
+        "sha256": src.get("sha256"),
+        "arbitration": "eq4" if policy else "alone",
+    }
+
+
+def _resolve(route: str, agent: str):  # noqa: ANN202
     from sim.agents import make_agent
     from sim.routes import get_route
 
-    built = get_route(route)
-    if args is not None:
-        spec, kw = _agent_spec(args)
-        return built, make_agent(spec, **kw)
-    return built, make_agent(agent)
+    return get_route(route), make_agent(agent)
 
 
 def _supervisor(args: argparse.Namespace):  # noqa: ANN202
@@ -166,23 +186,33 @@ def _supervisor(args: argparse.Namespace):  # noqa: ANN202
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
+    from sim.agents import make_agent
+    from sim.agents.base import make_policy
     from sim.episode import run_route
+    from sim.routes import get_route
 
     try:
-        built, ag = _resolve(args.route, args.agent, args)
+        built = get_route(args.route)
+        spec, kw, policy = _agent_spec(args)
+        ag = make_agent(spec, **kw)
         sup = _supervisor(args)
     except _CliError as e:
         return _fail(str(e))
     except (KeyError, ValueError) as e:
         return _fail(str(e.args[0]))
-    res = run_route(built, ag, seed=args.seed, supervisor=sup)
+    pol = make_policy(policy[0], **policy[1]) if policy else None
+    res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol)
+    model = _model_json(kw, policy)
     if args.json:
-        print(json.dumps(res.to_json()))
+        print(json.dumps(res.to_json() | {"model": model}))
         return 0
+    with_model = f" + MOBC {model['version'] or model['path']} (eq. 4)" if policy else ""
     print(
-        f"{res.route} with {res.agent}: DS {res.ds:.1f}  RC {res.rc:.1f}  IS {res.is_:.3f}  "
+        f"{res.route} with {res.agent}{with_model}: DS {res.ds:.1f}  RC {res.rc:.1f}  IS {res.is_:.3f}  "
         f"({res.steps} steps, {res.duration_s:.1f} s simulated, {res.wall_s:.1f} s wall)"
     )
+    if res.p_to_mean is not None:
+        print(f"  P_to: mean {res.p_to_mean:.3f}, > 0.5 on {100 * res.p_to_high:.1f} % of frames")
     if res.failure:
         print(f"  ended early: {res.failure}")
     if sup is not None:
@@ -261,7 +291,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     try:
-        spec, kw = _agent_spec(args)
+        spec, kw, policy = _agent_spec(args)
     except _CliError as e:
         return _fail(str(e))
     workers = _workers(args.workers, len(ids), "routes")
@@ -278,9 +308,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
             supervisor=args.supervisor,
             budget=args.budget,
             progress=lambda r: bar.update(1),
+            policy=policy,
         )
     finally:
         bar.close()
+    res["model"] = _model_json(kw, policy)
     if args.json:
         print(json.dumps(res))
         return 0
@@ -288,14 +320,17 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     title = (
         f"{args.agent}"
+        + (f" + MOBC {res['model']['version'] or res['model']['path']}" if policy else "")
         + (f" + {args.supervisor} supervisor" if args.supervisor else "")
         + f" on {args.suite} (seed {args.seed})"
     )
     t = Table(title=title)
-    for col in ("group", "routes", "DS", "RC", "IS"):
+    cols = ["group", "routes", "DS", "RC", "IS"] + (["mean P_to", "P_to > 0.5"] if policy else [])
+    for col in cols:
         t.add_column(col)
     for g, v in res["groups"].items():
-        t.add_row(g, str(v["n"]), f"{v['ds']:.1f}", f"{v['rc']:.1f}", f"{v['is']:.3f}")
+        extra = [f"{v['p_to_mean']:.3f}", f"{100 * v['p_to_high']:.1f} %"] if policy else []
+        t.add_row(g, str(v["n"]), f"{v['ds']:.1f}", f"{v['rc']:.1f}", f"{v['is']:.3f}", *extra)
     _console().print(t)
     return 0
 
@@ -362,6 +397,7 @@ def collect_routes(
     ids: list[str],
     agent: str,
     agent_kwargs: dict,
+    policy: tuple[str, dict] | None,
     supervisor: str | None,
     seed: int,
     workers: int,
@@ -378,7 +414,8 @@ def collect_routes(
     from sim.jobs import run_pool
 
     jobs = [
-        (url, rid, agent, agent_kwargs, supervisor, seed, quality, cameras, noise) for rid in ids
+        (url, rid, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise)
+        for rid in ids
     ]
     frames = 0
     with tqdm(total=len(jobs), desc=desc, unit="route", file=sys.stderr) as bar:
@@ -397,7 +434,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
 
     try:
         ids = _suite_agent_supervisor(args)
-        spec, kw = _agent_spec(args)
+        spec, kw, policy = _agent_spec(args)
     except _CliError as e:
         return _fail(str(e))
     if not 1 <= args.quality <= 100:
@@ -413,6 +450,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         ids,
         spec,
         kw,
+        policy,
         args.supervisor,
         args.seed,
         _workers(args.workers, len(ids), "routes"),
@@ -471,7 +509,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         # steering-noise injection, so D_Init shows recoveries (sim/noise.py).
         ids = resolve_suite("smoke", 1)
         collect_routes(
-            args.db, ids, "expert", {}, None, 1, _workers(2, len(ids), "routes"),
+            args.db, ids, "expert", {}, None, None, 1, _workers(2, len(ids), "routes"),
             noise=PRETRAIN_NOISE, desc="collect D_Init",
         )  # fmt: skip
     engine.dispose()
@@ -611,6 +649,10 @@ SUITE_HELP = (
     f"smoke | full | long | short | tiny | comma-separated route ids ({SMOKE_HELP}; "
     "full = all 64 routes)"
 )
+MODEL_HELP = (
+    "MOBC beside the agent through eq. 4 (a = P_to MOBC + (1 - P_to) agent; MOBC alone with "
+    "--agent learned): a .safetensors path, 'active' or a version id (with --db)"
+)
 BUDGET_HELP = (
     "cap on the simulated supervisor's intervention frames per episode (15 Hz frames; "
     "0 = never intervene; default unlimited)"
@@ -658,11 +700,11 @@ def build_parser() -> argparse.ArgumentParser:
         )  # fmt: skip
 
     def model_args(q: argparse.ArgumentParser) -> None:
+        q.add_argument("--model", default=None, help=MODEL_HELP)
         q.add_argument(
-            "--model", default=None, help="--agent learned: a MOBC checkpoint (.safetensors)"
-        )
-        q.add_argument(
-            "--db", default=None, help="--agent learned: use this database's active pi_0"
+            "--db",
+            default=None,
+            help="the model registry for --model active|ID (and --agent learned)",
         )
 
     def db_arg(q: argparse.ArgumentParser) -> None:
@@ -737,7 +779,9 @@ def build_parser() -> argparse.ArgumentParser:
     co.add_argument("--seed", type=_seed, default=0, help="suite and episode seed")
     agent_arg(co, required=True)
     sup_arg(co)
-    co.add_argument("--model", default=None, help="--agent learned: a MOBC checkpoint")
+    co.add_argument(
+        "--model", default=None, help=MODEL_HELP + "; frames record its version and P_to"
+    )
     db_arg(co)
     co.add_argument(
         "--workers", type=_positive_int, default=2,

@@ -139,20 +139,27 @@ def record_route(
     noise: float = 0.0,
     stop: threading.Event | None = None,
     agent_kwargs: dict | None = None,
+    policy: tuple[str, dict] | None = None,
 ) -> dict:
     """Drive one route headless and record every frame; returns the episode's result JSON
     (``status`` 'finished', or 'aborted' when ``stop`` was set before the route ended).
 
     ``noise`` > 0 injects steer perturbations of that peak (:mod:`sim.noise`); such an episode
     is recorded with mode ``'dart'`` and its frames are labelled with the agent's own action.
+    ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent through
+    eq. 4 (the deployment phase); its ``version`` kwarg is stored on the episode and on every
+    frame, with the frame's P_to.
     An exception (or a signal's :class:`sim.jobs.JobStopped`) marks the episode aborted or
     failed, after its submitted frames are committed, and propagates."""
     from sim.agents import make_agent
+    from sim.agents.base import make_policy
     from sim.episode import EpisodeStopped, drive, run_episode
     from sim.noise import SteerNoise
     from sim.supervisors import make_supervisor
 
     driver = make_agent(agent, seed=seed, **(agent_kwargs or {}))
+    pol = make_policy(policy[0], **policy[1]) if policy else None
+    version = (policy[1].get("version") if policy else None) or (agent_kwargs or {}).get("version")
     steer_noise = SteerNoise(amplitude=noise, seed=seed) if noise > 0 else None
     if steer_noise is not None:
         mode = "dart"
@@ -164,10 +171,13 @@ def record_route(
         supervisor=f"sim:{supervisor}" if supervisor else None,
         mode=mode,
         seed=seed,
+        model_version_id=version,
     )
-    gen = run_episode(route, driver, supervisor=sup, seed=seed, cameras=cameras, noise=steer_noise)
+    gen = run_episode(
+        route, driver, supervisor=sup, policy=pol, seed=seed, cameras=cameras, noise=steer_noise
+    )
     try:
-        result = drive(gen, lambda r: rec.submit(frame_row(r, ep_id, quality)), stop)
+        result = drive(gen, lambda r: rec.submit(frame_row(r, ep_id, quality, version)), stop)
     except EpisodeStopped:
         rec.abort("aborted", "stopped")
         return {"route": route, "agent": agent, "status": "aborted", "episode_id": ep_id,
@@ -187,7 +197,7 @@ def record_route(
 def collect_one(args: tuple) -> dict | None:
     """A pool job of ``hilobc collect``: record one route (worker side; see sim/jobs.py).
     Database errors become one clear line (:class:`sim.jobs.JobError`)."""
-    url, route, agent, agent_kwargs, supervisor, seed, quality, cameras, noise = args
+    url, route, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise = args
     from sqlalchemy.exc import SQLAlchemyError
 
     from storage.engine import DatabaseError, explain_db_error, make_engine
@@ -199,7 +209,7 @@ def collect_one(args: tuple) -> dict | None:
     try:
         return record_route(
             engine, route, agent, supervisor, seed, quality, cameras, noise=noise,
-            stop=stop_requested(), agent_kwargs=agent_kwargs,
+            stop=stop_requested(), agent_kwargs=agent_kwargs, policy=policy,
         )  # fmt: skip
     except SQLAlchemyError as e:
         raise JobError(explain_db_error(e, url)) from None

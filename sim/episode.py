@@ -90,6 +90,10 @@ class EpisodeResult:
     """Frames where the supervisor intervened."""
     interventions: int
     """Number of intervention segments (contiguous runs of intervention frames)."""
+    p_to_mean: float | None = None
+    """Mean of the learned policy's P_to over the frames (None without a learned policy)."""
+    p_to_high: float | None = None
+    """Share of frames with P_to > 0.5, where MOBC's action weighs more than the base's."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -104,7 +108,13 @@ class EpisodeResult:
 
 
 def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
-    """Eq. 4: ``P_to * a_policy + (1 - P_to) * a_base``, per channel."""
+    """Eq. 4: ``P_to * a_policy + (1 - P_to) * a_base``, per channel.
+
+    **Brake fusion**: the brake is blended like steer and throttle. MOBC's own brake is already
+    a decision (its brake head fires -> the regressed brake, throttle 0; else brake 0), so at
+    P_to = 1 the car brakes exactly as MOBC decided, at P_to = 0 as the base agent did, and in
+    between the pedals mix linearly (both may be > 0; ``sim.control`` maps throttle and brake
+    to one acceleration, ``4 throttle - 8 brake`` m/s^2, so a mix is a milder braking)."""
     p = min(max(p_to, 0.0), 1.0)
     return Action.clipped(
         p * a_policy.steer + (1 - p) * a_base.steer,
@@ -141,6 +151,7 @@ def run_episode(
         noise.reset(seed)
     t0 = time.perf_counter()
     steps = 0
+    p_tos: list[float] = []
     iv_frames: list[int] = []
     segments = 0
     prev_iv = False
@@ -158,6 +169,7 @@ def run_episode(
         if policy is not None:
             a_pol, p_to, unc = policy.act(_unprivileged(full))
             a_run = blend(a_pol, a_base, p_to)
+            p_tos.append(p_to)
         iv = supervisor.step(full, a_run, trig) if supervisor is not None else None
         a_exec = iv.action if iv is not None else a_run
         if noise is not None and iv is None:
@@ -203,6 +215,8 @@ def run_episode(
         wall_s=round(time.perf_counter() - t0, 3),
         intervention_frames=iv_frames,
         interventions=segments,
+        p_to_mean=round(sum(p_tos) / len(p_tos), 4) if p_tos else None,
+        p_to_high=round(sum(p > 0.5 for p in p_tos) / len(p_tos), 4) if p_tos else None,
     )
 
 
@@ -248,13 +262,15 @@ def run_route(
     cameras: bool = False,
     observer: Callable[[World], None] | None = None,
     stop: threading.Event | None = None,
+    policy: LearnedPolicy | None = None,
 ) -> EpisodeResult:
-    """Drive ``route`` with ``agent`` (optionally supervised) until it ends (or ``stop`` is set:
-    :class:`EpisodeStopped`)."""
+    """Drive ``route`` with ``agent`` (optionally supervised, optionally with a learned policy
+    through eq. 4) until it ends (or ``stop`` is set: :class:`EpisodeStopped`)."""
     gen = run_episode(
         route,
         agent,
         supervisor=supervisor,
+        policy=policy,
         seed=seed,
         config=config,
         max_steps=max_steps,

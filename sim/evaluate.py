@@ -36,16 +36,19 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
 
 
 def _run_one(args: tuple) -> dict:
-    rid, agent, seed, supervisor, budget, agent_kwargs = args
-    from sim.agents.base import make_agent
+    rid, agent, seed, supervisor, budget, agent_kwargs, policy = args
+    from sim.agents.base import make_agent, make_policy
     from sim.episode import EpisodeStopped, run_route
     from sim.jobs import stop_requested
     from sim.supervisors import make_supervisor
 
     sup = make_supervisor(supervisor, budget, seed) if supervisor else None
     ag = make_agent(agent, seed=seed, **(agent_kwargs or {}))
+    pol = make_policy(policy[0], **policy[1]) if policy else None
     try:
-        return run_route(rid, ag, seed=seed, supervisor=sup, stop=stop_requested()).to_json()
+        return run_route(
+            rid, ag, seed=seed, supervisor=sup, stop=stop_requested(), policy=pol
+        ).to_json()
     except EpisodeStopped:
         return None  # stopped: an unfinished drive is not a score
 
@@ -59,12 +62,16 @@ def evaluate(
     supervisor: str | None = None,
     budget: int | None = None,
     agent_kwargs: dict | None = None,
+    policy: tuple[str, dict] | None = None,
 ) -> dict:
-    """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``."""
+    """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``.
+    ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent
+    through eq. 4 (the groups then also report the mean P_to and the share of frames with
+    P_to > 0.5)."""
     ids = list(route_ids)
     for rid in ids:
         parse_route_id(rid)
-    jobs = [(rid, agent, seed, supervisor, budget, agent_kwargs) for rid in ids]
+    jobs = [(rid, agent, seed, supervisor, budget, agent_kwargs, policy) for rid in ids]
     # Each worker is its own process (own GIL), with torch/numpy pinned to 1 thread there;
     # a signal stops them all (sim/jobs.py).
     rows = run_pool(
@@ -99,4 +106,7 @@ def aggregate(rows: list[dict]) -> dict:
             "is": round(float(np.mean([r["is"] for r in sel])), 3),
             "n": len(sel),
         }
+        if all(r.get("p_to_mean") is not None for r in sel):
+            groups[g]["p_to_mean"] = round(float(np.mean([r["p_to_mean"] for r in sel])), 4)
+            groups[g]["p_to_high"] = round(float(np.mean([r["p_to_high"] for r in sel])), 4)
     return groups

@@ -9,6 +9,9 @@ policy.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+from pathlib import Path
+
 from sim.control import Action
 from sim.routes import BuiltRoute
 from sim.world import Observation
@@ -21,8 +24,11 @@ class LearnedAgent:
     privileged = False
     needs_cameras = True
 
-    def __init__(self, model: str, seed: int = 0, sha256: str | None = None) -> None:
+    def __init__(
+        self, model: str, seed: int = 0, sha256: str | None = None, version: int | None = None
+    ) -> None:
         net, self.manifest = load_checkpoint(model, expected_sha256=sha256)
+        self.version = version
         self.policy = MobcPolicy(net, threads=1)
         self.seed = seed
         self.last_p_to = 0.0
@@ -35,12 +41,14 @@ class LearnedAgent:
         return a
 
 
-def learned(seed: int = 0, model: str | None = None, sha256: str | None = None) -> LearnedAgent:
+def learned(
+    seed: int = 0, model: str | None = None, sha256: str | None = None, version: int | None = None
+) -> LearnedAgent:
     if not model:
         raise KeyError(
             "the learned agent needs a model: --model PATH, or --db URL with a pi_0 (hilobc pretrain)"
         )
-    return LearnedAgent(model, seed, sha256)
+    return LearnedAgent(model, seed, sha256, version)
 
 
 def active_checkpoint(url: str) -> tuple[str, str, int]:
@@ -59,3 +67,62 @@ def active_checkpoint(url: str) -> tuple[str, str, int]:
         where = redact(url)
         raise KeyError(f"database {where} has no active model: run `hilobc pretrain --db {where}`")
     return rec.checkpoint_path, rec.sha256, rec.id
+
+
+@dataclass(frozen=True)
+class ModelRef:
+    """A MOBC checkpoint to drive with, as ``--model`` named it."""
+
+    path: str
+    sha256: str | None = None
+    """The registry's record of the file's sha256 (None for a plain path)."""
+    version: int | None = None
+    """The registry's version id (None for a plain path): stored on every frame it drives."""
+
+    def to_json(self) -> dict:
+        return {"path": self.path, "version": self.version, "sha256": self.sha256}
+
+
+def resolve_model(spec: str, db: str | None = None) -> ModelRef:
+    """``--model SPEC``: a checkpoint path, ``active`` (the registry's active model) or a
+    version id (both need ``--db``). Raises ``KeyError`` with a clear reason."""
+    from storage import registry
+    from storage.engine import redact
+    from storage.schema import open_database
+
+    spec = spec.strip()
+    if not spec:
+        raise KeyError("--model is empty: give a checkpoint path, 'active' or a version id")
+    if spec == "active" or spec.isdigit():
+        if not db:
+            raise KeyError(f"--model {spec} reads the model registry: add --db URL")
+        if spec == "active":
+            path, sha, version = active_checkpoint(db)
+            return ModelRef(path, sha, version)
+        engine = open_database(db, create=False)
+        try:
+            rec = registry.get(engine, int(spec))
+        except registry.RegistryError as e:
+            raise KeyError(f"{e} in {redact(db)} (hilobc models --db ... lists them)") from None
+        finally:
+            engine.dispose()
+        return ModelRef(rec.checkpoint_path, rec.sha256, rec.id)
+    p = Path(spec)
+    if not p.with_suffix(".safetensors").is_file():
+        raise KeyError(
+            f"--model {spec!r}: no such checkpoint (give a .safetensors path, 'active' or a "
+            "version id with --db)"
+        )
+    return ModelRef(str(p.with_suffix(".safetensors")))
+
+
+def load_policy(ref: ModelRef, threads: int | None = 1) -> MobcPolicy:
+    """The verified checkpoint as a driving policy (for eq. 4 beside a base agent)."""
+    net, _ = load_checkpoint(ref.path, expected_sha256=ref.sha256)
+    return MobcPolicy(net, threads=threads)
+
+
+def policy(path: str, sha256: str | None = None, version: int | None = None) -> MobcPolicy:
+    """``sim.agents.base.POLICIES["mobc"]``: a verified MOBC checkpoint as a policy (one
+    torch thread: it runs inside rollout worker processes)."""
+    return load_policy(ModelRef(path, sha256, version), threads=1)

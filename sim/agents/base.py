@@ -40,6 +40,20 @@ A fixed table: a name typed on the command line can only select one of these, ne
 arbitrary module."""
 
 
+POLICIES: dict[str, tuple[str, str]] = {"mobc": ("trainer.agent", "policy")}
+"""Learned policies that drive beside a base agent (eq. 4), by name, like :data:`PLUGINS`."""
+
+
+def make_policy(name: str, **kwargs: object):  # noqa: ANN201  (sim.episode.LearnedPolicy)
+    """A learned policy from :data:`POLICIES` (e.g. ``make_policy("mobc", path=...)``)."""
+    if name not in POLICIES:
+        raise KeyError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
+    import importlib
+
+    mod, attr = POLICIES[name]
+    return getattr(importlib.import_module(mod), attr)(**kwargs)
+
+
 def registered_agents() -> list[str]:
     _load_builtin()
     return sorted([*_REGISTRY, *PLUGINS])

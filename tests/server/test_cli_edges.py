@@ -40,8 +40,9 @@ def test_agents_come_from_the_registry_only():
         (("collect", "--suite", "tiny-00", "--agent", "weak", "--seed", "-1"), "expected a seed"),
         (
             ("drive", "--route", "tiny-00", "--agent", "weak", "--model", "x.safetensors"),
-            "--model applies to --agent learned only",
+            "no such checkpoint",
         ),
+        (("drive", "--route", "tiny-00", "--agent", "weak", "--model", "active"), "add --db URL"),
     ],
 )
 def test_bad_values_are_refused(args, needle):

@@ -1,0 +1,115 @@
+"""A base agent together with MOBC through eq. 4, from the command line: drive, eval and
+collect with --model (a path, 'active' or a version id), and what the frames record."""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+
+import pytest
+
+from tests.server.helpers import run_cli
+
+
+@pytest.fixture(scope="module")
+def registered(tmp_path_factory):
+    """A database whose registry holds an (untrained) active MOBC: enough to exercise eq. 4."""
+    import torch
+
+    from storage import registry
+    from storage.engine import write_transaction
+    from storage.schema import open_database
+    from trainer.checkpoint import save_checkpoint
+    from trainer.model import Mobc, MobcConfig
+
+    d = tmp_path_factory.mktemp("reg")
+    torch.manual_seed(0)
+    man = save_checkpoint(Mobc(MobcConfig()), d / "m.safetensors")
+    url = f"sqlite:///{d / 'r.db'}"
+    e = open_database(url)
+    vid = write_transaction(
+        e,
+        lambda s: registry.register_in(
+            s, str(d / "m.safetensors"), man["sha256"], man["config"], role="pi0"
+        ),
+    )
+    e.dispose()
+    return url, d / "m.safetensors", vid
+
+
+def test_drive_base_plus_mobc_reports_the_model_and_p_to(registered):
+    url, path, vid = registered
+    out = json.loads(
+        run_cli(
+            "drive", "--route", "tiny-00", "--agent", "weak", "--model", str(path), "--json"
+        ).stdout
+    )
+    assert out["model"] == {
+        "path": str(path),
+        "version": None,
+        "sha256": None,
+        "arbitration": "eq4",
+    }
+    assert 0.0 <= out["p_to_mean"] <= 1.0 and 0.0 <= out["p_to_high"] <= 1.0
+    by_id = json.loads(
+        run_cli(
+            "drive",
+            "--route",
+            "tiny-00",
+            "--agent",
+            "weak",
+            "--model",
+            str(vid),
+            "--db",
+            url,
+            "--json",
+        ).stdout
+    )
+    assert by_id["model"]["version"] == vid and by_id["p_to_mean"] == pytest.approx(
+        out["p_to_mean"]
+    )
+    alone = json.loads(run_cli("drive", "--route", "tiny-00", "--agent", "weak", "--json").stdout)
+    assert alone["model"] is None and alone["p_to_mean"] is None
+
+
+def test_eval_base_plus_active_model_names_it_per_group(registered):
+    url, _, vid = registered
+    out = json.loads(
+        run_cli(
+            "eval", "--suite", "tiny-00,short-00", "--agent", "weak", "--model", "active",
+            "--db", url, "--workers", "2", "--json",
+        ).stdout
+    )  # fmt: skip
+    assert out["model"]["version"] == vid and out["model"]["arbitration"] == "eq4"
+    for g in ("tiny", "short"):
+        assert 0.0 <= out["groups"][g]["p_to_mean"] <= 1.0 and "p_to_high" in out["groups"][g]
+
+
+def test_collect_records_the_version_and_p_to_on_every_frame(registered):
+    url, _, vid = registered
+    run_cli(
+        "collect", "--suite", "tiny-02", "--agent", "weak", "--model", "active",
+        "--supervisor", "experienced", "--db", url,
+    )  # fmt: skip
+    con = sqlite3.connect(url.removeprefix("sqlite:///"))
+    ((ep, ep_version),) = con.execute("select id, model_version_id from episodes").fetchall()
+    assert ep_version == vid
+    rows = con.execute(
+        "select model_version_id, p_to, a_base, a_exec, intervention from frames where episode_id = ?",
+        (ep,),
+    ).fetchall()
+    assert rows and all(r[0] == vid and r[1] is not None for r in rows)
+    # Without an intervention the executed action is eq. 4's blend, so it differs from a_base.
+    plain = [r for r in rows if r[4] == "none"]
+    assert any(json.loads(r[2]) != json.loads(r[3]) for r in plain)
+
+
+def test_bad_model_references_are_refused(registered):
+    url, _, _ = registered
+    for args, needle in (
+        (("--model", "99", "--db", url), "no model version 99"),
+        (("--model", "active"), "add --db URL"),
+        (("--model", "/nope/m.safetensors"), "no such checkpoint"),
+    ):
+        p = run_cli("drive", "--route", "tiny-00", "--agent", "weak", *args, check=False)
+        assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr, p.stderr
