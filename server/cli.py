@@ -55,10 +55,6 @@ def _nonempty(what: str):  # noqa: ANN202
     return parse
 
 
-PRETRAIN_NOISE = 0.15
-"""Steer-noise peak of the D_Init that ``hilobc pretrain`` collects when there is none."""
-
-
 def _int_at_least(minimum: int, what: str):  # noqa: ANN202
     """An argparse type: an integer >= ``minimum``."""
 
@@ -229,6 +225,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
 def cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
+    from sim.cameras import CAMERA_NAMES
     from sim.episode import run_route
 
     try:
@@ -247,7 +244,7 @@ def cmd_render(args: argparse.Namespace) -> int:
         if world.frame % args.every:
             return
         cams = world.render()
-        for name, img in zip(("left", "middle", "right"), cams.views(), strict=True):
+        for name, img in zip(CAMERA_NAMES, cams.views(), strict=True):
             if not cv2.imwrite(str(out / f"{world.frame:05d}_{name}.png"), img):
                 raise OSError(f"could not write {out}")
         cv2.imwrite(str(out / f"{world.frame:05d}_bev.png"), world.render_birdseye())
@@ -392,43 +389,6 @@ def cmd_db(args: argparse.Namespace) -> int:
     return 0
 
 
-def collect_routes(
-    url: str,
-    ids: list[str],
-    agent: str,
-    agent_kwargs: dict,
-    policy: tuple[str, dict] | None,
-    supervisor: str | None,
-    seed: int,
-    workers: int,
-    quality: int = 85,
-    cameras: bool = True,
-    noise: float = 0.0,
-    desc: str = "collect",
-) -> list[dict]:
-    """Record one episode per route into ``url`` with a pool of workers (sim/jobs.py: a signal
-    stops them, in-progress episodes are marked aborted); the per-episode results."""
-    from tqdm import tqdm
-
-    from server.recording import collect_one
-    from sim.jobs import run_pool
-
-    jobs = [
-        (url, rid, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise)
-        for rid in ids
-    ]
-    frames = 0
-    with tqdm(total=len(jobs), desc=desc, unit="route", file=sys.stderr) as bar:
-
-        def on_result(r: dict) -> None:
-            nonlocal frames
-            frames += r["frames_written"]
-            bar.update(1)
-            bar.set_postfix(frames=frames)
-
-        return run_pool(collect_one, jobs, workers, on_result=on_result, label=lambda j: j[1])
-
-
 def cmd_collect(args: argparse.Namespace) -> int:
     from storage.engine import redact
 
@@ -445,6 +405,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         _open_db(args.db).dispose()
     except _CliError as e:
         return _fail(str(e))
+    from server.recording import collect_routes
+
     results = collect_routes(
         args.db,
         ids,
@@ -490,8 +452,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from server.training import TrainingError, run_training
-    from storage.datasets import d_init
+    from server.training import TrainingError, ensure_d_init, run_training
 
     role = "pi0" if args.cmd == "pretrain" else "candidate"
     try:
@@ -499,19 +460,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         engine = _open_db(args.db, create=role == "pi0")
     except _CliError as e:
         return _fail(str(e))
-    if role == "pi0" and not d_init(engine):
-        from sim.evaluate import resolve_suite
-
-        print(
-            "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, seed 1) first"
-        )
-        # Seed 1: training routes disjoint from the fixed evaluation suite (seed 0); with
-        # steering-noise injection, so D_Init shows recoveries (sim/noise.py).
-        ids = resolve_suite("smoke", 1)
-        collect_routes(
-            args.db, ids, "expert", {}, None, None, 1, _workers(2, len(ids), "routes"),
-            noise=PRETRAIN_NOISE, desc="collect D_Init",
-        )  # fmt: skip
+    if role == "pi0":
+        ensure_d_init(engine, args.db, _workers(2, 6, "routes"))
     engine.dispose()
     try:
         out = run_training(

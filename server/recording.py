@@ -8,6 +8,7 @@ before an abort are kept.
 
 from __future__ import annotations
 
+import sys
 import threading
 from datetime import UTC, datetime
 from typing import TYPE_CHECKING
@@ -153,7 +154,7 @@ def record_route(
     failed, after its submitted frames are committed, and propagates."""
     from sim.agents import make_agent
     from sim.agents.base import make_policy
-    from sim.episode import EpisodeStopped, drive, run_episode
+    from sim.episode import EpisodeSession
     from sim.noise import SteerNoise
     from sim.supervisors import make_supervisor
 
@@ -173,15 +174,18 @@ def record_route(
         seed=seed,
         model_version_id=version,
     )
-    gen = run_episode(
+    session = EpisodeSession(
         route, driver, supervisor=sup, policy=pol, seed=seed, cameras=cameras, noise=steer_noise
     )
     try:
-        result = drive(gen, lambda r: rec.submit(frame_row(r, ep_id, quality, version)), stop)
-    except EpisodeStopped:
-        rec.abort("aborted", "stopped")
-        return {"route": route, "agent": agent, "status": "aborted", "episode_id": ep_id,
-                "frames_written": rec.written, "interventions": {"frames": 0}}  # fmt: skip
+        while (fr := session.step()) is not None:
+            rec.submit(frame_row(fr, ep_id, quality, version))
+            if stop is not None and stop.is_set():
+                rec.abort("aborted", "stopped")
+                out = session.result().to_json()  # as it stood; not a scored drive
+                out.update(status="aborted", episode_id=ep_id, frames_written=rec.written)
+                return out
+        result = session.result()
     except (KeyboardInterrupt, JobStopped, SystemExit):
         rec.abort("aborted", "stopped")
         raise
@@ -215,3 +219,39 @@ def collect_one(args: tuple) -> dict | None:
         raise JobError(explain_db_error(e, url)) from None
     finally:
         engine.dispose()
+
+
+def collect_routes(
+    url: str,
+    ids: list[str],
+    agent: str,
+    agent_kwargs: dict,
+    policy: tuple[str, dict] | None,
+    supervisor: str | None,
+    seed: int,
+    workers: int,
+    quality: int = 85,
+    cameras: bool = True,
+    noise: float = 0.0,
+    desc: str = "collect",
+) -> list[dict]:
+    """Record one episode per route into ``url`` with a pool of workers (sim/jobs.py: a signal
+    stops them, in-progress episodes are marked aborted); the per-episode results."""
+    from tqdm import tqdm
+
+    from sim.jobs import run_pool
+
+    jobs = [
+        (url, rid, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise)
+        for rid in ids
+    ]
+    frames = 0
+    with tqdm(total=len(jobs), desc=desc, unit="route", file=sys.stderr) as bar:
+
+        def on_result(r: dict) -> None:
+            nonlocal frames
+            frames += r["frames_written"]
+            bar.update(1)
+            bar.set_postfix(frames=frames)
+
+        return run_pool(collect_one, jobs, workers, on_result=on_result, label=lambda j: j[1])

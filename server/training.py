@@ -25,6 +25,27 @@ from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.model import MobcConfig
 from trainer.train import TrainConfig, train_round
 
+PRETRAIN_NOISE = 0.15
+"""Steer-noise peak of the D_Init that ``hilobc pretrain`` collects when there is none."""
+
+
+def ensure_d_init(engine: Engine, url: str, workers: int = 2) -> None:
+    """Collect D_Init when the database has none: the expert on the seed-1 smoke suite (routes
+    disjoint from the seed-0 evaluation suite) with steering-noise injection, so D_Init shows
+    recoveries (sim/noise.py)."""
+    if d_init(engine):
+        return
+    from server.recording import collect_routes
+    from sim.evaluate import resolve_suite
+
+    print(
+        "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, seed 1) first"
+    )
+    ids = resolve_suite("smoke", 1)
+    collect_routes(
+        url, ids, "expert", {}, None, None, 1, workers, noise=PRETRAIN_NOISE, desc="collect D_Init"
+    )
+
 
 class TrainingError(RuntimeError):
     """Training could not run (with the reason)."""

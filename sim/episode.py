@@ -25,6 +25,10 @@ from sim.routes import BuiltRoute, get_route
 from sim.trigger import TriggerValue, from_plan
 from sim.world import Observation, World, WorldConfig, observe
 
+INTERVENTIONS = ("none", "prompt", "manual")
+"""What drove a frame: no one but the policy, a supervisor's prompt (a high-level command the
+controller executes), or a supervisor's manual control. The one definition; storage mirrors it."""
+
 
 class LearnedPolicy(Protocol):
     """A learned policy (MOBC): ``act`` returns its action, P_to, and its uncertainty."""
@@ -123,44 +127,62 @@ def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
     )
 
 
-def run_episode(
-    route: BuiltRoute | str,
-    agent: Agent | str,
-    supervisor=None,  # noqa: ANN001  (sim.supervisors.SimulatedSupervisor)
-    policy: LearnedPolicy | None = None,
-    seed: int = 0,
-    config: WorldConfig | None = None,
-    cameras: bool = False,
-    max_steps: int | None = None,
-    observer: Callable[[World], None] | None = None,
-    noise: SteerNoise | None = None,
-) -> Generator[FrameRecord, None, EpisodeResult]:
-    """Yield a :class:`FrameRecord` per frame; the generator's return value is the result.
-    ``observer`` sees the world before each step (for renderers and viewers; read-only).
-    ``noise`` perturbs the executed steer while no human intervenes (expert data collection,
-    :mod:`sim.noise`); ``a_base`` stays the agent's own action."""
-    built = get_route(route) if isinstance(route, str) else route
-    ag = make_agent(agent, seed=seed) if isinstance(agent, str) else agent
-    world = World(built, seed=seed, config=config)
-    ag.reset(built)
-    if supervisor is not None:
-        supervisor.reset(built)
-    if policy is not None:
-        policy.reset()
-    if noise is not None:
-        noise.reset(seed)
-    t0 = time.perf_counter()
-    steps = 0
-    p_tos: list[float] = []
-    iv_frames: list[int] = []
-    segments = 0
-    prev_iv = False
-    need_priv = ag.privileged or supervisor is not None
-    while not world.done and (max_steps is None or steps < max_steps):
-        if observer is not None:
-            observer(world)
-        render = cameras or ag.needs_cameras or (policy is not None)
-        full = observe(world, cameras=render, privileged=need_priv)
+class EpisodeSession:
+    """One episode, a frame at a time: the runner behind :func:`run_episode`, the CLI and the
+    live loop alike.
+
+    ``step()`` advances one frame and returns its :class:`FrameRecord` (None once the episode
+    is over); ``result()`` scores the episode *as it stands*, so a session stopped at any frame
+    (a signal, a reset from the dashboard) still has its DS / RC / IS; ``done`` says whether
+    the route ended."""
+
+    def __init__(
+        self,
+        route: BuiltRoute | str,
+        agent: Agent | str,
+        supervisor=None,  # noqa: ANN001  (sim.supervisors.SimulatedSupervisor)
+        policy: LearnedPolicy | None = None,
+        seed: int = 0,
+        config: WorldConfig | None = None,
+        cameras: bool = False,
+        max_steps: int | None = None,
+        observer: Callable[[World], None] | None = None,
+        noise: SteerNoise | None = None,
+    ) -> None:
+        self.route = get_route(route) if isinstance(route, str) else route
+        self.agent = make_agent(agent, seed=seed) if isinstance(agent, str) else agent
+        self.supervisor, self.policy, self.noise = supervisor, policy, noise
+        self.seed, self.cameras, self.max_steps, self.observer = seed, cameras, max_steps, observer
+        self.world = World(self.route, seed=seed, config=config)
+        self.agent.reset(self.route)
+        if supervisor is not None:
+            supervisor.reset(self.route)
+        if policy is not None:
+            policy.reset()
+        if noise is not None:
+            noise.reset(seed)
+        self._t0 = time.perf_counter()
+        self.steps = 0
+        self._p_tos: list[float] = []
+        self._iv_frames: list[int] = []
+        self._segments = 0
+        self._prev_iv = False
+        self._need_priv = self.agent.privileged or supervisor is not None
+
+    @property
+    def done(self) -> bool:
+        """The route ended (completed, failed or timed out) or ``max_steps`` was reached."""
+        return self.world.done or (self.max_steps is not None and self.steps >= self.max_steps)
+
+    def step(self) -> FrameRecord | None:
+        """One frame: base action, learned policy and eq. 4, supervisor, world step."""
+        if self.done:
+            return None
+        world, ag, supervisor, policy = self.world, self.agent, self.supervisor, self.policy
+        if self.observer is not None:
+            self.observer(world)
+        render = self.cameras or ag.needs_cameras or (policy is not None)
+        full = observe(world, cameras=render, privileged=self._need_priv)
         obs = full if ag.privileged else _unprivileged(full)
         a_base = ag.act(obs)
         trig = from_plan(full.plan, full.motion.speed)
@@ -169,20 +191,20 @@ def run_episode(
         if policy is not None:
             a_pol, p_to, unc = policy.act(_unprivileged(full))
             a_run = blend(a_pol, a_base, p_to)
-            p_tos.append(p_to)
+            self._p_tos.append(p_to)
         iv = supervisor.step(full, a_run, trig) if supervisor is not None else None
         a_exec = iv.action if iv is not None else a_run
-        if noise is not None and iv is None:
-            a_exec = noise(a_exec, world.time, world.dt)
+        if self.noise is not None and iv is None:
+            a_exec = self.noise(a_exec, world.time, world.dt)
         frame, t = world.frame, world.time
         world.step(a_exec)
-        steps += 1
+        self.steps += 1
         if iv is not None:
-            iv_frames.append(frame)
-            if not prev_iv:
-                segments += 1
-        prev_iv = iv is not None
-        yield FrameRecord(
+            self._iv_frames.append(frame)
+            if not self._prev_iv:
+                self._segments += 1
+        self._prev_iv = iv is not None
+        return FrameRecord(
             frame=frame,
             time=t,
             observation=obs,
@@ -198,26 +220,55 @@ def run_episode(
             infractions=len(world.score.infractions),
             done=world.done,
         )
-    sc = world.score
-    return EpisodeResult(
-        route=built.id,
-        agent=ag.name,
-        supervisor=getattr(supervisor, "name", None),
-        seed=seed,
-        ds=round(sc.ds, 3),
-        rc=round(sc.rc, 3),
-        is_=round(sc.infraction_score, 4),
-        completed=sc.completed,
-        failure=sc.failure,
-        infractions=sc.to_dict()["infractions"],
-        steps=steps,
-        duration_s=round(world.time, 3),
-        wall_s=round(time.perf_counter() - t0, 3),
-        intervention_frames=iv_frames,
-        interventions=segments,
-        p_to_mean=round(sum(p_tos) / len(p_tos), 4) if p_tos else None,
-        p_to_high=round(sum(p > 0.5 for p in p_tos) / len(p_tos), 4) if p_tos else None,
+
+    def result(self) -> EpisodeResult:
+        """The episode scored as it stands (final once :attr:`done`)."""
+        world, p_tos = self.world, self._p_tos
+        sc = world.score
+        return EpisodeResult(
+            route=self.route.id,
+            agent=self.agent.name,
+            supervisor=getattr(self.supervisor, "name", None),
+            seed=self.seed,
+            ds=round(sc.ds, 3),
+            rc=round(sc.rc, 3),
+            is_=round(sc.infraction_score, 4),
+            completed=sc.completed,
+            failure=sc.failure,
+            infractions=sc.to_dict()["infractions"],
+            steps=self.steps,
+            duration_s=round(world.time, 3),
+            wall_s=round(time.perf_counter() - self._t0, 3),
+            intervention_frames=list(self._iv_frames),
+            interventions=self._segments,
+            p_to_mean=round(sum(p_tos) / len(p_tos), 4) if p_tos else None,
+            p_to_high=round(sum(p > 0.5 for p in p_tos) / len(p_tos), 4) if p_tos else None,
+        )
+
+
+def run_episode(
+    route: BuiltRoute | str,
+    agent: Agent | str,
+    supervisor=None,  # noqa: ANN001  (sim.supervisors.SimulatedSupervisor)
+    policy: LearnedPolicy | None = None,
+    seed: int = 0,
+    config: WorldConfig | None = None,
+    cameras: bool = False,
+    max_steps: int | None = None,
+    observer: Callable[[World], None] | None = None,
+    noise: SteerNoise | None = None,
+) -> Generator[FrameRecord, None, EpisodeResult]:
+    """Yield a :class:`FrameRecord` per frame; the generator's return value is the result
+    (an :class:`EpisodeSession` driven to the end).
+    ``observer`` sees the world before each step (for renderers and viewers; read-only).
+    ``noise`` perturbs the executed steer while no human intervenes (expert data collection,
+    :mod:`sim.noise`); ``a_base`` stays the agent's own action."""
+    session = EpisodeSession(
+        route, agent, supervisor, policy, seed, config, cameras, max_steps, observer, noise
     )
+    while (rec := session.step()) is not None:
+        yield rec
+    return session.result()
 
 
 def _unprivileged(obs: Observation) -> Observation:

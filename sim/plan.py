@@ -22,8 +22,9 @@ Quantities (all SI units):
     behind the nearest vehicle on the path, with a standstill gap of :data:`DESIRED_GAP`. It
     keeps its clearance;
   - the **current trajectory** (:func:`current_trajectory`) continues the present motion:
-    constant yaw rate and constant acceleration (CTRA; speed never below 0). Heading into a
-    stopped car, its clearance falls to zero while the desired one stays at the standstill gap.
+    constant yaw rate, constant speed or, when braking, constant deceleration to a stop.
+    Heading into a stopped car, its clearance falls to zero while the desired one stays at the
+    standstill gap.
 """
 
 from __future__ import annotations
@@ -215,8 +216,14 @@ def _has_lane(net: RoadNetwork, road: tuple[str, str], lane_id: int) -> bool:
     return lane_id < len(net.graph[road[0]][road[1]])
 
 
-HORIZON_S = 4.0
-"""Prediction horizon of both trajectories [s]."""
+HORIZON_S = 3.0
+"""Prediction horizon of both trajectories [s]: long enough to warn a supervisor (with a
+0.3-0.8 s reaction) before a collision, short enough that constant-velocity predictions of
+other traffic still mean something."""
+STATIC_SPEED = 1.0
+"""Below this ego speed [m/s] the current trajectory is checked against where the other
+vehicles are, not where they are going: a car waiting at an entry does not run into the
+traffic crossing in front of it."""
 HORIZON_DT = 0.2
 """Time step of the predictions [s]."""
 CLEARANCE_CAP = 10.0
@@ -245,11 +252,17 @@ def horizon_times() -> np.ndarray:
 def current_trajectory(
     x: float, y: float, heading: float, speed: float, accel: float, yaw_rate: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The present motion continued (CTRA): points (K, 2) and headings (K,) at
+    """The present motion continued: constant yaw rate, and constant speed, or constant
+    deceleration to a stop when braking. Points (K, 2) and headings (K,) at
     :func:`horizon_times`. The yaw rate is applied as a curvature, so a stopped car does not
-    turn on the spot."""
+    turn on the spot.
+
+    Braking is credited, acceleration is not extrapolated: a car pulling away behind a queue
+    that is itself pulling away would otherwise be predicted to accelerate into it for 4 s (the
+    main false alarm under the expert), and a car heading into something at speed reaches it
+    at constant speed anyway."""
     t = horizon_times()
-    a = float(np.clip(accel, -8.0, 4.0))
+    a = float(np.clip(accel, -8.0, 0.0))
     # Distance travelled, with the speed floored at 0 (braking to a stop, then standing).
     t_stop = -speed / a if a < 0 else math.inf
     tt = np.minimum(t, t_stop)
@@ -295,18 +308,20 @@ def desired_trajectory(
     desired_speed: float,
     leader: tuple[float | None, float],
     stop_at: float | None = None,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The plan's trajectory from arc length ``s``: along the path, IDM toward the desired speed
     (``desired_speed`` now, the profile ahead), behind ``leader`` (rear-bumper arc length and
     path speed, from :func:`path_leader`) and stopping at ``stop_at`` (a stop line's arc length)
-    with :data:`DESIRED_GAP`. Points (K, 2) and headings (K,) at :func:`horizon_times`."""
+    with :data:`DESIRED_GAP`. Points (K, 2), headings (K,) and speeds (K,) [m/s] at
+    :func:`horizon_times`."""
     t = horizon_times()
     s_lead, v_lead = leader
     ss = np.empty(len(t))
+    vs = np.empty(len(t))
     cur_s, v = s, max(speed, 0.0)
     front = VEHICLE_LENGTH / 2
     for i in range(len(t)):
-        ss[i] = cur_s
+        ss[i], vs[i] = cur_s, v
         if i == len(t) - 1:
             break
         v0 = min(desired_speed, plan.desired_speed(cur_s)) if i else desired_speed
@@ -324,11 +339,15 @@ def desired_trajectory(
     seg = np.maximum(plan.s[nxt] - plan.s[idx], 1e-9)
     w = np.clip((np.clip(ss, 0, plan.length) - plan.s[idx]) / seg, 0.0, 1.0)[:, None]
     pts = (1 - w) * plan.points[idx] + w * plan.points[nxt]
-    return pts, plan.heading[idx]
+    return pts, plan.heading[idx], vs
 
 
 def min_clearance(
-    pts: np.ndarray, headings: np.ndarray, obstacles: np.ndarray, velocities: np.ndarray
+    pts: np.ndarray,
+    headings: np.ndarray,
+    obstacles: np.ndarray,
+    velocities: np.ndarray,
+    static: bool = False,
 ) -> float:
     """Smallest bumper-to-bumper gap [m] over the horizon between the ego following
     ``pts``/``headings`` and the obstacles (centres (N, 2), velocities (N, 2), predicted at
@@ -337,12 +356,17 @@ def min_clearance(
     if len(obstacles) == 0:
         return CLEARANCE_CAP
     t = horizon_times()[: len(pts)]
+    if static:  # see STATIC_SPEED
+        t = np.zeros_like(t)
     o = obstacles[:, None, :] + velocities[:, None, :] * t[None, :, None]  # (N, K, 2)
     rel = o - pts[None, :, :]
     c, s_ = np.cos(headings)[None, :], np.sin(headings)[None, :]
     dx = rel[..., 0] * c + rel[..., 1] * s_
     dy = -rel[..., 0] * s_ + rel[..., 1] * c
-    relevant = (np.abs(dy) < VEHICLE_WIDTH) & (dx > -VEHICLE_LENGTH)
+    # Hazards ahead only: a vehicle behind the ego now (closing from the rear, predicted at
+    # constant velocity as if it would not brake) is not the ego's trajectory running into it.
+    ahead = dx[:, :1] > -VEHICLE_LENGTH / 2
+    relevant = (np.abs(dy) < VEHICLE_WIDTH) & (dx > -VEHICLE_LENGTH) & ahead
     if not relevant.any():
         return CLEARANCE_CAP
     gap = np.maximum(np.abs(dx[relevant]) - VEHICLE_LENGTH, 0.0)

@@ -29,6 +29,7 @@ import numpy as np
 from sim.agents.controller import BRANCH_COMMANDS, CommandController
 from sim.agents.expert import ExpertAgent
 from sim.control import Action
+from sim.episode import INTERVENTIONS
 from sim.plan import CLEARANCE_CAP
 from sim.routes import BuiltRoute
 from sim.trigger import TriggerValue
@@ -83,6 +84,12 @@ class Intervention:
     prompt: str | None = None
     """The prompt text, for prompt interventions."""
 
+    def __post_init__(self) -> None:
+        if self.kind not in INTERVENTIONS[1:]:
+            raise ValueError(
+                f"intervention kind must be one of {INTERVENTIONS[1:]}, got {self.kind!r}"
+            )
+
 
 def make_supervisor(name: str, budget: int | None = None, seed: int = 0) -> SimulatedSupervisor:
     """A supervisor by profile name; unknown names raise ``KeyError`` listing the known ones."""
@@ -134,9 +141,9 @@ class SimulatedSupervisor:
                 return "red_light"
         if abs(q.e_path) > 1.8 or abs(q.heading_error) > 0.5 and v > 2.0:
             return "off_route"
-        # The present motion makes contact within the horizon while the plan's trajectory keeps
-        # its distance (sim/plan.py): on the planned lane or off it.
-        if q.d < COLLISION_CLEARANCE and q.d_min - q.d >= 2.0:
+        # The present motion makes contact within the horizon while the plan's trajectory would
+        # not (sim/plan.py: on the planned lane or off it), and the policy is not braking for it.
+        if q.d < COLLISION_CLEARANCE and q.d_min - q.d > 0.5 and a_base.brake < 0.1:
             return "collision"
         if (
             w is not None
@@ -209,7 +216,12 @@ class SimulatedSupervisor:
             )
             done = False
             iv = Intervention("manual", a, None)
-        resolved = concern is None and 0.5 * p.threshold > trig.T
+        # Resolved: nothing foreseen, T low, and either nothing near the planned trajectory or
+        # the policy brakes for it (while the supervisor brakes, T is low *because* it brakes:
+        # handing back to a policy that accelerates into the car ahead is no resolution).
+        q = obs.plan
+        road_clear = q.d_min >= CLEARANCE_CAP - 1e-6 or a_base.brake > 0.05
+        resolved = concern is None and 0.5 * p.threshold > trig.T and road_clear
         if done or resolved:
             if self._resolved_since is None:
                 self._resolved_since = t

@@ -5,18 +5,22 @@
 Every term comes from the world's route-plan quantities (:class:`sim.world.PlanQuantities`):
 
 * ``d_min`` and ``d``: the distance to the nearest obstacle kept by the *desired* and by the
-  *current* trajectory, read as each trajectory's **minimum clearance over a 4 s horizon**
+  *current* trajectory, read as each trajectory's **minimum clearance over a 3 s horizon**
   (:func:`sim.plan.min_clearance`; vehicles predicted at constant velocity). The desired
   trajectory follows the plan's path and speed profile and stops for traffic and red lights
-  (IDM, standstill gap 4 m), so it keeps its clearance; the current one continues the present
+  (IDM, standstill gap 4 m; 3 s horizon), so it keeps its clearance; the current one continues the present
   motion (constant yaw rate and acceleration). Heading into a stopped car, on the planned lane
   or off it, ``d`` falls to 0 while ``d_min`` stays >= 4 m, so ReLU(d_min - d) grows exactly
   when a collision is coming. (The older reading, distances *along* each path to where the
   obstacle sits, is equal for both when the obstacle is on the plan: T stayed at 0.26 while
   greedy drove into a stopped car on its planned lane.) Both are clipped to
-  :data:`D_HORIZON` (10 m: nothing nearer matters more than that) and expressed in units of
-  :data:`D_SCALE` (1 m), so an imminent collision alone (a deficit of >= 3 m) crosses the
-  threshold: 0.2 x 4 m / 1 m = 0.8 > 0.6.
+  :data:`D_HORIZON` = 4 m, the desired standstill gap: clearance beyond it is safe, and only
+  the part of the current clearance *below the safety gap the plan would keep* counts. (Not
+  clipping made normal car following an alarm: the plan's IDM keeps a 1.2 s headway, the
+  present motion continued for 4 s closes some of it, and the difference of two comfortable
+  gaps is no danger; the full-suite false-alarm rate fell from 12.9 to the README's figure.)
+  In units of :data:`D_SCALE` (1 m), an imminent collision alone crosses the threshold:
+  0.2 x 4 m / 1 m = 0.8 > 0.6; a current clearance of 1 m (3 m short) just reaches it.
 * ``e_path``: the path-tracking error (lateral offset from the desired path) in units of
   :data:`E_SCALE` (2 m, half a lane width): a missed turn or exit makes it grow quickly.
 * ``cos(s, s_hat)``: cosine similarity of the current and desired driving states, each a vector
@@ -34,8 +38,8 @@ import math
 from dataclasses import dataclass
 
 W_OBSTACLE, W_PATH, W_STATE = 0.2, 0.4, 0.4
-D_HORIZON = 10.0
-"""Clearances are clipped to this [m] (``sim.plan.CLEARANCE_CAP``)."""
+D_HORIZON = 4.0
+"""Clearances are clipped to this [m]: the desired standstill gap (``sim.plan.DESIRED_GAP``)."""
 D_SCALE = 1.0
 """Unit of the obstacle term [m]."""
 E_SCALE = 2.0

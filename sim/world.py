@@ -17,7 +17,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.control import Action, to_dynamics
-from sim.plan import current_trajectory, desired_trajectory, min_clearance, path_leader
+from sim.plan import (
+    STATIC_SPEED,
+    current_trajectory,
+    desired_trajectory,
+    min_clearance,
+    path_leader,
+)
 from sim.routes import BuiltRoute, Instruction, get_route
 from sim.scoring import LAYOUT_MARGIN, RouteScore, Scorer
 from sim.traffic import BackgroundVehicle, EgoVehicle, TrafficManager, TrafficRoad
@@ -82,8 +88,9 @@ class PlanQuantities:
     desired_y: float
     desired_heading: float
     desired_speed: float
-    """Desired speed now [m/s]: the plan profile, reduced to stop at a red (or stoppable yellow)
-    light on the route."""
+    """Desired speed [m/s]: the desired trajectory's speed at the end of the horizon (3 s): the
+    plan's profile, slowed for the vehicle ahead on the path and to stop at a red (or stoppable
+    yellow) light (``sim.plan.desired_trajectory``)."""
     d_min: float
     """Minimum clearance over the 4 s horizon along the *desired* trajectory (the plan's path
     and speed, stopping for traffic and lights) [m], clipped to 10 m (``sim.plan``)."""
@@ -374,8 +381,9 @@ class World:
             float(ego.position[0]), float(ego.position[1]), ego.heading, ego.speed,
             self._accel, self._yaw_smooth,
         )  # fmt: skip
-        d_min = min_clearance(*desired, obstacles, velocities)
-        d_cur = min_clearance(*current, obstacles, velocities)
+        static = ego.speed < STATIC_SPEED  # the same obstacle model for both (sim/plan.py)
+        d_min = min_clearance(desired[0], desired[1], obstacles, velocities, static=static)
+        d_cur = min_clearance(*current, obstacles, velocities, static=static)
         self.plan_q = PlanQuantities(
             s=self._s,
             e_path=lateral,
@@ -383,7 +391,9 @@ class World:
             desired_x=p.x,
             desired_y=p.y,
             desired_heading=p.heading,
-            desired_speed=float(v_des),
+            # The desired state's speed is the desired trajectory's at the horizon: it slows
+            # for a queue or a red light, so waiting behind traffic is not "too slow".
+            desired_speed=float(desired[2][-1]),
             d_min=d_min,
             d=d_cur,
             light_ahead=light,

@@ -31,6 +31,10 @@ from sqlalchemy import (
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 INTERVENTIONS = ("none", "prompt", "manual")
+"""Intervention kinds of a frame (mirror of ``sim.episode.INTERVENTIONS``; pinned by
+tests/test_contract.py, since storage imports nothing of ours)."""
+VIEWS = ("left", "middle", "right")
+"""Camera view order, stored as ``img_<view>`` (mirror of ``sim.cameras.CAMERA_NAMES``)."""
 EPISODE_STATUS = ("running", "finished", "aborted", "failed")
 """``running`` while recorded; ``finished`` when scored; ``aborted`` when stopped early (a
 signal, a dead owner found by :func:`storage.lifecycle.recover`); ``failed`` on an error. Only

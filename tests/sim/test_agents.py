@@ -160,3 +160,19 @@ def test_a_supervisor_overrides_both_base_and_policy():
 
 def drive_all(gen, recs):  # noqa: ANN001, ANN201
     return drive(gen, recs.append)
+
+
+def test_a_session_stopped_at_any_frame_still_has_its_score():
+    from sim.episode import EpisodeSession
+
+    full = run_route("tiny-03", "expert")
+    s = EpisodeSession("tiny-03", "expert")
+    recs = [s.step() for _ in range(40)]
+    part = s.result()
+    assert part.steps == 40 and recs[-1].frame == 39 and not s.done
+    assert 0.0 < part.rc < 100.0 and part.ds == pytest.approx(part.rc * part.is_, abs=0.1)
+    while s.step() is not None:
+        pass
+    assert s.done and s.step() is None
+    end = s.result()
+    assert (end.ds, end.rc, end.steps) == (full.ds, full.rc, full.steps)
