@@ -31,7 +31,7 @@ from trainer.policy import MobcPolicy
 def act_latency(backbone: str, n: int = 200) -> list[float]:
     torch.set_num_threads(1)
     m = Mobc(MobcConfig(backbone=backbone)).eval()
-    p = MobcPolicy(m, threads=1)
+    p = MobcPolicy(m)
     rng = np.random.default_rng(0)
     views = tuple(rng.integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3))
     motion = np.zeros(12, np.float32)

@@ -196,6 +196,10 @@ def cmd_drive(args: argparse.Namespace) -> int:
         return _fail(str(e))
     except (KeyError, ValueError) as e:
         return _fail(str(e.args[0]))
+    if policy or spec == "learned":
+        import torch
+
+        torch.set_num_threads(1)  # one episode: a single-sample forward pass per frame
     pol = make_policy(policy[0], **policy[1]) if policy else None
     res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol)
     model = _model_json(kw, policy)
@@ -455,6 +459,9 @@ def cmd_train(args: argparse.Namespace) -> int:
     from server.training import TrainingError, ensure_d_init, run_training
 
     role = "pi0" if args.cmd == "pretrain" else "candidate"
+    import torch
+
+    torch.set_num_threads(args.threads)  # the command's choice, not the library's
     try:
         # pretrain may start from an empty database (it collects D_Init); train needs data.
         engine = _open_db(args.db, create=role == "pi0")
@@ -657,6 +664,12 @@ def build_parser() -> argparse.ArgumentParser:
             help="the model registry for --model active|ID (and --agent learned)",
         )
 
+    def workers_arg(q: argparse.ArgumentParser) -> None:
+        q.add_argument(
+            "--workers", type=_positive_int, default=2,
+            help="worker processes (capped at the routes and the cores)",
+        )  # fmt: skip
+
     def db_arg(q: argparse.ArgumentParser) -> None:
         q.add_argument(
             "--db", default="sqlite:///data/hilobc.db",
@@ -694,10 +707,7 @@ def build_parser() -> argparse.ArgumentParser:
     sup_arg(ev)
     model_args(ev)
     ev.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
-    ev.add_argument(
-        "--workers", type=_positive_int, default=2,
-        help="worker processes (capped at the routes and the cores)",
-    )  # fmt: skip
+    workers_arg(ev)
     ev.add_argument("--json", action="store_true", help="print the result as JSON")
     ev.set_defaults(func=cmd_eval)
 
@@ -733,10 +743,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--model", default=None, help=MODEL_HELP + "; frames record its version and P_to"
     )
     db_arg(co)
-    co.add_argument(
-        "--workers", type=_positive_int, default=2,
-        help="worker processes (capped at the routes and the cores)",
-    )  # fmt: skip
+    workers_arg(co)
     co.add_argument(
         "--quality", type=int, default=85, help="JPEG quality of the camera views (1..100)"
     )
@@ -800,6 +807,10 @@ def build_parser() -> argparse.ArgumentParser:
         tr.add_argument(
             "--workers", type=_nonneg_int, default=0, help="DataLoader worker processes"
         )
+        tr.add_argument(
+            "--threads", type=_positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
+            help="torch threads for training",
+        )  # fmt: skip
         tr.set_defaults(func=cmd_train)
 
     mo = cmd(
@@ -836,8 +847,8 @@ def main(argv: list[str] | None = None) -> None:
         sys.stdout.flush()
     except JobStopped as e:
         print(
-            f"hilobc: {e} (exit {e.exit_code}); episodes in progress were marked aborted, "
-            "committed frames are kept",
+            f"hilobc: {e} (exit {e.exit_code}); any episode being recorded was marked aborted, "
+            "its committed frames are kept",
             file=sys.stderr,
         )
         code = e.exit_code

@@ -3,6 +3,8 @@ registered as a model version. Composes storage and trainer."""
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -23,7 +25,7 @@ from storage.models import Episode, Frame, TrainingRound
 from storage.schema import open_database
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.model import MobcConfig
-from trainer.train import TrainConfig, train_round
+from trainer.train import RoundStopped, TrainConfig, train_round
 
 PRETRAIN_NOISE = 0.15
 """Steer-noise peak of the D_Init that ``hilobc pretrain`` collects when there is none."""
@@ -83,8 +85,12 @@ def run_training(
     workers: int = 0,
     seed: int = 0,
     progress: bool = True,
+    on_epoch: Callable[[dict], None] | None = None,
+    stop: threading.Event | None = None,
 ) -> dict:
     """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
+    ``on_epoch`` and ``stop`` go to :func:`trainer.train.train_round` (a stopped round is
+    marked aborted).
 
     ``init``: 'active' warm-starts from the database's active model (an error if there is
     none), 'none' starts from scratch, 'auto' warm-starts when there is an active model.
@@ -181,6 +187,8 @@ def run_training(
             ),
             init=init_state,
             progress=progress,
+            on_epoch=on_epoch,
+            stop=stop,
         )
         path = Path(out_dir) / f"mobc-round{round_id}.safetensors"
         manifest = save_checkpoint(
@@ -210,7 +218,7 @@ def run_training(
     except BaseException as e:
         # BaseException: Ctrl-C (KeyboardInterrupt) and SIGTERM (sim.jobs.JobStopped) end a
         # round as much as an error does; no round stays 'running' behind its process.
-        stopped = isinstance(e, KeyboardInterrupt | SystemExit | JobStopped)
+        stopped = isinstance(e, KeyboardInterrupt | SystemExit | JobStopped | RoundStopped)
         status = "aborted" if stopped else "failed"
         msg = str(e) if stopped else f"{type(e).__name__}: {e}"
 

@@ -141,9 +141,9 @@ class SimulatedSupervisor:
                 return "red_light"
         if abs(q.e_path) > 1.8 or abs(q.heading_error) > 0.5 and v > 2.0:
             return "off_route"
-        # The present motion makes contact within the horizon while the plan's trajectory would
-        # not (sim/plan.py: on the planned lane or off it), and the policy is not braking for it.
-        if q.d < COLLISION_CLEARANCE and q.d_min - q.d > 0.5 and a_base.brake < 0.1:
+        # The present motion (braking included: sim/plan.py) makes contact within the horizon
+        # while the plan's trajectory would not, on the planned lane or off it.
+        if q.d < COLLISION_CLEARANCE and q.d_min - q.d > 0.5:
             return "collision"
         if (
             w is not None

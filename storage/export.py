@@ -42,6 +42,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
 from storage.engine import explain_db_error
+from storage.files import fsync_path
 from storage.models import Episode, Frame
 
 
@@ -95,11 +96,11 @@ def export_parquet(engine: Engine, out_dir: str | Path, chunk: int = 1000) -> di
         fr_tmp = _tmp(out, "frames.parquet", tmps)
         counts = _write(engine, ep_tmp, fr_tmp, chunk)
         for p in (ep_tmp, fr_tmp):
-            _fsync(p)
+            fsync_path(p)
         # frames first: a reader that sees the new episodes file also sees the new frames.
         os.replace(fr_tmp, out / "frames.parquet")
         os.replace(ep_tmp, out / "episodes.parquet")
-        _fsync(out)
+        fsync_path(out)
         return counts
     except SQLAlchemyError as e:
         raise ExportError(
@@ -128,14 +129,6 @@ def _tmp(out: Path, name: str, tmps: list[Path]) -> Path:
     os.chmod(path, 0o644)
     tmps.append(Path(path))
     return Path(path)
-
-
-def _fsync(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _write(engine: Engine, ep_path: Path, fr_path: Path, chunk: int) -> dict:

@@ -29,7 +29,7 @@ class LearnedAgent:
     ) -> None:
         net, self.manifest = load_checkpoint(model, expected_sha256=sha256)
         self.version = version
-        self.policy = MobcPolicy(net, threads=1)
+        self.policy = MobcPolicy(net)
         self.seed = seed
         self.last_p_to = 0.0
 
@@ -116,13 +116,12 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
     return ModelRef(str(p.with_suffix(".safetensors")))
 
 
-def load_policy(ref: ModelRef, threads: int | None = 1) -> MobcPolicy:
+def load_policy(ref: ModelRef) -> MobcPolicy:
     """The verified checkpoint as a driving policy (for eq. 4 beside a base agent)."""
     net, _ = load_checkpoint(ref.path, expected_sha256=ref.sha256)
-    return MobcPolicy(net, threads=threads)
+    return MobcPolicy(net)
 
 
 def policy(path: str, sha256: str | None = None, version: int | None = None) -> MobcPolicy:
-    """``sim.agents.base.POLICIES["mobc"]``: a verified MOBC checkpoint as a policy (one
-    torch thread: it runs inside rollout worker processes)."""
-    return load_policy(ModelRef(path, sha256, version), threads=1)
+    """``sim.agents.base.POLICIES["mobc"]``: a verified MOBC checkpoint as a policy."""
+    return load_policy(ModelRef(path, sha256, version))

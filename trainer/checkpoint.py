@@ -25,19 +25,12 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load, save
 
+from storage.files import fsync_path
 from trainer.model import MAX_PARAMS, Mobc, MobcConfig
 
 
 class CheckpointError(ValueError):
     """A checkpoint that is missing, corrupted, truncated, non-finite or does not fit."""
-
-
-def _fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -50,7 +43,7 @@ def _atomic_write(path: Path, data: bytes) -> None:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
-        _fsync_dir(path.parent)
+        fsync_path(path.parent)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

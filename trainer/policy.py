@@ -19,13 +19,11 @@ from trainer.model import N_VIEWS, Mobc
 
 
 class MobcPolicy:
-    def __init__(self, model: Mobc, threads: int | None = 1) -> None:
+    """Torch's thread count is the caller's to set (process-wide): the CLI sets 1 thread for
+    in-process drives, rollout workers get ``OMP_NUM_THREADS=1`` (``sim/jobs.py``)."""
+
+    def __init__(self, model: Mobc) -> None:
         self.model = model.eval()
-        self.threads = threads
-        if threads:
-            # Process-wide in torch: set once here, not per step (training runs in its own
-            # process, so this does not throttle it).
-            torch.set_num_threads(threads)
         self.reset()
 
     def reset(self) -> None:

@@ -17,17 +17,22 @@ Pure: no globals; everything it uses comes in through its arguments, and it is s
   frames instead); it is None when the validation split holds no intervention
   frame (pi_0 on D_Init). Validation action error is the mean absolute (steer, throttle)
   error over all validation frames.
-* CPU: torch threads set to the core count (2 here). Mixed precision (bfloat16 autocast,
+* Threads: the caller sets torch's thread count (``hilobc train --threads``); library code
+  never does, so a trainer inside a bigger process does not change its neighbours. Mixed precision (bfloat16 autocast,
   fp32 master weights and fp32 losses) on CUDA, and on CPUs with native bf16 (AMX /
   AVX512-BF16, as on this machine): with channels-last convolutions it doubles training
   throughput here (bench/mobc_speed.py). ``amp="off"`` forces fp32.
 * Warm start: ``init`` is a state dict (e.g. the active model's) loaded before training.
+* Hooks: ``on_epoch(row)`` after each epoch's validation (progress for a dashboard or a
+  worker); ``stop`` (a ``threading.Event``) is checked before every batch and raises
+  :class:`RoundStopped`, so a round can be cancelled within one batch.
 """
 
 from __future__ import annotations
 
 import math
-import os
+import threading
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 
 import torch
@@ -64,6 +69,10 @@ class TrainConfig:
             raise ValueError("amp must be 'auto' or 'off'")
         if self.lr <= 0 or self.batch_size < 1:
             raise ValueError("lr must be > 0 and batch_size >= 1")
+
+
+class RoundStopped(Exception):
+    """The round's stop event was set; nothing was saved."""
 
 
 @dataclass
@@ -129,16 +138,19 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
 
 
 def train_round(
-    config: TrainConfig, dataset, init: dict | None = None, progress: bool = False
-) -> RoundResult:  # noqa: ANN001
+    config: TrainConfig,
+    dataset,  # noqa: ANN001
+    init: dict | None = None,
+    progress: bool = False,
+    on_epoch: Callable[[dict], None] | None = None,
+    stop: threading.Event | None = None,
+) -> RoundResult:
     """Train MOBC on ``dataset = (train_ds, val_ds)`` (torch Datasets yielding
     :class:`storage.datasets.FrameWindowDataset` items)."""
     train_ds, val_ds = dataset
     torch.manual_seed(config.seed)
     g = torch.Generator().manual_seed(config.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.type == "cpu":
-        torch.set_num_threads(max(1, min(os.cpu_count() or 1, 8)))
     epochs, warm, cap = SCALES[config.scale]
     if config.epochs is not None:
         epochs, warm = config.epochs, min(warm, max(config.epochs - 1, 0))
@@ -169,7 +181,7 @@ def train_round(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, desc=f"train ({config.scale})", unit="batch")
+        bar = tqdm(total=total, desc=f"train ({config.scale}) epoch 1/{epochs}", unit="batch")
     for epoch in range(epochs):
         model.train()
         idx = torch.randperm(len(train_ds), generator=g)[:n_train].tolist()
@@ -178,7 +190,13 @@ def train_round(
         )
         sums = {"loss": 0.0, "l_act": 0.0, "l_brk": 0.0, "l_to": 0.0}
         nb = 0
+        if bar is not None:
+            bar.set_description(f"train ({config.scale}) epoch {epoch + 1}/{epochs}")
         for b in loader:
+            if stop is not None and stop.is_set():
+                if bar is not None:
+                    bar.close()
+                raise RoundStopped(f"stopped in epoch {epoch + 1} of {epochs}")
             b = {k: v.to(device) for k, v in b.items()}
             for pg in opt.param_groups:
                 pg["lr"] = lr_at(step, total, warm_steps, config.lr)
@@ -200,8 +218,15 @@ def train_round(
             **{k: v / max(nb, 1) for k, v in sums.items()},
             "lr": opt.param_groups[0]["lr"],
         }
+        if bar is not None:
+            bar.set_description(f"validating epoch {epoch + 1}/{epochs} ({n_val} samples)")
         row.update(evaluate_da(model, val_loader, device))
         history.append(row)
+        if bar is not None:
+            da = "n/a" if row["val_da"] is None else f"{row['val_da']:.1f}%"
+            bar.write(f"epoch {epoch + 1}/{epochs}: loss {row['loss']:.3f}  val DA {da}")
+        if on_epoch is not None:
+            on_epoch(dict(row))
     if bar is not None:
         bar.close()
     model.eval()

@@ -122,3 +122,24 @@ def test_a_round_is_pure_and_seeded():
     steps = 3
     for e, h in enumerate(a.history):
         assert h["lr"] == pytest.approx(lr_at((e + 1) * steps - 1, 2 * steps, 1 * steps, 7.5e-4))
+
+
+def test_on_epoch_reports_each_epoch_and_stop_cancels_within_a_batch():
+    import threading
+
+    from trainer.train import RoundStopped
+
+    rows = []
+    cfg = TrainConfig(model=MobcConfig(**SMALL), epochs=2, batch_size=8, seed=0)
+    res = train_round(cfg, (_Items(24, 0), _Items(12, 1)), on_epoch=rows.append)
+    assert [r["epoch"] for r in rows] == [1, 2] and rows == res.history
+    stop = threading.Event()
+    stop.set()
+    with pytest.raises(RoundStopped, match="epoch 1 of 2"):
+        train_round(cfg, (_Items(24, 0), _Items(12, 1)), stop=stop)
+
+
+def test_library_code_leaves_torch_threads_alone():
+    torch.set_num_threads(1)
+    _round(0)
+    assert torch.get_num_threads() == 1
