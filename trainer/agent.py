@@ -79,9 +79,6 @@ class ModelRef:
     version: int | None = None
     """The registry's version id (None for a plain path): stored on every frame it drives."""
 
-    def to_json(self) -> dict:
-        return {"path": self.path, "version": self.version, "sha256": self.sha256}
-
 
 def resolve_model(spec: str, db: str | None = None) -> ModelRef:
     """``--model SPEC``: a checkpoint path, ``active`` (the registry's active model) or a

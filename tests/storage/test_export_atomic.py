@@ -115,3 +115,16 @@ def test_cli_export_refuses_an_empty_out(tmp_path):
 
     p = run_cli("export", "--db", str(tmp_path / "x.db"), "--out", "", check=False)
     assert p.returncode == 2 and "--out" in p.stderr
+
+
+def test_only_finished_episodes_are_scored_drives(engine):
+    from storage.datasets import d_init, scored_episodes
+
+    _fill(engine, frames=10)
+    assert [r[0] for r in scored_episodes(engine)] == [1]  # finished; not aborted or running
+    # ... while the frames of all three stay in the datasets (agent 'weak': D_IA holds the
+    # labelled ones of every status).
+    from storage.datasets import d_ia
+
+    assert {r[1] for r in d_ia(engine)} == {1, 2, 3}
+    assert d_init(engine) == []
