@@ -56,6 +56,8 @@ def frame_row(
         p_to=rec.p_to,
         uncertainty=rec.uncertainty,
         model_version_id=model_version_id,
+        targets=rec.observation.plan.targets or None,
+        a_mobc=tuple(rec.a_policy.as_array().tolist()) if rec.a_policy is not None else None,
         img_left=imgs[0],
         img_middle=imgs[1],
         img_right=imgs[2],

@@ -50,6 +50,8 @@ class FrameRecord:
     """What the policy saw (cameras present when rendered)."""
     a_base: Action
     """What the running base agent proposed."""
+    a_policy: Action | None
+    """The learned policy's own proposal before eq. 4 (None without one)."""
     a_human: Action | None
     """What the supervisor commanded, or None when it did not intervene."""
     a_exec: Action
@@ -186,7 +188,7 @@ class EpisodeSession:
         obs = full if ag.privileged else _unprivileged(full)
         a_base = ag.act(obs)
         trig = from_plan(full.plan, full.motion.speed)
-        p_to = unc = None
+        p_to = unc = a_pol = None
         a_run = a_base
         if policy is not None:
             a_pol, p_to, unc = policy.act(_unprivileged(full))
@@ -209,6 +211,7 @@ class EpisodeSession:
             time=t,
             observation=obs,
             a_base=a_base,
+            a_policy=a_pol,
             a_human=iv.action if iv is not None else None,
             a_exec=a_exec,
             intervention=iv.kind if iv is not None else "none",

@@ -41,6 +41,8 @@ A_LAT_MAX = 2.5
 """Comfortable lateral acceleration for the speed profile [m/s^2]."""
 B_PLAN = 2.0
 """Deceleration the profile plans with before curves [m/s^2]."""
+TARGET_DISTANCES = (5.0, 10.0, 20.0, 40.0)
+"""Arc lengths ahead of the ego [m] of the route target points (:meth:`RoutePlan.targets`)."""
 VEHICLE_LENGTH = 5.0
 VEHICLE_WIDTH = 2.0
 
@@ -205,6 +207,21 @@ class RoutePlan:
         if best_d == math.inf:
             best_lat = float(math.sqrt(d2[k]))
         return float(best_s), float(best_lat)
+
+    def targets(self, s: float, x: float, y: float, heading: float) -> tuple[float, ...]:
+        """The route ahead as target points: the desired path at ``s + d`` for each ``d`` of
+        :data:`TARGET_DISTANCES`, in the ego frame, flattened as ``(forward_1, right_1, ...)``
+        [m] (``right`` positive to the ego's right, like ``lateral``). This is the plan the base
+        agents drive by, given to MOBC as CARLA agents get their route's target point
+        (TransFuser, TCP): it says where the road goes next, not where other traffic is."""
+        c, sn = math.cos(heading), math.sin(heading)
+        out: list[float] = []
+        for d in TARGET_DISTANCES:
+            p = self.point(s + d)
+            dx, dy = p.x - x, p.y - y
+            # highway-env's y axis points "down": +heading turns toward +y, i.e. to the right.
+            out += [dx * c + dy * sn, -dx * sn + dy * c]
+        return tuple(out)
 
     def samples_ahead(self, s: float, horizon: float) -> tuple[np.ndarray, np.ndarray]:
         """Path points and their arc lengths in ``[s, s + horizon]``."""

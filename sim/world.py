@@ -101,6 +101,9 @@ class PlanQuantities:
     """State of the next traffic light on the route within 80 m, if any."""
     light_distance: float
     """Distance to its stop line [m] (inf if none)."""
+    targets: tuple[float, ...] = ()
+    """Route target points in the ego frame, ``(forward, right)`` pairs [m] at the arc lengths
+    ``sim.plan.TARGET_DISTANCES`` ahead (:meth:`sim.plan.RoutePlan.targets`)."""
 
 
 @dataclass(frozen=True)
@@ -398,6 +401,9 @@ class World:
             d=d_cur,
             light_ahead=light,
             light_distance=d_light,
+            targets=plan.targets(
+                self._s, float(ego.position[0]), float(ego.position[1]), ego.heading
+            ),
         )
         a = self.last_action
         self.motion = MotionState(

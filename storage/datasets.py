@@ -4,10 +4,27 @@
   clean drives, or drives with steering-noise injection (``--noise``, mode ``'dart'``), whose
   frames are labelled with the expert's own action ``a_base`` (sim/noise.py).
 * **D_IA**: intervention frames (prompt or manual): the corrective pairs.
-* **D_EH** = D_Init U D_IA (DAgger aggregation), balanced so that intervention : non-intervention
-  samples are about **1 : 4**: the short side is oversampled, and every repeat of an
-  intervention frame is augmented (horizontal flip and/or a small rotation), so repeats are not
-  copies.
+* **D_Dep** (deployment negatives): frames of *supervised* drives of a base agent (with or
+  without MOBC) where no one intervened, except the :data:`PRE_TAKEOVER_FRAMES` just before a
+  takeover (the supervisor was already reacting there, so "no intervention" is not a clean
+  label either way; they train nothing).
+* **D_EH** = D_Init U D_IA U D_Dep (DAgger aggregation), balanced so that intervention :
+  non-intervention samples are about **1 : 4**: the short side is oversampled, and every
+  repeat of an intervention frame is augmented (horizontal flip and/or a small rotation), so
+  repeats are not copies.
+
+**What trains what.**
+
+| frames | action heads (steer, throttle, brake regression; brake decision) | takeover head (P_to) |
+| --- | --- | --- |
+| D_Init (expert, unsupervised; noise-injected drives labelled with ``a_base``) | yes: the expert's action | negative (I_human = 0) |
+| D_IA (interventions) | yes: ``a_human`` | positive (I_human = 1) |
+| D_Dep (supervised, no intervention) | **no** (``act_mask`` = 0): the base agent's own action is not a demonstration; only that the supervisor let it drive | negative |
+| the 1 s before a takeover | no | no (not in any set) |
+
+So the action heads learn only from the expert and the humans, never from a base agent's
+mistakes, and P_to learns where the supervisor steps in *and* where, on the same kind of
+drive, it did not.
 
 **Flip**: a horizontal flip mirrors the scene: the left and right views swap and each view is
 mirrored, and every lateral quantity changes sign: steer in every action, and the motion state's
@@ -42,8 +59,8 @@ from sqlalchemy import Engine, and_, or_, select
 from torch.utils.data import Dataset
 
 from storage.engine import make_engine
-from storage.images import decode_jpeg
-from storage.models import Episode, Frame
+from storage.images import decode_jpeg, model_views
+from storage.models import N_TARGETS, Episode, Frame
 
 MOTION_FIELDS = (
     "speed", "accel", "s", "lateral", "x", "y", "heading", "heading_error", "yaw_rate", "steer", "throttle", "brake",
@@ -56,6 +73,8 @@ BRAKE_ON = 0.05
 """A label brakes (``y_brk`` = 1) when its brake exceeds this (0.4 m/s^2; trainer/losses.py)."""
 TARGET_RATIO = 4.0
 """Non-intervention samples per intervention sample in D_EH."""
+PRE_TAKEOVER_FRAMES = 15
+"""Frames (1 s at 15 Hz) before each intervention segment that D_Dep leaves out."""
 
 
 @dataclass(frozen=True)
@@ -71,6 +90,8 @@ class SampleRef:
     """Label a non-intervention frame with ``a_base`` instead of ``a_exec``: frames of
     noise-injected expert drives (episode mode ``'dart'``), whose executed steer carries a
     perturbation that is not the expert's."""
+    act_label: bool = True
+    """Whether the frame's action trains the action heads (False for D_Dep: P_to only)."""
 
 
 def _frames_index(engine: Engine, where) -> list[tuple[int, int, int, str, bool]]:  # noqa: ANN001
@@ -96,6 +117,24 @@ def d_ia(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
     return _frames_index(engine, Frame.intervention != "none")
 
 
+def d_dep(
+    engine: Engine, margin: int = PRE_TAKEOVER_FRAMES
+) -> list[tuple[int, int, int, str, bool]]:
+    """Non-intervention frames of supervised drives, minus the ``margin`` frames before each
+    intervention segment (module docstring)."""
+    rows = _frames_index(engine, Episode.supervisor.is_not(None))
+    by_ep: dict[int, list[tuple[int, int, int, str, bool]]] = {}
+    for r in rows:
+        by_ep.setdefault(r[1], []).append(r)
+    out = []
+    for ep_rows in by_ep.values():
+        iv_idx = {r[2] for r in ep_rows if r[3] != "none"}
+        starts = [i for i in iv_idx if i - 1 not in iv_idx]
+        near = {k for st in starts for k in range(st - margin, st)}
+        out += [r for r in ep_rows if r[3] == "none" and r[2] not in near]
+    return sorted(out)
+
+
 def scored_episodes(engine: Engine) -> list[tuple[int, str, str, float, float, float]]:
     """``(id, route, agent, ds, rc, is)`` of the finished episodes: the only scored drives."""
     with engine.connect() as c:
@@ -112,15 +151,23 @@ def refs_of(rows: list[tuple[int, int, int, str, bool]]) -> list[SampleRef]:
     return [SampleRef(r[0], r[1], r[2], label_base=r[4]) for r in rows]
 
 
-def _plain(engine: Engine, episodes: set[int] | None) -> tuple[list[SampleRef], list[SampleRef]]:
-    """Un-augmented (non-intervention frames of D_Init, frames of D_IA), each frame once."""
+def _plain(
+    engine: Engine, episodes: set[int] | None, deployment: bool = True
+) -> tuple[list[SampleRef], list[SampleRef]]:
+    """Un-augmented (non-intervention frames of D_Init and D_Dep, frames of D_IA), each
+    frame once; D_Dep frames carry ``act_label=False``."""
     init = d_init(engine)
     ia = d_ia(engine)
+    dep = d_dep(engine) if deployment else []
     if episodes is not None:
         init = [r for r in init if r[1] in episodes]
         ia = [r for r in ia if r[1] in episodes]
+        dep = [r for r in dep if r[1] in episodes]
     seen = {r[0] for r in ia}
-    return refs_of([r for r in init if r[0] not in seen and r[3] == "none"]), refs_of(ia)
+    non = refs_of([r for r in init if r[0] not in seen and r[3] == "none"])
+    seen |= {r.frame_id for r in non}
+    non += [replace(r, act_label=False) for r in refs_of(dep) if r.frame_id not in seen]
+    return non, refs_of(ia)
 
 
 def _balance(non: list[SampleRef], iv: list[SampleRef], seed: int, ratio: float) -> list[SampleRef]:
@@ -147,10 +194,15 @@ def _balance(non: list[SampleRef], iv: list[SampleRef], seed: int, ratio: float)
 
 
 def d_eh(
-    engine: Engine, seed: int = 0, ratio: float = TARGET_RATIO, episodes: set[int] | None = None
+    engine: Engine,
+    seed: int = 0,
+    ratio: float = TARGET_RATIO,
+    episodes: set[int] | None = None,
+    deployment: bool = True,
 ) -> list[SampleRef]:
-    """D_Init U D_IA, balanced to ``1 : ratio`` (intervention : non-intervention)."""
-    return _balance(*_plain(engine, episodes), seed, ratio)
+    """D_Init U D_IA U D_Dep, balanced to ``1 : ratio`` (intervention : non-intervention);
+    ``deployment=False`` leaves D_Dep out (the ablation)."""
+    return _balance(*_plain(engine, episodes, deployment), seed, ratio)
 
 
 def split_by_episode(
@@ -174,12 +226,13 @@ def d_eh_split(
     seed: int = 0,
     ratio: float = TARGET_RATIO,
     episodes: set[int] | None = None,
+    deployment: bool = True,
 ) -> tuple[list[SampleRef], list[SampleRef]]:
     """D_EH split by episode *before* balancing: the training side is balanced to
-    ``1 : ratio`` with augmented repeats; the validation side holds each frame of D_Init U D_IA
-    of its episodes once, un-augmented, at its natural ratio (so validation numbers are not
+    ``1 : ratio`` with augmented repeats; the validation side holds each frame of D_EH's
+    episodes once, un-augmented, at its natural ratio (so validation numbers are not
     computed on copies)."""
-    non, iv = _plain(engine, episodes)
+    non, iv = _plain(engine, episodes, deployment)
     train_non, val_non = split_by_episode(non, val_fraction, seed)
     train_iv, val_iv = split_by_episode(iv, val_fraction, seed)
     train = _balance(train_non, train_iv, seed, ratio)
@@ -209,6 +262,13 @@ def mirror_action(a: np.ndarray) -> np.ndarray:
     return out
 
 
+def mirror_targets(t: np.ndarray) -> np.ndarray:
+    """Route target points of the mirrored scene: every ``right`` coordinate changes sign."""
+    out = np.array(t, dtype=np.float32, copy=True)
+    out[..., 1::2] *= -1.0
+    return out
+
+
 def _rotate(img: np.ndarray, deg: float) -> np.ndarray:
     h, w = img.shape[:2]
     M = cv2.getRotationMatrix2D((w / 2, h / 2), deg, 1.0)
@@ -226,6 +286,9 @@ class FrameWindowDataset(Dataset):
     * ``motion``: (window, 12) float32 motion states;
     * ``action``: (3,) the label: ``a_human`` on intervention frames, else the executed action;
     * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > ``BRAKE_ON``; ``intervention``: () 0/1;
+    * ``act_mask``: () 1.0 when the label trains the action heads (0 for D_Dep, P_to only);
+    * ``targets``: (2 * N_TARGETS,) float32 route target points of the last frame [m] (zeros
+      on frames recorded before targets were stored);
     * ``episode``: () int64, the episode id (validation reports DA per trajectory).
 
     Reads fetch exactly the frames a sample (or, through ``__getitems__``, a whole DataLoader
@@ -235,7 +298,7 @@ class FrameWindowDataset(Dataset):
     any other size is resized with area averaging.
     """
 
-    _COLS = ("index", "motion", "a_base", "a_human", "a_exec", "intervention",
+    _COLS = ("index", "motion", "a_base", "a_human", "a_exec", "intervention", "targets",
              "img_left", "img_middle", "img_right")  # fmt: skip
 
     def __init__(
@@ -309,7 +372,7 @@ class FrameWindowDataset(Dataset):
             l_, m_, r_ = mirror_views(l_, m_, r_)
         if ref.rotate_deg:
             l_, m_, r_ = (_rotate(v, ref.rotate_deg) for v in (l_, m_, r_))
-        return np.stack([l_, m_, r_])[..., ::-1]  # BGR -> RGB
+        return model_views((l_, m_, r_), None)  # BGR -> RGB (decoded at image_hw already)
 
     def _decode(self, data: bytes) -> np.ndarray:
         if self.image_hw is None:
@@ -321,8 +384,7 @@ class FrameWindowDataset(Dataset):
             self._half_scale = img.shape[:2] == self.image_hw
             if self._half_scale:
                 return img
-        h, w = self.image_hw
-        return cv2.resize(decode_jpeg(data), (w, h), interpolation=cv2.INTER_AREA)
+        return model_views((decode_jpeg(data),), self.image_hw)[0, ..., ::-1]  # stays BGR here
 
     def _item(self, ref: SampleRef) -> dict[str, torch.Tensor]:
         last = self._cache.get((ref.episode_id, ref.index))
@@ -347,8 +409,14 @@ class FrameWindowDataset(Dataset):
             label = last["a_base"] if ref.label_base else last["a_exec"]
         action = np.asarray(label, np.float32)
         a_base = np.asarray(last["a_base"], np.float32)
+        targets = (
+            np.zeros(2 * N_TARGETS, np.float32)
+            if last["targets"] is None
+            else np.asarray(last["targets"], np.float32)
+        )
         if ref.flip:
             action, a_base = mirror_action(action), mirror_action(a_base)
+            targets = mirror_targets(targets)
         return {
             "images": torch.from_numpy(np.ascontiguousarray(views.transpose(0, 1, 4, 2, 3))),
             "motion": torch.from_numpy(motion),
@@ -356,6 +424,8 @@ class FrameWindowDataset(Dataset):
             "a_base": torch.from_numpy(a_base),
             "brake": torch.tensor(1.0 if action[2] > BRAKE_ON else 0.0),
             "intervention": torch.tensor(1.0 if labelled else 0.0),
+            "act_mask": torch.tensor(1.0 if (labelled or ref.act_label) else 0.0),
+            "targets": torch.from_numpy(targets),
             "episode": torch.tensor(ref.episode_id, dtype=torch.int64),
         }
 

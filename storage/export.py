@@ -14,10 +14,12 @@
 | t_value, t_obstacle, t_path, t_state | float64 | trigger T and its terms |
 | p_to, uncertainty | float64 | learned policy outputs (null without one) |
 | model_version_id | int64 | model that ran (null for rule-based agents) |
+| targets | list<float64> | route target points in the ego frame, (forward, right) pairs [m] |
+| a_mobc | list<float64> | MOBC's own proposal before eq. 4 (null without MOBC) |
 | img_left, img_middle, img_right | binary | JPEG bytes of the three views (null if not recorded) |
 
 ``episodes.parquet`` holds one row per episode (route, agent, supervisor, mode, seed,
-**status** (running / finished / aborted / failed), started_at, ended_at, ds, rc, is, failure,
+**status** (running / finished / aborted / failed), budget, started_at, ended_at, ds, rc, is, failure,
 infractions as JSON text). Only ``finished`` episodes are scored drives; an aborted episode's
 frames are valid corrective pairs, and its ds/rc/is are null. Frames are streamed in chunks,
 never all in memory; each frame row carries its episode's ``episode_status``.
@@ -73,6 +75,8 @@ FRAME_SCHEMA = pa.schema(
         ("p_to", pa.float64()),
         ("uncertainty", pa.float64()),
         ("model_version_id", pa.int64()),
+        ("targets", pa.list_(pa.float64())),
+        ("a_mobc", pa.list_(pa.float64())),
         ("img_left", pa.binary()),
         ("img_middle", pa.binary()),
         ("img_right", pa.binary()),
@@ -147,6 +151,7 @@ def _write(engine: Engine, ep_path: Path, fr_path: Path, chunk: int) -> dict:
             "status": pa.array([e.status for e in eps], pa.string()),
             "started_at": pa.array([e.started_at for e in eps], pa.timestamp("us", tz="UTC")),
             "ended_at": pa.array([e.ended_at for e in eps], pa.timestamp("us", tz="UTC")),
+            "budget": pa.array([e.budget for e in eps], pa.int64()),
             "ds": pa.array([e.ds for e in eps], pa.float64()),
             "rc": pa.array([e.rc for e in eps], pa.float64()),
             "is": pa.array([e.is_ for e in eps], pa.float64()),

@@ -35,6 +35,9 @@ INTERVENTIONS = ("none", "prompt", "manual")
 tests/test_contract.py, since storage imports nothing of ours)."""
 VIEWS = ("left", "middle", "right")
 """Camera view order, stored as ``img_<view>`` (mirror of ``sim.cameras.CAMERA_NAMES``)."""
+N_TARGETS = 4
+"""Route target points per frame (mirror of ``len(sim.plan.TARGET_DISTANCES)``), stored as
+``2 * N_TARGETS`` numbers."""
 EPISODE_STATUS = ("running", "finished", "aborted", "failed")
 """``running`` while recorded; ``finished`` when scored; ``aborted`` when stopped early (a
 signal, a dead owner found by :func:`storage.lifecycle.recover`); ``failed`` on an error. Only
@@ -77,6 +80,9 @@ class Episode(Base):
     failure: Mapped[str | None] = mapped_column(String(32))
     infractions: Mapped[list] = mapped_column(JSON, default=list)
     """The infraction log: ``[{frame, time, type, x, y, detail}, ...]``."""
+    budget: Mapped[int | None] = mapped_column(Integer)
+    """The supervisor's intervention-frame cap the episode ran under (a collection-wide cap
+    for ``hilobc collect --budget``); None = unlimited or unsupervised."""
 
     frames: Mapped[list[Frame]] = relationship(
         back_populates="episode", cascade="all, delete-orphan"
@@ -114,6 +120,11 @@ class Frame(Base):
     p_to: Mapped[float | None] = mapped_column(Float)
     uncertainty: Mapped[float | None] = mapped_column(Float)
     model_version_id: Mapped[int | None] = mapped_column(Integer)
+    targets: Mapped[list | None] = mapped_column(JSON)
+    """Route target points in the ego frame, ``(forward, right)`` pairs [m]
+    (``sim.plan.TARGET_DISTANCES``); None on frames recorded before they were stored."""
+    a_mobc: Mapped[list | None] = mapped_column(JSON)
+    """MOBC's own proposal [steer, throttle, brake] before eq. 4 (None without MOBC)."""
     img_left: Mapped[bytes | None] = mapped_column(LargeBinary)
     """JPEG bytes of the left camera view."""
     img_middle: Mapped[bytes | None] = mapped_column(LargeBinary)

@@ -29,7 +29,7 @@ from sqlalchemy import Engine, insert
 from sqlalchemy.exc import SQLAlchemyError
 
 from storage.engine import explain_db_error
-from storage.models import INTERVENTIONS, Frame
+from storage.models import INTERVENTIONS, N_TARGETS, Frame
 
 
 class MalformedRecord(ValueError):
@@ -80,6 +80,11 @@ class FrameRow:
     """Takeover probability in [0, 1], when a learned policy ran."""
     uncertainty: float | None = None
     model_version_id: int | None = None
+    targets: tuple[float, ...] | None = None
+    """Route target points in the ego frame: ``N_TARGETS`` ``(forward, right)`` pairs [m],
+    flattened (``sim.plan.RoutePlan.targets``)."""
+    a_mobc: tuple[float, float, float] | None = None
+    """MOBC's own proposal before the eq. 4 blend, when a learned policy ran."""
     img_left: bytes | None = None
     """JPEG bytes (about 6-9 kB at 256x144, quality 85)."""
     img_middle: bytes | None = None
@@ -106,6 +111,10 @@ class FrameRow:
             if self.a_human is None:
                 raise MalformedRecord(f"intervention {self.intervention!r} needs a_human")
             object.__setattr__(self, "a_human", _check_action("a_human", self.a_human))
+        if self.targets is not None:
+            object.__setattr__(self, "targets", _vec("targets", self.targets, 2 * N_TARGETS))
+        if self.a_mobc is not None:
+            object.__setattr__(self, "a_mobc", _check_action("a_mobc", self.a_mobc))
         if self.p_to is not None and not (0.0 <= self.p_to <= 1.0):
             raise MalformedRecord(f"p_to must be in [0, 1], got {self.p_to!r}")
         for name in ("t_value", "t_obstacle", "t_path", "t_state"):
@@ -140,6 +149,8 @@ class FrameRow:
             "p_to": self.p_to,
             "uncertainty": self.uncertainty,
             "model_version_id": self.model_version_id,
+            "targets": list(self.targets) if self.targets is not None else None,
+            "a_mobc": list(self.a_mobc) if self.a_mobc is not None else None,
             "img_left": self.img_left,
             "img_middle": self.img_middle,
             "img_right": self.img_right,

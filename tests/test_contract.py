@@ -19,6 +19,14 @@ def test_motion_fields():
     assert all(max(ix) < len(MOTION_FIELDS) for ix in mobc.MOTION_INPUTS.values())
 
 
+def test_route_targets():
+    from sim.plan import TARGET_DISTANCES
+
+    assert models.N_TARGETS == len(TARGET_DISTANCES) == mobc.N_TARGETS
+    names = {c.name for c in models.Frame.__table__.columns}
+    assert {"targets", "a_mobc"} <= names and "targets" in export.FRAME_SCHEMA.names
+
+
 def test_view_order():
     assert models.VIEWS == CAMERA_NAMES and len(CAMERA_NAMES) == mobc.N_VIEWS
     names = {f.name for f in fields(FrameRow)}

@@ -10,6 +10,10 @@
   (brake > ``storage.datasets.BRAKE_ON`` = 0.05, i.e. more than 0.4 m/s^2): the expert's IDM
   brakes gently (about 3 m/s^2, brake ~0.4) far more often than hard, so a "> 0.5" label would
   teach coasting where it should brake.
+* **Masks**: ``L_act`` and ``L_brk`` average over the samples with ``act_mask`` = 1 only; the
+  supervised deployment frames without intervention (D_Dep, :mod:`storage.datasets`) have
+  ``act_mask`` = 0: they teach P_to (``I_human = 0``), not the action, since a base agent's own
+  action is no demonstration. ``L_to`` averages over every sample.
 * ``L_brk`` and ``L_to``: binary focal loss (Lin et al. 2017) with alpha = 0.5 and gamma = 2:
   ``FL(p_t) = -alpha_t (1 - p_t)^gamma log(p_t)``, averaged over the batch. alpha = 0.5 weighs
   both classes alike (Lin et al.'s 0.25 down-weights the positives): both probabilities are
@@ -30,11 +34,25 @@ def focal_loss(
     logits: torch.Tensor, targets: torch.Tensor, alpha: float = ALPHA, gamma: float = GAMMA
 ) -> torch.Tensor:
     """Mean binary focal loss of ``logits`` against 0/1 ``targets``."""
+    return _masked_mean(focal_terms(logits, targets, alpha, gamma), None)
+
+
+def focal_terms(
+    logits: torch.Tensor, targets: torch.Tensor, alpha: float = ALPHA, gamma: float = GAMMA
+) -> torch.Tensor:
+    """Per-sample binary focal loss."""
     ce = F.binary_cross_entropy_with_logits(logits, targets, reduction="none")
     p = torch.sigmoid(logits)
     p_t = p * targets + (1 - p) * (1 - targets)
     a_t = alpha * targets + (1 - alpha) * (1 - targets)
-    return (a_t * (1 - p_t) ** gamma * ce).mean()
+    return a_t * (1 - p_t) ** gamma * ce
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+    if mask is None:
+        return x.mean()
+    # Mean over the samples whose label counts; 0 (with a gradient path) when none does.
+    return (x * mask).sum() / mask.sum().clamp(min=1.0)
 
 
 def mobc_loss(
@@ -45,8 +63,10 @@ def mobc_loss(
     out = {k: v.float() for k, v in out.items()}
     target = batch["action"].float()
     pred = torch.stack([out["steer"], out["throttle"], out["brake"]], dim=1)
-    l_act = F.mse_loss(pred, target[:, :3])
-    l_brk = focal_loss(out["brake_logit"], batch["brake"])
+    mask = batch.get("act_mask")
+    mask = None if mask is None else mask.float()
+    l_act = _masked_mean(((pred - target[:, :3]) ** 2).mean(dim=1), mask)
+    l_brk = _masked_mean(focal_terms(out["brake_logit"], batch["brake"]), mask)
     l_to = focal_loss(out["to_logit"], batch["intervention"])
     total = G_ACT * l_act + G_BRK * l_brk + G_TO * l_to
     return total, {

@@ -53,6 +53,15 @@ N_VIEWS = 3
 MOTION_DIM = 12
 """Fields per stored motion state (``sim.world.MOTION_FIELDS``)."""
 MOTION_INPUTS = {"pose": (0, 7), "full": (0, 1, 3, 7, 8, 9, 10, 11)}
+N_TARGETS = 4
+"""Route target points per sample (``sim.plan.TARGET_DISTANCES``; pinned by tests/test_contract.py)."""
+TARGET_SCALE = 20.0
+"""Target points are divided by this [m] so they are O(1)."""
+VIEW_POOLS = ("grid", "mean")
+GRID_HW = (3, 4)
+GRID_C = 32
+"""Channels per grid cell after the 1x1 reduction."""
+"""The spatial grid each view's feature map is pooled to for ``view_pool='grid'``."""
 MAX_WINDOW = 64
 """Longest history a config may ask for (the paper uses 4)."""
 MAX_IMAGE_SIDE = 512
@@ -76,6 +85,11 @@ class MobcConfig:
     layers: int = 4
     heads: int = 4
     dropout: float = 0.1
+    view_pool: str = "grid"
+    """How a view's feature map becomes its token: 'grid' keeps a 3 x 4 grid of cells (module
+    docstring), 'mean' averages it to one vector (the spatial layout is lost)."""
+    route_targets: bool = True
+    """Read the route target points (one route token per sample)."""
     no_state_encoder: bool = False
     no_transformer: bool = False
     pretrained: bool = False
@@ -122,7 +136,8 @@ class MobcConfig:
             and 0.0 <= self.dropout < 1.0,
             f"dropout must be a number in [0, 1), got {self.dropout!r}",
         )
-        for name in ("no_state_encoder", "no_transformer", "pretrained"):
+        need(self.view_pool in VIEW_POOLS, f"view_pool must be one of {', '.join(VIEW_POOLS)}")
+        for name in ("no_state_encoder", "no_transformer", "pretrained", "route_targets"):
             need(isinstance(getattr(self, name), bool), f"{name} must be true or false")
         if self.motion_inputs not in MOTION_INPUTS:
             raise ValueError(f"motion_inputs must be one of {', '.join(MOTION_INPUTS)}")
@@ -155,7 +170,7 @@ def _conv(cin: int, cout: int, k: int, s: int) -> nn.Sequential:
 
 
 class TinyBackbone(nn.Module):
-    """Strided CNN: 72x128 -> 5 stages -> global average pool -> 128-d."""
+    """Strided CNN: 72x128 -> 5 stride-2 stages -> a 128-channel 3 x 4 feature map."""
 
     out_dim = 128
 
@@ -170,7 +185,7 @@ class TinyBackbone(nn.Module):
         )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net(x).mean(dim=(2, 3))
+        return self.net(x)
 
 
 class _Basic(nn.Module):
@@ -192,7 +207,7 @@ class _Basic(nn.Module):
 
 
 class ResNet18(nn.Module):
-    """ResNet-18 (He et al. 2016) without the classifier: 512-d pooled features."""
+    """ResNet-18 (He et al. 2016) without pooling and classifier: a 512-channel feature map."""
 
     out_dim = 512
 
@@ -212,7 +227,7 @@ class ResNet18(nn.Module):
         self.layers = nn.Sequential(*layers)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.layers(self.stem(x)).mean(dim=(2, 3))
+        return self.layers(self.stem(x))
 
 
 def make_backbone(cfg: MobcConfig) -> nn.Module:
@@ -228,8 +243,24 @@ def make_backbone(cfg: MobcConfig) -> nn.Module:
             f"backbone {cfg.backbone!r} needs timm: pip install 'hilobc-lab[timm]'"
         ) from None
     m = timm.create_model(name, pretrained=cfg.pretrained, num_classes=0)
-    m.out_dim = m.num_features  # type: ignore[attr-defined]
-    return m
+    return _TimmMap(m)
+
+
+class _TimmMap(nn.Module):
+    """A timm model's ``forward_features`` as a feature map (B, C, h, w)."""
+
+    def __init__(self, m: nn.Module) -> None:
+        super().__init__()
+        self.m = m
+        self.out_dim = m.num_features  # type: ignore[attr-defined]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        f = self.m.forward_features(x)  # type: ignore[operator]
+        if f.ndim == 3:  # a vision transformer's tokens: no grid, one averaged cell
+            f = f.mean(dim=1)[:, :, None, None]
+        elif f.shape[1] != self.out_dim:  # channels-last maps (some timm families)
+            f = f.permute(0, 3, 1, 2)
+        return f
 
 
 class MotionEncoder(nn.Module):
@@ -268,7 +299,14 @@ class Mobc(nn.Module):
             self.mot_proj = nn.Linear(len(self.motion_idx), d)
         else:
             self.backbone = make_backbone(cfg)
-            self.vis_proj = nn.Linear(self.backbone.out_dim, d)  # type: ignore[arg-type]
+            c = self.backbone.out_dim
+            if cfg.view_pool == "grid":
+                # 1x1 reduction, then every cell of the 3 x 4 grid keeps its own weights in the
+                # projection: where a lane marking or a car is in the view survives.
+                self.grid_reduce = nn.Sequential(nn.Conv2d(c, GRID_C, 1), nn.ReLU(inplace=True))  # type: ignore[arg-type]
+                self.vis_proj = nn.Linear(GRID_C * GRID_HW[0] * GRID_HW[1], d)
+            else:
+                self.vis_proj = nn.Linear(c, d)  # type: ignore[arg-type]
             self.motion = MotionEncoder(len(self.motion_idx))
             self.mot_proj = nn.Linear(MotionEncoder.out_dim, d)
         self.pose = nn.Parameter(torch.zeros(N_VIEWS, d))
@@ -277,7 +315,11 @@ class Mobc(nn.Module):
         nn.init.normal_(self.pose, std=0.02)
         nn.init.normal_(self.temporal, std=0.02)
         nn.init.normal_(self.action_token, std=0.02)
-        n_tok = N_VIEWS * cfg.window + 1
+        if cfg.route_targets:
+            self.route_proj = nn.Sequential(nn.Linear(2 * N_TARGETS, d), nn.GELU(), nn.Linear(d, d))
+            self.route_embed = nn.Parameter(torch.zeros(1, 1, d))
+            nn.init.normal_(self.route_embed, std=0.02)
+        n_tok = N_VIEWS * cfg.window + 1 + int(cfg.route_targets)
         if cfg.no_transformer:
             self.mlp = nn.Sequential(
                 nn.Linear(n_tok * d, 2 * d),
@@ -319,7 +361,12 @@ class Mobc(nn.Module):
             images = F.interpolate(
                 images, size=(h, w), mode="bilinear", align_corners=False, antialias=True
             )
-        return self.vis_proj(self.backbone((images - 0.45) / 0.25))
+        f = self.backbone((images - 0.45) / 0.25)
+        if self.cfg.view_pool == "grid":
+            f = self.grid_reduce(F.adaptive_avg_pool2d(f, GRID_HW)).flatten(1)
+        else:
+            f = f.mean(dim=(2, 3))
+        return self.vis_proj(f)
 
     def encode_motion(self, motion: torch.Tensor) -> torch.Tensor:
         """(B, T, 12) -> (B, T, d_model)."""
@@ -328,8 +375,14 @@ class Mobc(nn.Module):
             return self.mot_proj(m)
         return self.mot_proj(self.motion(m))
 
-    def fuse(self, view_feats: torch.Tensor, motion_feats: torch.Tensor) -> torch.Tensor:
-        """(B, T, 3, d) and (B, T, d) -> the action token's output (B, d)."""
+    def fuse(
+        self,
+        view_feats: torch.Tensor,
+        motion_feats: torch.Tensor,
+        targets: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """(B, T, 3, d), (B, T, d) and the targets (B, 2 * N_TARGETS) [m] -> the action token's
+        output (B, d)."""
         B, T = view_feats.shape[:2]
         tok = (
             view_feats
@@ -338,7 +391,13 @@ class Mobc(nn.Module):
             + self.temporal[None, :T, None]
         )
         tok = tok.reshape(B, T * N_VIEWS, -1)
-        tok = torch.cat([self.action_token.expand(B, -1, -1), tok], dim=1)
+        parts = [self.action_token.expand(B, -1, -1), tok]
+        if self.cfg.route_targets:
+            if targets is None:
+                raise ValueError("this MOBC reads the route target points: pass targets")
+            r = self.route_proj(targets.to(tok.dtype) / TARGET_SCALE)[:, None] + self.route_embed
+            parts.insert(1, r)
+        tok = torch.cat(parts, dim=1)
         if self.cfg.no_transformer:
             if self.cfg.window > T:
                 pad = torch.zeros(
@@ -362,18 +421,21 @@ class Mobc(nn.Module):
             "to_logit": self.head_to(z)[:, 0],
         }
 
-    def predict(self, images: torch.Tensor, motion: torch.Tensor) -> dict[str, torch.Tensor]:
-        """images (B, T, 3, 3, H, W) uint8 or float in [0, 1]; motion (B, T, 12) -> the heads."""
+    def predict(
+        self, images: torch.Tensor, motion: torch.Tensor, targets: torch.Tensor | None = None
+    ) -> dict[str, torch.Tensor]:
+        """images (B, T, 3, 3, H, W) uint8 or float in [0, 1]; motion (B, T, 12); targets
+        (B, 2 * N_TARGETS) [m] of the newest frame -> the heads."""
         B, T = images.shape[:2]
         v = self.encode_views(images.reshape(B * T * N_VIEWS, *images.shape[-3:])).reshape(
             B, T, N_VIEWS, -1
         )
-        return self.heads(self.fuse(v, self.encode_motion(motion)))
+        return self.heads(self.fuse(v, self.encode_motion(motion), targets))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
         from trainer.losses import mobc_loss
 
-        out = self.predict(batch["images"], batch["motion"])
+        out = self.predict(batch["images"], batch["motion"], batch.get("targets"))
         loss, parts = mobc_loss(out, batch)
         return loss, {k: float(v) for k, v in parts.items()}
 

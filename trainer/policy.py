@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from collections import deque
 
-import cv2
 import numpy as np
 import torch
 
 from storage.datasets import BRAKE_ON
+from storage.images import model_views
 from trainer.model import N_VIEWS, Mobc
 
 
@@ -31,19 +31,22 @@ class MobcPolicy:
         self._motion: deque[np.ndarray] = deque(maxlen=self.model.cfg.window)
 
     @torch.inference_mode()
-    def act_arrays(self, views: tuple[np.ndarray, np.ndarray, np.ndarray], motion: np.ndarray):  # noqa: ANN201
-        """One step from three (H, W, 3) uint8 BGR views and a 12-d motion state."""
+    def act_arrays(
+        self,
+        views: tuple[np.ndarray, np.ndarray, np.ndarray],
+        motion: np.ndarray,
+        targets: np.ndarray | tuple[float, ...] | None = None,
+    ):  # noqa: ANN201
+        """One step from three (H, W, 3) uint8 BGR views, a 12-d motion state and the route
+        target points (``2 * N_TARGETS`` numbers [m], the plan's)."""
         from sim.control import Action
 
         h, w = self.model.cfg.image_hw
-        # Downscale in uint8 with area averaging (what training's half-scale JPEG decode
-        # approximates), then one BGR -> RGB copy of the small images: ~10x cheaper than
-        # pooling float tensors of the full-size views.
-        small = [
-            v if v.shape[:2] == (h, w) else cv2.resize(v, (w, h), interpolation=cv2.INTER_AREA)
-            for v in views
-        ]
-        imgs = torch.from_numpy(np.stack(small)[..., ::-1].transpose(0, 3, 1, 2).copy())
+        # Downscale in uint8 (area averaging, what training's half-scale JPEG decode
+        # approximates) before any float work: ~10x cheaper than pooling float tensors. The
+        # same function prepares the training dataset's views.
+        rgb = model_views(views, (h, w))
+        imgs = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)))
         feats = self.model.encode_views(imgs)  # (3, d) from uint8
         self._views.append(feats)
         self._motion.append(np.asarray(motion, np.float32))
@@ -52,8 +55,11 @@ class MobcPolicy:
             self._motion.appendleft(self._motion[0])
         v = torch.stack(list(self._views))[None]  # (1, T, 3, d)
         m = torch.from_numpy(np.stack(self._motion))[None]
+        tg = None
+        if targets is not None and len(targets):
+            tg = torch.as_tensor(np.asarray(targets, np.float32))[None]
         out = self.model.heads(
-            self.model.fuse(v.reshape(1, -1, N_VIEWS, v.shape[-1]), self.model.encode_motion(m))
+            self.model.fuse(v.reshape(1, -1, N_VIEWS, v.shape[-1]), self.model.encode_motion(m), tg)
         )
         if float(torch.sigmoid(out["brake_logit"])[0]) > 0.5:
             # The brake decision fires: apply the regressed brake (at least the label threshold).
@@ -66,4 +72,6 @@ class MobcPolicy:
     def act(self, observation):  # noqa: ANN001, ANN201
         if observation.cameras is None:
             raise ValueError("MobcPolicy needs camera views: observe(world, cameras=True)")
-        return self.act_arrays(observation.cameras.views(), observation.motion.as_vector())
+        return self.act_arrays(
+            observation.cameras.views(), observation.motion.as_vector(), observation.plan.targets
+        )

@@ -109,9 +109,11 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
     per_ep: dict[int, list[int]] = {}  # episode -> [intervention frames, correct]
     err_sum = 0.0
     n = 0
+    p_sum = [0.0, 0.0]  # P_to summed over intervention / non-intervention frames
+    p_n = [0, 0]
     for b in loader:
         b = {k: v.to(device) for k, v in b.items()}
-        out = model.predict(b["images"], b["motion"])
+        out = model.predict(b["images"], b["motion"], b.get("targets"))
         a = b["action"]
         e_s = (out["steer"] - a[:, 0]).abs()
         e_t = (out["throttle"] - a[:, 1]).abs()
@@ -123,8 +125,14 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
             c = per_ep.setdefault(ep, [0, 0])
             c[0] += int(i)
             c[1] += int(o)
-        err_sum += float((e_s + e_t).sum() / 2)
-        n += len(a)
+        p_to = torch.sigmoid(out["to_logit"]).float()
+        for k, sel in ((0, iv), (1, ~iv)):
+            p_sum[k] += float(p_to[sel].sum())
+            p_n[k] += int(sel.sum())
+        # Action error over the frames whose action is a label (not D_Dep's P_to-only ones).
+        m = b["act_mask"] > 0.5 if "act_mask" in b else torch.ones_like(iv)
+        err_sum += float(((e_s + e_t)[m]).sum() / 2)
+        n += int(m.sum())
     with_iv = [c for c in per_ep.values() if c[0]]
     n_iv = sum(c[0] for c in with_iv)
     # Undefined (None, not NaN: manifests are strict JSON) without intervention frames,
@@ -134,6 +142,8 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
         "val_da_frames": 100.0 * sum(c[1] for c in with_iv) / n_iv if n_iv else None,
         "val_intervention_frames": n_iv,
         "val_action_error": err_sum / max(n, 1),
+        "val_p_to_intervention": p_sum[0] / p_n[0] if p_n[0] else None,
+        "val_p_to_other": p_sum[1] / p_n[1] if p_n[1] else None,
     }
 
 

@@ -30,6 +30,7 @@ def _batch(n: int, seed: int = 0, window: int = 2, hw=(24, 32)) -> dict[str, tor
         ),
         "brake": (torch.rand(n, generator=g) > 0.7).float(),
         "intervention": (torch.rand(n, generator=g) > 0.8).float(),
+        "targets": torch.randn(n, 8, generator=g) * 10,
     }
 
 
@@ -46,7 +47,7 @@ def _batch(n: int, seed: int = 0, window: int = 2, hw=(24, 32)) -> dict[str, tor
 def test_shapes_and_dtypes_through_every_head(cfg):
     m = Mobc(cfg).eval()
     b = _batch(3)
-    out = m.predict(b["images"], b["motion"])
+    out = m.predict(b["images"], b["motion"], b["targets"])
     for k in ("steer", "throttle", "brake_logit", "to_logit"):
         assert out[k].shape == (3,) and out[k].dtype == torch.float32
     assert (out["steer"].abs() <= 1).all() and (
@@ -117,7 +118,7 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     m2, man2 = load_checkpoint(tmp_path / "m1")
     assert man2["sha256"] == man["sha256"] and man2["metrics"] == {"da": 0.5}
     with torch.no_grad():
-        o1, o2 = m.predict(b["images"], b["motion"]), m2.predict(b["images"], b["motion"])
+        o1, o2 = m.predict(b["images"], b["motion"], b["targets"]), m2.predict(b["images"], b["motion"], b["targets"])
     for k in o1:
         assert torch.equal(o1[k], o2[k])
     assert not list(tmp_path.glob(".m1*"))  # no temp files left behind
@@ -178,6 +179,9 @@ def _mirror(b):
     a = b["action"].clone()
     a[:, 0] *= -1
     out["action"] = a
+    t = b["targets"].clone()
+    t[:, 1::2] *= -1
+    out["targets"] = t
     return out
 
 
@@ -200,10 +204,10 @@ def test_flip_symmetry_after_training_on_both():
     h = _batch(64, seed=99)
     mh = _mirror(h)
     with torch.no_grad():
-        s = m.predict(h["images"], h["motion"])["steer"]
-        sm = m.predict(mh["images"], mh["motion"])["steer"]
-        s0 = untrained.predict(h["images"], h["motion"])["steer"]
-        sm0 = untrained.predict(mh["images"], mh["motion"])["steer"]
+        s = m.predict(h["images"], h["motion"], h["targets"])["steer"]
+        sm = m.predict(mh["images"], mh["motion"], mh["targets"])["steer"]
+        s0 = untrained.predict(h["images"], h["motion"], h["targets"])["steer"]
+        sm0 = untrained.predict(mh["images"], mh["motion"], mh["targets"])["steer"]
     # Mirrored inputs give mirrored steering on samples it never saw, far more than an
     # untrained network does (whose outputs also move with the mirrored brightness).
     assert torch.corrcoef(torch.stack([s, -sm]))[0, 1] > 0.85
@@ -216,10 +220,10 @@ def test_policy_keeps_history_and_resets():
     views = tuple(
         np.random.default_rng(0).integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3)
     )
-    a, p_to, unc = p.act_arrays(views, np.zeros(12))
+    a, p_to, unc = p.act_arrays(views, np.zeros(12), np.zeros(8))
     assert 0.0 <= p_to <= 1.0 and unc is None and -1 <= a.steer <= 1
     assert len(p._views) == m.cfg.window
-    p.act_arrays(views, np.ones(12))
+    p.act_arrays(views, np.ones(12), np.zeros(8))
     assert np.array_equal(p._motion[-1], np.ones(12))
     p.reset()
     assert len(p._views) == 0
@@ -244,12 +248,13 @@ def test_policy_with_cached_features_equals_predict_on_the_window():
         return torch.from_numpy(np.stack(small).transpose(0, 3, 1, 2).copy())
 
     for k, (views, motion) in enumerate(frames):
-        a, p_to, _ = p.act_arrays(views, motion)
+        tg = np.arange(8, dtype=np.float32) + k
+        a, p_to, _ = p.act_arrays(views, motion, tg)
         window = [frames[max(j, 0)] for j in range(k - 2, k + 1)]
         imgs = torch.stack([prep(v) for v, _ in window])[None]
         mot = torch.tensor(np.stack([mo for _, mo in window]), dtype=torch.float32)[None]
         with torch.no_grad():
-            out = m.predict(imgs, mot)
+            out = m.predict(imgs, mot, torch.from_numpy(tg)[None])
         assert a.steer == pytest.approx(float(out["steer"][0]), abs=1e-5)
         assert p_to == pytest.approx(float(torch.sigmoid(out["to_logit"][0])), abs=1e-5)
 
@@ -262,9 +267,9 @@ def test_policy_applies_the_regressed_brake_when_the_brake_head_fires():
             head.weight.zero_()
         m.head_brake.bias.fill_(5.0)  # brake decision: yes
         m.head_act.bias.copy_(torch.tensor([0.0, 2.0, float(np.log(0.3 / 0.7))]))  # brake 0.3
-    a, _, _ = MobcPolicy(m).act_arrays(views, np.zeros(12))
+    a, _, _ = MobcPolicy(m).act_arrays(views, np.zeros(12), np.zeros(8))
     assert a.brake == pytest.approx(0.3, abs=1e-5) and a.throttle == 0.0  # gentle, not 1.0
     with torch.no_grad():
         m.head_brake.bias.fill_(-5.0)
-    a, _, _ = MobcPolicy(m).act_arrays(views, np.zeros(12))
+    a, _, _ = MobcPolicy(m).act_arrays(views, np.zeros(12), np.zeros(8))
     assert a.brake == 0.0 and a.throttle == pytest.approx(1 / (1 + np.exp(-2.0)), abs=1e-5)

@@ -23,7 +23,7 @@ class _Scripted(nn.Module):
         super().__init__()
         self.out = out
 
-    def predict(self, images, motion):  # noqa: ANN001, ANN201
+    def predict(self, images, motion, targets=None):  # noqa: ANN001, ANN201
         k = motion[:, -1, 0].long()
         return {name: v[k] for name, v in self.out.items()}
 
