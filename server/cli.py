@@ -405,6 +405,8 @@ def cmd_collect(args: argparse.Namespace) -> int:
         return _fail("--quality must be in 1..100")
     if not 0.0 <= args.noise <= 1.0:
         return _fail("--noise must be in [0, 1] (peak steer perturbation)")
+    if args.budget is not None and not args.supervisor:
+        return _fail("--budget caps a supervisor's interventions: give --supervisor too")
     try:
         _open_db(args.db).dispose()
     except _CliError as e:
@@ -424,11 +426,13 @@ def cmd_collect(args: argparse.Namespace) -> int:
         not args.no_images,
         args.noise,
         desc=f"collect {args.agent}",
+        budget=args.budget,
     )
     frames = sum(r["frames_written"] for r in results)
     iv = sum(r["interventions"]["frames"] for r in results)
+    cap = "" if args.budget is None else f" of a budget of {args.budget}"
     print(
-        f"collected {len(results)} episodes, {frames} frames ({iv} intervention frames) "
+        f"collected {len(results)} episodes, {frames} frames ({iv} intervention frames{cap}) "
         f"into {redact(args.db)}"
     )
     return 0
@@ -471,9 +475,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         ensure_d_init(engine, args.db, _workers(2, 6, "routes"))
     engine.dispose()
     try:
+        model = _model_config(args)
         out = run_training(
             args.db,
             scale=args.scale,
+            model=model,
+            deployment=not getattr(args, "no_deployment_negatives", False),
             init=getattr(args, "init", "none"),
             out_dir=args.out,
             role=role,
@@ -503,6 +510,60 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"  last epoch: loss {last['loss']:.3f}  L_act {last['l_act']:.3f}  L_brk {last['l_brk']:.3f}  "
         f"L_to {last['l_to']:.3f}  val DA {da}  val action error {last['val_action_error']:.3f}"
     )
+    return 0
+
+
+ARCH_OPTIONS = ("backbone", "motion_inputs", "view_pool", "window", "route_targets",
+                "no_state_encoder", "no_transformer")  # fmt: skip
+
+
+def _model_config(args: argparse.Namespace):  # noqa: ANN202
+    """The MOBC architecture the options ask for, or None when none was given (the default,
+    or the warm-start parent's)."""
+    from trainer.model import MobcConfig
+
+    given = {k: getattr(args, k) for k in ARCH_OPTIONS if getattr(args, k, None) is not None}
+    return MobcConfig(**given) if given else None
+
+
+def cmd_rounds(args: argparse.Namespace) -> int:
+    import torch
+
+    from server.rounds import RoundsConfig, run_rounds
+    from server.training import TrainingError
+
+    torch.set_num_threads(args.threads)  # the command's choice, not the library's
+    try:
+        cfg = RoundsConfig(
+            url=args.db, agent=args.agent, supervisor=args.supervisor, rounds=args.rounds,
+            scale=args.scale, budget=args.budget, capacity=args.capacity, margin=args.margin,
+            workers=_workers(args.workers, 64, "routes"), init_model=args.init_model,
+            model=_model_config(args), out_dir=args.out,
+        )  # fmt: skip
+        if args.init_model:
+            _agent_spec(argparse.Namespace(agent="learned", model=args.init_model, db=None))
+        _open_db(args.db).dispose()
+    except (ValueError, _CliError) as e:
+        return _fail(str(e))
+    try:
+        rows = run_rounds(cfg)
+    except (TrainingError, ValueError, KeyError) as e:
+        return _fail(str(e.args[0]) if isinstance(e, KeyError) else str(e), 1)
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    if not rows:
+        print(f"nothing to do: {args.rounds} round(s) of this loop are already finished")
+    for r in rows:
+        da = "n/a" if r["val_da"] is None else f"{r['val_da']:.1f} %"
+        dep = r["deployments"][-1]
+        print(
+            f"round {r['round']}: trigger {r['trigger']}, {r['new_intervention_frames']} new "
+            f"intervention frames (rate {100 * dep['intervention_rate']:.1f} %), "
+            f"{r['samples']} samples, loss {r['loss']:.3f}, val DA {da}; "
+            f"val DS {r['val_ds']:.1f} vs pi_opt {r['val_ds_opt']:.1f} -> "
+            f"{'promoted v' + str(r['candidate']) if r['promoted'] else 'kept v' + str(r['parent'])}"
+        )
     return 0
 
 
@@ -664,6 +725,25 @@ def build_parser() -> argparse.ArgumentParser:
             help="the model registry for --model active|ID (and --agent learned)",
         )
 
+    def arch_args(q: argparse.ArgumentParser) -> None:
+        from trainer.model import BACKBONE_HELP, MOTION_INPUTS, VIEW_POOLS
+
+        g = q.add_argument_group("MOBC architecture (a new model; a warm start keeps its parent's)")
+        g.add_argument("--backbone", default=None, help=BACKBONE_HELP)
+        g.add_argument("--motion-inputs", choices=list(MOTION_INPUTS), default=None,
+                       help="motion fields read (default pose)")  # fmt: skip
+        g.add_argument("--view-pool", choices=list(VIEW_POOLS), default=None,
+                       help="per-view token: a 3x4 grid of cells (default) or one average")  # fmt: skip
+        g.add_argument(
+            "--window", type=_positive_int, default=None, help="frames of history (default 4)"
+        )
+        g.add_argument("--no-route-targets", dest="route_targets", action="store_const",
+                       const=False, default=None, help="do not read the route target points")  # fmt: skip
+        g.add_argument("--no-state-encoder", action="store_const", const=True, default=None,
+                       help="ablation: linear projections instead of the CNNs")  # fmt: skip
+        g.add_argument("--no-transformer", action="store_const", const=True, default=None,
+                       help="ablation: an MLP instead of the Transformer")  # fmt: skip
+
     def workers_arg(q: argparse.ArgumentParser) -> None:
         q.add_argument(
             "--workers", type=_positive_int, default=2,
@@ -749,6 +829,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     co.add_argument("--no-images", action="store_true", help="do not render or store camera views")
     co.add_argument(
+        "--budget", type=_nonneg_int, default=None,
+        help="cap on the supervisor's intervention frames for the WHOLE collection (shared by "
+        "all workers; recorded on every episode); default unlimited",
+    )  # fmt: skip
+    co.add_argument(
         "--noise",
         type=float,
         default=0.0,
@@ -792,6 +877,12 @@ def build_parser() -> argparse.ArgumentParser:
                 help="warm-start from the active model (auto: when there is one)",
             )
         tr.add_argument("--out", default="data/models", help="checkpoint directory")
+        arch_args(tr)
+        if name == "train":
+            tr.add_argument(
+                "--no-deployment-negatives", action="store_true",
+                help="leave supervised frames without intervention out of D_EH (ablation)",
+            )  # fmt: skip
         tr.add_argument(
             "--epochs", type=_positive_int, default=None, help="override the scale's epochs"
         )
@@ -812,6 +903,37 @@ def build_parser() -> argparse.ArgumentParser:
             help="torch threads for training",
         )  # fmt: skip
         tr.set_defaults(func=cmd_train)
+
+    ro = cmd(
+        "rounds", "online rounds (Algorithm 1): deploy with a supervisor, train, validate, promote",
+        "hilobc rounds --agent weak --supervisor experienced --rounds 2 --scale smoke --db data/loop.db",
+    )  # fmt: skip
+    agent_arg(ro, required=True)
+    ro.add_argument("--supervisor", required=True, type=_nonempty("--supervisor"),
+                    help="simulated supervisor profile (experienced, inexperienced)")  # fmt: skip
+    ro.add_argument("--rounds", type=_positive_int, required=True, help="rounds to have finished")
+    db_arg(ro)
+    ro.add_argument("--scale", choices=["smoke", "full", "ci"], default="smoke",
+                    help="smoke: 6 deployment and 4 validation routes, minutes per round; "
+                    "full: 64 and 12; ci: 2 and 2 tiny routes (tests)")  # fmt: skip
+    ro.add_argument("--budget", type=_nonneg_int, default=None,
+                    help="cap on intervention frames per deployment (whole collection)")  # fmt: skip
+    ro.add_argument("--capacity", type=_positive_int, default=None,
+                    help="capacity trigger: new intervention frames per round (scale default)")  # fmt: skip
+    ro.add_argument("--margin", type=float, default=1.0,
+                    help="validation DS points a candidate must gain to be promoted")  # fmt: skip
+    ro.add_argument("--init-model", default=None,
+                    help="with an empty registry: register this checkpoint (path or shipped "
+                    "name, e.g. pi0) as pi_0 instead of pretraining one")  # fmt: skip
+    ro.add_argument("--out", default="data/models", help="checkpoint directory")
+    workers_arg(ro)
+    ro.add_argument(
+        "--threads", type=_positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
+        help="torch threads for training",
+    )  # fmt: skip
+    ro.add_argument("--json", action="store_true", help="print the rounds as JSON")
+    arch_args(ro)
+    ro.set_defaults(func=cmd_rounds)
 
     mo = cmd(
         "models", "list model versions; activate one; roll back to the previous one",

@@ -15,12 +15,15 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine
 
-from sim.jobs import JobError, JobStopped, stop_requested
+from sim.jobs import JobError, JobStopped, shared_counter, stop_requested
 from storage.engine import write_transaction
 from storage.images import DEFAULT_QUALITY, encode_jpeg
 from storage.lifecycle import owner_token
 from storage.models import Episode
 from storage.writer import FrameRow, FrameWriter
+
+BUDGET_COUNTER = "intervention_budget"
+"""Name of the shared counter of a collection-wide intervention budget (sim/jobs.py)."""
 
 if TYPE_CHECKING:  # the simulator is imported where episodes run, not by every recorder user
     from sim.episode import EpisodeResult, FrameRecord
@@ -143,6 +146,8 @@ def record_route(
     stop: threading.Event | None = None,
     agent_kwargs: dict | None = None,
     policy: tuple[str, dict] | None = None,
+    budget: int | None = None,
+    pool=None,  # noqa: ANN001  (sim.supervisors.FramePool)
 ) -> dict:
     """Drive one route headless and record every frame; returns the episode's result JSON
     (``status`` 'finished', or 'aborted' when ``stop`` was set before the route ended).
@@ -152,6 +157,9 @@ def record_route(
     ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent through
     eq. 4 (the deployment phase); its ``version`` kwarg is stored on the episode and on every
     frame, with the frame's P_to.
+    ``budget`` caps the supervisor's intervention frames of this episode; ``pool`` is a cap
+    shared with other episodes (``collect --budget``), and ``budget`` is then its size, stored
+    on the episode either way.
     An exception (or a signal's :class:`sim.jobs.JobStopped`) marks the episode aborted or
     failed, after its submitted frames are committed, and propagates."""
     from sim.agents import make_agent
@@ -166,7 +174,11 @@ def record_route(
     steer_noise = SteerNoise(amplitude=noise, seed=seed) if noise > 0 else None
     if steer_noise is not None:
         mode = "dart"
-    sup = make_supervisor(supervisor, None, seed) if supervisor else None
+    sup = (
+        make_supervisor(supervisor, None if pool is not None else budget, seed, pool)
+        if supervisor
+        else None
+    )
     rec = EpisodeRecorder(engine)
     ep_id = rec.begin(
         route=route,
@@ -175,6 +187,7 @@ def record_route(
         mode=mode,
         seed=seed,
         model_version_id=version,
+        budget=budget if supervisor else None,
     )
     session = EpisodeSession(
         route, driver, supervisor=sup, policy=pol, seed=seed, cameras=cameras, noise=steer_noise
@@ -203,7 +216,9 @@ def record_route(
 def collect_one(args: tuple) -> dict | None:
     """A pool job of ``hilobc collect``: record one route (worker side; see sim/jobs.py).
     Database errors become one clear line (:class:`sim.jobs.JobError`)."""
-    url, route, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise = args
+    url, route, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise, budget = (
+        args
+    )
     from sqlalchemy.exc import SQLAlchemyError
 
     from storage.engine import DatabaseError, explain_db_error, make_engine
@@ -216,6 +231,7 @@ def collect_one(args: tuple) -> dict | None:
         return record_route(
             engine, route, agent, supervisor, seed, quality, cameras, noise=noise,
             stop=stop_requested(), agent_kwargs=agent_kwargs, policy=policy,
+            budget=budget, pool=shared_counter(BUDGET_COUNTER) if budget is not None else None,
         )  # fmt: skip
     except SQLAlchemyError as e:
         raise JobError(explain_db_error(e, url)) from None
@@ -236,15 +252,22 @@ def collect_routes(
     cameras: bool = True,
     noise: float = 0.0,
     desc: str = "collect",
+    budget: int | None = None,
 ) -> list[dict]:
     """Record one episode per route into ``url`` with a pool of workers (sim/jobs.py: a signal
-    stops them, in-progress episodes are marked aborted); the per-episode results."""
+    stops them, in-progress episodes are marked aborted); the per-episode results.
+
+    ``budget`` caps the supervisor's intervention frames over the *whole collection*: one
+    counter shared by every worker (``sim.jobs.SharedCounter``), recorded on each episode."""
     from tqdm import tqdm
 
-    from sim.jobs import run_pool
+    from sim.jobs import SharedCounter, run_pool
 
+    if budget is not None and budget < 0:
+        raise ValueError("budget must be >= 0")
+    counters = {BUDGET_COUNTER: SharedCounter(budget)} if budget is not None else {}
     jobs = [
-        (url, rid, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise)
+        (url, rid, agent, agent_kwargs, policy, supervisor, seed, quality, cameras, noise, budget)
         for rid in ids
     ]
     frames = 0
@@ -256,4 +279,6 @@ def collect_routes(
             bar.update(1)
             bar.set_postfix(frames=frames)
 
-        return run_pool(collect_one, jobs, workers, on_result=on_result, label=lambda j: j[1])
+        return run_pool(
+            collect_one, jobs, workers, on_result=on_result, label=lambda j: j[1], counters=counters
+        )

@@ -21,7 +21,7 @@ from storage.datasets import (
 )
 from storage.engine import write_transaction
 from storage.lifecycle import owner_token
-from storage.models import Episode, Frame, TrainingRound
+from storage.models import ROUND_TRIGGER, Episode, Frame, TrainingRound
 from storage.schema import open_database
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.model import MobcConfig
@@ -51,6 +51,27 @@ def ensure_d_init(engine: Engine, url: str, workers: int = 2) -> None:
 
 class TrainingError(RuntimeError):
     """Training could not run (with the reason)."""
+
+
+def end_round(
+    engine: Engine,
+    round_id: int,
+    status: str,
+    metrics: dict | None = None,
+    error: str | None = None,
+) -> None:
+    """Close a round left running by ``run_training(finalize=False)``: its status, extra
+    metrics merged into the round's, and the error of a failed or aborted one."""
+
+    def close(s):  # noqa: ANN001, ANN202
+        r = s.get(TrainingRound, round_id)
+        r.status, r.finished_at = status, datetime.now(UTC)
+        if metrics:
+            r.metrics = {**(r.metrics or {}), **metrics}
+        if error is not None:
+            r.error = error[:2000]
+
+    write_transaction(engine, close)
 
 
 def _oldest_episodes(engine: Engine, max_frames: int) -> set[int]:
@@ -87,6 +108,11 @@ def run_training(
     progress: bool = True,
     on_epoch: Callable[[dict], None] | None = None,
     stop: threading.Event | None = None,
+    model: MobcConfig | None = None,
+    deployment: bool = True,
+    trigger: str = "request",
+    extra: dict | None = None,
+    finalize: bool = True,
 ) -> dict:
     """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
     ``on_epoch`` and ``stop`` go to :func:`trainer.train.train_round` (a stopped round is
@@ -97,7 +123,16 @@ def run_training(
 
     ``max_frames`` restricts the round to the oldest episodes holding at most that many frames
     (at least one episode), for data-size studies and the benchmark; ``workers`` is the number
-    of DataLoader worker processes."""
+    of DataLoader worker processes.
+
+    ``model`` is the architecture of a model trained from scratch (default ``MobcConfig()``);
+    a warm start keeps the parent's, and a different ``model`` is then an error.
+    ``deployment=False`` leaves the supervised non-intervention frames (D_Dep) out of D_EH.
+    ``trigger`` (capacity / bottleneck / request) and ``extra`` are recorded on the round.
+    ``finalize=False`` leaves the round ``running`` after its candidate is registered, for a
+    caller that still validates it (:mod:`server.rounds`); it then calls :func:`end_round`."""
+    if trigger not in ROUND_TRIGGER:
+        raise TrainingError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
     engine = open_database(url)
     episodes = None if max_frames is None else _oldest_episodes(engine, max_frames)
     if role == "pi0":
@@ -107,7 +142,7 @@ def run_training(
         what = "D_Init"
     else:
         # Split by episode before balancing: validation is never computed on augmented copies.
-        train, val = d_eh_split(engine, 0.2, seed, episodes=episodes)
+        train, val = d_eh_split(engine, 0.2, seed, episodes=episodes, deployment=deployment)
         refs = train + val
         what = "D_EH"
     if not refs:
@@ -120,7 +155,7 @@ def run_training(
         )
     parent = None
     init_state = None
-    model_cfg = MobcConfig()
+    model_cfg = model or MobcConfig()
     if init not in ("active", "none", "auto"):
         raise TrainingError("--init must be 'active', 'none' or 'auto'")
     if init in ("active", "auto"):
@@ -131,13 +166,18 @@ def run_training(
             )
         if row is not None:
             try:
-                model, _ = load_checkpoint(row.checkpoint_path, expected_sha256=row.sha256)
+                mobc, _ = load_checkpoint(row.checkpoint_path, expected_sha256=row.sha256)
             except CheckpointError as e:
                 raise TrainingError(
                     f"the active model (version {row.id}) cannot be loaded: {e}"
                 ) from None
             # Warm start keeps the active model's architecture.
-            init_state, parent, model_cfg = model.state_dict(), row.id, model.cfg
+            if model is not None and model != mobc.cfg:
+                raise TrainingError(
+                    f"the model options differ from the active model's (version {row.id}) "
+                    "architecture; a warm start keeps it: drop them or use --init none"
+                )
+            init_state, parent, model_cfg = mobc.state_dict(), row.id, mobc.cfg
     cfg = TrainConfig(
         model=model_cfg,
         scale=scale,
@@ -146,16 +186,30 @@ def run_training(
         max_samples=max_samples,
         workers=workers,
     )
+    ep_ids = sorted({r.episode_id for r in refs})
+    if model_cfg.route_targets:
+        with engine.connect() as c:
+            missing = c.execute(
+                select(func.count())
+                .select_from(Frame)
+                .where(Frame.episode_id.in_(ep_ids), Frame.targets.is_(None))
+            ).scalar_one()
+        if missing:
+            raise TrainingError(
+                f"{missing} frames of {what} have no route target points (recorded before "
+                "they were stored): re-collect, or train a model without them (--no-route-targets)"
+            )
     with engine.connect() as c:
         statuses = dict(
             c.execute(
                 select(Episode.status, func.count())
-                .where(Episode.id.in_(sorted({r.episode_id for r in refs})))
+                .where(Episode.id.in_(ep_ids))
                 .group_by(Episode.status)
             ).all()
         )
     snapshot = {
         "set": what,
+        "deployment_negatives": sum(not r.act_label for r in refs),
         # Aborted/failed episodes' committed frames are valid corrective pairs (kept, counted
         # here so the round says so); they are never scored drives.
         "episode_status": statuses,
@@ -170,7 +224,11 @@ def run_training(
 
     def add_round(s):  # noqa: ANN001, ANN202
         r = TrainingRound(
-            status="running", owner=owner, trigger="request", dataset_snapshot=snapshot
+            status="running",
+            owner=owner,
+            trigger=trigger,
+            dataset_snapshot=snapshot,
+            metrics={"extra": extra or {}},
         )
         s.add(r)
         s.flush()
@@ -210,8 +268,10 @@ def run_training(
                 metrics={"final": res.history[-1], "best_val_da": res.metrics["best_val_da"]},
             )
             r = s.get(TrainingRound, round_id)
-            r.status, r.model_version_id, r.finished_at = "finished", mv_id, datetime.now(UTC)
-            r.metrics = {"history": res.history}
+            r.model_version_id = mv_id
+            if finalize:
+                r.status, r.finished_at = "finished", datetime.now(UTC)
+            r.metrics = {"history": res.history, "extra": extra or {}}
             return mv_id
 
         mv_id = write_transaction(engine, register)

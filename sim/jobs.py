@@ -43,6 +43,42 @@ _STOP = threading.Event()
 _BUSY = threading.Event()
 
 
+class SharedCounter:
+    """A count shared by every worker of a pool (a collection-wide budget, say): ``take()``
+    atomically spends one unit if any is left. Backed by a locked ``multiprocessing.Value``
+    from the ``spawn`` context, handed to workers when they start (:func:`run_pool`'s
+    ``counters``), and read back by the parent."""
+
+    def __init__(self, initial: int) -> None:
+        if initial < 0:
+            raise ValueError("a shared counter starts at >= 0")
+        self.initial = int(initial)
+        self._v = mp.get_context("spawn").Value("q", int(initial))
+
+    def take(self) -> bool:
+        with self._v.get_lock():
+            if self._v.value <= 0:
+                return False
+            self._v.value -= 1
+            return True
+
+    @property
+    def left(self) -> int:
+        return int(self._v.value)
+
+    @property
+    def used(self) -> int:
+        return self.initial - self.left
+
+
+_COUNTERS: dict[str, SharedCounter] = {}
+
+
+def shared_counter(name: str) -> SharedCounter | None:
+    """The counter ``name`` of the pool this job runs in (None if the pool has none)."""
+    return _COUNTERS.get(name)
+
+
 class JobStopped(Exception):
     """The job was asked to stop by a signal (``signum``)."""
 
@@ -100,7 +136,10 @@ def _watchdog(shared_stop: Any, parent: int) -> None:
         time.sleep(0.2)
 
 
-def _init_worker(shared_stop: Any, parent: int, threads: int) -> None:
+def _init_worker(
+    shared_stop: Any, parent: int, threads: int, counters: dict[str, SharedCounter]
+) -> None:
+    _COUNTERS.update(counters)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, lambda *_: _STOP.set())
     _set_parent_death_signal()
@@ -132,15 +171,19 @@ def run_pool(
     label: Callable[[Any], str] = str,
     grace: float = 15.0,
     threads: int = 1,
+    counters: dict[str, SharedCounter] | None = None,
 ) -> list[Any]:
     """Run ``fn(job)`` for each job in ``workers`` processes (in this process when
     ``workers <= 1``) and return the results in completion order, calling ``on_result`` on each
     as it arrives. ``fn`` must be a module-level function; a result of ``None`` (a job skipped
     because of a stop) is left out.
 
+    ``counters`` are shared by every job (:func:`shared_counter` finds them by name).
+
     Raises :class:`JobStopped` after a signal and :class:`JobError` when a job fails, in both
     cases after the workers have stopped (see the module docstring)."""
     results: list[Any] = []
+    counters = counters or {}
 
     def take(out: Any) -> None:
         if out is not None:
@@ -149,16 +192,21 @@ def run_pool(
                 on_result(out)
 
     if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            if _STOP.is_set():
-                raise JobStopped(signal.SIGTERM)
-            try:
-                out = fn(job)
-            except (JobStopped, JobError):
-                raise
-            except Exception as e:  # noqa: BLE001
-                raise JobError(f"{label(job)}: {type(e).__name__}: {e}") from None
-            take(out)
+        _COUNTERS.update(counters)
+        try:
+            for job in jobs:
+                if _STOP.is_set():
+                    raise JobStopped(signal.SIGTERM)
+                try:
+                    out = fn(job)
+                except (JobStopped, JobError):
+                    raise
+                except Exception as e:  # noqa: BLE001
+                    raise JobError(f"{label(job)}: {type(e).__name__}: {e}") from None
+                take(out)
+        finally:
+            for k in counters:
+                _COUNTERS.pop(k, None)
         return results
     ctx = mp.get_context("spawn")
     shared_stop = ctx.Event()
@@ -166,7 +214,7 @@ def run_pool(
         max_workers=workers,
         mp_context=ctx,
         initializer=_init_worker,
-        initargs=(shared_stop, os.getpid(), threads),
+        initargs=(shared_stop, os.getpid(), threads, counters),
     )
     futs: dict[Future, Any] = {}
     pending: set[Future] = set()

@@ -16,13 +16,17 @@ cameras and the map would judge the scene) and intervenes:
 * **release**: it hands control back once the situation is resolved (T back under half the
   threshold and no foreseen infraction) for its release delay (inexperienced ones release later);
 * **budget**: at most ``budget`` intervention frames per episode (0 / 1500 / 3000 / 4500 /
-  None = unlimited, the paper's duration ablation).
+  None = unlimited, the paper's duration ablation); or, with a ``pool`` (any object whose
+  ``take()`` spends one frame and says whether one was left, e.g. ``sim.jobs.SharedCounter``),
+  a cap shared by every episode of a collection (``hilobc collect --budget``). Once it is
+  spent the supervisor only watches.
 """
 
 from __future__ import annotations
 
 import zlib
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -36,6 +40,12 @@ from sim.trigger import TriggerValue
 from sim.world import Observation
 
 BUDGETS = (0, 1500, 3000, 4500, None)
+
+
+class FramePool(Protocol):
+    """A budget of intervention frames shared across episodes."""
+
+    def take(self) -> bool: ...
 COLLISION_CLEARANCE = 1.0
 """A collision is foreseen when the current trajectory's clearance falls below this [m]."""
 
@@ -91,23 +101,30 @@ class Intervention:
             )
 
 
-def make_supervisor(name: str, budget: int | None = None, seed: int = 0) -> SimulatedSupervisor:
+def make_supervisor(
+    name: str, budget: int | None = None, seed: int = 0, pool: FramePool | None = None
+) -> SimulatedSupervisor:
     """A supervisor by profile name; unknown names raise ``KeyError`` listing the known ones."""
     if name not in PROFILES:
         raise KeyError(f"unknown supervisor {name!r}; known: {', '.join(PROFILES)}")
     if budget is not None and budget < 0:
         raise ValueError("budget must be >= 0 or None (unlimited)")
-    return SimulatedSupervisor(PROFILES[name], budget, seed)
+    return SimulatedSupervisor(PROFILES[name], budget, seed, pool)
 
 
 class SimulatedSupervisor:
     """A simulated supervisor (see module docstring)."""
 
     def __init__(
-        self, profile: SupervisorProfile, budget: int | None = None, seed: int = 0
+        self,
+        profile: SupervisorProfile,
+        budget: int | None = None,
+        seed: int = 0,
+        pool: FramePool | None = None,
     ) -> None:
         self.profile = profile
         self.budget = budget
+        self.pool = pool
         self.seed = seed
         self.name = profile.name
 
@@ -120,6 +137,7 @@ class SimulatedSupervisor:
             [self.seed, zlib.crc32(route.id.encode()), zlib.crc32(self.name.encode())]
         )
         self.frames_used = 0
+        self.pool_spent = False
         self.active: Intervention | None = None
         self._mode: str | None = None
         self._prompt: str | None = None
@@ -169,7 +187,7 @@ class SimulatedSupervisor:
         t = obs.time
         p = self.profile
         expert_a = self.expert.act(obs)
-        if self.budget is not None and self.frames_used >= self.budget:
+        if self.pool_spent or (self.budget is not None and self.frames_used >= self.budget):
             self.active = None
             return None
         concern = self._foresee(obs, a_base)
@@ -236,6 +254,12 @@ class SimulatedSupervisor:
             self._mode = None
             self._concern_since = None
             self.events.append(SupervisorEvent(t, "release", "resolved" if resolved else "done"))
+            return None
+        if self.pool is not None and not self.pool.take():
+            # The shared budget is spent (perhaps by another episode): hand back at once.
+            self.active, self._mode, self._concern_since = None, None, None
+            self.pool_spent = True
+            self.events.append(SupervisorEvent(t, "release", "budget"))
             return None
         self.active = iv
         self.frames_used += 1

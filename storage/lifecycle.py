@@ -4,7 +4,7 @@ A row is ``running`` while a process records or trains it. That process writes i
 :func:`owner_token` (``host:pid:start``) on the row and sets the final status in a ``finally``.
 A process that dies without running its ``finally`` (SIGKILL, power loss) leaves the row
 ``running``; :func:`recover`, run whenever a database is opened for work
-(:func:`storage.schema.open_database`), marks such rows ``aborted`` when their owner is gone.
+(:func:`storage.schema.open_database`), marks such episodes ``aborted`` and such rounds ``failed`` when their owner is gone.
 
 The start time (clock ticks since boot, ``/proc/PID/stat`` field 22) makes the token immune to
 pid reuse. Rows owned by another host are left alone: their liveness cannot be seen from here.
@@ -23,6 +23,10 @@ from storage.engine import write_transaction
 from storage.models import Episode, TrainingRound
 
 RECOVERED = "its process ended without finishing (marked aborted at the next start)"
+RECOVERED_ROUND = (
+    "its process ended mid-round (killed or crashed; marked failed at the next start); "
+    "its candidate, if any, was never promoted"
+)
 
 
 def _start_ticks(pid: int) -> str | None:
@@ -62,8 +66,10 @@ def owner_alive(token: str | None) -> bool:
 
 
 def recover(engine: Engine) -> dict[str, int]:
-    """Mark ``running`` episodes and rounds whose owner is gone as ``aborted``; returns the
-    counts. A database that cannot be written (read-only) is left as it is."""
+    """Mark ``running`` episodes whose owner is gone ``aborted`` (their committed frames are
+    kept) and such rounds ``failed`` (a round that died did not do its work; nothing it made
+    was served); returns the counts. A database that cannot be written (read-only) is left as
+    it is."""
 
     def fix(s):  # noqa: ANN001, ANN202
         now = datetime.now(UTC)
@@ -74,7 +80,7 @@ def recover(engine: Engine) -> dict[str, int]:
                 n_ep += 1
         for r in s.scalars(select(TrainingRound).where(TrainingRound.status == "running")):
             if not owner_alive(r.owner):
-                r.status, r.finished_at, r.error = "aborted", now, RECOVERED
+                r.status, r.finished_at, r.error = "failed", now, RECOVERED_ROUND
                 n_rd += 1
         return {"episodes": n_ep, "rounds": n_rd}
 

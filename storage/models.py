@@ -120,10 +120,10 @@ class Frame(Base):
     p_to: Mapped[float | None] = mapped_column(Float)
     uncertainty: Mapped[float | None] = mapped_column(Float)
     model_version_id: Mapped[int | None] = mapped_column(Integer)
-    targets: Mapped[list | None] = mapped_column(JSON)
+    targets: Mapped[list | None] = mapped_column(JSON(none_as_null=True))
     """Route target points in the ego frame, ``(forward, right)`` pairs [m]
     (``sim.plan.TARGET_DISTANCES``); None on frames recorded before they were stored."""
-    a_mobc: Mapped[list | None] = mapped_column(JSON)
+    a_mobc: Mapped[list | None] = mapped_column(JSON(none_as_null=True))
     """MOBC's own proposal [steer, throttle, brake] before eq. 4 (None without MOBC)."""
     img_left: Mapped[bytes | None] = mapped_column(LargeBinary)
     """JPEG bytes of the left camera view."""

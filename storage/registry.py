@@ -164,6 +164,18 @@ def set_status(engine: Engine, version_id: int, status: str) -> None:
     write_transaction(engine, run)
 
 
+def update_metrics(engine: Engine, version_id: int, patch: dict) -> ModelRecord:
+    """Merge ``patch`` into a version's metrics (e.g. its validation result in a loop)."""
+
+    def run(s: Session) -> ModelRecord:
+        mv = _get_in(s, version_id)
+        mv.metrics = {**(mv.metrics or {}), **patch}
+        s.flush()
+        return _record(mv)
+
+    return write_transaction(engine, run)
+
+
 def rollback(engine: Engine) -> ModelRecord:
     """Undo the newest activation: the version active before it serves again, the undone one
     is ``rejected``. Raises :class:`RegistryError` when there is nothing to go back to."""

@@ -80,9 +80,19 @@ class ModelRef:
     """The registry's version id (None for a plain path): stored on every frame it drives."""
 
 
+SHIPPED_DIR = Path(__file__).parent / "models"
+"""Models shipped with the project (``<name>.safetensors`` + manifest; README says how each
+was made): ``--model pi0``."""
+
+
+def shipped_models() -> list[str]:
+    return sorted(p.stem for p in SHIPPED_DIR.glob("*.safetensors"))
+
+
 def resolve_model(spec: str, db: str | None = None) -> ModelRef:
-    """``--model SPEC``: a checkpoint path, ``active`` (the registry's active model) or a
-    version id (both need ``--db``). Raises ``KeyError`` with a clear reason."""
+    """``--model SPEC``: a checkpoint path, the name of a shipped model (``pi0``), ``active``
+    (the registry's active model) or a version id (both need ``--db``). Raises ``KeyError``
+    with a clear reason."""
     from storage import registry
     from storage.engine import redact
     from storage.schema import open_database
@@ -105,10 +115,13 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
             engine.dispose()
         return ModelRef(rec.checkpoint_path, rec.sha256, rec.id)
     p = Path(spec)
+    if not p.with_suffix(".safetensors").is_file() and spec in shipped_models():
+        return ModelRef(str(SHIPPED_DIR / f"{spec}.safetensors"))
     if not p.with_suffix(".safetensors").is_file():
+        names = ", ".join(shipped_models()) or "none"
         raise KeyError(
-            f"--model {spec!r}: no such checkpoint (give a .safetensors path, 'active' or a "
-            "version id with --db)"
+            f"--model {spec!r}: no such checkpoint (give a .safetensors path, a shipped model "
+            f"({names}), 'active' or a version id with --db)"
         )
     return ModelRef(str(p.with_suffix(".safetensors")))
 

@@ -58,6 +58,7 @@ N_TARGETS = 4
 TARGET_SCALE = 20.0
 """Target points are divided by this [m] so they are O(1)."""
 VIEW_POOLS = ("grid", "mean")
+BACKBONE_HELP = "tiny (default: a 5-layer CNN), resnet18, or timm:<name> (needs the [timm] extra)"
 GRID_HW = (3, 4)
 GRID_C = 32
 """Channels per grid cell after the 1x1 reduction."""

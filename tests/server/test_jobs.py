@@ -181,4 +181,4 @@ def test_recovery_marks_rows_of_dead_owners_aborted(tmp_path):
         rounds = c.execute(select(TrainingRound.status, TrainingRound.error)).all()
     assert eps[0][:2] == ("tiny-00", "aborted") and eps[0][2] is not None
     assert eps[1][:2] == ("tiny-01", "running")  # its owner (this process) is alive
-    assert rounds[0][0] == "aborted" and "ended without finishing" in rounds[0][1]
+    assert rounds[0][0] == "failed" and "ended mid-round" in rounds[0][1]

@@ -1,0 +1,497 @@
+"""Online rounds (paper Algorithm 1), headless: deploy, aggregate, train, validate, promote.
+
+One **round** of ``hilobc rounds`` (and, later, of the live server's trainer, which calls the
+same functions):
+
+1. **deploy** the current policy, base agent A + the active MOBC through eq. 4, on the
+   *deployment* routes with a simulated supervisor, recording every frame
+   (:func:`server.recording.collect_routes`); deployments repeat until a round trigger fires
+   (:class:`RoundTrigger`; ``rounds`` uses the capacity trigger: N new intervention frames);
+2. build D_EH (:mod:`storage.datasets`: D_Init, the interventions and the supervised frames
+   without intervention) and train a **candidate** warm-started from the active model
+   (:func:`server.training.run_training`);
+3. **validate** the candidate, A + candidate with no supervisor, on the *validation* routes
+   and compare its mean DS with pi_opt's (the active model; its validation DS is measured
+   once, with the same routes and traffic seeds, and kept on its registry record);
+4. **promote** it when its validation DS beats pi_opt's by at least ``margin`` DS points
+   (:data:`PROMOTION_MARGIN`); otherwise it is marked ``rejected`` and pi_opt keeps driving;
+5. record the round: trigger, frames used, losses, DA, validation DS of both, promoted or not.
+
+**Routes** (``sim.evaluate``): D_Init comes from the seed-1 suite, deployments from seed 3,
+validation from seed 4; the seed-0 suite is the evaluation suite (``bench/loop_gain.py``,
+``hilobc eval``) and nothing here ever drives it.
+
+**Resuming.** A round's row stays ``running`` until step 5. A round killed mid-way is marked
+``failed`` at the next start (:func:`storage.lifecycle.recover`); its candidate, if it got that
+far, stays a candidate and is never served. ``rounds`` counts the rounds already finished for
+the same agent, supervisor and scale, and goes on after the last one.
+
+**From an empty database** ``rounds`` first collects D_Init and pretrains pi_0 (what
+``hilobc pretrain`` does), or registers a given checkpoint (``--init-model``, e.g. the
+shipped ``pi0``) as pi_0.
+"""
+
+from __future__ import annotations
+
+import sys
+import threading
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from sqlalchemy import Engine, func, select
+
+from storage import registry
+from storage.engine import write_transaction
+from storage.models import Frame, TrainingRound
+from storage.schema import open_database
+from trainer.model import MobcConfig
+
+PROMOTION_MARGIN = 1.0
+"""DS points (on the 0-100 scale) by which a candidate must beat pi_opt on validation."""
+
+
+@dataclass(frozen=True)
+class RoundScale:
+    """Sizes of one scale of the loop."""
+
+    deploy: tuple[str, int]
+    """(suite, seed) of the deployment routes."""
+    validate: tuple[str, int]
+    """(suite, seed) of the validation routes."""
+    d_init: tuple[str, int]
+    """(suite, seed) of the D_Init collected for pi_0 when the database is empty."""
+    capacity: int
+    """Default capacity trigger: new intervention frames that start a round."""
+    max_deploys: int
+    """Deployments per round at most; a round then trains on what it has (trigger 'request')."""
+    train_scale: str
+    epochs: int | None = None
+    max_samples: int | None = None
+
+
+SCALES = {
+    # The CI variant: a few tiny routes and one short epoch; exercises every step, learns little.
+    "ci": RoundScale(
+        deploy=("s3/tiny-00,s3/tiny-01", 3),
+        validate=("s4/tiny-00,s4/tiny-01", 4),
+        d_init=("s1/tiny-00,s1/tiny-01,s1/tiny-02", 1),
+        capacity=1,
+        max_deploys=1,
+        train_scale="smoke",
+        epochs=1,
+        max_samples=64,
+    ),
+    # Two rounds for one base agent in about 15 minutes on a 2-core CPU (README).
+    "smoke": RoundScale(
+        deploy=("smoke", 3),
+        validate=("s4/short-00,s4/short-01,s4/tiny-00,s4/tiny-01", 4),
+        d_init=("smoke", 1),
+        capacity=300,
+        max_deploys=2,
+        train_scale="smoke",
+    ),
+    "full": RoundScale(
+        deploy=("full", 3),
+        validate=(
+            ",".join(f"s4/{g}-{i:02d}" for g in ("long", "short", "tiny") for i in range(4)),
+            4,
+        ),
+        d_init=("full", 1),
+        capacity=3000,
+        max_deploys=2,
+        train_scale="smoke",
+        epochs=6,
+        max_samples=16000,
+    ),
+}
+
+
+def route_sets(scale: str) -> dict[str, list[str]]:
+    """The deployment, validation and D_Init route ids of a scale (disjoint by seed from each
+    other and from the seed-0 evaluation suite)."""
+    from sim.evaluate import resolve_suite
+
+    sc = SCALES[scale]
+    return {k: resolve_suite(*getattr(sc, k)) for k in ("deploy", "validate", "d_init")}
+
+
+# -- triggers ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TriggerConfig:
+    """When a round starts (spec section 1, step 5). Validated on construction."""
+
+    capacity: int = 300
+    """Capacity: this many intervention frames recorded since the last round."""
+    window: int = 8
+    """Bottleneck: episodes in the rolling window."""
+    rate_rise: float = 0.05
+    """Bottleneck: the rolling intervention rate (share of frames) exceeds the rate right
+    after the last promotion by this much."""
+    ds_drop: float = 10.0
+    """Bottleneck: the rolling DS falls this many points below its value after the last
+    promotion."""
+
+    def __post_init__(self) -> None:
+        if self.capacity < 1 or self.window < 1:
+            raise ValueError("capacity and window must be >= 1")
+        if not (0.0 < self.rate_rise <= 1.0) or not (0.0 < self.ds_drop <= 100.0):
+            raise ValueError("rate_rise must be in (0, 1] and ds_drop in (0, 100]")
+
+
+class RoundTrigger:
+    """Decides when to train: capacity, bottleneck, or on request.
+
+    ``observe(episode)`` feeds each deployment episode's result; ``request()`` asks for a
+    round (thread-safe: the REST route and the dashboard only request, the loop consumes);
+    ``fired(new_intervention_frames)`` returns the trigger that fires now, if any
+    (request > capacity > bottleneck); ``rebase()`` after a promotion makes the next rolling
+    window the new reference for the bottleneck."""
+
+    def __init__(self, cfg: TriggerConfig | None = None) -> None:
+        self.cfg = cfg or TriggerConfig()
+        self._lock = threading.Lock()
+        self._requested = False
+        self._recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.window)
+        self._base: tuple[float, float] | None = None
+
+    def request(self) -> None:
+        with self._lock:
+            self._requested = True
+
+    def observe(self, ds: float, intervention_frames: int, frames: int) -> None:
+        with self._lock:
+            self._recent.append((ds, intervention_frames / max(frames, 1)))
+            if self._base is None and len(self._recent) == self.cfg.window:
+                self._base = self.rolling()
+
+    def rolling(self) -> tuple[float, float]:
+        """(mean DS, mean intervention rate) over the window."""
+        if not self._recent:
+            return (0.0, 0.0)
+        n = len(self._recent)
+        return (sum(r[0] for r in self._recent) / n, sum(r[1] for r in self._recent) / n)
+
+    def rebase(self) -> None:
+        with self._lock:
+            self._recent.clear()
+            self._base = None
+
+    def fired(self, new_intervention_frames: int) -> str | None:
+        with self._lock:
+            if self._requested:
+                self._requested = False
+                return "request"
+            if new_intervention_frames >= self.cfg.capacity:
+                return "capacity"
+            if self._base is not None and len(self._recent) == self.cfg.window:
+                ds, rate = self.rolling()
+                if (
+                    rate > self._base[1] + self.cfg.rate_rise
+                    or ds < self._base[0] - self.cfg.ds_drop
+                ):
+                    return "bottleneck"
+            return None
+
+
+# -- the loop ------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RoundsConfig:
+    """What ``hilobc rounds`` runs. Validated on construction."""
+
+    url: str
+    agent: str
+    supervisor: str
+    rounds: int
+    scale: str = "smoke"
+    budget: int | None = None
+    """Cap on the supervisor's intervention frames per deployment (whole collection)."""
+    capacity: int | None = None
+    """Override the scale's capacity trigger."""
+    margin: float = PROMOTION_MARGIN
+    workers: int = 2
+    init_model: str | None = None
+    """Checkpoint to register as pi_0 when the registry is empty (a path or a shipped name)."""
+    model: MobcConfig | None = None
+    """Architecture of a pi_0 trained here (default ``MobcConfig()``)."""
+    out_dir: str = "data/models"
+    train_workers: int = 0
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        from sim.agents import registered_agents
+        from sim.supervisors import PROFILES
+
+        if self.scale not in SCALES:
+            raise ValueError(f"unknown scale {self.scale!r}; use {', '.join(SCALES)}")
+        if self.agent not in registered_agents() or self.agent in ("learned", "expert"):
+            raise ValueError(
+                f"--agent must be a base agent (random, greedy, weak, medium, strong), got {self.agent!r}"
+            )
+        if self.supervisor not in PROFILES:
+            raise ValueError(
+                f"unknown supervisor {self.supervisor!r}; known: {', '.join(PROFILES)}"
+            )
+        if not 1 <= self.rounds <= 1000:
+            raise ValueError("--rounds must be in 1..1000")
+        if self.budget is not None and self.budget < 0:
+            raise ValueError("--budget must be >= 0")
+        if self.capacity is not None and self.capacity < 1:
+            raise ValueError("--capacity must be >= 1")
+        if not 0.0 <= self.margin <= 100.0:
+            raise ValueError("--margin must be in [0, 100] DS points")
+
+    @property
+    def key(self) -> dict:
+        """What identifies this loop among the rounds of a database (resume)."""
+        return {"agent": self.agent, "supervisor": self.supervisor, "scale": self.scale}
+
+
+class RoundsError(RuntimeError):
+    """The loop cannot run (with the reason)."""
+
+
+def _say(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _iv_frames_after(engine: Engine, frame_id: int) -> int:
+    with engine.connect() as c:
+        return int(
+            c.execute(
+                select(func.count())
+                .select_from(Frame)
+                .where(Frame.id > frame_id, Frame.intervention != "none")
+            ).scalar_one()
+        )
+
+
+def _max_frame_id(engine: Engine) -> int:
+    with engine.connect() as c:
+        return int(c.execute(select(func.max(Frame.id))).scalar_one() or 0)
+
+
+def finished_rounds(engine: Engine, key: dict) -> list[dict]:
+    """The finished online rounds of the loop ``key`` (agent, supervisor, scale), oldest
+    first: each round's id and summary."""
+    with engine.connect() as c:
+        rows = c.execute(
+            select(TrainingRound.id, TrainingRound.metrics)
+            .where(TrainingRound.status == "finished")
+            .order_by(TrainingRound.id)
+        ).all()
+    out = []
+    for rid, metrics in rows:
+        loop = ((metrics or {}).get("extra") or {}).get("loop") or {}
+        if all(loop.get(k) == v for k, v in key.items()):
+            out.append({"id": rid, **(metrics or {}).get("summary", {})})
+    return out
+
+
+def _policy_of(rec: registry.ModelRecord) -> tuple[str, dict]:
+    return ("mobc", {"path": rec.checkpoint_path, "sha256": rec.sha256, "version": rec.id})
+
+
+def validate(cfg: RoundsConfig, rec: registry.ModelRecord, ids: list[str], desc: str) -> dict:
+    """Base agent + the model (eq. 4), no supervisor, on the validation routes; fixed traffic
+    seed, so two models are compared on the same traffic."""
+    from tqdm import tqdm
+
+    from sim.evaluate import evaluate
+
+    with tqdm(total=len(ids), desc=desc, unit="route", file=sys.stderr) as bar:
+        out = evaluate(
+            ids, cfg.agent, seed=0, workers=cfg.workers, policy=_policy_of(rec),
+            progress=lambda r: (bar.update(1), bar.set_postfix(ds=f"{r['ds']:.0f}")),
+        )  # fmt: skip
+    rows = out["routes"]
+    return {
+        "ds": round(sum(r["ds"] for r in rows) / len(rows), 2),
+        "rc": round(sum(r["rc"] for r in rows) / len(rows), 2),
+        "is": round(sum(r["is"] for r in rows) / len(rows), 4),
+        "routes": {r["route"]: r["ds"] for r in rows},
+        "groups": out["groups"],
+    }
+
+
+def _val_key(cfg: RoundsConfig) -> str:
+    return f"val:{cfg.agent}:{cfg.scale}"
+
+
+def opt_validation(engine: Engine, cfg: RoundsConfig, ids: list[str]) -> dict:
+    """pi_opt's (the active model's) validation result with this base agent, measured once and
+    kept in its registry metrics."""
+    rec = registry.active(engine)
+    assert rec is not None
+    got = (rec.metrics or {}).get(_val_key(cfg))
+    if got is not None and sorted(got["routes"]) == sorted(ids):
+        return got
+    got = validate(cfg, rec, ids, f"validate pi_opt (v{rec.id})")
+    registry.update_metrics(engine, rec.id, {_val_key(cfg): got})
+    return got
+
+
+def ensure_pi0(engine: Engine, cfg: RoundsConfig, sets: dict[str, list[str]]) -> None:
+    """Give an empty registry its pi_0: register ``init_model``, or collect D_Init and
+    pretrain (as ``hilobc pretrain`` does)."""
+    if registry.active(engine) is not None:
+        return
+    if cfg.init_model:
+        from trainer.agent import resolve_model
+        from trainer.checkpoint import load_checkpoint
+
+        ref = resolve_model(cfg.init_model)
+        net, manifest = load_checkpoint(ref.path, expected_sha256=ref.sha256)
+
+        def reg(s):  # noqa: ANN001, ANN202
+            return registry.register_in(
+                s, ref.path, manifest["sha256"], net.cfg.to_dict(), role="pi0",
+                metrics={"imported": cfg.init_model},
+            )  # fmt: skip
+
+        vid = write_transaction(engine, reg)
+        _say(f"registered {cfg.init_model} as pi_0 (model version {vid}, active)")
+        return
+    from server.recording import collect_routes
+    from server.training import PRETRAIN_NOISE, run_training
+    from storage.datasets import d_init
+
+    if not d_init(engine):
+        _say(f"no model and no D_Init: collecting expert drives on {len(sets['d_init'])} routes")
+        collect_routes(
+            cfg.url, sets["d_init"], "expert", {}, None, None, SCALES[cfg.scale].d_init[1],
+            cfg.workers, noise=PRETRAIN_NOISE, desc="collect D_Init",
+        )  # fmt: skip
+    sc = SCALES[cfg.scale]
+    _say("pretraining pi_0 on D_Init")
+    out = run_training(
+        cfg.url, scale=sc.train_scale, init="none", out_dir=cfg.out_dir, role="pi0",
+        epochs=sc.epochs, max_samples=sc.max_samples, workers=cfg.train_workers,
+        model=cfg.model, extra={"pi0_for": cfg.key},
+    )  # fmt: skip
+    _say(f"pi_0: model version {out['model_version']} (active)")
+
+
+def run_rounds(
+    cfg: RoundsConfig,
+    on_round: Callable[[dict], None] | None = None,
+    stop: threading.Event | None = None,
+) -> list[dict]:
+    """Run the loop until ``cfg.rounds`` rounds of it are finished in the database (see the
+    module docstring); returns the summary of each round run now."""
+    from server.recording import collect_routes
+    from server.training import end_round, run_training
+
+    engine = open_database(cfg.url)
+    sc = SCALES[cfg.scale]
+    sets = route_sets(cfg.scale)
+    trigger = RoundTrigger(TriggerConfig(capacity=cfg.capacity or sc.capacity))
+    ensure_pi0(engine, cfg, sets)
+    done = finished_rounds(engine, cfg.key)
+    if done:
+        _say(f"resuming: {len(done)} round(s) of this loop already finished")
+    summaries: list[dict] = []
+    for k in range(len(done) + 1, cfg.rounds + 1):
+        if stop is not None and stop.is_set():
+            break
+        opt = registry.active(engine)
+        assert opt is not None
+        start_frame = _max_frame_id(engine)
+        deploys: list[dict] = []
+        fired = None
+        # 1. Deploy until a trigger fires (at most max_deploys deployments).
+        for d in range(sc.max_deploys):
+            _say(f"round {k}/{cfg.rounds} · deploy {d + 1} · {cfg.agent} + MOBC v{opt.id} "
+                 f"with {cfg.supervisor} supervisor on {len(sets['deploy'])} routes")  # fmt: skip
+            res = collect_routes(
+                cfg.url, sets["deploy"], cfg.agent, {}, _policy_of(opt), cfg.supervisor,
+                seed=1000 * k + d, workers=cfg.workers, desc=f"round {k} deploy",
+                budget=cfg.budget,
+            )  # fmt: skip
+            frames = sum(r["frames_written"] for r in res)
+            iv = sum(r["interventions"]["frames"] for r in res)
+            for r in res:
+                trigger.observe(r["ds"], r["interventions"]["frames"], max(r["steps"], 1))
+            deploys.append({
+                "episodes": len(res), "frames": frames, "intervention_frames": iv,
+                "intervention_rate": round(iv / max(frames, 1), 4),
+                "ds": round(sum(r["ds"] for r in res) / max(len(res), 1), 2),
+            })  # fmt: skip
+            fired = trigger.fired(_iv_frames_after(engine, start_frame))
+            if fired is not None:
+                break
+        new_iv = _iv_frames_after(engine, start_frame)
+        why = fired or "request"
+        _say(f"round {k}/{cfg.rounds} · train · trigger {why} ({new_iv} new intervention frames)")
+        # 2. Train a candidate, warm-started from pi_opt.
+        extra = {"loop": {**cfg.key, "round": k}, "deployments": deploys}
+        out = run_training(
+            cfg.url, scale=sc.train_scale, init="active", out_dir=cfg.out_dir, role="candidate",
+            epochs=sc.epochs, max_samples=sc.max_samples, workers=cfg.train_workers,
+            trigger=why, extra=extra, finalize=False, stop=stop,
+        )  # fmt: skip
+        rid, cand_id = out["round"], out["model_version"]
+        try:
+            # 3. Validate against pi_opt on the same routes and traffic.
+            _say(f"round {k}/{cfg.rounds} · validate candidate v{cand_id} against pi_opt v{opt.id}")
+            opt_val = opt_validation(engine, cfg, sets["validate"])
+            cand = registry.get(engine, cand_id)
+            cand_val = validate(cfg, cand, sets["validate"], f"validate candidate (v{cand_id})")
+            registry.update_metrics(engine, cand_id, {_val_key(cfg): cand_val})
+            # 4. Promote only if better by the margin.
+            promoted = cand_val["ds"] >= opt_val["ds"] + cfg.margin
+            if promoted:
+                registry.promote(engine, cand_id, reason=f"round {rid}")
+                trigger.rebase()
+            else:
+                registry.set_status(engine, cand_id, "rejected")
+            last = out["history"][-1]
+            summary = {
+                "round": k, "round_id": rid, "trigger": why, "candidate": cand_id,
+                "parent": opt.id, "promoted": promoted,
+                "active": cand_id if promoted else opt.id,
+                "val_ds": cand_val["ds"], "val_ds_opt": opt_val["ds"], "margin": cfg.margin,
+                "val_da": last.get("val_da"), "loss": last["loss"], "l_act": last["l_act"],
+                "l_to": last["l_to"], "val_p_to_intervention": last.get("val_p_to_intervention"),
+                "val_p_to_other": last.get("val_p_to_other"),
+                "deployments": deploys, "new_intervention_frames": new_iv,
+                "samples": out["dataset"]["samples"],
+                "deployment_negatives": out["dataset"].get("deployment_negatives"),
+            }  # fmt: skip
+            # 5. Record the round.
+            end_round(engine, rid, "finished", {"summary": summary})
+        except BaseException as e:
+            from sim.jobs import JobStopped
+
+            stopped = isinstance(e, KeyboardInterrupt | SystemExit | JobStopped)
+            end_round(
+                engine, rid, "aborted" if stopped else "failed",
+                error=str(e) if stopped else f"{type(e).__name__}: {e}",
+            )  # fmt: skip
+            raise
+        verdict = "promoted" if promoted else "kept pi_opt"
+        _say(
+            f"round {k}/{cfg.rounds} · done: candidate v{cand_id} val DS {cand_val['ds']:.1f} vs "
+            f"pi_opt v{opt.id} {opt_val['ds']:.1f} -> {verdict}"
+        )
+        summaries.append(summary)
+        if on_round is not None:
+            on_round(dict(summary))
+    return summaries
+
+
+__all__ = [
+    "PROMOTION_MARGIN",
+    "SCALES",
+    "RoundTrigger",
+    "RoundsConfig",
+    "RoundsError",
+    "TriggerConfig",
+    "finished_rounds",
+    "route_sets",
+    "run_rounds",
+]
