@@ -3,6 +3,7 @@ registered as a model version. Composes storage and trainer."""
 
 from __future__ import annotations
 
+import sys
 import threading
 from collections.abc import Callable
 from datetime import UTC, datetime
@@ -41,7 +42,9 @@ def ensure_d_init(engine: Engine, url: str, workers: int = 2) -> None:
     from sim.evaluate import resolve_suite
 
     print(
-        "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, seed 1) first"
+        "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, "
+        "seed 1) first",
+        file=sys.stderr,
     )
     ids = resolve_suite("smoke", 1)
     collect_routes(

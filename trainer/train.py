@@ -31,6 +31,7 @@ Pure: no globals; everything it uses comes in through its arguments, and it is s
 from __future__ import annotations
 
 import math
+import sys
 import threading
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -191,7 +192,12 @@ def train_round(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=total, desc=f"train ({config.scale}) epoch 1/{epochs}", unit="batch")
+        bar = tqdm(
+            total=total,
+            desc=f"train ({config.scale}) epoch 1/{epochs}",
+            unit="batch",
+            file=sys.stderr,
+        )
     for epoch in range(epochs):
         model.train()
         idx = torch.randperm(len(train_ds), generator=g)[:n_train].tolist()
@@ -234,7 +240,9 @@ def train_round(
         history.append(row)
         if bar is not None:
             da = "n/a" if row["val_da"] is None else f"{row['val_da']:.1f}%"
-            bar.write(f"epoch {epoch + 1}/{epochs}: loss {row['loss']:.3f}  val DA {da}")
+            bar.write(
+                f"epoch {epoch + 1}/{epochs}: loss {row['loss']:.3f}  val DA {da}", file=sys.stderr
+            )
         if on_epoch is not None:
             on_epoch(dict(row))
     if bar is not None:

@@ -185,3 +185,25 @@ def test_observation_hides_privileged_state_unless_asked():
     o2 = observe(w, cameras=True, privileged=True)
     assert o2.privileged is w and o2.cameras is not None
     assert math.isfinite(o.plan.desired_speed)
+
+
+def test_route_targets_are_the_plan_ahead_in_the_ego_frame():
+    """Each target point, rotated back to the world, is the desired path at s + d; a car to
+    the right of its path sees the path ahead to its left."""
+    from sim.plan import TARGET_DISTANCES
+    from sim.routes import get_route
+
+    w = World(get_route("short-01"))
+    for _ in range(40):
+        w.step(Action(0.15, 0.6, 0.0))  # drift right of the path
+    q, m = w.plan_q, w.motion
+    assert len(q.targets) == 2 * len(TARGET_DISTANCES)
+    c, s = math.cos(m.heading), math.sin(m.heading)
+    plan = w.route.plan
+    for k, d in enumerate(TARGET_DISTANCES):
+        f, r = q.targets[2 * k], q.targets[2 * k + 1]
+        p = plan.point(m.s + d)
+        assert m.x + f * c - r * s == pytest.approx(p.x, abs=1e-6)
+        assert m.y + f * s + r * c == pytest.approx(p.y, abs=1e-6)
+        assert math.hypot(f, r) <= d + abs(m.lateral) + 1e-6
+    assert m.lateral > 0.3 and q.targets[1] < 0  # right of the path: the path is to the left

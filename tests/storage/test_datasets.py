@@ -196,3 +196,49 @@ def test_a_smoke_training_round_reads_this_database(db, tmp_path):
             select(ModelVersion.status).where(ModelVersion.id == out["model_version"])
         ).scalar()
     assert st == "finished" and mv == "active"
+
+
+def test_deployment_negatives_train_p_to_only_and_skip_the_second_before_a_takeover(db):
+    """Supervised frames without intervention (D_Dep) are P_to negatives with the action
+    masked; the PRE_TAKEOVER_FRAMES before each takeover are in no set."""
+    from sqlalchemy import select
+
+    from storage.datasets import PRE_TAKEOVER_FRAMES, d_dep, refs_of
+    from storage.models import Frame
+
+    url, e = db
+    ia = d_ia(e)
+    sup_ep = {x[1] for x in ia}
+    dep = d_dep(e)
+    assert dep and {r[1] for r in dep} <= sup_ep and all(r[3] == "none" for r in dep)
+    with e.connect() as c:
+        idx = c.execute(
+            select(Frame.index, Frame.intervention).where(Frame.episode_id.in_(sup_ep))
+        ).all()
+    iv_idx = {i for i, k in idx if k != "none"}
+    starts = [i for i in iv_idx if i - 1 not in iv_idx]
+    near = {k for st in starts for k in range(st - PRE_TAKEOVER_FRAMES, st)}
+    assert starts and near
+    assert {r[2] for r in dep} == {i for i, k in idx if k == "none"} - near
+    refs = d_eh(e)
+    dep_refs = [r for r in refs if not r.act_label]
+    assert {r.frame_id for r in dep_refs} == {r[0] for r in dep}
+    assert not {r.frame_id for r in dep_refs} & {x[0] for x in ia}
+    ds = FrameWindowDataset(url, dep_refs[:4] + refs_of(ia)[:1] + refs_of(d_init(e))[:1], 2)
+    items = [ds[i] for i in range(6)]
+    assert all(it["act_mask"] == 0 and it["intervention"] == 0 for it in items[:4])
+    assert items[4]["act_mask"] == 1 and items[4]["intervention"] == 1
+    assert items[5]["act_mask"] == 1 and items[5]["intervention"] == 0
+    assert all(r.act_label for r in d_eh(e, deployment=False))
+
+
+def test_route_targets_are_recorded_and_mirrored_by_the_flip(db):
+    url, e = db
+    iv = d_ia(e)[5]
+    ds = FrameWindowDataset(
+        url, [SampleRef(iv[0], iv[1], iv[2]), SampleRef(iv[0], iv[1], iv[2], flip=True)], window=2
+    )
+    a, b = ds[0], ds[1]
+    assert a["targets"].shape == (8,) and float(a["targets"].abs().sum()) > 10.0
+    assert torch.equal(b["targets"][0::2], a["targets"][0::2])  # forward unchanged
+    assert torch.equal(b["targets"][1::2], -a["targets"][1::2])  # right negated

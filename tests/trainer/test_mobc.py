@@ -118,7 +118,10 @@ def test_checkpoint_round_trip_is_bit_exact(tmp_path):
     m2, man2 = load_checkpoint(tmp_path / "m1")
     assert man2["sha256"] == man["sha256"] and man2["metrics"] == {"da": 0.5}
     with torch.no_grad():
-        o1, o2 = m.predict(b["images"], b["motion"], b["targets"]), m2.predict(b["images"], b["motion"], b["targets"])
+        o1, o2 = (
+            m.predict(b["images"], b["motion"], b["targets"]),
+            m2.predict(b["images"], b["motion"], b["targets"]),
+        )
     for k in o1:
         assert torch.equal(o1[k], o2[k])
     assert not list(tmp_path.glob(".m1*"))  # no temp files left behind
@@ -273,3 +276,62 @@ def test_policy_applies_the_regressed_brake_when_the_brake_head_fires():
         m.head_brake.bias.fill_(-5.0)
     a, _, _ = MobcPolicy(m).act_arrays(views, np.zeros(12), np.zeros(8))
     assert a.brake == 0.0 and a.throttle == pytest.approx(1 / (1 + np.exp(-2.0)), abs=1e-5)
+
+
+def test_action_loss_ignores_masked_samples_but_takeover_loss_does_not():
+    """D_Dep samples (act_mask 0) train P_to only: their action labels change nothing in
+    L_act / L_brk, while L_to sees them."""
+    b = _batch(8, seed=3)
+    out = {
+        "steer": torch.zeros(8), "throttle": torch.zeros(8), "brake": torch.zeros(8),
+        "brake_logit": torch.zeros(8), "to_logit": torch.zeros(8),
+    }  # fmt: skip
+    mask = torch.tensor([1.0, 1, 1, 1, 0, 0, 0, 0])
+    b1 = dict(b, act_mask=mask)
+    b2 = dict(b1, action=b["action"].clone(), brake=b["brake"].clone())
+    b2["action"][4:] = torch.tensor([1.0, 1.0, 1.0])  # wild labels on the masked half
+    b2["brake"][4:] = 1.0
+    _, p1 = mobc_loss(out, b1)
+    _, p2 = mobc_loss(out, b2)
+    assert p1["l_act"] == p2["l_act"] and p1["l_brk"] == p2["l_brk"]
+    ref = ((torch.zeros(4, 3) - b["action"][:4]) ** 2).mean()
+    assert float(p1["l_act"]) == pytest.approx(float(ref), rel=1e-5)
+    b3 = dict(b1, intervention=1 - b["intervention"])
+    _, p3 = mobc_loss(out, b3)
+    assert p3["l_act"] == p1["l_act"]
+    # All-masked batch: zero action loss, no NaN.
+    _, p4 = mobc_loss(out, dict(b, act_mask=torch.zeros(8)))
+    assert float(p4["l_act"]) == 0.0 and float(p4["l_brk"]) == 0.0
+
+
+def test_route_targets_reach_the_heads_and_can_be_switched_off():
+    b = _batch(4, seed=5)
+    m = Mobc(MobcConfig(**SMALL)).eval()
+    with torch.no_grad():
+        o1 = m.predict(b["images"], b["motion"], b["targets"])["steer"]
+        o2 = m.predict(b["images"], b["motion"], -b["targets"])["steer"]
+    assert not torch.allclose(o1, o2)
+    with pytest.raises(ValueError, match="route target points"):
+        m.predict(b["images"], b["motion"])
+    off = Mobc(MobcConfig(route_targets=False, **SMALL)).eval()
+    with torch.no_grad():
+        assert torch.equal(
+            off.predict(b["images"], b["motion"], b["targets"])["steer"],
+            off.predict(b["images"], b["motion"], -b["targets"])["steer"],
+        )
+
+
+def test_grid_pooling_keeps_where_things_are():
+    """The default per-view token sees a pattern's position; 'mean' pooling cannot, on a
+    pattern whose features are translation-equivariant (a bright square moved sideways)."""
+    torch.manual_seed(0)
+    imgs = torch.zeros(2, 3, 72, 128)
+    imgs[0, :, 30:40, 8:24] = 1.0  # left
+    imgs[1, :, 30:40, 104:120] = 1.0  # right
+    grid = Mobc(MobcConfig(image_hw=(72, 128))).eval()
+    mean = Mobc(MobcConfig(image_hw=(72, 128), view_pool="mean")).eval()
+    with torch.no_grad():
+        g = grid.encode_views(imgs)
+        mv = mean.encode_views(imgs)
+    rel = lambda f: float((f[0] - f[1]).norm() / f.norm(dim=1).mean())  # noqa: E731
+    assert rel(g) > 1.5 * rel(mv)  # 2.2x here; 1x if the grid were averaged away
