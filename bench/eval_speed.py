@@ -14,8 +14,8 @@ import json
 import time
 from pathlib import Path
 
-from sim.evaluate import evaluate
-from sim.routes import suite_ids
+from sim.hil.evaluate import evaluate
+from sim.road.routes import suite_ids
 
 
 def main() -> None:

@@ -37,7 +37,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def _eval(agent: str, ids: list[str], workers: int, policy=None) -> dict:  # noqa: ANN001
-    from sim.evaluate import evaluate
+    from sim.hil.evaluate import evaluate
 
     out = evaluate(ids, agent, seed=0, workers=workers, policy=policy)
     return {"groups": out["groups"], "routes": out["routes"]}
@@ -226,7 +226,7 @@ def main() -> None:
     args = ap.parse_args()
     import torch
 
-    from sim.evaluate import resolve_suite
+    from sim.hil.evaluate import resolve_suite
 
     torch.set_num_threads(2)
     Path(args.dir).mkdir(parents=True, exist_ok=True)

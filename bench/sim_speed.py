@@ -20,10 +20,15 @@ import highway_env  # noqa: F401  (registers the envs)
 import numpy as np
 
 from sim.agents import make_agent
-from sim.conditions import condition_by_name
-from sim.control import HIGHWAY_ENV_ACCEL_RANGE, HIGHWAY_ENV_STEER_RANGE, Action, to_highway_env
-from sim.routes import ModuleSpec, RouteSpec, build
-from sim.world import World, WorldConfig, observe
+from sim.road.routes import ModuleSpec, RouteSpec, build
+from sim.world.conditions import condition_by_name
+from sim.world.control import (
+    HIGHWAY_ENV_ACCEL_RANGE,
+    HIGHWAY_ENV_STEER_RANGE,
+    Action,
+    to_highway_env,
+)
+from sim.world.core import World, WorldConfig, observe
 
 
 def raw_highway_env(n: int, steps: int, seed: int) -> list[float]:

@@ -20,7 +20,7 @@ from sqlalchemy import func, select
 from torch.utils.data import DataLoader
 
 from sim.agents import make_agent
-from sim.world import World, observe
+from sim.world.core import World, observe
 from storage.datasets import FrameWindowDataset, SampleRef
 from storage.engine import make_engine, write_transaction
 from storage.images import encode_jpeg

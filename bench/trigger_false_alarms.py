@@ -26,9 +26,9 @@ def route_stats(job: tuple[str, float]) -> dict:
     rid, thr = job
     import numpy as np
 
-    from sim import trigger
     from sim.agents import make_agent
-    from sim.world import World, observe
+    from sim.hil import trigger
+    from sim.world.core import World, observe
 
     w = World(rid)
     ag = make_agent("expert")
@@ -68,10 +68,10 @@ def main() -> None:
     import numpy as np
     from tqdm import tqdm
 
-    from sim import trigger
-    from sim.evaluate import resolve_suite
+    from sim.hil import trigger
+    from sim.hil.evaluate import resolve_suite
     from sim.jobs import effective_workers, install_stop_handlers, run_pool
-    from sim.routes import parse_route_id
+    from sim.road.routes import parse_route_id
 
     install_stop_handlers()
     thr = args.threshold or trigger.DEFAULT_THRESHOLD

@@ -75,7 +75,7 @@ _nonneg_int = _int_at_least(0, "a non-negative integer")
 
 
 def cmd_routes(args: argparse.Namespace) -> int:
-    from sim.routes import get_route, suite_ids
+    from sim.road.routes import get_route, suite_ids
 
     rows = [get_route(rid).summary() for rid in suite_ids(args.seed)]
     if args.json:
@@ -168,13 +168,13 @@ def _model_json(kw: dict, policy: tuple[str, dict] | None) -> dict | None:
 
 def _resolve(route: str, agent: str):  # noqa: ANN202
     from sim.agents import make_agent
-    from sim.routes import get_route
+    from sim.road.routes import get_route
 
     return get_route(route), make_agent(agent)
 
 
 def _supervisor(args: argparse.Namespace):  # noqa: ANN202
-    from sim.supervisors import make_supervisor
+    from sim.hil.supervisors import make_supervisor
 
     if getattr(args, "supervisor", None) is None:
         return None
@@ -184,8 +184,8 @@ def _supervisor(args: argparse.Namespace):  # noqa: ANN202
 def cmd_drive(args: argparse.Namespace) -> int:
     from sim.agents import make_agent
     from sim.agents.base import make_policy
-    from sim.episode import run_route
-    from sim.routes import get_route
+    from sim.hil.episode import run_route
+    from sim.road.routes import get_route
 
     try:
         built = get_route(args.route)
@@ -229,8 +229,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
 def cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
-    from sim.cameras import CAMERA_NAMES
-    from sim.episode import run_route
+    from sim.hil.episode import run_route
+    from sim.sensors.cameras import CAMERA_NAMES
 
     try:
         built, ag = _resolve(args.route, args.agent)
@@ -267,8 +267,8 @@ def cmd_render(args: argparse.Namespace) -> int:
 def _suite_agent_supervisor(args: argparse.Namespace) -> list[str]:
     """Validate --suite/--seed, --agent and --supervisor; the route ids, or a _CliError."""
     from sim.agents import registered_agents
-    from sim.evaluate import resolve_suite
-    from sim.supervisors import PROFILES
+    from sim.hil.evaluate import resolve_suite
+    from sim.hil.supervisors import PROFILES
 
     try:
         ids = resolve_suite(args.suite, args.seed)
@@ -283,7 +283,7 @@ def _suite_agent_supervisor(args: argparse.Namespace) -> list[str]:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from sim.evaluate import evaluate
+    from sim.hil.evaluate import evaluate
 
     try:
         ids = _suite_agent_supervisor(args)
@@ -632,8 +632,8 @@ def cmd_models(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from sim.episode import run_route
-    from sim.routes import get_route
+    from sim.hil.episode import run_route
+    from sim.road.routes import get_route
 
     print(
         "HiL-OBC Lab demo: the expert drives a short route headless (the live server comes later)."
@@ -681,7 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
     from importlib.metadata import PackageNotFoundError, version
 
     from sim.agents import registered_agents
-    from sim.supervisors import PROFILES
+    from sim.hil.supervisors import PROFILES
 
     try:
         ver = version("hilobc-lab")
@@ -837,7 +837,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--noise",
         type=float,
         default=0.0,
-        help="peak steer perturbation for expert data (DART, sim/noise.py), e.g. 0.15; 0 = none",
+        help="peak steer perturbation for expert data (DART, sim/hil/noise.py), e.g. 0.15; 0 = none",
     )
     co.set_defaults(func=cmd_collect)
 

@@ -26,7 +26,7 @@ BUDGET_COUNTER = "intervention_budget"
 """Name of the shared counter of a collection-wide intervention budget (sim/jobs.py)."""
 
 if TYPE_CHECKING:  # the simulator is imported where episodes run, not by every recorder user
-    from sim.episode import EpisodeResult, FrameRecord
+    from sim.hil.episode import EpisodeResult, FrameRecord
 
 
 def frame_row(
@@ -147,12 +147,12 @@ def record_route(
     agent_kwargs: dict | None = None,
     policy: tuple[str, dict] | None = None,
     budget: int | None = None,
-    pool=None,  # noqa: ANN001  (sim.supervisors.FramePool)
+    pool=None,  # noqa: ANN001  (sim.hil.supervisors.FramePool)
 ) -> dict:
     """Drive one route headless and record every frame; returns the episode's result JSON
     (``status`` 'finished', or 'aborted' when ``stop`` was set before the route ended).
 
-    ``noise`` > 0 injects steer perturbations of that peak (:mod:`sim.noise`); such an episode
+    ``noise`` > 0 injects steer perturbations of that peak (:mod:`sim.hil.noise`); such an episode
     is recorded with mode ``'dart'`` and its frames are labelled with the agent's own action.
     ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent through
     eq. 4 (the deployment phase); its ``version`` kwarg is stored on the episode and on every
@@ -164,9 +164,9 @@ def record_route(
     failed, after its submitted frames are committed, and propagates."""
     from sim.agents import make_agent
     from sim.agents.base import make_policy
-    from sim.episode import EpisodeSession
-    from sim.noise import SteerNoise
-    from sim.supervisors import make_supervisor
+    from sim.hil.episode import EpisodeSession
+    from sim.hil.noise import SteerNoise
+    from sim.hil.supervisors import make_supervisor
 
     driver = make_agent(agent, seed=seed, **(agent_kwargs or {}))
     pol = make_policy(policy[0], **policy[1]) if policy else None

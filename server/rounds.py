@@ -17,7 +17,7 @@ same functions):
    (:data:`PROMOTION_MARGIN`); otherwise it is marked ``rejected`` and pi_opt keeps driving;
 5. record the round: trigger, frames used, losses, DA, validation DS of both, promoted or not.
 
-**Routes** (``sim.evaluate``): D_Init comes from the seed-1 suite, deployments from seed 3,
+**Routes** (``sim.hil.evaluate``): D_Init comes from the seed-1 suite, deployments from seed 3,
 validation from seed 4; the seed-0 suite is the evaluation suite (``bench/loop_gain.py``,
 ``hilobc eval``) and nothing here ever drives it.
 
@@ -110,7 +110,7 @@ SCALES = {
 def route_sets(scale: str) -> dict[str, list[str]]:
     """The deployment, validation and D_Init route ids of a scale (disjoint by seed from each
     other and from the seed-0 evaluation suite)."""
-    from sim.evaluate import resolve_suite
+    from sim.hil.evaluate import resolve_suite
 
     sc = SCALES[scale]
     return {k: resolve_suite(*getattr(sc, k)) for k in ("deploy", "validate", "d_init")}
@@ -224,7 +224,7 @@ class RoundsConfig:
 
     def __post_init__(self) -> None:
         from sim.agents import registered_agents
-        from sim.supervisors import PROFILES
+        from sim.hil.supervisors import PROFILES
 
         if self.scale not in SCALES:
             raise ValueError(f"unknown scale {self.scale!r}; use {', '.join(SCALES)}")
@@ -301,7 +301,7 @@ def validate(cfg: RoundsConfig, rec: registry.ModelRecord, ids: list[str], desc:
     seed, so two models are compared on the same traffic."""
     from tqdm import tqdm
 
-    from sim.evaluate import evaluate
+    from sim.hil.evaluate import evaluate
 
     with tqdm(total=len(ids), desc=desc, unit="route", file=sys.stderr) as bar:
         out = evaluate(

@@ -35,11 +35,11 @@ PRETRAIN_NOISE = 0.15
 def ensure_d_init(engine: Engine, url: str, workers: int = 2) -> None:
     """Collect D_Init when the database has none: the expert on the seed-1 smoke suite (routes
     disjoint from the seed-0 evaluation suite) with steering-noise injection, so D_Init shows
-    recoveries (sim/noise.py)."""
+    recoveries (sim/hil/noise.py)."""
     if d_init(engine):
         return
     from server.recording import collect_routes
-    from sim.evaluate import resolve_suite
+    from sim.hil.evaluate import resolve_suite
 
     print(
         "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, "

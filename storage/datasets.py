@@ -2,7 +2,7 @@
 
 * **D_Init**: frames of expert drives (``hilobc collect --agent expert``), no supervisor;
   clean drives, or drives with steering-noise injection (``--noise``, mode ``'dart'``), whose
-  frames are labelled with the expert's own action ``a_base`` (sim/noise.py).
+  frames are labelled with the expert's own action ``a_base`` (sim/hil/noise.py).
 * **D_IA**: intervention frames (prompt or manual): the corrective pairs.
 * **D_Dep** (deployment negatives): frames of *supervised* drives of a base agent (with or
   without MOBC) where no one intervened, except the :data:`PRE_TAKEOVER_FRAMES` just before a
@@ -65,7 +65,7 @@ from storage.models import N_TARGETS, Episode, Frame
 MOTION_FIELDS = (
     "speed", "accel", "s", "lateral", "x", "y", "heading", "heading_error", "yaw_rate", "steer", "throttle", "brake",
 )  # fmt: skip
-"""Mirror of ``sim.world.MOTION_FIELDS`` (storage imports nothing of ours)."""
+"""Mirror of ``sim.world.core.MOTION_FIELDS`` (storage imports nothing of ours)."""
 LATERAL_MOTION = tuple(
     MOTION_FIELDS.index(f) for f in ("lateral", "heading_error", "yaw_rate", "steer")
 )

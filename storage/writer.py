@@ -60,7 +60,7 @@ class FrameRow:
     time: float
     """Simulation time [s]."""
     motion: tuple[float, ...]
-    """Motion state vector (``sim.world.MOTION_FIELDS`` order, 12 values)."""
+    """Motion state vector (``sim.world.core.MOTION_FIELDS`` order, 12 values)."""
     a_base: tuple[float, float, float]
     """[steer in -1..1, throttle 0..1, brake 0..1] proposed by the running policy."""
     a_human: tuple[float, float, float] | None
@@ -82,7 +82,7 @@ class FrameRow:
     model_version_id: int | None = None
     targets: tuple[float, ...] | None = None
     """Route target points in the ego frame: ``N_TARGETS`` ``(forward, right)`` pairs [m],
-    flattened (``sim.plan.RoutePlan.targets``)."""
+    flattened (``sim.road.plan.RoutePlan.targets``)."""
     a_mobc: tuple[float, float, float] | None = None
     """MOBC's own proposal before the eq. 4 blend, when a learned policy ran."""
     img_left: bytes | None = None

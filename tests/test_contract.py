@@ -4,9 +4,9 @@ mirrors them) is pinned here."""
 
 from dataclasses import fields
 
-from sim.cameras import CAMERA_NAMES
-from sim.episode import INTERVENTIONS
-from sim.world import MOTION_FIELDS, MotionState
+from sim.hil.episode import INTERVENTIONS
+from sim.sensors.cameras import CAMERA_NAMES
+from sim.world.core import MOTION_FIELDS, MotionState
 from storage import datasets, export, models
 from storage.writer import FrameRow
 from trainer import model as mobc
@@ -20,7 +20,7 @@ def test_motion_fields():
 
 
 def test_route_targets():
-    from sim.plan import TARGET_DISTANCES
+    from sim.road.plan import TARGET_DISTANCES
 
     assert models.N_TARGETS == len(TARGET_DISTANCES) == mobc.N_TARGETS
     names = {c.name for c in models.Frame.__table__.columns}
@@ -43,8 +43,8 @@ def test_intervention_kinds():
     assert models.INTERVENTIONS == INTERVENTIONS
     import pytest
 
-    from sim.control import Action
-    from sim.supervisors import Intervention
+    from sim.hil.supervisors import Intervention
+    from sim.world.control import Action
 
     for k in INTERVENTIONS[1:]:
         Intervention(k, Action(0.0, 0.0, 0.0))

@@ -12,9 +12,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from sim.control import Action
-from sim.routes import BuiltRoute
-from sim.world import Observation
+from sim.road.routes import BuiltRoute
+from sim.world.control import Action
+from sim.world.core import Observation
 from trainer.checkpoint import load_checkpoint
 from trainer.policy import MobcPolicy
 

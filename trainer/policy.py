@@ -39,7 +39,7 @@ class MobcPolicy:
     ):  # noqa: ANN201
         """One step from three (H, W, 3) uint8 BGR views, a 12-d motion state and the route
         target points (``2 * N_TARGETS`` numbers [m], the plan's)."""
-        from sim.control import Action
+        from sim.world.control import Action
 
         h, w = self.model.cfg.image_hw
         # Downscale in uint8 (area averaging, what training's half-scale JPEG decode

@@ -5,9 +5,9 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Protocol
 
-from sim.control import Action
-from sim.routes import BuiltRoute
-from sim.world import Observation
+from sim.road.routes import BuiltRoute
+from sim.world.control import Action
+from sim.world.core import Observation
 
 
 class Agent(Protocol):
@@ -44,7 +44,7 @@ POLICIES: dict[str, tuple[str, str]] = {"mobc": ("trainer.agent", "policy")}
 """Learned policies that drive beside a base agent (eq. 4), by name, like :data:`PLUGINS`."""
 
 
-def make_policy(name: str, **kwargs: object):  # noqa: ANN201  (sim.episode.LearnedPolicy)
+def make_policy(name: str, **kwargs: object):  # noqa: ANN201  (sim.hil.episode.LearnedPolicy)
     """A learned policy from :data:`POLICIES` (e.g. ``make_policy("mobc", path=...)``)."""
     if name not in POLICIES:
         raise KeyError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")

@@ -30,9 +30,9 @@ import numpy as np
 
 from sim.agents.base import register
 from sim.agents.controller import BRANCH_COMMANDS, CommandController
-from sim.control import Action
-from sim.routes import BuiltRoute
-from sim.world import Observation
+from sim.road.routes import BuiltRoute
+from sim.world.control import Action
+from sim.world.core import Observation
 
 
 @dataclass(frozen=True)
@@ -146,7 +146,7 @@ class GreedyAgent:
 
     def act(self, obs: Observation) -> Action:
         m = obs.motion
-        from sim.perception import Perception
+        from sim.sensors.perception import Perception
 
         blind = Perception((), None, float("inf"))
         return self.ctrl.drive(m.x, m.y, m.heading, m.speed, blind)

@@ -27,12 +27,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim.agents.expert import HALF_WB, accel_to_action, pursuit_steer
-from sim.control import Action
-from sim.network import LaneGrid, LaneIndex
-from sim.perception import Perception
-from sim.plan import A_LAT_MAX, idm
-from sim.routes import BuiltRoute
-from sim.world import wrap
+from sim.road.network import LaneGrid, LaneIndex
+from sim.road.plan import A_LAT_MAX, idm
+from sim.road.routes import BuiltRoute
+from sim.sensors.perception import Perception
+from sim.world.control import Action
+from sim.world.core import wrap
 
 COMMANDS = (
     "keep_lane",

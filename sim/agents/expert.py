@@ -21,11 +21,11 @@ import math
 import numpy as np
 
 from sim.agents.base import register
-from sim.control import BRAKE_DECEL, STEER_MAX_RAD, THROTTLE_ACCEL, Action
-from sim.plan import idm
-from sim.routes import BuiltRoute
-from sim.traffic import ring_busy
-from sim.world import Observation, World, wrap
+from sim.road.plan import idm
+from sim.road.routes import BuiltRoute
+from sim.world.control import BRAKE_DECEL, STEER_MAX_RAD, THROTTLE_ACCEL, Action
+from sim.world.core import Observation, World, wrap
+from sim.world.traffic import ring_busy
 
 HALF_WB = 2.5  # highway-env's LENGTH / 2 [m]
 

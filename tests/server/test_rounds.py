@@ -44,7 +44,7 @@ def test_a_request_from_another_thread_fires_once():
 
 
 def test_route_sets_are_disjoint_from_each_other_and_from_the_evaluation_suite():
-    from sim.evaluate import resolve_suite
+    from sim.hil.evaluate import resolve_suite
 
     evaluation = set(resolve_suite("full", 0))
     for scale in SCALES:

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-from sim.routes import BuiltRoute, get_route, suite_ids
-from sim.world import World, WorldConfig
+from sim.road.routes import BuiltRoute, get_route, suite_ids
+from sim.world.core import World, WorldConfig
 
 EMPTY = WorldConfig(density_scale=0.0)
 """A world with no background traffic (scripted scenes)."""

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from sim.agents import make_agent, registered_agents
-from sim.control import Action
-from sim.episode import FrameRecord, blend, drive, run_episode, run_route
-from sim.supervisors import make_supervisor
+from sim.hil.episode import FrameRecord, blend, drive, run_episode, run_route
+from sim.hil.supervisors import make_supervisor
+from sim.world.control import Action
 
 
 def test_registry_and_errors():
@@ -163,7 +163,7 @@ def drive_all(gen, recs):  # noqa: ANN001, ANN201
 
 
 def test_a_session_stopped_at_any_frame_still_has_its_score():
-    from sim.episode import EpisodeSession
+    from sim.hil.episode import EpisodeSession
 
     full = run_route("tiny-03", "expert")
     s = EpisodeSession("tiny-03", "expert")

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from sim.cameras import CameraConfig, CameraRenderer
-from sim.routes import get_route
-from sim.world import World
+from sim.road.routes import get_route
+from sim.sensors.cameras import CameraConfig, CameraRenderer
+from sim.world.core import World
 from tests.sim.helpers import EMPTY, place_ego, route_of
 
 
@@ -116,7 +116,7 @@ def test_red_light_ahead_is_visible_in_middle_view():
 def test_frames_are_deterministic_for_a_seed():
     a = World("tiny-02", seed=3)
     b = World("tiny-02", seed=3)
-    from sim.control import Action
+    from sim.world.control import Action
 
     for _ in range(30):
         a.step(Action(0.0, 0.3, 0.0))
@@ -127,8 +127,8 @@ def test_frames_are_deterministic_for_a_seed():
 
 def _frame_in(cond_name: str, rid: str = "tiny-02", empty: bool = True) -> np.ndarray:
     """The middle view of ``rid``'s first frame under another weather condition."""
-    from sim.conditions import condition_by_name
-    from sim.routes import BuiltRoute
+    from sim.road.routes import BuiltRoute
+    from sim.world.conditions import condition_by_name
 
     base = get_route(rid)
     spec = base.spec.__class__(**{**base.spec.__dict__, "condition": condition_by_name(cond_name)})
@@ -151,8 +151,8 @@ def test_daylight_and_weather_change_the_look(bright, dark):
 
 
 def test_fog_fades_distant_ground_toward_the_fog_colour():
-    from sim.cameras import look_for
-    from sim.conditions import condition_by_name
+    from sim.sensors.cameras import look_for
+    from sim.world.conditions import condition_by_name
 
     foggy = "HardRainNoon"
     look = look_for(condition_by_name(foggy))

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from sim.control import (
+from sim.world.control import (
     BRAKE_DECEL,
     STEER_MAX_RAD,
     THROTTLE_ACCEL,

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from sim.agents.controller import CommandController
-from sim.control import Action
-from sim.world import World, observe
+from sim.world.control import Action
+from sim.world.core import World, observe
 from tests.sim.helpers import EMPTY, place_ego, route_of
 
 

@@ -1,13 +1,13 @@
-"""Steering-noise injection (sim/noise.py): only steer moves, bounded, seeded, and episodes
+"""Steering-noise injection (sim/hil/noise.py): only steer moves, bounded, seeded, and episodes
 keep the agent's own action as a_base."""
 
 import numpy as np
 import pytest
 
-from sim.control import Action
-from sim.episode import run_episode
-from sim.noise import SteerNoise
-from sim.supervisors import make_supervisor
+from sim.hil.episode import run_episode
+from sim.hil.noise import SteerNoise
+from sim.hil.supervisors import make_supervisor
+from sim.world.control import Action
 
 DT = 1 / 15
 

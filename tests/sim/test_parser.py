@@ -38,7 +38,7 @@ def test_unknown_text_lists_what_is_understood(text):
 
 
 def test_every_route_instruction_parses_to_its_command():
-    from sim.routes import get_route, suite_ids
+    from sim.road.routes import get_route, suite_ids
 
     for rid in suite_ids(0)[:20]:
         for ins in get_route(rid).instructions:

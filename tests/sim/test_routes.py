@@ -2,8 +2,8 @@
 
 import pytest
 
-from sim.conditions import CONDITIONS
-from sim.routes import GROUPS, get_route, get_spec, parse_route_id, suite_ids
+from sim.road.routes import GROUPS, get_route, get_spec, parse_route_id, suite_ids
+from sim.world.conditions import CONDITIONS
 
 
 @pytest.fixture(scope="module")

@@ -2,7 +2,7 @@
 
 import pytest
 
-from sim.scoring import BLOCKED_TIME, PENALTY, RouteScore, Scorer
+from sim.world.scoring import BLOCKED_TIME, PENALTY, RouteScore, Scorer
 
 
 def _update(sc, t, progress, speed=5.0, lateral=0.0, goal=100.0, moved=0.5, outside=False, frame=0):

@@ -6,11 +6,12 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from sim import plan, trigger
 from sim.agents import make_agent
 from sim.agents.controller import CommandController
-from sim.control import Action
-from sim.world import World, observe
+from sim.hil import trigger
+from sim.road import plan
+from sim.world.control import Action
+from sim.world.core import World, observe
 from tests.sim.helpers import EMPTY, place_ego, route_of
 
 
@@ -108,7 +109,7 @@ def test_T_crosses_at_least_a_second_before_greedy_hits_a_stopped_car(on_plan):
 
 @pytest.mark.parametrize("on_plan", [True, False], ids=["on-plan", "off-plan"])
 def test_the_simulated_supervisor_rescues_greedy_from_a_stopped_car(on_plan):
-    from sim.supervisors import make_supervisor
+    from sim.hil.supervisors import make_supervisor
 
     w = _stopped_car_scene(on_plan)
     Ts, ivs, crash = _drive_greedy(w, make_supervisor("experienced"), frames=450)

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from sim.control import Action
-from sim.world import MOTION_FIELDS, World, WorldConfig, observe
+from sim.world.control import Action
+from sim.world.core import MOTION_FIELDS, World, WorldConfig, observe
 from tests.sim.helpers import EMPTY, place_ego, route_of
 
 
@@ -171,7 +171,7 @@ def test_world_config_is_validated():
 
 @pytest.mark.parametrize("rid", ["tiny-00", "tiny-01", "tiny-02", "tiny-03"])
 def test_expert_completes_tiny_routes_cleanly(rid):
-    from sim.episode import run_route
+    from sim.hil.episode import run_route
 
     res = run_route(rid, "expert")
     assert res.rc == 100.0 and res.completed
@@ -190,8 +190,8 @@ def test_observation_hides_privileged_state_unless_asked():
 def test_route_targets_are_the_plan_ahead_in_the_ego_frame():
     """Each target point, rotated back to the world, is the desired path at s + d; a car to
     the right of its path sees the path ahead to its left."""
-    from sim.plan import TARGET_DISTANCES
-    from sim.routes import get_route
+    from sim.road.plan import TARGET_DISTANCES
+    from sim.road.routes import get_route
 
     w = World(get_route("short-01"))
     for _ in range(40):

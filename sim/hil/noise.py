@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.control import Action
+from sim.world.control import Action
 
 
 @dataclass

@@ -16,17 +16,17 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim.control import Action, to_dynamics
-from sim.plan import (
+from sim.road.plan import (
     STATIC_SPEED,
     current_trajectory,
     desired_trajectory,
     min_clearance,
     path_leader,
 )
-from sim.routes import BuiltRoute, Instruction, get_route
-from sim.scoring import LAYOUT_MARGIN, RouteScore, Scorer
-from sim.traffic import BackgroundVehicle, EgoVehicle, TrafficManager, TrafficRoad
+from sim.road.routes import BuiltRoute, Instruction, get_route
+from sim.world.control import Action, to_dynamics
+from sim.world.scoring import LAYOUT_MARGIN, RouteScore, Scorer
+from sim.world.traffic import BackgroundVehicle, EgoVehicle, TrafficManager, TrafficRoad
 
 MOTION_FIELDS = (
     "speed",  # [m/s]
@@ -90,10 +90,10 @@ class PlanQuantities:
     desired_speed: float
     """Desired speed [m/s]: the desired trajectory's speed at the end of the horizon (3 s): the
     plan's profile, slowed for the vehicle ahead on the path and to stop at a red (or stoppable
-    yellow) light (``sim.plan.desired_trajectory``)."""
+    yellow) light (``sim.road.plan.desired_trajectory``)."""
     d_min: float
     """Minimum clearance over the 4 s horizon along the *desired* trajectory (the plan's path
-    and speed, stopping for traffic and lights) [m], clipped to 10 m (``sim.plan``)."""
+    and speed, stopping for traffic and lights) [m], clipped to 10 m (``sim.road.plan``)."""
     d: float
     """Minimum clearance over the horizon along the *current* trajectory (constant yaw rate and
     acceleration) [m], clipped to 10 m; 0 = the present motion runs into something."""
@@ -103,7 +103,7 @@ class PlanQuantities:
     """Distance to its stop line [m] (inf if none)."""
     targets: tuple[float, ...] = ()
     """Route target points in the ego frame, ``(forward, right)`` pairs [m] at the arc lengths
-    ``sim.plan.TARGET_DISTANCES`` ahead (:meth:`sim.plan.RoutePlan.targets`)."""
+    ``sim.road.plan.TARGET_DISTANCES`` ahead (:meth:`sim.road.plan.RoutePlan.targets`)."""
 
 
 @dataclass(frozen=True)
@@ -374,7 +374,7 @@ class World:
                 v_des = min(v_des, math.sqrt(2 * 2.5 * max(stop_gap, 0.0)))
                 stop_at = self._s + d_light
         # Eq. 3's obstacle distances: the minimum clearance over the horizon along the desired
-        # trajectory (which stops for traffic and lights) and along the current one (sim/plan.py).
+        # trajectory (which stops for traffic and lights) and along the current one (sim/road/plan.py).
         obstacles, velocities = self.obstacle_states(100.0)
         desired = desired_trajectory(
             plan, self._s, ego.speed, v_des, path_leader(plan, self._s, obstacles, velocities),
@@ -384,7 +384,7 @@ class World:
             float(ego.position[0]), float(ego.position[1]), ego.heading, ego.speed,
             self._accel, self._yaw_smooth,
         )  # fmt: skip
-        static = ego.speed < STATIC_SPEED  # the same obstacle model for both (sim/plan.py)
+        static = ego.speed < STATIC_SPEED  # the same obstacle model for both (sim/road/plan.py)
         d_min = min_clearance(desired[0], desired[1], obstacles, velocities, static=static)
         d_cur = min_clearance(*current, obstacles, velocities, static=static)
         self.plan_q = PlanQuantities(
@@ -452,17 +452,17 @@ class World:
 
     # -- cameras ---------------------------------------------------------------------------
 
-    def render(self):  # -> sim.cameras.CameraFrames
+    def render(self):  # -> sim.sensors.cameras.CameraFrames
         """Render the three ego cameras (built lazily on first use)."""
         if self._renderer is None:
-            from sim.cameras import CameraRenderer
+            from sim.sensors.cameras import CameraRenderer
 
             self._renderer = CameraRenderer(self.route)
         return self._renderer.render(self)
 
     def render_birdseye(self, size: int = 400, meters: float = 120.0) -> np.ndarray:
         if self._renderer is None:
-            from sim.cameras import CameraRenderer
+            from sim.sensors.cameras import CameraRenderer
 
             self._renderer = CameraRenderer(self.route)
         return self._renderer.birdseye(self, size=size, meters=meters)
@@ -481,7 +481,7 @@ class Observation:
     frame: int
     time: float
     cameras: object | None
-    """:class:`sim.cameras.CameraFrames` or None when cameras are off."""
+    """:class:`sim.sensors.cameras.CameraFrames` or None when cameras are off."""
     motion: MotionState
     motion_history: np.ndarray
     """(history, len(MOTION_FIELDS)) float32, oldest first."""
@@ -490,14 +490,14 @@ class Observation:
     route: BuiltRoute
     privileged: World | None = None
     perception: object | None = None
-    """:class:`sim.perception.Perception`: simulated detector output (non-privileged)."""
+    """:class:`sim.sensors.perception.Perception`: simulated detector output (non-privileged)."""
 
 
 def observe(
     world: World, cameras: bool = False, privileged: bool = False, perception: bool = True
 ) -> Observation:
     """Build an observation of ``world`` (rendering cameras only when asked)."""
-    from sim.perception import perceive
+    from sim.sensors.perception import perceive
 
     return Observation(
         perception=perceive(world, world.perception_rng) if perception else None,

@@ -5,7 +5,7 @@ extended in two ways: it stops for red and yellow lights at stop lines (a yellow
 can still stop comfortably), and it yields at roundabout entries. Both act as a virtual stopped
 leader in the IDM law, so the car model itself is unchanged.
 
-All vehicles find their lane through the route's :class:`sim.network.LaneGrid` instead of
+All vehicles find their lane through the route's :class:`sim.road.network.LaneGrid` instead of
 highway-env's scan over every lane of the network (the same answer, for nearby lanes only).
 """
 
@@ -19,7 +19,7 @@ from highway_env.road.road import Road
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
-from sim.network import Intersection, LaneGrid, NetBuilder, YieldPoint
+from sim.road.network import Intersection, LaneGrid, NetBuilder, YieldPoint
 
 if TYPE_CHECKING:
     from collections.abc import Callable

@@ -1,6 +1,6 @@
 """Environmental conditions: 7 weathers x 3 daylights, of which the suite uses 16 (as LangAuto).
 
-A :class:`Condition` is a pure description; :mod:`sim.cameras` turns it into a look (sky and
+A :class:`Condition` is a pure description; :mod:`sim.sensors.cameras` turns it into a look (sky and
 ground palette, darkness, fog density, rain streaks, wet sheen).
 """
 

@@ -2,11 +2,11 @@
 
     T = w1 * ReLU(d_min - d) + w2 * |e_path| + w3 * (1 - cos(s, s_hat)),   w = (0.2, 0.4, 0.4)
 
-Every term comes from the world's route-plan quantities (:class:`sim.world.PlanQuantities`):
+Every term comes from the world's route-plan quantities (:class:`sim.world.core.PlanQuantities`):
 
 * ``d_min`` and ``d``: the distance to the nearest obstacle kept by the *desired* and by the
   *current* trajectory, read as each trajectory's **minimum clearance over a 3 s horizon**
-  (:func:`sim.plan.min_clearance`; vehicles predicted at constant velocity). The desired
+  (:func:`sim.road.plan.min_clearance`; vehicles predicted at constant velocity). The desired
   trajectory follows the plan's path and speed profile and stops for traffic and red lights
   (IDM, standstill gap 4 m; 3 s horizon), so it keeps its clearance; the current one continues the present
   motion (constant yaw rate and acceleration). Heading into a stopped car, on the planned lane
@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 W_OBSTACLE, W_PATH, W_STATE = 0.2, 0.4, 0.4
 D_HORIZON = 4.0
-"""Clearances are clipped to this [m]: the desired standstill gap (``sim.plan.DESIRED_GAP``)."""
+"""Clearances are clipped to this [m]: the desired standstill gap (``sim.road.plan.DESIRED_GAP``)."""
 D_SCALE = 1.0
 """Unit of the obstacle term [m]."""
 E_SCALE = 2.0
@@ -83,7 +83,7 @@ def compute(
 
 
 def from_plan(plan, speed: float) -> TriggerValue:  # noqa: ANN001
-    """Eq. 3 from a :class:`sim.world.PlanQuantities` and the ego speed."""
+    """Eq. 3 from a :class:`sim.world.core.PlanQuantities` and the ego speed."""
     return compute(plan.d_min, plan.d, plan.e_path, speed, plan.heading_error, plan.desired_speed)
 
 

@@ -1,7 +1,7 @@
 """The route plan: the desired path, the desired speed profile and the geometric quantities the
 takeover trigger needs.
 
-The desired path is the ego's planned lane sequence (a list of :class:`sim.network.Leg`) sampled
+The desired path is the ego's planned lane sequence (a list of :class:`sim.road.network.Leg`) sampled
 every ``ds`` metres along lane centre lines. A lane change between consecutive legs is a smooth
 lateral blend (smoothstep) over ``blend`` metres, placed on the roads where both lanes exist.
 
@@ -35,7 +35,7 @@ from dataclasses import dataclass
 import numpy as np
 from highway_env.road.road import RoadNetwork
 
-from sim.network import LaneIndex, Leg
+from sim.road.network import LaneIndex, Leg
 
 A_LAT_MAX = 2.5
 """Comfortable lateral acceleration for the speed profile [m/s^2]."""

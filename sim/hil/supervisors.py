@@ -32,12 +32,12 @@ import numpy as np
 
 from sim.agents.controller import BRANCH_COMMANDS, CommandController
 from sim.agents.expert import ExpertAgent
-from sim.control import Action
-from sim.episode import INTERVENTIONS
-from sim.plan import CLEARANCE_CAP
-from sim.routes import BuiltRoute
-from sim.trigger import TriggerValue
-from sim.world import Observation
+from sim.hil.episode import INTERVENTIONS
+from sim.hil.trigger import TriggerValue
+from sim.road.plan import CLEARANCE_CAP
+from sim.road.routes import BuiltRoute
+from sim.world.control import Action
+from sim.world.core import Observation
 
 BUDGETS = (0, 1500, 3000, 4500, None)
 
@@ -46,6 +46,8 @@ class FramePool(Protocol):
     """A budget of intervention frames shared across episodes."""
 
     def take(self) -> bool: ...
+
+
 COLLISION_CLEARANCE = 1.0
 """A collision is foreseen when the current trajectory's clearance falls below this [m]."""
 
@@ -159,7 +161,7 @@ class SimulatedSupervisor:
                 return "red_light"
         if abs(q.e_path) > 1.8 or abs(q.heading_error) > 0.5 and v > 2.0:
             return "off_route"
-        # The present motion (braking included: sim/plan.py) makes contact within the horizon
+        # The present motion (braking included: sim/road/plan.py) makes contact within the horizon
         # while the plan's trajectory would not, on the planned lane or off it.
         if q.d < COLLISION_CLEARANCE and q.d_min - q.d > 0.5:
             return "collision"

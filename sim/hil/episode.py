@@ -19,11 +19,11 @@ from dataclasses import asdict, dataclass
 from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
-from sim.control import Action
-from sim.noise import SteerNoise
-from sim.routes import BuiltRoute, get_route
-from sim.trigger import TriggerValue, from_plan
-from sim.world import Observation, World, WorldConfig, observe
+from sim.hil.noise import SteerNoise
+from sim.hil.trigger import TriggerValue, from_plan
+from sim.road.routes import BuiltRoute, get_route
+from sim.world.control import Action
+from sim.world.core import Observation, World, WorldConfig, observe
 
 INTERVENTIONS = ("none", "prompt", "manual")
 """What drove a frame: no one but the policy, a supervisor's prompt (a high-level command the
@@ -119,7 +119,7 @@ def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
     **Brake fusion**: the brake is blended like steer and throttle. MOBC's own brake is already
     a decision (its brake head fires -> the regressed brake, throttle 0; else brake 0), so at
     P_to = 1 the car brakes exactly as MOBC decided, at P_to = 0 as the base agent did, and in
-    between the pedals mix linearly (both may be > 0; ``sim.control`` maps throttle and brake
+    between the pedals mix linearly (both may be > 0; ``sim.world.control`` maps throttle and brake
     to one acceleration, ``4 throttle - 8 brake`` m/s^2, so a mix is a milder braking)."""
     p = min(max(p_to, 0.0), 1.0)
     return Action.clipped(
@@ -142,7 +142,7 @@ class EpisodeSession:
         self,
         route: BuiltRoute | str,
         agent: Agent | str,
-        supervisor=None,  # noqa: ANN001  (sim.supervisors.SimulatedSupervisor)
+        supervisor=None,  # noqa: ANN001  (sim.hil.supervisors.SimulatedSupervisor)
         policy: LearnedPolicy | None = None,
         seed: int = 0,
         config: WorldConfig | None = None,
@@ -252,7 +252,7 @@ class EpisodeSession:
 def run_episode(
     route: BuiltRoute | str,
     agent: Agent | str,
-    supervisor=None,  # noqa: ANN001  (sim.supervisors.SimulatedSupervisor)
+    supervisor=None,  # noqa: ANN001  (sim.hil.supervisors.SimulatedSupervisor)
     policy: LearnedPolicy | None = None,
     seed: int = 0,
     config: WorldConfig | None = None,
@@ -265,7 +265,7 @@ def run_episode(
     (an :class:`EpisodeSession` driven to the end).
     ``observer`` sees the world before each step (for renderers and viewers; read-only).
     ``noise`` perturbs the executed steer while no human intervenes (expert data collection,
-    :mod:`sim.noise`); ``a_base`` stays the agent's own action."""
+    :mod:`sim.hil.noise`); ``a_base`` stays the agent's own action."""
     session = EpisodeSession(
         route, agent, supervisor, policy, seed, config, cameras, max_steps, observer, noise
     )

@@ -38,11 +38,11 @@ import cv2
 import numpy as np
 from highway_env.road.lane import LineType
 
-from sim.conditions import Condition
+from sim.world.conditions import Condition
 
 if TYPE_CHECKING:
-    from sim.routes import BuiltRoute
-    from sim.world import World
+    from sim.road.routes import BuiltRoute
+    from sim.world.core import World
 
 CAMERA_NAMES = ("left", "middle", "right")
 

@@ -1,6 +1,6 @@
 """The route suite: 32 long, 16 short and 16 tiny seeded routes, as in LangAuto.
 
-A route is a chain of scenario modules (see :mod:`sim.network`) with its planned lane sequence,
+A route is a chain of scenario modules (see :mod:`sim.road.network`) with its planned lane sequence,
 language instructions, traffic density, environmental condition and time limit. Routes are pure
 functions of ``(seed, group, index)``: the fixed suite is seed 0 (ids ``long-03``); any other seed
 draws a fresh suite of the same shape (ids ``s777/long-03``). Every id is accepted wherever a
@@ -22,20 +22,22 @@ from functools import lru_cache
 
 import numpy as np
 
-from sim.conditions import CONDITIONS, Condition
-from sim.network import (
+from sim.road.network import (
     Leg,
     Manoeuvre,
     ModuleOut,
     NetBuilder,
     Pose,
+)
+from sim.road.plan import RoutePlan
+from sim.road.scenarios import (
     build_exit,
     build_highway,
     build_intersection,
     build_merge,
     build_roundabout,
 )
-from sim.plan import RoutePlan
+from sim.world.conditions import CONDITIONS, Condition
 
 GROUPS = {"long": 32, "short": 16, "tiny": 16}
 GROUP_CODE = {"long": 1, "short": 2, "tiny": 3}
@@ -90,7 +92,7 @@ class RouteSpec:
 
 @dataclass
 class BuiltRoute:
-    """A route's network, plan and instructions, ready for a :class:`sim.world.World`."""
+    """A route's network, plan and instructions, ready for a :class:`sim.world.core.World`."""
 
     spec: RouteSpec
     builder: NetBuilder

@@ -11,7 +11,7 @@ from collections.abc import Callable, Iterable
 import numpy as np
 
 from sim.jobs import effective_workers, run_pool
-from sim.routes import GROUPS, parse_route_id, route_id, suite_ids
+from sim.road.routes import GROUPS, parse_route_id, route_id, suite_ids
 
 SMOKE = ("long-00", "long-01", "short-00", "short-01", "tiny-00", "tiny-01")
 """The fixed smoke subset: 2 routes per group."""
@@ -38,9 +38,9 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
 def _run_one(args: tuple) -> dict:
     rid, agent, seed, supervisor, budget, agent_kwargs, policy = args
     from sim.agents.base import make_agent, make_policy
-    from sim.episode import EpisodeStopped, run_route
+    from sim.hil.episode import EpisodeStopped, run_route
+    from sim.hil.supervisors import make_supervisor
     from sim.jobs import stop_requested
-    from sim.supervisors import make_supervisor
 
     sup = make_supervisor(supervisor, budget, seed) if supervisor else None
     ag = make_agent(agent, seed=seed, **(agent_kwargs or {}))
