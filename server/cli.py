@@ -615,6 +615,7 @@ def cmd_models(args: argparse.Namespace) -> int:
         "parent",
         "best val DA",
         "last loss",
+        "val DS (loop)",
         "created",
         "checkpoint",
     ):
@@ -622,9 +623,15 @@ def cmd_models(args: argparse.Namespace) -> int:
     for r in rows:
         da = r.metrics.get("best_val_da")
         loss = (r.metrics.get("final") or {}).get("loss")
+        # Validation DS per loop (server/rounds.py keys them 'val:<agent>:<scale>').
+        vds = ", ".join(
+            f"{k.split(':')[1]} {v['ds']:.1f}"
+            for k, v in sorted(r.metrics.items())
+            if k.startswith("val:") and isinstance(v, dict) and "ds" in v
+        )
         t.add_row(
             str(r.id), r.status, r.role, "" if r.parent_id is None else str(r.parent_id),
-            "n/a" if da is None else f"{da:.1f} %", "" if loss is None else f"{loss:.3f}",
+            "n/a" if da is None else f"{da:.1f} %", "" if loss is None else f"{loss:.3f}", vds,
             r.created_at.strftime("%Y-%m-%d %H:%M"), r.checkpoint_path,
         )  # fmt: skip
     _console().print(t)
