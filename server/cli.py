@@ -467,15 +467,15 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(args.threads)  # the command's choice, not the library's
     try:
+        model = _model_config(args)  # checked before anything is opened or collected
         # pretrain may start from an empty database (it collects D_Init); train needs data.
         engine = _open_db(args.db, create=role == "pi0")
-    except _CliError as e:
+    except (_CliError, ValueError) as e:
         return _fail(str(e))
     if role == "pi0":
         ensure_d_init(engine, args.db, _workers(2, 6, "routes"))
     engine.dispose()
     try:
-        model = _model_config(args)
         out = run_training(
             args.db,
             scale=args.scale,

@@ -43,6 +43,16 @@ def test_agents_come_from_the_registry_only():
             "no such checkpoint",
         ),
         (("drive", "--route", "tiny-00", "--agent", "weak", "--model", "active"), "add --db URL"),
+        (("train", "--db", "x.db", "--backbone", "vgg"), "unknown backbone 'vgg'"),
+        (("pretrain", "--db", "x.db", "--window", "100"), "window must be an integer in 1..64"),
+        (
+            ("rounds", "--agent", "expert", "--supervisor", "experienced", "--rounds", "1"),
+            "must be a base agent",
+        ),
+        (
+            ("rounds", "--agent", "weak", "--supervisor", "nobody", "--rounds", "1"),
+            "unknown supervisor",
+        ),
     ],
 )
 def test_bad_values_are_refused(args, needle):
