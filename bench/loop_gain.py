@@ -97,10 +97,22 @@ def p_to_before_takeovers(url: str, candidate: int, episodes: list[int]) -> dict
     return res
 
 
-def _ceiling(agent: str) -> float | None:
+def _ceiling(agent: str, ids: list[str], workers: int) -> float | None:
+    """Long-route DS of the base with the experienced supervisor at test time (measured here,
+    and saved, when ``results/eval_<agent>_experienced_full.json`` is missing)."""
     p = ROOT / "results" / f"eval_{agent}_experienced_full.json"
     if not p.exists():
-        return None
+        from sim.hil.evaluate import evaluate, resolve_suite
+
+        full = resolve_suite("full", 0)
+        if sorted(ids) != sorted(full):
+            return None  # a reduced evaluation suite: no ceiling of its own
+        print(
+            f"[{agent}] supervised ceiling (experienced) on the evaluation suite", file=sys.stderr
+        )
+        out = evaluate(full, agent, seed=0, workers=workers, supervisor="experienced")
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(out))
     return float(json.loads(p.read_text())["groups"]["long"]["ds"])
 
 
@@ -160,7 +172,7 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
         "long" if "long" in base["groups"] else next(iter(base["groups"]))
     )  # long on the full suite
     b, m = base["groups"][g0], with_mobc["groups"][g0]
-    ceil = _ceiling(agent)
+    ceil = _ceiling(agent, ids, args.workers)
     target = 1.3 * b["ds"] if ceil is None else min(1.3 * b["ds"], b["ds"] + 0.5 * (ceil - b["ds"]))
     frames = {
         k: v
