@@ -1,0 +1,26 @@
+"""The pi_0 shipped in trainer/models/ loads, passes every checkpoint check, and drives beside
+a base agent from a fresh clone with `--model pi0` (no database, no training)."""
+
+import json
+
+from tests.server.helpers import run_cli
+from trainer.agent import SHIPPED_DIR, resolve_model, shipped_models
+from trainer.checkpoint import load_checkpoint
+
+
+def test_pi0_is_shipped_and_passes_its_checks():
+    assert "pi0" in shipped_models()
+    ref = resolve_model("pi0")
+    assert ref.path == str(SHIPPED_DIR / "pi0.safetensors")
+    model, manifest = load_checkpoint(ref.path)
+    assert model.cfg.route_targets and model.cfg.view_pool == "grid"
+    # The manifest says what it was trained on (routes disjoint from the evaluation suite).
+    assert manifest["dataset"]["set"] == "D_Init" and manifest["dataset"]["samples"] > 100_000
+    assert (SHIPPED_DIR / "pi0.safetensors").stat().st_size < 10 * 2**20  # a few MB
+
+
+def test_drive_with_the_shipped_pi0_beside_a_base_agent():
+    p = run_cli("drive", "--route", "tiny-00", "--agent", "weak", "--model", "pi0", "--json")
+    out = json.loads(p.stdout)
+    assert out["model"]["arbitration"] == "eq4" and out["model"]["path"].endswith("pi0.safetensors")
+    assert out["p_to_mean"] is not None and out["steps"] > 0
