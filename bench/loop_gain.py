@@ -5,8 +5,10 @@ For each base agent (weak, medium, strong by default), in its own database:
 1. the base alone on the evaluation suite (the fixed seed-0 suite; nothing in the loop ever
    drives it), DS / RC / IS per group;
 2. ``R`` online rounds (:func:`server.rounds.run_rounds`, the code behind ``hilobc rounds``)
-   with the experienced simulated supervisor, starting from pi_0 (``--init-model``: the
-   shipped ``pi0`` by default, registered as each database's first version);
+   with the experienced simulated supervisor, starting from pi_0: ``--seed-db`` copies a
+   database holding D_Init and its active pi_0 (the shipped pi_0's ``data/init.db``), so D_EH
+   has the expert's frames; otherwise ``--init-model`` (the shipped ``pi0`` by default) is
+   registered in an empty database, and D_EH then holds deployment frames only;
 3. the base + pi_opt (the active model after the rounds) through eq. 4 on the evaluation
    suite, no supervisor;
 4. the learning curve: per round the deployment intervention rate, the validation DS of the
@@ -125,6 +127,12 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
     db = Path(args.dir) / f"{agent}.db"
     if db.exists() and not args.resume:
         db.unlink()
+    if args.seed_db and not db.exists():
+        # Start from a database that holds D_Init (and its pi_0): D_EH = D_Init U D_IA U D_Dep
+        # needs the expert's frames, or the action heads learn from interventions alone.
+        import shutil
+
+        shutil.copyfile(args.seed_db, db)
     url = f"sqlite:///{db}"
     t0 = time.perf_counter()
     print(f"[{agent}] base alone on {len(ids)} evaluation routes", file=sys.stderr)
@@ -231,6 +239,10 @@ def main() -> None:
         "--init-model", default="pi0", help="pi_0 of every database (path or shipped name)"
     )
     ap.add_argument("--suite", default="full", help="evaluation suite (seed 0)")
+    ap.add_argument(
+        "--seed-db", default=None,
+        help="SQLite database each agent's loop starts from (its D_Init and active pi_0), copied",
+    )  # fmt: skip
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--dir", default=str(ROOT / "results" / "loop"), help="databases and models")
     ap.add_argument("--resume", action="store_true", help="keep existing databases (resume rounds)")
