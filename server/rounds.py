@@ -251,10 +251,6 @@ class RoundsConfig:
         return {"agent": self.agent, "supervisor": self.supervisor, "scale": self.scale}
 
 
-class RoundsError(RuntimeError):
-    """The loop cannot run (with the reason)."""
-
-
 def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
@@ -489,7 +485,6 @@ __all__ = [
     "SCALES",
     "RoundTrigger",
     "RoundsConfig",
-    "RoundsError",
     "TriggerConfig",
     "finished_rounds",
     "route_sets",
