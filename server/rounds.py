@@ -47,6 +47,8 @@ from storage.models import Frame, TrainingRound
 from storage.schema import open_database
 from trainer.model import MobcConfig
 
+LIVE_SUPERVISOR = "human"
+"""The supervisor of the live server's rounds: people at the dashboard deploy, not ``rounds``."""
 PROMOTION_MARGIN = 1.0
 """DS points (on the 0-100 scale) by which a candidate must beat pi_opt on validation."""
 
@@ -232,7 +234,7 @@ class RoundsConfig:
             raise ValueError(
                 f"--agent must be a base agent (random, greedy, weak, medium, strong), got {self.agent!r}"
             )
-        if self.supervisor not in PROFILES:
+        if self.supervisor not in PROFILES and self.supervisor != LIVE_SUPERVISOR:
             raise ValueError(
                 f"unknown supervisor {self.supervisor!r}; known: {', '.join(PROFILES)}"
             )
@@ -372,6 +374,55 @@ def ensure_pi0(engine: Engine, cfg: RoundsConfig, sets: dict[str, list[str]]) ->
     _say(f"pi_0: model version {out['model_version']} (active)")
 
 
+def _end_failed(engine: Engine, rid: int, e: BaseException) -> None:
+    from server.training import end_round
+    from sim.jobs import JobStopped
+    from trainer.train import RoundStopped
+
+    stopped = isinstance(e, KeyboardInterrupt | SystemExit | JobStopped | RoundStopped)
+    end_round(
+        engine, rid, "aborted" if stopped else "failed",
+        error=str(e) if stopped else f"{type(e).__name__}: {e}",
+    )  # fmt: skip
+
+
+def conclude_round(
+    engine: Engine,
+    cfg: RoundsConfig,
+    out: dict,
+    opt: registry.ModelRecord,
+    val_ids: list[str],
+    k: int,
+    why: str,
+) -> dict:
+    """Steps 3-4 of a round whose candidate ``out`` (:func:`server.training.run_training`) is
+    trained: validate it against pi_opt ``opt`` on ``val_ids`` (same routes, same traffic),
+    promote it when it wins by ``cfg.margin`` or mark it rejected; the round's summary. Shared
+    by ``hilobc rounds`` and the live server's trainer."""
+    rid, cand_id = out["round"], out["model_version"]
+    _say(f"round {k} · validate candidate v{cand_id} against pi_opt v{opt.id}")
+    opt_val = opt_validation(engine, cfg, val_ids)
+    cand = registry.get(engine, cand_id)
+    cand_val = validate(cfg, cand, val_ids, f"validate candidate (v{cand_id})")
+    registry.update_metrics(engine, cand_id, {_val_key(cfg): cand_val})
+    promoted = cand_val["ds"] >= opt_val["ds"] + cfg.margin
+    if promoted:
+        registry.promote(engine, cand_id, reason=f"round {rid}")
+    else:
+        registry.set_status(engine, cand_id, "rejected")
+    last = out["history"][-1]
+    return {
+        "round": k, "round_id": rid, "trigger": why, "candidate": cand_id,
+        "parent": opt.id, "promoted": promoted, "active": cand_id if promoted else opt.id,
+        "val_ds": cand_val["ds"], "val_ds_opt": opt_val["ds"], "margin": cfg.margin,
+        "val_da": last.get("val_da"), "loss": last["loss"], "l_act": last["l_act"],
+        "l_to": last["l_to"], "val_p_to_intervention": last.get("val_p_to_intervention"),
+        "val_p_to_other": last.get("val_p_to_other"),
+        "samples": out["dataset"]["samples"],
+        "deployment_negatives": out["dataset"].get("deployment_negatives"),
+    }  # fmt: skip
+
+
 def run_rounds(
     cfg: RoundsConfig,
     on_round: Callable[[dict], None] | None = None,
@@ -382,6 +433,9 @@ def run_rounds(
     from server.recording import collect_routes
     from server.training import end_round, run_training
 
+    if cfg.supervisor == LIVE_SUPERVISOR:
+        raise ValueError("hilobc rounds deploys with a simulated supervisor; the live server's "
+                         "rounds are run by its trainer worker")  # fmt: skip
     engine = open_database(cfg.url)
     sc = SCALES[cfg.scale]
     sets = route_sets(cfg.scale)
@@ -432,52 +486,119 @@ def run_rounds(
         )  # fmt: skip
         rid, cand_id = out["round"], out["model_version"]
         try:
-            # 3. Validate against pi_opt on the same routes and traffic.
-            _say(f"round {k}/{cfg.rounds} · validate candidate v{cand_id} against pi_opt v{opt.id}")
-            opt_val = opt_validation(engine, cfg, sets["validate"])
-            cand = registry.get(engine, cand_id)
-            cand_val = validate(cfg, cand, sets["validate"], f"validate candidate (v{cand_id})")
-            registry.update_metrics(engine, cand_id, {_val_key(cfg): cand_val})
-            # 4. Promote only if better by the margin.
-            promoted = cand_val["ds"] >= opt_val["ds"] + cfg.margin
-            if promoted:
-                registry.promote(engine, cand_id, reason=f"round {rid}")
-                trigger.rebase()
-            else:
-                registry.set_status(engine, cand_id, "rejected")
-            last = out["history"][-1]
-            summary = {
-                "round": k, "round_id": rid, "trigger": why, "candidate": cand_id,
-                "parent": opt.id, "promoted": promoted,
-                "active": cand_id if promoted else opt.id,
-                "val_ds": cand_val["ds"], "val_ds_opt": opt_val["ds"], "margin": cfg.margin,
-                "val_da": last.get("val_da"), "loss": last["loss"], "l_act": last["l_act"],
-                "l_to": last["l_to"], "val_p_to_intervention": last.get("val_p_to_intervention"),
-                "val_p_to_other": last.get("val_p_to_other"),
-                "deployments": deploys, "new_intervention_frames": new_iv,
-                "samples": out["dataset"]["samples"],
-                "deployment_negatives": out["dataset"].get("deployment_negatives"),
-            }  # fmt: skip
-            # 5. Record the round.
+            summary = conclude_round(engine, cfg, out, opt, sets["validate"], k, why)
+            summary.update(deployments=deploys, new_intervention_frames=new_iv)
             end_round(engine, rid, "finished", {"summary": summary})
         except BaseException as e:
-            from sim.jobs import JobStopped
-
-            stopped = isinstance(e, KeyboardInterrupt | SystemExit | JobStopped)
-            end_round(
-                engine, rid, "aborted" if stopped else "failed",
-                error=str(e) if stopped else f"{type(e).__name__}: {e}",
-            )  # fmt: skip
+            _end_failed(engine, rid, e)
             raise
+        promoted, cand_val, opt_val = summary["promoted"], summary["val_ds"], summary["val_ds_opt"]
+        if promoted:
+            trigger.rebase()
         verdict = "promoted" if promoted else "kept pi_opt"
         _say(
-            f"round {k}/{cfg.rounds} · done: candidate v{cand_id} val DS {cand_val['ds']:.1f} vs "
-            f"pi_opt v{opt.id} {opt_val['ds']:.1f} -> {verdict}"
+            f"round {k}/{cfg.rounds} · done: candidate v{cand_id} val DS {cand_val:.1f} vs "
+            f"pi_opt v{opt.id} {opt_val:.1f} -> {verdict}"
         )
         summaries.append(summary)
         if on_round is not None:
             on_round(dict(summary))
     return summaries
+
+
+def queue_round(engine: Engine, trigger: str, live: dict) -> int:
+    """Queue a round of the live server (``POST /api/training/rounds`` or a trigger) for the
+    trainer worker; ``live`` holds what it trains for: agent, scale, margin, models_dir."""
+    from storage.models import ROUND_TRIGGER
+
+    if trigger not in ROUND_TRIGGER:
+        raise ValueError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
+
+    def add(s):  # noqa: ANN001, ANN202
+        r = TrainingRound(status="queued", trigger=trigger, metrics={"extra": {"live": live},
+                          "progress": {"phase": "queued"}})  # fmt: skip
+        s.add(r)
+        s.flush()
+        return r.id
+
+    return write_transaction(engine, add)
+
+
+def round_progress(engine: Engine, round_id: int, progress: dict) -> None:
+    """Merge ``progress`` (phase, epoch, epochs, loss) into a round's metrics."""
+
+    def upd(s):  # noqa: ANN001, ANN202
+        r = s.get(TrainingRound, round_id)
+        m = dict(r.metrics or {})
+        m["progress"] = {**m.get("progress", {}), **progress}
+        r.metrics = m
+
+    write_transaction(engine, upd)
+
+
+def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | None:
+    """The trainer worker's job (``trainer.worker``): one round of the live loop, claimed from
+    the queue. The deployments are what the live server recorded (people supervising); then the
+    same steps as ``hilobc rounds``: D_EH, a candidate warm-started from pi_opt, validation
+    against pi_opt, promotion by the margin. Progress and the outcome go on the round's row."""
+    from server.training import run_training
+
+    engine = open_database(url)
+    with engine.connect() as c:
+        row = c.execute(
+            select(TrainingRound.trigger, TrainingRound.metrics).where(TrainingRound.id == round_id)
+        ).one()
+    live = ((row.metrics or {}).get("extra") or {}).get("live") or {}
+    try:
+        cfg = RoundsConfig(
+            url=url, agent=live.get("agent", "weak"), supervisor=LIVE_SUPERVISOR, rounds=1,
+            scale=live.get("scale", "smoke"), margin=float(live.get("margin", PROMOTION_MARGIN)),
+            out_dir=live.get("models_dir", "data/models"), workers=1,
+        )  # fmt: skip
+        opt = registry.active(engine)
+        if opt is None:
+            raise RuntimeError("no active model to warm-start from (the server registers pi_0)")
+        sc = SCALES[cfg.scale]
+        round_progress(engine, round_id, {"phase": "training", "epoch": 0})
+
+        def on_epoch(h: dict) -> None:
+            round_progress(engine, round_id, {
+                "phase": "training", "epoch": h.get("epoch"), "epochs": h.get("epochs"),
+                "loss": h.get("loss"), "val_da": h.get("val_da"),
+            })  # fmt: skip
+
+        out = run_training(
+            url, scale=sc.train_scale, init="active", out_dir=cfg.out_dir, role="candidate",
+            epochs=sc.epochs, max_samples=sc.max_samples, trigger=row.trigger,
+            extra={"loop": cfg.key}, finalize=False, stop=stop, round_id=round_id,
+            on_epoch=on_epoch, progress=False,
+        )  # fmt: skip
+        round_progress(engine, round_id, {"phase": "validating"})
+        summary = conclude_round(
+            engine, cfg, out, opt, route_sets(cfg.scale)["validate"], round_id, row.trigger
+        )
+        from server.training import end_round
+
+        round_progress(engine, round_id, {"phase": "done"})
+        end_round(engine, round_id, "finished", {"summary": summary})
+        return summary
+    except BaseException as e:
+        with engine.connect() as c:
+            m = c.execute(
+                select(TrainingRound.metrics).where(TrainingRound.id == round_id)
+            ).scalar_one()
+        if (m or {}).get("cancel_requested"):
+            from server.training import end_round
+
+            end_round(engine, round_id, "cancelled", error="cancelled on request")
+        else:
+            _end_failed(engine, round_id, e)
+        if isinstance(e, Exception):
+            _say(f"round {round_id} failed: {type(e).__name__}: {e}")
+            return None
+        raise
+    finally:
+        engine.dispose()
 
 
 __all__ = [

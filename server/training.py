@@ -116,6 +116,7 @@ def run_training(
     trigger: str = "request",
     extra: dict | None = None,
     finalize: bool = True,
+    round_id: int | None = None,
 ) -> dict:
     """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
     ``on_epoch`` and ``stop`` go to :func:`trainer.train.train_round` (a stopped round is
@@ -133,7 +134,9 @@ def run_training(
     ``deployment=False`` leaves the supervised non-intervention frames (D_Dep) out of D_EH.
     ``trigger`` (capacity / bottleneck / request) and ``extra`` are recorded on the round.
     ``finalize=False`` leaves the round ``running`` after its candidate is registered, for a
-    caller that still validates it (:mod:`server.rounds`); it then calls :func:`end_round`."""
+    caller that still validates it (:mod:`server.rounds`); it then calls :func:`end_round`.
+    ``round_id`` fills a round row that already exists (one queued over REST and claimed by
+    the trainer worker) instead of adding one; its ``extra`` metrics are kept."""
     if trigger not in ROUND_TRIGGER:
         raise TrainingError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
     engine = open_database(url)
@@ -226,6 +229,12 @@ def run_training(
     owner = owner_token()
 
     def add_round(s):  # noqa: ANN001, ANN202
+        if round_id is not None:
+            r = s.get(TrainingRound, round_id)
+            r.status, r.owner, r.dataset_snapshot = "running", owner, snapshot
+            r.metrics = {**(r.metrics or {}), "extra": {**(r.metrics or {}).get("extra", {}),
+                                                        **(extra or {})}}  # fmt: skip
+            return r.id
         r = TrainingRound(
             status="running",
             owner=owner,
@@ -274,7 +283,7 @@ def run_training(
             r.model_version_id = mv_id
             if finalize:
                 r.status, r.finished_at = "finished", datetime.now(UTC)
-            r.metrics = {"history": res.history, "extra": extra or {}}
+            r.metrics = {**(r.metrics or {}), "history": res.history}
             return mv_id
 
         mv_id = write_transaction(engine, register)

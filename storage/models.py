@@ -147,6 +147,31 @@ class ModelVersion(Base):
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
+class SupervisionEvent(Base):
+    """One transition of the live supervision state machine (``server.control``), stored with
+    the frame it happened on: an alert, a takeover, a prompt, a release, a deadman stop, a
+    re-arm."""
+
+    __tablename__ = "supervision_events"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode_id: Mapped[int] = mapped_column(
+        ForeignKey("episodes.id", ondelete="CASCADE"), index=True
+    )
+    frame: Mapped[int] = mapped_column(Integer)
+    """The frame index the transition applies from."""
+    time: Mapped[float] = mapped_column(Float)
+    """Simulation time [s]."""
+    event: Mapped[str] = mapped_column(String(16))
+    """What happened ('alert', 'takeover', 'prompt', 'release', 'deadman', ...)."""
+    src: Mapped[str] = mapped_column(String(24))
+    """The phase before."""
+    dst: Mapped[str] = mapped_column(String(24))
+    """The phase after."""
+    detail: Mapped[str | None] = mapped_column(Text)
+    """The prompt text, the user, or why (for example the silence before a deadman stop)."""
+
+
 class ModelActivation(Base):
     """One activation of a model version (the registry's undo stack, ``storage.registry``)."""
 

@@ -169,7 +169,10 @@ class EpisodeSession:
         self._iv_frames: list[int] = []
         self._segments = 0
         self._prev_iv = False
-        self._need_priv = self.agent.privileged or supervisor is not None
+        # Simulated supervisors judge with privileged look-ahead; a live one (a person) does not.
+        self._need_priv = self.agent.privileged or (
+            supervisor is not None and getattr(supervisor, "privileged", True)
+        )
 
     @property
     def done(self) -> bool:

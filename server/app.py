@@ -1,0 +1,589 @@
+"""The FastAPI app of the live server: ``create_app(settings)`` with a lifespan that starts the
+:class:`server.live.LiveServer` (loop thread, recorder, model watcher, trainer worker,
+dashboard) and stops and joins it. Routes are thin: they validate (pydantic), call a service,
+return. Input routes only *request* (``ControlEvents``, ``SessionCommands``); the loop thread
+consumes.
+
+Security: mutating routes and the control WebSocket need ``Authorization: Bearer <token>``
+(the WebSocket also takes ``?token=``) once ``HILOBC_API_TOKEN`` is set, compared in constant
+time; bodies over ``max_body_bytes`` get 413; CORS is off unless origins are configured.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import tempfile
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from pathlib import Path
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
+from fastapi.responses import FileResponse, PlainTextResponse, Response
+from pydantic import BaseModel, ConfigDict, Field
+from sqlalchemy import func, select
+from starlette.background import BackgroundTask
+from starlette.websockets import WebSocketDisconnect
+
+from server.control import TRANSITIONS, UNDERSTOOD, ControlEvents, HumanInput, Phase, allowed
+from server.settings import Settings
+from storage import registry
+from storage.engine import read_session
+from storage.models import VIEWS, Episode, Frame, SupervisionEvent, TrainingRound
+
+# -- pydantic models --------------------------------------------------------------------------
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class ActionIn(Strict):
+    steer: float = Field(0.0, ge=-1.0, le=1.0, description="[-1, 1], positive turns right")
+    throttle: float = Field(0.0, ge=0.0, le=1.0)
+    brake: float = Field(0.0, ge=0.0, le=1.0)
+    seq: int | None = Field(None, ge=0, le=2**62, description="echoed as input_seq once applied")
+
+
+class PromptIn(Strict):
+    text: str = Field(..., min_length=1, max_length=200)
+
+
+class SessionPut(Strict):
+    route: str | None = Field(None, max_length=64)
+    agent: str | None = Field(None, max_length=32)
+    model: str | None = Field(
+        None, max_length=500, description="'active', a version id, a path, 'pi0' or 'none'"
+    )
+    playlist: list[str] | None = Field(None, min_length=1, max_length=200)
+
+
+class RoundIn(Strict):
+    note: str | None = Field(None, max_length=200)
+
+
+class SessionOut(BaseModel):
+    model_config = ConfigDict(populate_by_name=True)
+
+    tick: int
+    state: str
+    episode: int
+    episode_id: int | None
+    route: str
+    agent: str
+    mode: str
+    frame: int
+    t: float
+    speed: float
+    heading: float
+    x: float
+    y: float
+    ds: float
+    rc: float
+    is_: float = Field(alias="is")
+    T: float
+    t_terms: tuple[float, float, float]
+    alert: bool
+    threshold: float
+    p_to: float | None
+    uncertainty: float | None
+    model_version: int | None
+    model: str | None
+    instruction: str
+    a_base: tuple[float, float, float]
+    a_policy: tuple[float, float, float] | None
+    a_human: tuple[float, float, float] | None
+    a_exec: tuple[float, float, float]
+    input_seq: int
+    infractions: int
+    playlist: list[str]
+    rate_hz: float
+
+
+# -- auth and limits --------------------------------------------------------------------------
+
+
+def _token_ok(settings: Settings, given: str | None) -> bool:
+    want = settings.api_token
+    if want is None:
+        return True
+    return given is not None and hmac.compare_digest(
+        given.encode(), want.get_secret_value().encode()
+    )
+
+
+def require_token(request: Request) -> None:
+    settings: Settings = request.app.state.settings
+    h = request.headers.get("authorization", "")
+    given = h[7:] if h.lower().startswith("bearer ") else None
+    if not _token_ok(settings, given):
+        raise HTTPException(401, "a bearer token is required", {"WWW-Authenticate": "Bearer"})
+
+
+Auth = [Depends(require_token)]
+
+
+class BodyLimit:
+    """ASGI middleware: 413 for a body over ``limit`` bytes (declared or streamed)."""
+
+    def __init__(self, app, limit: int) -> None:  # noqa: ANN001
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope, receive, send) -> None:  # noqa: ANN001
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        for k, v in scope.get("headers", []):
+            if k == b"content-length" and v.isdigit() and int(v) > self.limit:
+                return await _413(send)
+        seen = 0
+
+        async def counted():  # noqa: ANN202
+            nonlocal seen
+            msg = await receive()
+            if msg["type"] == "http.request":
+                seen += len(msg.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge
+            return msg
+
+        try:
+            await self.app(scope, counted, send)
+        except _TooLarge:
+            await _413(send)
+
+
+class _TooLarge(Exception):
+    pass
+
+
+async def _413(send) -> None:  # noqa: ANN001
+    body = b'{"detail":"request body too large"}'
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json")]})  # fmt: skip
+    await send({"type": "http.response.body", "body": body})
+
+
+# -- helpers ------------------------------------------------------------------------------------
+
+
+def live(request: Request):  # noqa: ANN201  (server.live.LiveServer)
+    return request.app.state.live
+
+
+def session_out(lv) -> SessionOut:  # noqa: ANN001
+    s = lv.loop.latest.get()
+    d = {k: getattr(s, k) for k in SessionOut.model_fields if hasattr(s, k)}
+    d.update(episode_id=lv.recorder.episode_id, threshold=lv.settings.threshold,
+             playlist=list(lv.loop.playlist), rate_hz=lv.loop.stats.rate_hz)  # fmt: skip
+    return SessionOut(**d)
+
+
+def _control(lv, event: str, detail: str | None = None) -> dict:  # noqa: ANN001
+    phase = Phase(lv.loop.latest.get().mode)
+    if not allowed(phase, event):
+        legal = sorted({e for (p, e) in TRANSITIONS if p == phase and e != "reset"})
+        raise HTTPException(409, f"cannot {event} while {phase.value}; allowed now: "
+                                 f"{', '.join(legal) or 'nothing'}")  # fmt: skip
+    lv.controls.request(event, detail)
+    return {"requested": event, "mode": phase.value}
+
+
+def _round_out(r: TrainingRound) -> dict:
+    m = r.metrics or {}
+    hist = m.get("history") or []
+    return {
+        "id": r.id, "status": r.status, "trigger": r.trigger,
+        "phase": (m.get("progress") or {}).get("phase"), "progress": m.get("progress") or {},
+        "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
+                   for h in hist],
+        "summary": m.get("summary"), "model_version": r.model_version_id,
+        "cancel_requested": bool(m.get("cancel_requested")),
+        "created_at": r.created_at.isoformat() if r.created_at else None,
+        "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
+    }  # fmt: skip
+
+
+def _model_out(rec: registry.ModelRecord, active_id: int | None) -> dict:
+    return {
+        "id": rec.id, "status": rec.status, "role": rec.role, "parent": rec.parent_id,
+        "active": rec.id == active_id, "metrics": rec.metrics,
+        "created_at": rec.created_at.isoformat() if rec.created_at else None,
+    }  # fmt: skip
+
+
+# -- routers ------------------------------------------------------------------------------------
+
+ops = APIRouter(tags=["operations"])
+session_r = APIRouter(prefix="/api/session", tags=["session"])
+control_r = APIRouter(prefix="/api/control", tags=["control"])
+data_r = APIRouter(prefix="/api", tags=["data"])
+train_r = APIRouter(prefix="/api", tags=["training"])
+
+
+@ops.get("/health")
+def health(request: Request) -> dict:
+    return live(request).health()
+
+
+@ops.get("/metrics", response_class=PlainTextResponse)
+def metrics(request: Request) -> Response:
+    from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+    return Response(generate_latest(request.app.state.metrics.registry),
+                    media_type=CONTENT_TYPE_LATEST)  # fmt: skip
+
+
+@session_r.get("", response_model=SessionOut, response_model_by_alias=True)
+def get_session(request: Request) -> SessionOut:
+    return session_out(live(request))
+
+
+@session_r.get("/stats")
+def session_stats(request: Request) -> dict:
+    st = live(request).loop.stats
+    return {"ticks": st.ticks, "steps": st.steps, "overruns": st.overruns,
+            "rate_hz": st.rate_hz, "tick": st.percentiles(), "swaps": st.swaps,
+            "deadman_stops": st.deadman_stops, "illegal_requests": st.illegal_requests,
+            "intervention_frames": st.intervention_frames,
+            "recorder_depth": live(request).recorder.depth}  # fmt: skip
+
+
+@session_r.post("/{action}", dependencies=Auth)
+def session_action(request: Request, action: Literal["pause", "resume", "reset"]) -> dict:
+    live(request).loop.commands.request(action)
+    return {"requested": action}
+
+
+@session_r.put("", dependencies=Auth)
+def put_session(request: Request, body: SessionPut) -> dict:
+    from sim.agents import registered_agents
+    from sim.road.routes import get_route
+
+    lv = live(request)
+    for r in ([body.route] if body.route else []) + (body.playlist or []):
+        try:
+            get_route(r)
+        except KeyError:
+            raise HTTPException(422, f"unknown route {r!r} (hilobc routes lists them)") from None
+    if body.agent is not None and (
+        body.agent not in registered_agents() or body.agent in ("learned", "expert")
+    ):
+        raise HTTPException(422, "agent must be one of random, greedy, weak, medium, strong")
+    if body.model is not None:
+        from server.live import StartupError
+
+        spec = None if body.model.strip().lower() in ("none", "off", "") else body.model.strip()
+        try:
+            choice = lv.resolve_model(spec)  # loads and tests here, off the loop thread
+        except (KeyError, StartupError, ValueError) as e:
+            raise HTTPException(422, str(e).strip("'\"")) from None
+        lv.watcher.follow = choice.follow
+        lv.loop.commands.request("model", model=choice.model)
+    if body.route or body.agent or body.playlist:
+        lv.loop.commands.request(
+            "configure", route=body.route, agent=body.agent, playlist=body.playlist
+        )
+    return {"requested": body.model_dump(exclude_none=True)}
+
+
+@control_r.post("/takeover", dependencies=Auth)
+def takeover(request: Request) -> dict:
+    return _control(live(request), "takeover")
+
+
+@control_r.post("/release", dependencies=Auth)
+def release(request: Request) -> dict:
+    return _control(live(request), "release")
+
+
+@control_r.post("/rearm", dependencies=Auth)
+def rearm(request: Request) -> dict:
+    return _control(live(request), "rearm")
+
+
+@control_r.post("/action", dependencies=Auth)
+def action(request: Request, body: ActionIn) -> dict:
+    lv = live(request)
+    phase = Phase(lv.loop.latest.get().mode)
+    if phase == Phase.DEADMAN:
+        raise HTTPException(
+            409, "the deadman stopped the car: re-arm first (POST /api/control/rearm)"
+        )
+    lv.controls.set_input(HumanInput(body.steer, body.throttle, body.brake), body.seq)
+    return {"accepted": True, "mode": phase.value,
+            "note": None if phase == Phase.MANUAL else "input is applied in manual mode"}  # fmt: skip
+
+
+@control_r.post("/prompt", dependencies=Auth)
+def prompt(request: Request, body: PromptIn) -> dict:
+    from server.control import UnknownCommand, parse_prompt
+
+    try:
+        cmd = parse_prompt(body.text)
+    except UnknownCommand as e:
+        raise HTTPException(422, {"error": str(e), "understood": list(UNDERSTOOD)}) from None
+    out = _control(live(request), "prompt", body.text)
+    out["command"] = cmd
+    return out
+
+
+@control_r.websocket("/ws")
+async def control_ws(ws: WebSocket) -> None:
+    """Input at >= 50 Hz. Client messages (JSON): ``{"type": "input", "steer", "throttle",
+    "brake", "seq"}`` (the full state, on every change), ``{"type": "heartbeat"}``,
+    ``{"type": "takeover" | "release" | "rearm"}``. The server sends ``{"type": "state", ...}``
+    (mode, frame, input_seq applied, speed) each frame and ``{"type": "error", "detail"}``.
+    A silent client in manual mode trips the deadman like any other."""
+    settings: Settings = ws.app.state.settings
+    h = ws.headers.get("authorization", "")
+    given = h[7:] if h.lower().startswith("bearer ") else ws.query_params.get("token")
+    if not _token_ok(settings, given):
+        await ws.close(code=4401, reason="a bearer token is required")
+        return
+    await ws.accept()
+    lv = ws.app.state.live
+    ctl: ControlEvents = lv.controls
+
+    async def push() -> None:
+        tick = -1
+        while True:
+            s = await asyncio.to_thread(lv.loop.latest.wait_newer, tick, 0.5)
+            if s.tick != tick:
+                tick = s.tick
+                await ws.send_json({"type": "state", "mode": s.mode, "frame": s.frame,
+                                    "input_seq": s.input_seq, "speed": s.speed,
+                                    "a_exec": s.a_exec, "alert": s.alert})  # fmt: skip
+
+    pusher = asyncio.create_task(push())
+    try:
+        while True:
+            raw = await ws.receive_text()
+            if len(raw) > 4096:
+                await ws.send_json({"type": "error", "detail": "message too large"})
+                continue
+            try:
+                msg = json.loads(raw)
+                kind = msg.get("type")
+                if kind == "heartbeat":
+                    ctl.heartbeat()
+                elif kind == "input":
+                    a = ActionIn(**{k: msg[k] for k in ("steer", "throttle", "brake", "seq")
+                                    if k in msg})  # fmt: skip
+                    if Phase(lv.loop.latest.get().mode) == Phase.DEADMAN:
+                        ctl.heartbeat()  # present, but the car stays stopped until re-armed
+                        continue
+                    ctl.set_input(HumanInput(a.steer, a.throttle, a.brake), a.seq)
+                elif kind in ("takeover", "release", "rearm"):
+                    _control(lv, kind)
+                else:
+                    raise ValueError(f"unknown message type {kind!r}")
+            except HTTPException as e:
+                await ws.send_json({"type": "error", "detail": e.detail})
+            except (ValueError, TypeError, AttributeError) as e:
+                await ws.send_json({"type": "error", "detail": str(e)[:300]})
+    except WebSocketDisconnect:
+        pass
+    finally:
+        pusher.cancel()
+
+
+@data_r.get("/episodes")
+def episodes(
+    request: Request,
+    limit: Annotated[int, Query(ge=1, le=500)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> dict:
+    eng = live(request).engine
+    with read_session(eng) as c:
+        total = c.execute(select(func.count()).select_from(Episode)).scalar_one()
+        rows = c.scalars(select(Episode).order_by(Episode.id.desc()).limit(limit)
+                         .offset(offset)).all()  # fmt: skip
+    cols = ("id", "route", "agent", "supervisor", "mode", "status", "seed", "model_version_id",
+            "ds", "rc", "failure")  # fmt: skip
+    return {"total": total, "episodes": [
+        {**{k: getattr(r, k) for k in cols}, "is": r.is_,
+         "started_at": r.started_at.isoformat() if r.started_at else None} for r in rows]}  # fmt: skip
+
+
+@data_r.get("/episodes/{episode_id}")
+def episode(
+    request: Request,
+    episode_id: int,
+    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> dict:
+    eng = live(request).engine
+    cols = (Frame.index, Frame.time, Frame.intervention, Frame.prompt, Frame.instruction,
+            Frame.a_base, Frame.a_human, Frame.a_exec, Frame.a_mobc, Frame.p_to, Frame.t_value,
+            Frame.model_version_id, Frame.motion)  # fmt: skip
+    with read_session(eng) as c:
+        ep = c.get(Episode, episode_id)
+        if ep is None:
+            raise HTTPException(404, f"no episode {episode_id}")
+        n = c.execute(select(func.count()).select_from(Frame)
+                      .where(Frame.episode_id == episode_id)).scalar_one()  # fmt: skip
+        frames = c.execute(select(*cols).where(Frame.episode_id == episode_id)
+                           .order_by(Frame.index).limit(limit).offset(offset)).all()  # fmt: skip
+        events = c.scalars(select(SupervisionEvent).where(
+            SupervisionEvent.episode_id == episode_id).order_by(SupervisionEvent.id)).all()  # fmt: skip
+    out = {k: getattr(ep, k) for k in ("id", "route", "agent", "supervisor", "mode", "status",
+                                        "seed", "model_version_id", "ds", "rc", "failure",
+                                        "infractions")}  # fmt: skip
+    out["is"] = ep.is_
+    out["frames_total"] = n
+    out["frames"] = [dict(f._mapping) for f in frames]
+    out["events"] = [{k: getattr(e, k) for k in ("frame", "time", "event", "src", "dst",
+                                                  "detail")} for e in events]  # fmt: skip
+    return out
+
+
+@data_r.get("/episodes/{episode_id}/frames/{index}/views/{view}.jpg",
+            response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})  # fmt: skip
+def frame_view(request: Request, episode_id: int, index: int, view: Literal[VIEWS]) -> Response:  # type: ignore[valid-type]
+    col = getattr(Frame, f"img_{view}")
+    with live(request).engine.connect() as c:
+        row = c.execute(
+            select(col).where(Frame.episode_id == episode_id, Frame.index == index)
+        ).first()
+    if row is None:
+        raise HTTPException(404, f"no frame {index} in episode {episode_id}")
+    if row[0] is None:
+        raise HTTPException(404, f"frame {index} of episode {episode_id} has no {view} view")
+    return Response(bytes(row[0]), media_type="image/jpeg")
+
+
+@data_r.get("/dataset/export", response_class=FileResponse,
+            responses={200: {"content": {"application/vnd.apache.parquet": {}}}})  # fmt: skip
+def dataset_export(
+    request: Request, table: Literal["frames", "episodes"] = "frames"
+) -> FileResponse:
+    from storage.export import ExportError, export_parquet
+
+    tmp = tempfile.TemporaryDirectory(prefix="hilobc-export-")
+    try:
+        export_parquet(live(request).engine, tmp.name)
+    except ExportError as e:
+        tmp.cleanup()
+        raise HTTPException(503, str(e)) from None
+    return FileResponse(Path(tmp.name) / f"{table}.parquet", filename=f"{table}.parquet",
+                        media_type="application/vnd.apache.parquet",
+                        background=BackgroundTask(tmp.cleanup))  # fmt: skip
+
+
+@train_r.post("/training/rounds", status_code=202, dependencies=Auth)
+def start_round(request: Request, body: RoundIn | None = None) -> dict:
+    lv = live(request)
+    rid = lv.request_round("request")
+    return {"id": rid, "status": "queued",
+            "trainer": lv.settings.trainer_mode}  # fmt: skip
+
+
+@train_r.get("/training/rounds")
+def list_rounds(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> dict:
+    with read_session(live(request).engine) as c:
+        rows = c.scalars(select(TrainingRound).order_by(TrainingRound.id.desc()).limit(limit))
+        return {"rounds": [_round_out(r) for r in rows]}
+
+
+@train_r.get("/training/rounds/{round_id}")
+def get_round(request: Request, round_id: int) -> dict:
+    with read_session(live(request).engine) as c:
+        r = c.get(TrainingRound, round_id)
+        if r is None:
+            raise HTTPException(404, f"no training round {round_id}")
+        return _round_out(r)
+
+
+@train_r.post("/training/rounds/{round_id}/cancel", dependencies=Auth)
+def cancel_round(request: Request, round_id: int) -> dict:
+    from storage.engine import write_transaction
+
+    def cancel(s):  # noqa: ANN001, ANN202
+        r = s.get(TrainingRound, round_id)
+        if r is None:
+            raise HTTPException(404, f"no training round {round_id}")
+        if r.status == "queued":
+            r.status, r.error = "cancelled", "cancelled on request"
+        elif r.status == "running":
+            r.metrics = {**(r.metrics or {}), "cancel_requested": True}
+        else:
+            raise HTTPException(409, f"round {round_id} is {r.status}: nothing to cancel")
+        return r.status
+
+    status = write_transaction(live(request).engine, cancel)
+    return {"id": round_id, "status": status,
+            "note": "stops at the next batch" if status == "running" else None}  # fmt: skip
+
+
+@train_r.get("/models")
+def models(request: Request) -> dict:
+    eng = live(request).engine
+    act = registry.active(eng)
+    aid = act.id if act else None
+    return {"active": aid, "serving": live(request).loop.served_version(),
+            "models": [_model_out(m, aid) for m in registry.list_versions(eng)]}  # fmt: skip
+
+
+@train_r.post("/models/{version_id}/activate", dependencies=Auth)
+def activate(request: Request, version_id: int) -> dict:
+    lv = live(request)
+    try:
+        rec = registry.promote(lv.engine, version_id, reason="activate")
+    except registry.RegistryError as e:
+        raise HTTPException(404, str(e).strip("'\"")) from None
+    lv.watcher.follow = True
+    lv.watcher.poke()
+    return {"active": rec.id}
+
+
+@train_r.post("/models/rollback", dependencies=Auth)
+def rollback(request: Request) -> dict:
+    lv = live(request)
+    try:
+        rec = registry.rollback(lv.engine)
+    except registry.RegistryError as e:
+        raise HTTPException(409, str(e).strip("'\"")) from None
+    lv.watcher.follow = True
+    lv.watcher.poke()
+    return {"active": rec.id}
+
+
+# -- the app ------------------------------------------------------------------------------------
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The app; nothing starts until its lifespan runs (uvicorn, or a TestClient)."""
+    settings = settings or Settings()
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from server.live import LiveServer
+        from server.metrics import LiveMetrics
+
+        lv = LiveServer(settings)
+        app.state.live = lv
+        app.state.metrics = LiveMetrics(lv)
+        lv.loop.on_tick = app.state.metrics.on_tick
+        lv.start()
+        try:
+            yield
+        finally:
+            await asyncio.to_thread(lv.stop)
+
+    app = FastAPI(
+        title="HiL-OBC Lab",
+        summary="Human-in-the-loop online behaviour cloning: live supervision server",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    for r in (ops, session_r, control_r, data_r, train_r):
+        app.include_router(r)
+    if settings.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
+                           allow_methods=["*"], allow_headers=["*"])  # fmt: skip
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app

@@ -1,0 +1,279 @@
+"""Live supervision: who drives, as a phase enum with an explicit transition table, and the
+locked request/consume object between the input threads and the loop thread.
+
+The shape follows lerobot's ``rollout/strategies/dagger.py``: input threads (REST routes on the
+event loop, the control WebSocket, viser callbacks) only **request**, through
+:class:`ControlEvents`; the loop thread **consumes** the pending requests at the top of each
+tick and is the only one to change the :class:`Phase`, through :func:`transition` and the
+:data:`TRANSITIONS` table. Every transition is a :class:`Transition`, stored with its frame.
+
+Phases::
+
+    AUTONOMOUS --alert--> TAKEOVER_REQUESTED --clear--> AUTONOMOUS
+    AUTONOMOUS | TAKEOVER_REQUESTED | PROMPT --takeover--> MANUAL
+    AUTONOMOUS | TAKEOVER_REQUESTED | MANUAL | PROMPT --prompt--> PROMPT
+    MANUAL | PROMPT --release--> AUTONOMOUS;  PROMPT --done--> AUTONOMOUS
+    MANUAL --deadman--> DEADMAN --rearm--> MANUAL
+    any --reset--> AUTONOMOUS (a new episode)
+
+**Deadman.** In MANUAL the supervisor's input must keep arriving (a changed key state or a
+heartbeat). After :data:`DEADMAN_S` without it the car brakes to a stop (DEADMAN) and stays
+stopped, whatever arrives, until the supervisor re-arms. A release is refused in DEADMAN: the
+supervisor first re-arms (and so shows they are there), then hands back.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+from sim.agents.controller import CommandController
+from sim.agents.parser import UNDERSTOOD, UnknownCommand, parse
+from sim.hil.supervisors import Intervention
+from sim.hil.trigger import TriggerValue
+from sim.road.routes import BuiltRoute
+from sim.world.control import Action
+from sim.world.core import Observation
+
+DEADMAN_S = 0.5
+"""Longest silence of the supervisor's input during manual control [s]."""
+PROMPT_MIN_S = 3.0
+"""A prompt holds control at least this long [s]: "slow down" or "stop" is done for the
+controller at once, but the supervisor asked for a behaviour, not a one-frame blip."""
+BRAKE = Action(steer=0.0, throttle=0.0, brake=1.0)
+"""What the car does once the deadman has tripped: full brake, wheel straight."""
+
+
+class Phase(StrEnum):
+    AUTONOMOUS = "autonomous"
+    """Base agent + MOBC (eq. 4) drive."""
+    TAKEOVER_REQUESTED = "takeover_requested"
+    """T is over the threshold: the dashboard alerts; the policy still drives."""
+    MANUAL = "manual"
+    """The supervisor steers and works the pedals."""
+    PROMPT = "prompt"
+    """The command-following controller executes the supervisor's high-level command."""
+    DEADMAN = "deadman"
+    """Manual input stopped: braking to a stop until the supervisor re-arms."""
+
+
+EVENTS = ("alert", "clear", "takeover", "prompt", "release", "done", "deadman", "rearm", "reset")
+"""Everything that can move the phase."""
+
+_P = Phase
+TRANSITIONS: dict[tuple[Phase, str], Phase] = {
+    (_P.AUTONOMOUS, "alert"): _P.TAKEOVER_REQUESTED,
+    (_P.TAKEOVER_REQUESTED, "clear"): _P.AUTONOMOUS,
+    (_P.AUTONOMOUS, "takeover"): _P.MANUAL,
+    (_P.TAKEOVER_REQUESTED, "takeover"): _P.MANUAL,
+    (_P.PROMPT, "takeover"): _P.MANUAL,
+    (_P.AUTONOMOUS, "prompt"): _P.PROMPT,
+    (_P.TAKEOVER_REQUESTED, "prompt"): _P.PROMPT,
+    (_P.MANUAL, "prompt"): _P.PROMPT,
+    (_P.PROMPT, "prompt"): _P.PROMPT,
+    (_P.MANUAL, "release"): _P.AUTONOMOUS,
+    (_P.PROMPT, "release"): _P.AUTONOMOUS,
+    (_P.PROMPT, "done"): _P.AUTONOMOUS,
+    (_P.MANUAL, "deadman"): _P.DEADMAN,
+    (_P.DEADMAN, "rearm"): _P.MANUAL,
+    **{(p, "reset"): _P.AUTONOMOUS for p in Phase},
+}
+"""The only legal moves: (phase, event) -> next phase."""
+
+HUMAN_PHASES = frozenset({Phase.MANUAL, Phase.PROMPT, Phase.DEADMAN})
+"""Phases in which the supervisor, not the policy, drives (the frame is an intervention)."""
+
+
+class IllegalTransition(ValueError):
+    """An event that the current phase does not allow (HTTP 409)."""
+
+
+def allowed(phase: Phase, event: str) -> bool:
+    return (phase, event) in TRANSITIONS
+
+
+def transition(phase: Phase, event: str) -> Phase:
+    """The next phase, or :class:`IllegalTransition` naming what is allowed."""
+    try:
+        return TRANSITIONS[(phase, event)]
+    except KeyError:
+        legal = sorted(e for (p, e) in TRANSITIONS if p == phase and e != "reset")
+        raise IllegalTransition(
+            f"cannot {event} while {phase.value}; allowed now: {', '.join(legal) or 'nothing'}"
+        ) from None
+
+
+@dataclass(frozen=True)
+class HumanInput:
+    """The supervisor's full input state (keyboard, wheel, gamepad), normalised."""
+
+    steer: float = 0.0
+    """Steering in [-1, 1] (positive turns right, as ``sim.world.control.Action``)."""
+    throttle: float = 0.0
+    """Throttle pedal in [0, 1]."""
+    brake: float = 0.0
+    """Brake pedal in [0, 1]."""
+
+    def __post_init__(self) -> None:
+        for name, lo in (("steer", -1.0), ("throttle", 0.0), ("brake", 0.0)):
+            v = getattr(self, name)
+            if not (lo <= v <= 1.0):  # also refuses NaN
+                raise ValueError(f"{name} must be in [{lo:g}, 1], got {v!r}")
+
+    def action(self) -> Action:
+        return Action.clipped(self.steer, self.throttle, self.brake)
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One phase change, as stored (``storage.models.SupervisionEvent``)."""
+
+    frame: int
+    """The frame the new phase applies from."""
+    time: float
+    """Simulation time [s]."""
+    event: str
+    src: Phase
+    dst: Phase
+    detail: str | None = None
+
+
+@dataclass
+class Pending:
+    """What the loop takes from :class:`ControlEvents` at the top of a tick."""
+
+    events: list[tuple[str, str | None]] = field(default_factory=list)
+    """Requested events in arrival order, with their detail (a prompt's command text)."""
+    human: HumanInput = field(default_factory=HumanInput)
+    """The latest input state."""
+    input_seq: int = 0
+    """Sequence number of the latest input (a client's own, echoed back once applied)."""
+    last_input: float = 0.0
+    """``time.monotonic()`` of the latest input or heartbeat."""
+
+
+class ControlEvents:
+    """Locked request/consume object: many requesters, one consumer (the loop)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._events: deque[tuple[str, str | None]] = deque(maxlen=64)
+        self._human = HumanInput()
+        self._seq = 0
+        self._last_input = time.monotonic()
+
+    def request(self, event: str, detail: str | None = None) -> None:
+        if event not in EVENTS:
+            raise ValueError(f"unknown control event {event!r}")
+        with self._lock:
+            self._events.append((event, detail))
+            if event in ("takeover", "rearm"):
+                # Taking over counts as input: the deadman clock starts now.
+                self._last_input = time.monotonic()
+
+    def set_input(self, human: HumanInput, seq: int | None = None) -> None:
+        with self._lock:
+            self._human = human
+            self._seq = seq if seq is not None else self._seq + 1
+            self._last_input = time.monotonic()
+
+    def heartbeat(self) -> None:
+        with self._lock:
+            self._last_input = time.monotonic()
+
+    def consume(self) -> Pending:
+        with self._lock:
+            ev = list(self._events)
+            self._events.clear()
+            return Pending(ev, self._human, self._seq, self._last_input)
+
+
+def parse_prompt(text: str) -> str:
+    """The controller command of a prompt; :class:`UnknownCommand` lists what is understood."""
+    return parse(text)
+
+
+class LiveSupervisor:
+    """The person at the dashboard, as the ``supervisor`` of a ``sim.hil.episode.EpisodeSession``
+    (the same protocol as the simulated supervisors): the loop thread sets :attr:`phase` and
+    :attr:`human` from the consumed requests, and :meth:`step` turns them into this frame's
+    intervention. It also raises the takeover alert from the rule trigger T."""
+
+    name = "human"
+    privileged = False
+
+    def __init__(self, threshold: float = 0.6) -> None:
+        if not threshold > 0.0:
+            raise ValueError("the takeover threshold must be > 0")
+        self.threshold = threshold
+        self.phase = Phase.AUTONOMOUS
+        self.human = HumanInput()
+        self.prompt_text: str | None = None
+        self._pending_command: str | None = None
+        self.prompt_done = False
+        self.prompt_status: str | None = None
+        self._prompt_since: float | None = None
+        self.alert = False
+        self.ctrl: CommandController | None = None
+
+    def reset(self, route: BuiltRoute) -> None:
+        self.route = route
+        self.ctrl = CommandController(route)
+        self.phase = Phase.AUTONOMOUS
+        self.prompt_text, self._pending_command, self.prompt_done = None, None, False
+        self.alert = False
+
+    def start_prompt(self, text: str, command: str) -> None:
+        """The loop accepted a prompt: the controller executes ``command`` from the next frame."""
+        self.prompt_text, self._pending_command, self.prompt_done = text, command, False
+
+    def step(self, obs: Observation, a_run: Action, trig: TriggerValue) -> Intervention | None:
+        self.alert = self.threshold < trig.T
+        if self.phase == Phase.MANUAL:
+            return Intervention("manual", self.human.action())
+        if self.phase == Phase.DEADMAN:
+            return Intervention("manual", BRAKE)
+        if self.phase == Phase.PROMPT:
+            assert self.ctrl is not None
+            m = obs.motion
+            if self._pending_command is not None:
+                self.ctrl.reset()
+                lane = self.ctrl.lane_of(m.x, m.y, m.heading)
+                self.ctrl.command(self._pending_command, lane, (m.x, m.y))
+                self._pending_command, self._prompt_since = None, obs.time
+            a = self.ctrl.drive(m.x, m.y, m.heading, m.speed, obs.perception)
+            st = self.ctrl.state
+            self.prompt_status = (
+                f"{st.status}: {st.message}" if st and st.message else (st.status if st else None)
+            )
+            held = obs.time - (self._prompt_since or obs.time) >= PROMPT_MIN_S
+            self.prompt_done = st is not None and (
+                st.status == "impossible" or (st.status == "done" and held)
+            )
+            return Intervention("prompt", a, self.prompt_text)
+        return None
+
+
+__all__ = [
+    "BRAKE",
+    "PROMPT_MIN_S",
+    "DEADMAN_S",
+    "EVENTS",
+    "HUMAN_PHASES",
+    "TRANSITIONS",
+    "UNDERSTOOD",
+    "ControlEvents",
+    "HumanInput",
+    "IllegalTransition",
+    "LiveSupervisor",
+    "Pending",
+    "Phase",
+    "Transition",
+    "UnknownCommand",
+    "allowed",
+    "parse_prompt",
+    "transition",
+]

@@ -1,0 +1,229 @@
+"""The live server's parts, composed: database, recorder, supervision loop, model watcher
+(hot swap), round triggers, trainer worker and the dashboard. :func:`server.app.create_app`'s
+lifespan calls :meth:`LiveServer.start` and :meth:`LiveServer.stop`; the REST routes call its
+services (they only *request*: the loop thread consumes)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+from sqlalchemy import Engine, func, select
+
+from server.control import ControlEvents
+from server.hotswap import LoadedModel, ModelMailbox, ModelWatcher, SwapRefused, load_verified
+from server.live_recorder import LiveRecorder
+from server.loop import LoopConfig, SupervisionLoop
+from server.rounds import LIVE_SUPERVISOR, SCALES, RoundTrigger, TriggerConfig, queue_round
+from server.settings import Settings
+from storage import registry
+from storage.engine import write_transaction
+from storage.lifecycle import recover
+from storage.models import Frame, TrainingRound
+from storage.schema import open_database
+
+
+class StartupError(RuntimeError):
+    """The server cannot start (a bad database URL, a model that fails its checks, ...)."""
+
+
+@dataclass(frozen=True)
+class ModelChoice:
+    """What ``settings.model`` / ``PUT /api/session`` named, resolved."""
+
+    follow: bool
+    """Follow the registry's active model (promotions and roll backs swap in)."""
+    model: LoadedModel | None
+
+
+def register_shipped_pi0(engine: Engine, name: str = "pi0") -> int:
+    """Register the shipped pi_0 as the active model of an empty registry (``make run`` on a
+    fresh database drives base + MOBC from the start)."""
+    from trainer.agent import resolve_model
+    from trainer.checkpoint import load_checkpoint
+
+    ref = resolve_model(name)
+    net, manifest = load_checkpoint(ref.path)
+
+    def reg(s):  # noqa: ANN001, ANN202
+        return registry.register_in(
+            s, ref.path, manifest["sha256"], net.cfg.to_dict(), role="pi0",
+            metrics={"imported": name},
+        )  # fmt: skip
+
+    return write_transaction(engine, reg)
+
+
+class LiveServer:
+    """See the module docstring."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.started = time.time()
+        try:
+            self.engine = open_database(settings.db_url)
+        except Exception as e:  # noqa: BLE001
+            raise StartupError(str(e)) from None
+        self.recovered = recover(self.engine)
+        self.controls = ControlEvents()
+        self.mailbox = ModelMailbox()
+        self.recorder = LiveRecorder(self.engine, settings.jpeg_quality)
+        try:
+            lcfg = LoopConfig(
+                routes=tuple(settings.routes), agent=settings.agent, rate_hz=settings.rate_hz,
+                seed=settings.seed, threshold=settings.threshold, deadman_s=settings.deadman_s,
+                supervisor=f"{LIVE_SUPERVISOR}:{settings.supervisor_name}",
+            )  # fmt: skip
+        except ValueError as e:
+            raise StartupError(str(e)) from None
+        sc = SCALES[settings.round_scale]
+        self.trigger = RoundTrigger(TriggerConfig(capacity=settings.capacity or sc.capacity))
+        self._iv_lock = threading.Lock()
+        self.loop = SupervisionLoop(
+            lcfg, self.recorder, self.controls, self.mailbox, on_episode=self._on_episode
+        )
+        self.watcher = ModelWatcher(
+            self.engine, self.mailbox, self.loop.probe, self.loop.served_version
+        )
+        choice = self.resolve_model(settings.model)
+        self.loop.model = choice.model
+        self.watcher.follow = choice.follow
+        self.worker = None
+        if settings.trainer_mode == "inprocess":
+            from trainer.worker import TrainerWorker
+
+            self.worker = TrainerWorker(
+                settings.db_url, self.engine, threads=settings.trainer_threads
+            )
+        self.ui = None
+        self._tick_stop = threading.Event()
+        self._trigger_thread = threading.Thread(
+            target=self._trigger_loop, name="round-trigger", daemon=True
+        )
+        self._frame_mark = self._max_frame_id()
+        self.last_auto_round: int | None = None
+
+    # -- models -------------------------------------------------------------------------------
+
+    def resolve_model(self, spec: str | None) -> ModelChoice:
+        """A model spec as a loaded, tested model (off the loop thread). Raises
+        :class:`StartupError` / ``KeyError`` with the reason."""
+        from trainer.agent import resolve_model
+
+        if spec is None:
+            return ModelChoice(False, None)
+        if spec == "active":
+            rec = registry.active(self.engine)
+            if rec is None:
+                register_shipped_pi0(self.engine)
+                rec = registry.active(self.engine)
+            assert rec is not None
+            try:
+                return ModelChoice(True, self.watcher.load(rec))
+            except SwapRefused as e:
+                raise StartupError(f"the active model v{rec.id} cannot serve: {e}") from None
+        ref = resolve_model(spec, self.settings.db_url)
+        try:
+            return ModelChoice(False, load_verified(ref, self.loop.probe(), label=spec))
+        except SwapRefused as e:
+            raise StartupError(str(e)) from None
+
+    # -- rounds ---------------------------------------------------------------------------------
+
+    def _max_frame_id(self) -> int:
+        with self.engine.connect() as c:
+            return int(c.execute(select(func.max(Frame.id))).scalar_one() or 0)
+
+    def _on_episode(self, result: dict) -> None:
+        # The loop thread: cheap, no database.
+        self.trigger.observe(
+            result["ds"], result["interventions"]["frames"], max(result["steps"], 1)
+        )
+
+    def live_spec(self) -> dict:
+        s = self.settings
+        return {"agent": self.loop.agent, "scale": s.round_scale, "margin": s.margin,
+                "models_dir": s.models_dir}  # fmt: skip
+
+    def open_rounds(self) -> int:
+        with self.engine.connect() as c:
+            return int(c.execute(
+                select(func.count()).select_from(TrainingRound)
+                .where(TrainingRound.status.in_(("queued", "running")))
+            ).scalar_one())  # fmt: skip
+
+    def request_round(self, trigger: str = "request") -> int:
+        rid = queue_round(self.engine, trigger, self.live_spec())
+        return rid
+
+    def new_intervention_frames(self) -> int:
+        with self.engine.connect() as c:
+            return int(c.execute(
+                select(func.count()).select_from(Frame)
+                .where(Frame.id > self._frame_mark, Frame.intervention != "none")
+            ).scalar_one())  # fmt: skip
+
+    def _trigger_loop(self) -> None:
+        """Capacity and bottleneck triggers, off the loop thread: one look every 2 s."""
+        while not self._tick_stop.wait(2.0):
+            if not self.settings.auto_rounds:
+                continue
+            try:
+                if self.open_rounds():
+                    continue
+                fired = self.trigger.fired(self.new_intervention_frames())
+                if fired in ("capacity", "bottleneck"):
+                    self.last_auto_round = self.request_round(fired)
+                    self._frame_mark = self._max_frame_id()
+            except Exception:  # noqa: BLE001  (a busy database: look again next time)
+                continue
+
+    # -- lifecycle ------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.recorder.start()
+        self.loop.start()
+        self.watcher.start()
+        self._trigger_thread.start()
+        if self.worker is not None:
+            self.worker.start()
+        if self.settings.ui:
+            from webui.panel import Panel
+
+            self.ui = Panel(self, host=self.settings.host, port=self.settings.viser_port)
+            self.ui.start()
+
+    def stop(self) -> None:
+        self._tick_stop.set()
+        if self.ui is not None:
+            self.ui.stop()
+        self.loop.stop()
+        self.recorder.stop()
+        self.watcher.stop()
+        if self.worker is not None:
+            self.worker.stop()
+        self.engine.dispose()
+
+    def health(self) -> dict:
+        lp = self.loop
+        problems = []
+        if not lp.alive:
+            problems.append("the supervision loop is not running")
+        if lp.build_error:
+            problems.append(f"session: {lp.build_error}")
+        if self.recorder.errors:
+            problems.append(f"recorder: {self.recorder.last_error}")
+        if self.worker is not None and not self.worker.alive:
+            problems.append("the trainer worker is not running")
+        return {
+            "status": "ok" if not problems else "degraded",
+            "problems": problems,
+            "uptime_s": round(time.time() - self.started, 1),
+            "recovered": self.recovered,
+            "trainer": {"mode": self.settings.trainer_mode,
+                        "alive": self.worker.alive if self.worker else None,
+                        "restarts": self.worker.restarts if self.worker else 0},
+            "model_watcher": {"follow": self.watcher.follow, "refused": self.watcher.refused,
+                              "last_error": self.watcher.last_error},
+        }  # fmt: skip

@@ -1,0 +1,539 @@
+"""The live supervision loop: one thread steps the world at a fixed rate on the monotonic clock.
+
+Each tick: take a swapped-in model from the mailbox -> apply session commands (pause, resume,
+reset, route / agent / model changes) -> consume the pending control requests and move the
+supervision phase (:mod:`server.control`) -> one :meth:`sim.hil.episode.EpisodeSession.step`
+(observe, base action, MOBC's action and P_to, T, arbitration: the supervisor over eq. 4, world
+step, score) -> hand the frame to the recorder (a queue) -> publish the latest
+:class:`Snapshot` (latest wins; the dashboard and the API read it from their own threads).
+
+Nothing on the tick waits on the database, the network, the browser or training: recording is
+a queue (:mod:`server.live_recorder`), models arrive loaded and tested
+(:mod:`server.hotswap`), and a new episode's world, whose first camera frame costs 100-500 ms
+to set up, is built and warmed up by a builder thread while the loop keeps ticking. A tick that
+ends past its slot is an **overrun**; the schedule then restarts from now instead of bursting
+to catch up (a real-time loop never runs the world faster than real time).
+
+Session states: ``running``; ``paused`` (the world holds still); ``loading`` (the next
+episode is being built: after a route ends, a reset, or a route / agent change). When a route
+ends the session moves on to the next route of the playlist.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from server.control import (
+    DEADMAN_S,
+    HUMAN_PHASES,
+    ControlEvents,
+    IllegalTransition,
+    LiveSupervisor,
+    Phase,
+    Transition,
+    parse_prompt,
+    transition,
+)
+from server.hotswap import LoadedModel, ModelMailbox
+from server.live_recorder import Abort, Begin, EventMsg, Finish, FrameMsg
+from sim.agents.base import make_agent
+from sim.hil.episode import EpisodeSession, FrameRecord
+from sim.world.core import Observation, observe
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """What the loop drives. Validated on construction."""
+
+    routes: tuple[str, ...]
+    """The playlist: route ids, driven in order and then again."""
+    agent: str = "weak"
+    """The base agent."""
+    rate_hz: float = 15.0
+    seed: int = 0
+    threshold: float = 0.6
+    """Takeover alert threshold on T."""
+    deadman_s: float = DEADMAN_S
+    supervisor: str = "human"
+    """Stored on the episodes (``human:<name>``)."""
+
+    def __post_init__(self) -> None:
+        from sim.agents import registered_agents
+        from sim.road.routes import get_route
+
+        if not self.routes:
+            raise ValueError("the playlist needs at least one route")
+        for r in self.routes:
+            try:
+                get_route(r)
+            except KeyError as e:
+                raise ValueError(str(e).strip("'\"")) from None
+        if self.agent not in registered_agents() or self.agent in ("learned", "expert"):
+            raise ValueError(f"the live base agent must be one of random, greedy, weak, medium, "
+                             f"strong; got {self.agent!r}")  # fmt: skip
+        if not 1.0 <= self.rate_hz <= 60.0:
+            raise ValueError("the loop rate must be in 1..60 Hz")
+        if not self.threshold > 0.0:
+            raise ValueError("the takeover threshold must be > 0")
+        if not 0.05 <= self.deadman_s <= 10.0:
+            raise ValueError("the deadman timeout must be in 0.05..10 s")
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """The latest frame as the dashboard and ``GET /api/session`` see it."""
+
+    tick: int
+    """Loop ticks so far (running or not)."""
+    state: str
+    """'running' | 'paused' | 'loading'."""
+    episode: int
+    """Episodes started by this server (0-based)."""
+    route: str
+    agent: str
+    mode: str
+    """The supervision phase (``server.control.Phase``)."""
+    frame: int = 0
+    t: float = 0.0
+    """Simulation time [s]."""
+    speed: float = 0.0
+    """[m/s]."""
+    heading: float = 0.0
+    """[rad]."""
+    x: float = 0.0
+    """[m]."""
+    y: float = 0.0
+    """[m]."""
+    ds: float = 0.0
+    rc: float = 0.0
+    is_: float = 1.0
+    T: float = 0.0
+    """The rule trigger (eq. 3) and its terms."""
+    t_terms: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """(obstacle, path, state) terms of T."""
+    alert: bool = False
+    """T is over the threshold."""
+    p_to: float | None = None
+    uncertainty: float | None = None
+    model_version: int | None = None
+    model: str | None = None
+    """The serving model's label (``v<id>``, a path, a shipped name) or None (base alone)."""
+    instruction: str = ""
+    a_base: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    a_policy: tuple[float, float, float] | None = None
+    a_human: tuple[float, float, float] | None = None
+    a_exec: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    input_seq: int = 0
+    """Sequence number of the supervisor input this frame applied."""
+    infractions: int = 0
+    views: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
+    """(left, middle, right) RGB uint8 (H, W, 3), or None."""
+    wall: float = 0.0
+    """``time.monotonic()`` when the frame was published."""
+
+
+class LatestSlot:
+    """The latest :class:`Snapshot`; readers can wait for a newer one."""
+
+    def __init__(self, first: Snapshot) -> None:
+        self._cond = threading.Condition()
+        self._snap = first
+
+    def set(self, snap: Snapshot) -> None:
+        with self._cond:
+            self._snap = snap
+            self._cond.notify_all()
+
+    def get(self) -> Snapshot:
+        with self._cond:
+            return self._snap
+
+    def wait_newer(self, tick: int, timeout: float) -> Snapshot:
+        with self._cond:
+            self._cond.wait_for(lambda: self._snap.tick > tick, timeout)
+            return self._snap
+
+
+class SessionCommands:
+    """Locked request/consume queue of session commands (pause, resume, reset, configure)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._q: deque[tuple[str, dict]] = deque(maxlen=32)
+
+    def request(self, cmd: str, **kw: object) -> None:
+        if cmd not in ("pause", "resume", "reset", "configure", "model"):
+            raise ValueError(f"unknown session command {cmd!r}")
+        with self._lock:
+            self._q.append((cmd, kw))
+
+    def consume(self) -> list[tuple[str, dict]]:
+        with self._lock:
+            out = list(self._q)
+            self._q.clear()
+            return out
+
+
+@dataclass
+class LoopStats:
+    """Counters read by /metrics and the benchmark (written by the loop thread only)."""
+
+    ticks: int = 0
+    steps: int = 0
+    overruns: int = 0
+    intervention_frames: int = 0
+    interventions: int = 0
+    deadman_stops: int = 0
+    illegal_requests: int = 0
+    swaps: int = 0
+    episodes_finished: int = 0
+    tick_s: deque = field(default_factory=lambda: deque(maxlen=20000))
+    """Durations of the recent ticks [s]."""
+    rate_hz: float = 0.0
+    """Achieved tick rate over the last second."""
+
+    def percentiles(self) -> dict:
+        a = np.asarray(self.tick_s, dtype=np.float64)
+        if a.size == 0:
+            return {"p50_ms": None, "p99_ms": None, "max_ms": None, "n": 0}
+        return {
+            "p50_ms": round(float(np.percentile(a, 50)) * 1e3, 2),
+            "p99_ms": round(float(np.percentile(a, 99)) * 1e3, 2),
+            "max_ms": round(float(a.max()) * 1e3, 2),
+            "n": int(a.size),
+        }
+
+
+class SupervisionLoop:
+    """The loop thread (see the module docstring)."""
+
+    def __init__(
+        self,
+        cfg: LoopConfig,
+        recorder,  # noqa: ANN001  (server.live_recorder.LiveRecorder, or anything with put())
+        controls: ControlEvents | None = None,
+        mailbox: ModelMailbox | None = None,
+        model: LoadedModel | None = None,
+        on_episode: Callable[[dict], None] | None = None,
+        on_tick: Callable[[Snapshot, float], None] | None = None,
+    ) -> None:
+        self.cfg = cfg
+        self.recorder = recorder
+        self.controls = controls or ControlEvents()
+        self.commands = SessionCommands()
+        self.mailbox = mailbox or ModelMailbox()
+        self.model = model
+        self.on_episode = on_episode
+        """Called on the loop thread with each ended episode's result JSON (keep it cheap)."""
+        self.on_tick = on_tick
+        """Called on the loop thread with the snapshot and the tick duration (metrics)."""
+        self.stats = LoopStats()
+        self.sup = LiveSupervisor(cfg.threshold)
+        self.agent = cfg.agent
+        self.playlist = list(cfg.routes)
+        self._route_i = 0
+        self._episode = -1
+        self.session: EpisodeSession | None = None
+        self.paused = False
+        self._deadman_since: float | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="supervision-loop", daemon=True)
+        self._builder: threading.Thread | None = None
+        self._built: EpisodeSession | None = None
+        self._built_lock = threading.Lock()
+        self.build_error: str | None = None
+        self.latest = LatestSlot(self._blank("loading"))
+        self._last_obs: Observation | None = None
+        self._t_rate = (time.monotonic(), 0)
+
+    # -- public, any thread ---------------------------------------------------------------
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.cfg.rate_hz
+
+    def start(self) -> None:
+        self._request_build()
+        self._thread.start()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Stop ticking, then close the open episode as aborted (its frames are kept)."""
+        self._stop.set()
+        self._thread.join(timeout)
+        if self.session is not None:
+            self._close_episode(aborted="server stopped")
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def probe(self) -> Observation:
+        """An observation with cameras for a model's test inference (the latest one, or one
+        of a fresh world on the first route)."""
+        if self._last_obs is not None and self._last_obs.cameras is not None:
+            return self._last_obs
+        from sim.world.core import World
+
+        w = World(self.playlist[0], seed=self.cfg.seed)
+        return observe(w, cameras=True)
+
+    def served_version(self) -> int | None:
+        m = self.model
+        return m.version if m is not None else None
+
+    # -- episodes ---------------------------------------------------------------------------
+
+    def _blank(self, state: str) -> Snapshot:
+        return Snapshot(
+            tick=self.stats.ticks, state=state, episode=max(self._episode, 0),
+            route=self.playlist[self._route_i], agent=self.agent, mode=self.sup.phase.value,
+            model_version=self.served_version(), model=self.model.label if self.model else None,
+            wall=time.monotonic(),
+        )  # fmt: skip
+
+    def _request_build(self) -> None:
+        """Build the next episode's session on a helper thread (the first camera frame of a
+        world sets up its renderer: far longer than a tick)."""
+        route, agent, seed = self.playlist[self._route_i], self.agent, self.cfg.seed
+
+        def build() -> None:
+            try:
+                s = EpisodeSession(route, make_agent(agent, seed=seed), supervisor=None,
+                                   seed=seed, cameras=True)  # fmt: skip
+                observe(s.world, cameras=True)  # warm the renderer up, off the loop thread
+                with self._built_lock:
+                    self._built = s
+                self.build_error = None
+            except Exception as e:  # noqa: BLE001  (reported in /health; the loop keeps ticking)
+                self.build_error = f"{type(e).__name__}: {e}"
+
+        self._builder = threading.Thread(target=build, name="session-builder", daemon=True)
+        self._builder.start()
+
+    def _take_built(self) -> bool:
+        with self._built_lock:
+            s, self._built = self._built, None
+        if s is None:
+            return False
+        # The supervisor and the policy join on the loop thread: they are the loop's.
+        s.supervisor = self.sup
+        self.sup.reset(s.route)
+        s._need_priv = s.agent.privileged  # the live supervisor is a person: no look-ahead
+        s.policy = self.model.policy if self.model is not None else None
+        if s.policy is not None:
+            s.policy.reset()
+        self.session = s
+        self._episode += 1
+        self._deadman_since = None
+        self.recorder.put(Begin({
+            "route": s.route.id, "agent": self.agent, "supervisor": self.cfg.supervisor,
+            "mode": "live", "seed": self.cfg.seed, "model_version_id": self.served_version(),
+        }))  # fmt: skip
+        return True
+
+    def _close_episode(self, aborted: str | None = None) -> None:
+        s, self.session = self.session, None
+        if s is None:
+            return
+        res = s.result()
+        if aborted is None:
+            self.recorder.put(Finish(res))
+            self.stats.episodes_finished += 1
+        else:
+            self.recorder.put(Abort(aborted))
+        if self.on_episode is not None:
+            out = res.to_json()
+            out["status"] = "finished" if aborted is None else "aborted"
+            self.on_episode(out)
+
+    def _restart(self, reason: str, next_route: bool = False) -> None:
+        self._close_episode(aborted=None if next_route else reason)
+        if next_route:
+            self._route_i = (self._route_i + 1) % len(self.playlist)
+        self._move("reset", None, self._frame())
+        self._request_build()
+
+    # -- the tick -----------------------------------------------------------------------------
+
+    def _frame(self) -> int:
+        return self.session.world.frame if self.session is not None else 0
+
+    def _move(self, event: str, detail: str | None, frame: int) -> bool:
+        """Apply one event to the phase; illegal ones are counted and dropped."""
+        src = self.sup.phase
+        try:
+            dst = transition(src, event)
+        except IllegalTransition:
+            self.stats.illegal_requests += 1
+            return False
+        self.sup.phase = dst
+        if self.session is not None and (dst != src or event in ("prompt", "reset")):
+            t = self.session.world.time
+            self.recorder.put(EventMsg(Transition(frame, t, event, src, dst, detail)))
+        return True
+
+    def _apply_commands(self) -> None:
+        for cmd, kw in self.commands.consume():
+            if cmd == "pause":
+                self.paused = True
+            elif cmd == "resume":
+                self.paused = False
+            elif cmd == "reset":
+                self._restart("reset")
+            elif cmd == "configure":
+                if kw.get("playlist"):
+                    self.playlist, self._route_i = list(kw["playlist"]), 0
+                if kw.get("route"):
+                    r = kw["route"]
+                    if r not in self.playlist:
+                        self.playlist.insert(self._route_i + 1, r)
+                    self._route_i = self.playlist.index(r)
+                if kw.get("agent"):
+                    self.agent = kw["agent"]
+                self._restart("reconfigured")
+            elif cmd == "model":
+                self._swap(kw.get("model"))
+
+    def _swap(self, m: LoadedModel | None) -> None:
+        self.model = m
+        self.stats.swaps += 1
+        if self.session is not None:
+            self.session.policy = m.policy if m is not None else None
+            if m is not None:
+                m.policy.reset()
+
+    def _apply_controls(self) -> None:
+        pend = self.controls.consume()
+        frame = self._frame()
+        for event, detail in pend.events:
+            if event == "prompt":
+                try:
+                    cmd = parse_prompt(detail or "")
+                except ValueError:
+                    self.stats.illegal_requests += 1
+                    continue
+                if self._move("prompt", detail, frame):
+                    self.sup.start_prompt(detail or "", cmd)
+            else:
+                self._move(event, detail, frame)
+        self.sup.human = pend.human
+        self._input_seq = pend.input_seq
+        if self.sup.phase == Phase.MANUAL:
+            silent = time.monotonic() - pend.last_input
+            # Trip on the frame that would run past the window: the brake lands within it.
+            if silent + self.period > self.cfg.deadman_s:
+                self._move("deadman", f"no input for {silent * 1e3:.0f} ms", frame)
+                self.stats.deadman_stops += 1
+
+    def _run(self) -> None:
+        nxt = time.monotonic()
+        self._input_seq = 0
+        while not self._stop.is_set():
+            t0 = time.monotonic()
+            try:
+                self._tick()
+            except Exception as e:  # noqa: BLE001
+                # A tick that raises (a policy's NaN, a world bug) ends the episode, not the
+                # server: it is recorded as aborted and the next one is built.
+                self.build_error = f"tick: {type(e).__name__}: {e}"
+                self._restart(f"error: {type(e).__name__}"[:32])
+            dt = time.monotonic() - t0
+            st = self.stats
+            st.ticks += 1
+            st.tick_s.append(dt)
+            if self.on_tick is not None:
+                self.on_tick(self.latest.get(), dt)
+            nxt += self.period
+            now = time.monotonic()
+            if now > nxt:
+                st.overruns += 1
+                nxt = now  # restart the schedule from now: never burst to catch up
+            else:
+                self._stop.wait(nxt - now)
+            t_r, n_r = self._t_rate
+            if now - t_r >= 1.0:
+                st.rate_hz = round((st.ticks - n_r) / (now - t_r), 2)
+                self._t_rate = (now, st.ticks)
+
+    def _tick(self) -> None:
+        took, m = self.mailbox.take()
+        if took:
+            self._swap(m)
+        self._apply_commands()
+        if self.session is None and not self._take_built():
+            self.latest.set(self._blank("loading"))
+            return
+        if self.paused:
+            self.controls.consume()  # a paused world takes no driving input
+            self.latest.set(self._snap(None, "paused"))
+            return
+        self._apply_controls()
+        s = self.session
+        assert s is not None
+        rec = s.step()
+        if rec is None:  # max_steps or the route ended on the previous frame
+            self._restart("ended", next_route=True)
+            return
+        self.stats.steps += 1
+        if rec.intervention != "none":
+            self.stats.intervention_frames += 1
+        self._last_obs = rec.observation
+        self.recorder.put(FrameMsg(rec, self.served_version()))
+        # The trigger's alert and a finished prompt move the phase for the next frame.
+        nf = rec.frame + 1
+        if self.sup.phase == Phase.AUTONOMOUS and self.sup.alert:
+            self._move("alert", f"T={rec.trigger.T:.2f}", nf)
+        elif self.sup.phase == Phase.TAKEOVER_REQUESTED and not self.sup.alert:
+            self._move("clear", None, nf)
+        elif self.sup.phase == Phase.PROMPT and self.sup.prompt_done:
+            self._move("done", self.sup.prompt_status, nf)
+        self.latest.set(self._snap(rec, "running"))
+        if s.done:
+            self._restart("ended", next_route=True)
+
+    def _snap(self, rec: FrameRecord | None, state: str) -> Snapshot:
+        s = self.session
+        assert s is not None
+        w = s.world
+        sc = w.score
+        base = dict(
+            tick=self.stats.ticks, state=state, episode=self._episode, route=s.route.id,
+            agent=self.agent, mode=self.sup.phase.value, frame=w.frame, t=round(w.time, 3),
+            ds=round(sc.ds, 3), rc=round(sc.rc, 3), is_=round(sc.infraction_score, 4), model_version=self.served_version(),
+            model=self.model.label if self.model else None, input_seq=self._input_seq,
+            infractions=len(sc.infractions), wall=time.monotonic(),
+        )  # fmt: skip
+        if rec is not None:
+            o, tr = rec.observation, rec.trigger
+            m = o.motion
+            base.update(
+                speed=round(m.speed, 3), heading=round(m.heading, 4), x=round(m.x, 3),
+                y=round(m.y, 3), T=round(float(tr.T), 4),
+                t_terms=(float(tr.obstacle), float(tr.path), float(tr.state)),
+                alert=self.sup.alert, p_to=rec.p_to, uncertainty=rec.uncertainty,
+                instruction=rec.instruction, a_base=_a(rec.a_base), a_policy=_a(rec.a_policy),
+                a_human=_a(rec.a_human), a_exec=_a(rec.a_exec),
+                views=tuple(o.cameras.views()) if o.cameras is not None else None,
+            )  # fmt: skip
+        else:
+            prev = self.latest.get()
+            base.update(
+                speed=prev.speed, heading=prev.heading, x=prev.x, y=prev.y, views=prev.views,
+                instruction=prev.instruction,
+            )  # fmt: skip
+        return Snapshot(**base)
+
+
+def _a(a) -> tuple[float, float, float] | None:  # noqa: ANN001
+    if a is None:
+        return None
+    return (round(a.steer, 4), round(a.throttle, 4), round(a.brake, 4))
+
+
+__all__ = ["HUMAN_PHASES", "LatestSlot", "LoopConfig", "Snapshot", "SupervisionLoop"]

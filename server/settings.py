@@ -1,0 +1,78 @@
+"""Settings of the live server: pydantic-settings, read from ``HILOBC_*`` environment variables
+and an optional env file (``HILOBC_ENV_FILE``), loaded in :func:`server.app.create_app`, never
+at import time. ``hilobc serve`` options override them."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="HILOBC_", extra="forbid")
+
+    db_url: str = "sqlite:///data/hilobc.db"
+    host: str = "127.0.0.1"
+    """Bind address of the API and the dashboard (loopback unless configured)."""
+    port: int = Field(8000, ge=0, le=65535)
+    """REST API port (0: a free one, for tests)."""
+    viser_port: int = Field(8080, ge=0, le=65535)
+    """Dashboard port (0: a free one)."""
+    ui: bool = True
+    """Start the viser dashboard."""
+    rate_hz: float = Field(15.0, ge=1.0, le=60.0)
+    routes: list[str] = ["tiny-00", "short-00", "long-00"]
+    """The route playlist (ids of ``hilobc routes``)."""
+    agent: str = "weak"
+    """The base agent."""
+    model: str | None = "active"
+    """MOBC beside the base agent: 'active' (follow the registry: promotions and roll backs
+    swap in), a version id, a checkpoint path, a shipped name ('pi0'), or None for the base
+    agent alone. With 'active' and an empty registry the shipped pi_0 is registered first."""
+    seed: int = Field(0, ge=0)
+    threshold: float = Field(0.6, gt=0.0)
+    """Takeover alert threshold on T."""
+    deadman_s: float = Field(0.5, ge=0.05, le=10.0)
+    supervisor_name: str = "supervisor"
+    """Who supervises (stored on episodes as ``human:<name>``)."""
+    api_token: SecretStr | None = None
+    """When set, mutating routes and the control WebSocket need ``Authorization: Bearer``."""
+    cors_origins: list[str] = []
+    """CORS is off unless origins are listed."""
+    max_body_bytes: int = Field(64 * 1024, ge=1024)
+    trainer_mode: Literal["inprocess", "external", "off"] = "inprocess"
+    """``inprocess``: a low-priority child process trains; ``external``: ``hilobc trainer``
+    claims queued rounds; ``off``: rounds stay queued."""
+    trainer_threads: int = Field(1, ge=1, le=64)
+    round_scale: Literal["ci", "smoke", "full"] = "smoke"
+    """Training and validation sizes of a round (``server.rounds.SCALES``)."""
+    capacity: int | None = Field(None, ge=1)
+    """Capacity trigger: intervention frames that start a round (default: the scale's)."""
+    auto_rounds: bool = True
+    """Start rounds from the capacity and bottleneck triggers (requests always work)."""
+    margin: float = Field(1.0, ge=0.0, le=100.0)
+    """DS points by which a candidate must beat pi_opt on validation to be promoted."""
+    models_dir: str = "data/models"
+    jpeg_quality: int = Field(85, ge=10, le=100)
+
+    @field_validator("routes")
+    @classmethod
+    def _routes(cls, v: list[str]) -> list[str]:
+        if not v:
+            raise ValueError("the playlist needs at least one route")
+        return v
+
+    @field_validator("model")
+    @classmethod
+    def _model(cls, v: str | None) -> str | None:
+        if v is not None and v.strip().lower() in ("", "none", "off"):
+            return None
+        return v
+
+    @model_validator(mode="after")
+    def _check(self) -> Settings:
+        if self.port and self.port == self.viser_port:
+            raise ValueError("the API and the dashboard need different ports")
+        return self

@@ -1,0 +1,201 @@
+"""The trainer worker: claims queued training rounds from the database and runs them, away from
+the live loop.
+
+* **Claiming** (:func:`claim_next`): the oldest ``queued`` round becomes ``running`` and owned by
+  this process in one write transaction (``BEGIN IMMEDIATE`` on SQLite, ``SELECT ... FOR UPDATE
+  SKIP LOCKED`` on PostgreSQL), so two workers never take the same round.
+* **Modes.** ``inprocess``: :class:`TrainerWorker` runs :func:`worker_main` in a child process
+  (spawned, at a lower OS priority and with few torch threads: on two cores the GIL and the CPU
+  then never starve the 15 Hz loop); the parent watches it, marks the rounds of a dead child
+  failed (:func:`storage.lifecycle.recover`) and starts a new one. ``external``: ``hilobc
+  trainer --db URL`` runs :func:`worker_main` itself (the docker-compose service).
+* **The job.** What a round does (D_EH, train, validate against pi_opt, promote) is the online
+  rounds' logic, which lives with the server; the worker gets it as an import path
+  (``module:function``, called as ``job(url, round_id, stop)``), so this module stays below
+  ``server`` in the import order.
+* **Cancel.** A round whose metrics carry ``cancel_requested`` (``POST
+  /api/training/rounds/{id}/cancel``) gets its stop event set; training stops at the next batch.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib
+import multiprocessing as mp
+import os
+import threading
+import time
+from collections.abc import Callable
+
+from sqlalchemy import Engine, select
+
+from storage.engine import is_sqlite, write_transaction
+from storage.lifecycle import owner_token, recover
+from storage.models import TrainingRound
+
+DEFAULT_JOB = "server.rounds:run_queued_round"
+NICE = 10
+"""How much lower the child's OS priority is than the server's."""
+
+
+def claim_next(engine: Engine) -> int | None:
+    """Claim the oldest queued round for this process; its id, or None."""
+    owner = owner_token()
+
+    def claim(s):  # noqa: ANN001, ANN202
+        q = select(TrainingRound).where(TrainingRound.status == "queued")
+        q = q.order_by(TrainingRound.id).limit(1)
+        if not is_sqlite(engine):
+            q = q.with_for_update(skip_locked=True)
+        r = s.scalars(q).first()
+        if r is None:
+            return None
+        r.status, r.owner = "running", owner
+        return r.id
+
+    return write_transaction(engine, claim)
+
+
+def cancel_requested(engine: Engine, round_id: int) -> bool:
+    with engine.connect() as c:
+        m = c.execute(
+            select(TrainingRound.metrics).where(TrainingRound.id == round_id)
+        ).scalar_one_or_none()
+    return bool((m or {}).get("cancel_requested"))
+
+
+def _job(path: str) -> Callable[[str, int, threading.Event], object]:
+    mod, _, fn = path.partition(":")
+    return getattr(importlib.import_module(mod), fn)
+
+
+def worker_main(
+    url: str,
+    stop: threading.Event | None = None,
+    job: str = DEFAULT_JOB,
+    threads: int = 1,
+    nice: int = 0,
+    poll_s: float = 1.0,
+    once: bool = False,
+) -> None:
+    """Claim and run rounds until ``stop`` is set (``once``: return after one round or when
+    none is queued)."""
+    import torch
+
+    from storage.schema import open_database
+
+    if nice:
+        os.nice(nice)
+    torch.set_num_threads(threads)
+    stop = stop or threading.Event()
+    engine = open_database(url)
+    run = _job(job)
+    while not stop.is_set():
+        rid = claim_next(engine)
+        if rid is None:
+            if once:
+                return
+            stop.wait(poll_s)
+            continue
+        round_stop = threading.Event()
+
+        def watch(rid: int = rid, round_stop: threading.Event = round_stop) -> None:
+            while not round_stop.is_set():
+                if stop.is_set() or cancel_requested(engine, rid):
+                    round_stop.set()
+                    return
+                round_stop.wait(poll_s)
+
+        w = threading.Thread(target=watch, name=f"round-{rid}-watch", daemon=True)
+        w.start()
+        try:
+            run(url, rid, round_stop)
+        except Exception:  # noqa: BLE001  (the job records its own failure on the round)
+            pass
+        finally:
+            round_stop.set()
+            w.join(5.0)
+        if once:
+            return
+
+
+def _child(url: str, stop, job: str, threads: int, nice: int, poll_s: float) -> None:  # noqa: ANN001
+    ev = threading.Event()
+
+    def relay() -> None:  # a multiprocessing Event, seen as a threading one by the job
+        stop.wait()
+        ev.set()
+
+    threading.Thread(target=relay, daemon=True).start()
+    worker_main(url, ev, job, threads, nice, poll_s)
+
+
+class TrainerWorker:
+    """The ``inprocess`` trainer: one child process, restarted if it dies (see the module
+    docstring). ``restarts`` counts the children that died."""
+
+    def __init__(
+        self,
+        url: str,
+        engine: Engine,
+        job: str = DEFAULT_JOB,
+        threads: int = 1,
+        nice: int = NICE,
+        poll_s: float = 1.0,
+    ) -> None:
+        self.url, self.engine, self.job = url, engine, job
+        self.threads, self.nice, self.poll_s = threads, nice, poll_s
+        self._ctx = mp.get_context("spawn")
+        self._stop = self._ctx.Event()
+        self.proc: mp.process.BaseProcess | None = None
+        self.restarts = 0
+        self._watch_stop = threading.Event()
+        self._watch = threading.Thread(target=self._watch_loop, name="trainer-watch", daemon=True)
+
+    def _spawn(self) -> None:
+        self.proc = self._ctx.Process(
+            target=_child,
+            args=(self.url, self._stop, self.job, self.threads, self.nice, self.poll_s),
+            name="hilobc-trainer",
+            daemon=True,
+        )
+        self.proc.start()
+
+    def start(self) -> None:
+        self._spawn()
+        self._watch.start()
+
+    @property
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.is_alive()
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def _watch_loop(self) -> None:
+        while not self._watch_stop.wait(1.0):
+            if self.proc is not None and not self.proc.is_alive() and not self._stop.is_set():
+                self.proc.join(0.1)
+                self.restarts += 1
+                # Its running round is failed; the served model is not touched.
+                with contextlib.suppress(Exception):  # the next look retries
+                    recover(self.engine)
+                time.sleep(min(30.0, 2.0 * self.restarts))
+                if not self._stop.is_set():
+                    self._spawn()
+
+    def stop(self, timeout: float = 10.0) -> None:
+        """Ask the child to stop (a round in training stops at its next batch and is marked
+        aborted), then terminate it if it does not."""
+        self._stop.set()
+        self._watch_stop.set()
+        if self.proc is not None:
+            self.proc.join(timeout)
+            if self.proc.is_alive():
+                self.proc.terminate()
+                self.proc.join(5.0)
+                with contextlib.suppress(Exception):
+                    recover(self.engine)  # the round it was running is marked failed
+        if self._watch.is_alive():
+            self._watch.join(2.0)
