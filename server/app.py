@@ -17,10 +17,10 @@ import json
 import tempfile
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from pathlib import Path
+from pathlib import Path as FsPath
 from typing import Annotated, Literal
 
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request, WebSocket
 from fastapi.responses import FileResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func, select
@@ -164,6 +164,9 @@ async def _413(send) -> None:  # noqa: ANN001
                 "headers": [(b"content-type", b"application/json")]})  # fmt: skip
     await send({"type": "http.response.body", "body": body})
 
+
+Id = Annotated[int, Path(ge=0, le=2**62, description="a database id")]
+Offset = Annotated[int, Query(ge=0, le=2**62)]
 
 # -- helpers ------------------------------------------------------------------------------------
 
@@ -393,7 +396,7 @@ async def control_ws(ws: WebSocket) -> None:
 def episodes(
     request: Request,
     limit: Annotated[int, Query(ge=1, le=500)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Offset = 0,
 ) -> dict:
     eng = live(request).engine
     with read_session(eng) as c:
@@ -410,9 +413,9 @@ def episodes(
 @data_r.get("/episodes/{episode_id}")
 def episode(
     request: Request,
-    episode_id: int,
+    episode_id: Id,
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Offset = 0,
 ) -> dict:
     eng = live(request).engine
     cols = (Frame.index, Frame.time, Frame.intervention, Frame.prompt, Frame.instruction,
@@ -441,7 +444,7 @@ def episode(
 
 @data_r.get("/episodes/{episode_id}/frames/{index}/views/{view}.jpg",
             response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})  # fmt: skip
-def frame_view(request: Request, episode_id: int, index: int, view: Literal[VIEWS]) -> Response:  # type: ignore[valid-type]
+def frame_view(request: Request, episode_id: Id, index: Id, view: Literal[VIEWS]) -> Response:  # type: ignore[valid-type]
     col = getattr(Frame, f"img_{view}")
     with live(request).engine.connect() as c:
         row = c.execute(
@@ -467,7 +470,7 @@ def dataset_export(
     except ExportError as e:
         tmp.cleanup()
         raise HTTPException(503, str(e)) from None
-    return FileResponse(Path(tmp.name) / f"{table}.parquet", filename=f"{table}.parquet",
+    return FileResponse(FsPath(tmp.name) / f"{table}.parquet", filename=f"{table}.parquet",
                         media_type="application/vnd.apache.parquet",
                         background=BackgroundTask(tmp.cleanup))  # fmt: skip
 
@@ -488,7 +491,7 @@ def list_rounds(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 5
 
 
 @train_r.get("/training/rounds/{round_id}")
-def get_round(request: Request, round_id: int) -> dict:
+def get_round(request: Request, round_id: Id) -> dict:
     with read_session(live(request).engine) as c:
         r = c.get(TrainingRound, round_id)
         if r is None:
@@ -497,7 +500,7 @@ def get_round(request: Request, round_id: int) -> dict:
 
 
 @train_r.post("/training/rounds/{round_id}/cancel", dependencies=Auth)
-def cancel_round(request: Request, round_id: int) -> dict:
+def cancel_round(request: Request, round_id: Id) -> dict:
     from storage.engine import write_transaction
 
     def cancel(s):  # noqa: ANN001, ANN202
@@ -527,7 +530,7 @@ def models(request: Request) -> dict:
 
 
 @train_r.post("/models/{version_id}/activate", dependencies=Auth)
-def activate(request: Request, version_id: int) -> dict:
+def activate(request: Request, version_id: Id) -> dict:
     lv = live(request)
     try:
         rec = registry.promote(lv.engine, version_id, reason="activate")

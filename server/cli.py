@@ -658,6 +658,74 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _port_free(host: str, port: int) -> bool:
+    import socket
+
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sk:
+        try:
+            sk.bind((host, port))
+        except OSError:
+            return False
+    return True
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    from pydantic import ValidationError
+
+    from server.settings import Settings
+    from storage.engine import DatabaseError, redact
+    from storage.schema import open_database
+
+    over = {k: v for k, v in {
+        "host": args.host, "port": args.port, "viser_port": args.viser_port, "db_url": args.db,
+        "agent": args.agent, "routes": args.route, "model": args.model,
+        "trainer_mode": args.trainer, "ui": False if args.no_ui else None,
+    }.items() if v is not None}  # fmt: skip
+    try:
+        settings = Settings(**over)
+    except ValidationError as e:
+        errs = "; ".join(f"{'.'.join(map(str, x['loc'])) or 'settings'}: {x['msg']}"
+                         for x in e.errors())  # fmt: skip
+        raise _CliError(f"bad settings: {errs}") from None
+    from server.loop import LoopConfig
+
+    try:
+        LoopConfig(routes=tuple(settings.routes), agent=settings.agent)
+    except ValueError as e:
+        raise _CliError(str(e)) from None
+    for what, port in (("API", settings.port), ("dashboard", settings.viser_port)):
+        if settings.ui or what == "API":
+            if port and not _port_free(settings.host, port):
+                raise _CliError(f"the {what} port {port} on {settings.host} is taken; choose "
+                                f"another ({'--port' if what == 'API' else '--viser-port'})")  # fmt: skip
+    try:
+        open_database(settings.db_url).dispose()
+    except DatabaseError as e:
+        raise _CliError(str(e)) from None
+    import uvicorn
+
+    from server.app import create_app
+
+    h = settings.host
+    print(f"HiL-OBC Lab live server: {settings.agent} on {', '.join(settings.routes)} at "
+          f"{settings.rate_hz:g} Hz; database {redact(settings.db_url)}")  # fmt: skip
+    if settings.ui:
+        print(f"  dashboard  http://{h}:{settings.viser_port}/")
+    print(f"  API        http://{h}:{settings.port}/docs   (session: /api/session)")
+    print("  Ctrl-C stops it; the episode in progress is kept as aborted.", flush=True)
+    uvicorn.run(create_app(settings), host=h, port=settings.port, log_level="warning",
+                workers=1)  # fmt: skip
+    return 0
+
+
+def cmd_trainer(args: argparse.Namespace) -> int:
+    from trainer.worker import worker_main
+
+    print(f"trainer: claiming queued rounds from {args.db} (Ctrl-C stops)", file=sys.stderr)
+    worker_main(args.db, threads=args.threads, once=args.once)
+    return 0
+
+
 class _Help(argparse.RawDescriptionHelpFormatter):
     """Shows meaningful defaults (not None/False) and keeps the examples' line breaks."""
 
@@ -952,7 +1020,34 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--json", action="store_true", help="print JSON instead of a table")
     mo.set_defaults(func=cmd_models)
 
-    dm = cmd("demo", "headless demo drive (what `make run` starts)", "hilobc demo --route short-01")
+    sv = cmd(
+        "serve", "the live supervision server: REST API, control WebSocket, dashboard, trainer",
+        "hilobc serve --db data/hilobc.db --agent weak --route tiny-00 --route short-00",
+    )  # fmt: skip
+    sv.add_argument("--host", default=None, help="bind address (default 127.0.0.1: loopback)")
+    sv.add_argument("--port", type=int, default=None, help="API port (default 8000)")
+    sv.add_argument("--viser-port", type=int, default=None, help="dashboard port (default 8080)")
+    sv.add_argument("--db", default=None, help="database URL (default sqlite:///data/hilobc.db)")
+    sv.add_argument("--agent", default=None, help="base agent (default weak)")
+    sv.add_argument("--route", action="append", default=None,
+                    help="a route of the playlist (repeat; default tiny-00 short-00 long-00)")  # fmt: skip
+    sv.add_argument("--model", default=None,
+                    help="MOBC beside the agent: active (default), ID, PATH, pi0 or none")  # fmt: skip
+    sv.add_argument("--trainer", choices=["inprocess", "external", "off"], default=None,
+                    help="who trains queued rounds (default inprocess)")  # fmt: skip
+    sv.add_argument("--no-ui", action="store_true", help="no dashboard (API only)")
+    sv.set_defaults(func=cmd_serve)
+
+    tw = cmd("trainer", "claim and run the live server's queued training rounds (external mode)",
+             "hilobc trainer --db postgresql://hilobc@db/hilobc")  # fmt: skip
+    tw.add_argument("--db", default="sqlite:///data/hilobc.db", help="database URL")
+    tw.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
+    tw.add_argument("--once", action="store_true", help="run at most one round, then exit")
+    tw.set_defaults(func=cmd_trainer)
+
+    dm = cmd(
+        "demo", "headless demo drive (the expert on one route)", "hilobc demo --route short-01"
+    )
     dm.add_argument("--route", default="short-01", type=_nonempty("--route"))
     dm.set_defaults(func=cmd_demo)
     return p

@@ -62,6 +62,8 @@ class LoopConfig:
     deadman_s: float = DEADMAN_S
     supervisor: str = "human"
     """Stored on the episodes (``human:<name>``)."""
+    max_steps: int | None = None
+    """End each episode after this many frames (short episodes for tests and demos)."""
 
     def __post_init__(self) -> None:
         from sim.agents import registered_agents
@@ -83,6 +85,8 @@ class LoopConfig:
             raise ValueError("the takeover threshold must be > 0")
         if not 0.05 <= self.deadman_s <= 10.0:
             raise ValueError("the deadman timeout must be in 0.05..10 s")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError("max_steps must be >= 1")
 
 
 @dataclass(frozen=True)
@@ -305,7 +309,7 @@ class SupervisionLoop:
         def build() -> None:
             try:
                 s = EpisodeSession(route, make_agent(agent, seed=seed), supervisor=None,
-                                   seed=seed, cameras=True)  # fmt: skip
+                                   seed=seed, cameras=True, max_steps=self.cfg.max_steps)  # fmt: skip
                 observe(s.world, cameras=True)  # warm the renderer up, off the loop thread
                 with self._built_lock:
                     self._built = s

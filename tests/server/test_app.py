@@ -1,0 +1,225 @@
+"""The live server's REST API and control WebSocket, on the real app (lifespan, loop thread,
+recorder, registry; the trainer and the dashboard are off here: tests/e2e runs them)."""
+
+import io
+import time
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from server.app import create_app
+from server.settings import Settings
+
+SESSION_FIELDS = ("frame", "route", "agent", "mode", "speed", "heading", "x", "y", "ds", "rc",
+                  "is", "t", "p_to", "model_version")  # fmt: skip
+
+
+def wait_for(cond, timeout: float = 20.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.03)
+
+
+def settings(tmp, **kw) -> Settings:
+    base = dict(db_url=f"sqlite:///{tmp}/live.db", ui=False, trainer_mode="off",
+                routes=["tiny-00", "tiny-01"], models_dir=str(tmp / "models"), auto_rounds=False)  # fmt: skip
+    return Settings(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("live")
+    with TestClient(create_app(settings(tmp))) as c:
+        wait_for(lambda: c.get("/api/session").json()["state"] == "running")
+        yield c
+
+
+def test_session_reports_the_frame(client):
+    s = client.get("/api/session").json()
+    for k in SESSION_FIELDS:
+        assert k in s, k
+    assert s["agent"] == "weak" and s["route"] == "tiny-00" and s["mode"] == "autonomous"
+    assert s["model_version"] == 1 and s["model"] == "v1"  # the shipped pi_0, registered
+    f0 = s["frame"]
+    wait_for(lambda: client.get("/api/session").json()["frame"] >= f0 + 5)
+    s = client.get("/api/session").json()
+    assert s["speed"] >= 0 and 0 <= s["p_to"] <= 1 and 0 <= s["ds"] <= 100
+    assert client.get("/health").json()["status"] == "ok"
+
+
+def test_control_over_rest(client):
+    r = client.post("/api/control/release")
+    assert r.status_code == 409 and "allowed now" in r.json()["detail"]
+    assert client.post("/api/control/takeover").status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
+    r = client.post("/api/control/action", json={"steer": -0.2, "throttle": 0, "brake": 0.5,
+                                                 "seq": 77})  # fmt: skip
+    assert r.status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["input_seq"] == 77)
+    s = client.get("/api/session").json()
+    assert s["a_human"] == [-0.2, 0.0, 0.5] and s["a_exec"] == [-0.2, 0.0, 0.5]
+    for bad in ({"steer": 2}, {"brake": -1}, {"steer": "left"}, {"gas": 1}):
+        assert client.post("/api/control/action", json=bad).status_code == 422
+    assert client.post("/api/control/release").status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
+    r = client.post("/api/control/prompt", json={"text": "do a barrel roll"})
+    assert r.status_code == 422
+    assert "take the exit" in r.json()["detail"]["understood"]
+    r = client.post("/api/control/prompt", json={"text": "slow down please"})
+    assert r.status_code == 200 and r.json()["command"] == "slow_down"
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "prompt")
+    assert client.post("/api/control/release").status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
+
+
+def test_websocket_drives_and_the_deadman_stops_a_quiet_client(client):
+    with client.websocket_connect("/api/control/ws") as ws:
+        ws.send_json({"type": "takeover"})
+        for i in range(30):  # 50 Hz input for 0.6 s
+            ws.send_json({"type": "input", "steer": 0.1, "throttle": 0.3, "brake": 0.0,
+                          "seq": 1000 + i})  # fmt: skip
+            time.sleep(0.02)
+        st = ws.receive_json()
+        assert st["type"] == "state"
+        wait_for(lambda: client.get("/api/session").json()["input_seq"] == 1029)
+        assert client.get("/api/session").json()["mode"] == "manual"
+        ws.send_json({"type": "bogus"})
+        while (m := ws.receive_json())["type"] != "error":
+            pass
+        assert "unknown message type" in m["detail"]
+        # The client goes quiet: the car brakes and stays stopped.
+        t0 = time.monotonic()
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "deadman", 3.0)
+        assert time.monotonic() - t0 < 1.0
+        ws.send_json({"type": "input", "steer": 0, "throttle": 1.0, "brake": 0, "seq": 5000})
+        time.sleep(0.3)
+        s = client.get("/api/session").json()
+        assert s["mode"] == "deadman" and s["a_exec"] == [0.0, 0.0, 1.0]
+        ws.send_json({"type": "release"})  # refused: re-arm first
+        while (m := ws.receive_json())["type"] != "error":
+            pass
+        assert "rearm" in m["detail"]
+        ws.send_json({"type": "rearm"})
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
+        ws.send_json({"type": "release"})
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
+
+
+def test_episodes_frames_views_and_events(client):
+    eps = client.get("/api/episodes").json()
+    assert eps["total"] >= 1
+    ep = eps["episodes"][-1]  # the first live episode
+    assert ep["mode"] == "live" and ep["supervisor"] == "human:supervisor"
+    wait_for(lambda: client.get(f"/api/episodes/{ep['id']}").json()["frames_total"] > 20)
+    d = client.get(f"/api/episodes/{ep['id']}", params={"limit": 5, "offset": 2}).json()
+    assert [f["index"] for f in d["frames"]] == [2, 3, 4, 5, 6]
+    assert all(f["model_version_id"] == 1 for f in d["frames"])
+    assert any(e["event"] == "takeover" for e in d["events"])
+    img = client.get(f"/api/episodes/{ep['id']}/frames/3/views/middle.jpg")
+    assert img.status_code == 200 and img.headers["content-type"] == "image/jpeg"
+    arr = cv2.imdecode(np.frombuffer(img.content, np.uint8), cv2.IMREAD_COLOR)
+    assert arr.shape == (144, 256, 3)
+    assert client.get(f"/api/episodes/{ep['id']}/frames/999999/views/left.jpg").status_code == 404
+    assert client.get(f"/api/episodes/{ep['id']}/frames/3/views/rear.jpg").status_code == 422
+    assert client.get("/api/episodes/987654").status_code == 404
+    assert client.get("/api/episodes", params={"limit": 0}).status_code == 422
+
+
+def test_training_rounds_queue_and_cancel(client):
+    r = client.post("/api/training/rounds")
+    assert r.status_code == 202
+    rid = r.json()["id"]
+    got = client.get(f"/api/training/rounds/{rid}").json()
+    assert got["status"] == "queued" and got["trigger"] == "request"
+    assert client.get("/api/training/rounds").json()["rounds"][0]["id"] == rid
+    assert client.post(f"/api/training/rounds/{rid}/cancel").json()["status"] == "cancelled"
+    assert client.post(f"/api/training/rounds/{rid}/cancel").status_code == 409
+    assert client.get("/api/training/rounds/424242").status_code == 404
+
+
+def test_models_activate_and_rollback(client):
+    m = client.get("/api/models").json()
+    assert m["active"] == 1 and m["serving"] == 1 and m["models"][0]["role"] == "pi0"
+    assert client.post("/api/models/999/activate").status_code == 404
+    r = client.post("/api/models/rollback")
+    assert r.status_code == 409  # nothing to roll back to
+
+
+def test_put_session_checks_and_switches(client):
+    assert client.put("/api/session", json={"route": "nope-99"}).status_code == 422
+    assert client.put("/api/session", json={"agent": "expert"}).status_code == 422
+    r = client.put("/api/session", json={"model": "/no/such/model"})
+    assert r.status_code == 422 and "no such checkpoint" in r.json()["detail"]
+    assert client.put("/api/session", json={"model": "none"}).status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["model_version"] is None)
+    assert client.get("/api/session").json()["p_to"] is None
+    assert (
+        client.put("/api/session", json={"route": "tiny-01", "agent": "medium"}).status_code == 200
+    )
+    wait_for(lambda: (s := client.get("/api/session").json())["route"] == "tiny-01"
+             and s["agent"] == "medium" and s["state"] == "running")  # fmt: skip
+    assert client.put("/api/session", json={"model": "active"}).status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["model_version"] == 1)
+    assert client.post("/api/session/pause").status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["state"] == "paused")
+    assert client.post("/api/session/resume").status_code == 200
+    assert client.post("/api/session/fly").status_code == 422
+
+
+def test_metrics_and_export(client):
+    text = client.get("/metrics").text
+    for name in ("hilobc_tick_seconds_bucket", "hilobc_tick_rate_hz", "hilobc_tick_overruns",
+                 "hilobc_recorder_queue_depth", "hilobc_intervention_frames",
+                 "hilobc_active_model_version"):  # fmt: skip
+        assert name in text, name
+    r = client.get("/api/dataset/export")
+    assert r.status_code == 200
+    t = pq.read_table(io.BytesIO(r.content))
+    assert t.num_rows > 0 and "a_exec" in t.column_names
+    e = pq.read_table(io.BytesIO(client.get("/api/dataset/export?table=episodes").content))
+    assert "live" in e.column("mode").to_pylist()
+
+
+def test_body_limit(client):
+    big = {"text": "x" * 100_000}
+    assert client.post("/api/control/prompt", json=big).status_code == 413
+
+
+def test_token_guards_every_mutating_route(tmp_path):
+    app = create_app(settings(tmp_path, api_token="s3cret", model=None))
+    mutating = [(m.upper(), path) for path, ops in app.openapi()["paths"].items()
+                for m in ops if m in ("post", "put", "patch", "delete")]  # fmt: skip
+    assert len(mutating) >= 11
+    with TestClient(app) as c:
+        for method, path in mutating:
+            url = (path.replace("{action}", "pause").replace("{round_id}", "1")
+                   .replace("{version_id}", "1"))  # fmt: skip
+            r = c.request(method, url, json={})
+            assert r.status_code == 401, (method, path, r.status_code)
+            r = c.request(method, url, json={}, headers={"Authorization": "Bearer wrong"})
+            assert r.status_code == 401
+        ok = c.post("/api/session/pause", headers={"Authorization": "Bearer s3cret"})
+        assert ok.status_code == 200
+        assert c.get("/api/session").status_code == 200  # reads stay open
+        with pytest.raises(WebSocketDisconnect) as e, c.websocket_connect("/api/control/ws") as ws:
+            ws.receive_json()
+        assert e.value.code == 4401
+        with c.websocket_connect("/api/control/ws?token=s3cret") as ws:
+            ws.send_json({"type": "heartbeat"})
+            assert ws.receive_json()["type"] == "state"
+
+
+def test_settings_refusals(tmp_path):
+    from pydantic import ValidationError
+
+    for kw in ({"port": 8080, "viser_port": 8080}, {"routes": []}, {"rate_hz": 0},
+               {"trainer_mode": "cloud"}, {"nonsense": 1}):  # fmt: skip
+        with pytest.raises(ValidationError):
+            settings(tmp_path, **kw)
+    assert settings(tmp_path, model="none").model is None

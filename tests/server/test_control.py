@@ -1,0 +1,111 @@
+"""The supervision phase table, the request/consume controls and the live supervisor."""
+
+import threading
+
+import pytest
+
+from server.control import (
+    BRAKE,
+    EVENTS,
+    HUMAN_PHASES,
+    TRANSITIONS,
+    ControlEvents,
+    HumanInput,
+    IllegalTransition,
+    LiveSupervisor,
+    Phase,
+    allowed,
+    transition,
+)
+from sim.hil.trigger import TriggerValue
+from sim.road.routes import get_route
+from sim.world.core import World, observe
+
+
+def test_table_uses_known_events_and_every_phase_can_reset():
+    assert {e for (_, e) in TRANSITIONS} <= set(EVENTS)
+    for p in Phase:
+        assert transition(p, "reset") == Phase.AUTONOMOUS
+    # Every phase is reachable from AUTONOMOUS.
+    seen, todo = {Phase.AUTONOMOUS}, [Phase.AUTONOMOUS]
+    while todo:
+        p = todo.pop()
+        for (src, _), dst in TRANSITIONS.items():
+            if src == p and dst not in seen:
+                seen.add(dst)
+                todo.append(dst)
+    assert seen == set(Phase)
+
+
+def test_deadman_holds_until_rearm():
+    p = transition(Phase.AUTONOMOUS, "takeover")
+    assert p == Phase.MANUAL
+    p = transition(p, "deadman")
+    assert p == Phase.DEADMAN
+    for ev in ("release", "takeover", "prompt", "alert"):
+        assert not allowed(p, ev)
+        with pytest.raises(IllegalTransition, match="rearm"):
+            transition(p, ev)
+    assert transition(p, "rearm") == Phase.MANUAL
+    assert Phase.DEADMAN in HUMAN_PHASES and Phase.AUTONOMOUS not in HUMAN_PHASES
+
+
+def test_illegal_transition_names_what_is_allowed():
+    with pytest.raises(IllegalTransition) as e:
+        transition(Phase.AUTONOMOUS, "release")
+    assert "alert, prompt, takeover" in str(e.value)
+
+
+@pytest.mark.parametrize(
+    "kw", [{"steer": 1.5}, {"throttle": -0.1}, {"brake": 2}, {"steer": float("nan")}]
+)
+def test_human_input_is_checked(kw):
+    with pytest.raises(ValueError):
+        HumanInput(**kw)
+
+
+def test_controls_many_requesters_one_consumer():
+    ev = ControlEvents()
+    n = 200
+
+    def spam(i: int) -> None:
+        for k in range(n):
+            ev.set_input(HumanInput(steer=0.0, throttle=0.5), seq=i * n + k)
+
+    ts = [threading.Thread(target=spam, args=(i,)) for i in range(4)]
+    for t in ts:
+        t.start()
+    ev.request("takeover")
+    for t in ts:
+        t.join()
+    got = ev.consume()
+    assert got.events == [("takeover", None)]
+    assert got.human.throttle == 0.5
+    assert ev.consume().events == []  # consumed once
+    with pytest.raises(ValueError):
+        ev.request("fly")
+
+
+def _obs():
+    w = World(get_route("tiny-00"), seed=0)
+    return observe(w, cameras=False)
+
+
+def test_live_supervisor_drives_by_phase():
+    sup = LiveSupervisor(threshold=0.6)
+    sup.reset(get_route("tiny-00"))
+    obs = _obs()
+    low, high = TriggerValue(0.1, 0.0, 0.0, 0.1), TriggerValue(0.9, 0.9, 0.0, 0.0)
+    assert sup.step(obs, BRAKE, low) is None and not sup.alert
+    assert sup.step(obs, BRAKE, high) is None and sup.alert  # alert only: the policy drives
+    sup.phase, sup.human = Phase.MANUAL, HumanInput(steer=-0.3, throttle=0.4)
+    iv = sup.step(obs, BRAKE, low)
+    assert iv.kind == "manual" and iv.action.steer == -0.3 and iv.action.throttle == 0.4
+    sup.phase = Phase.DEADMAN
+    assert sup.step(obs, BRAKE, low).action == BRAKE
+    sup.phase = Phase.PROMPT
+    sup.start_prompt("slow down", "slow_down")
+    iv = sup.step(obs, BRAKE, low)
+    assert iv.kind == "prompt" and iv.prompt == "slow down"
+    # A command that is done for the controller at once still holds for PROMPT_MIN_S.
+    assert not sup.prompt_done

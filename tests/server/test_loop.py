@@ -1,0 +1,206 @@
+"""The live loop thread: real world, real clock; the recorder is a list (the database side is
+tested through the app)."""
+
+import threading
+import time
+
+import pytest
+import torch
+
+from server.control import BRAKE, HumanInput
+from server.hotswap import LoadedModel, SwapRefused, load_verified
+from server.live_recorder import Abort, Begin, EventMsg, Finish, FrameMsg
+from server.loop import LoopConfig, SupervisionLoop
+from sim.world.core import World, observe
+from trainer.agent import ModelRef, resolve_model
+from trainer.checkpoint import load_checkpoint, save_checkpoint
+
+
+class ListRecorder:
+    def __init__(self) -> None:
+        self.msgs: list = []
+        self.lock = threading.Lock()
+
+    def put(self, m) -> None:
+        with self.lock:
+            self.msgs.append(m)
+
+    def of(self, cls) -> list:
+        with self.lock:
+            return [m for m in self.msgs if isinstance(m, cls)]
+
+
+def wait_for(cond, timeout: float = 20.0, step: float = 0.02) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("condition not met in time")
+        time.sleep(step)
+
+
+@pytest.fixture
+def loop_factory():
+    loops = []
+
+    def make(**kw) -> tuple[SupervisionLoop, ListRecorder]:
+        rec = ListRecorder()
+        cfg = LoopConfig(**{"routes": ("tiny-00",), "agent": "weak", **kw.pop("cfg", {})})
+        lp = SupervisionLoop(cfg, rec, **kw)
+        loops.append(lp)
+        lp.start()
+        wait_for(lambda: lp.latest.get().state == "running")
+        return lp, rec
+
+    yield make
+    for lp in loops:
+        lp.stop()
+
+
+def test_config_refusals():
+    for kw, msg in [
+        ({"routes": ()}, "at least one route"),
+        ({"routes": ("nope-00",)}, "nope-00"),
+        ({"agent": "expert"}, "base agent"),
+        ({"rate_hz": 0.5}, "rate"),
+        ({"deadman_s": 0.0}, "deadman"),
+    ]:
+        with pytest.raises(ValueError, match=msg):
+            LoopConfig(**{"routes": ("tiny-00",), **kw})
+
+
+def test_deadman_brakes_within_500ms_and_holds_until_rearm(loop_factory):
+    lp, rec = loop_factory()
+    ticks: list[tuple[float, str, tuple]] = []
+    lp.on_tick = lambda s, dt: ticks.append((time.monotonic(), s.mode, s.a_exec, s.speed))
+    time.sleep(1.0)  # let it get going
+    lp.controls.request("takeover")
+    t_stop = None
+    for _ in range(8):  # 8 inputs at 20 Hz, then silence
+        lp.controls.set_input(HumanInput(steer=0.0, throttle=0.6))
+        t_stop = time.monotonic()
+        time.sleep(0.05)
+    time.sleep(1.5)
+    # New input does not resume control: only a re-arm does.
+    lp.controls.set_input(HumanInput(throttle=1.0))
+    time.sleep(0.3)
+    assert lp.latest.get().mode == "deadman"
+    braked = [t for t, mode, a, _ in ticks if mode == "deadman" and t > t_stop]
+    assert braked, "the deadman never tripped"
+    first_brake_frame = min(braked)
+    assert first_brake_frame - t_stop <= 0.5 + 0.02  # the braking frame ran within the window
+    assert all(a == (0.0, 0.0, 1.0) for t, mode, a, _ in ticks if mode == "deadman")
+    speeds = [v for t, mode, _, v in ticks if mode == "deadman"]
+    assert speeds[-1] < speeds[0]  # it is braking to a stop
+    events = [m.transition.event for m in rec.of(EventMsg)]
+    assert events[:2] == ["takeover", "deadman"] and "release" not in events
+    assert lp.stats.deadman_stops == 1
+    lp.controls.request("rearm")
+    lp.controls.set_input(HumanInput(throttle=0.2))
+    wait_for(lambda: lp.latest.get().mode == "manual")
+    lp.controls.request("release")
+    wait_for(lambda: lp.latest.get().mode == "autonomous")
+    events = [m.transition.event for m in rec.of(EventMsg)]
+    assert events[-2:] == ["rearm", "release"]
+    # Frames driven in DEADMAN are recorded as the supervisor's (the car was not the policy's).
+    dm = [m.record for m in rec.of(FrameMsg) if m.record.a_exec == BRAKE]
+    assert dm and all(r.intervention == "manual" for r in dm)
+
+
+def test_manual_input_is_applied_with_its_sequence_number(loop_factory):
+    lp, rec = loop_factory()
+    lp.controls.request("takeover")
+    lp.controls.set_input(HumanInput(steer=0.25, throttle=0.0, brake=0.4), seq=41)
+    wait_for(lambda: lp.latest.get().input_seq == 41)
+    s = lp.latest.get()
+    assert s.mode == "manual" and s.a_exec == (0.25, 0.0, 0.4) and s.a_human == (0.25, 0.0, 0.4)
+    fr = [m.record for m in rec.of(FrameMsg) if m.record.intervention == "manual"]
+    assert fr and fr[-1].a_human.brake == 0.4
+
+
+def test_prompt_pause_reset_and_next_route(loop_factory):
+    lp, rec = loop_factory(cfg={"routes": ("tiny-00", "tiny-01"), "max_steps": 40})
+    lp.controls.request("prompt", "slow down")
+    wait_for(lambda: lp.latest.get().mode == "prompt")
+    wait_for(lambda: any(m.record.intervention == "prompt" for m in rec.of(FrameMsg)))
+    p = [m.record for m in rec.of(FrameMsg) if m.record.intervention == "prompt"]
+    assert p[0].prompt == "slow down"
+    lp.controls.request("prompt", "gibberish words")  # unparsable: dropped and counted
+    wait_for(lambda: lp.stats.illegal_requests >= 1)
+    lp.commands.request("pause")
+    wait_for(lambda: lp.latest.get().state == "paused")
+    f0 = lp.latest.get().frame
+    time.sleep(0.4)
+    assert lp.latest.get().frame == f0
+    lp.commands.request("resume")
+    # max_steps 40: the episode finishes and the playlist moves on to tiny-01.
+    wait_for(lambda: lp.latest.get().route == "tiny-01" and lp.latest.get().state == "running")
+    fin = rec.of(Finish)
+    assert len(fin) == 1 and fin[0].result.steps == 40 and fin[0].result.route == "tiny-00"
+    lp.commands.request("reset")
+    wait_for(lambda: len(rec.of(Begin)) == 3)
+    assert [a.reason for a in rec.of(Abort)] == ["reset"]
+    assert lp.latest.get().mode == "autonomous"
+
+
+@pytest.fixture(scope="module")
+def probe():
+    return observe(World("tiny-00", seed=0), cameras=True)
+
+
+@pytest.fixture(scope="module")
+def pi0_models(probe):
+    ref = resolve_model("pi0")
+    a = load_verified(ModelRef(ref.path, version=101), probe)
+    b = load_verified(ModelRef(ref.path, version=102), probe)
+    return a, b
+
+
+def test_hot_swaps_under_load_version_every_frame(loop_factory, pi0_models):
+    a, b = pi0_models
+    lp, rec = loop_factory(model=a)
+    stop = threading.Event()
+
+    def swapper() -> None:
+        for i in range(50):
+            lp.mailbox.offer(b if i % 2 == 0 else a)
+            time.sleep(0.08)
+        stop.set()
+
+    t = threading.Thread(target=swapper)
+    t.start()
+    t.join(30)
+    time.sleep(0.2)
+    frames = rec.of(FrameMsg)
+    assert lp.stats.swaps >= 40  # some offers are replaced before a tick takes them
+    assert all(m.model_version in (101, 102) for m in frames)
+    assert all(m.record.p_to is not None for m in frames)
+    # A frame carries the version whose policy produced it: the version changes only at swaps.
+    changes = sum(
+        1 for x, y in zip(frames, frames[1:], strict=False) if x.model_version != y.model_version
+    )
+    assert changes <= lp.stats.swaps
+    # Base alone on request (None), then back.
+    lp.mailbox.offer(None)
+    wait_for(lambda: lp.latest.get().model_version is None)
+    assert lp.latest.get().p_to is None
+
+
+def test_bad_models_are_refused(tmp_path, probe):
+    ref = resolve_model("pi0")
+    net, _ = load_checkpoint(ref.path)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.fill_(1e30)  # finite weights, non-finite outputs
+    save_checkpoint(net, tmp_path / "overflow.safetensors")
+    with pytest.raises(SwapRefused, match="test inference"):
+        load_verified(ModelRef(str(tmp_path / "overflow.safetensors")), probe)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a model")
+    with pytest.raises(SwapRefused, match="cannot load"):
+        load_verified(ModelRef(str(tmp_path / "junk.safetensors")), probe)
+    with pytest.raises(SwapRefused, match="cannot load"):
+        load_verified(ModelRef(ref.path, sha256="0" * 64), probe)  # not the registered file
+
+
+def test_loaded_model_reports_its_version(pi0_models):
+    a, _ = pi0_models
+    assert isinstance(a, LoadedModel) and a.version == 101 and a.label == "v101"
