@@ -698,9 +698,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
             if port and not _port_free(settings.host, port):
                 raise _CliError(f"the {what} port {port} on {settings.host} is taken; choose "
                                 f"another ({'--port' if what == 'API' else '--viser-port'})")  # fmt: skip
+    from storage.migrate import SchemaError
+
     try:
+        # Also the recovery pass: episodes and rounds of a killed server are closed here.
         open_database(settings.db_url).dispose()
-    except DatabaseError as e:
+    except (DatabaseError, SchemaError) as e:
         raise _CliError(str(e)) from None
     import uvicorn
 

@@ -74,6 +74,7 @@ class LiveServer:
                 routes=tuple(settings.routes), agent=settings.agent, rate_hz=settings.rate_hz,
                 seed=settings.seed, threshold=settings.threshold, deadman_s=settings.deadman_s,
                 supervisor=f"{LIVE_SUPERVISOR}:{settings.supervisor_name}",
+                max_steps=settings.episode_frames,
             )  # fmt: skip
         except ValueError as e:
             raise StartupError(str(e)) from None
@@ -223,6 +224,7 @@ class LiveServer:
             "recovered": self.recovered,
             "trainer": {"mode": self.settings.trainer_mode,
                         "alive": self.worker.alive if self.worker else None,
+                        "pid": self.worker.pid if self.worker else None,
                         "restarts": self.worker.restarts if self.worker else 0},
             "model_watcher": {"follow": self.watcher.follow, "refused": self.watcher.refused,
                               "last_error": self.watcher.last_error},

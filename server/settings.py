@@ -31,6 +31,8 @@ class Settings(BaseSettings):
     """MOBC beside the base agent: 'active' (follow the registry: promotions and roll backs
     swap in), a version id, a checkpoint path, a shipped name ('pi0'), or None for the base
     agent alone. With 'active' and an empty registry the shipped pi_0 is registered first."""
+    episode_frames: int | None = Field(None, ge=1)
+    """End each episode after this many frames (short demos and tests; None: the route)."""
     seed: int = Field(0, ge=0)
     threshold: float = Field(0.6, gt=0.0)
     """Takeover alert threshold on T."""

@@ -23,6 +23,7 @@ import contextlib
 import importlib
 import multiprocessing as mp
 import os
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -119,14 +120,21 @@ def worker_main(
             return
 
 
-def _child(url: str, stop, job: str, threads: int, nice: int, poll_s: float) -> None:  # noqa: ANN001
+def _child(url: str, job: str, threads: int, nice: int, poll_s: float, parent: int) -> None:
+    """The ``inprocess`` trainer's process. It is stopped by SIGTERM (no multiprocessing lock
+    or event is shared with the parent: a child killed while holding one would deadlock the
+    parent's next use of it), ignores the terminal's Ctrl-C (the parent stops it cleanly), and
+    stops by itself when the parent is gone."""
     ev = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: ev.set())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
-    def relay() -> None:  # a multiprocessing Event, seen as a threading one by the job
-        stop.wait()
-        ev.set()
+    def orphaned() -> None:
+        while not ev.wait(1.0):
+            if os.getppid() != parent:
+                ev.set()
 
-    threading.Thread(target=relay, daemon=True).start()
+    threading.Thread(target=orphaned, daemon=True).start()
     worker_main(url, ev, job, threads, nice, poll_s)
 
 
@@ -146,7 +154,7 @@ class TrainerWorker:
         self.url, self.engine, self.job = url, engine, job
         self.threads, self.nice, self.poll_s = threads, nice, poll_s
         self._ctx = mp.get_context("spawn")
-        self._stop = self._ctx.Event()
+        self._stop = threading.Event()
         self.proc: mp.process.BaseProcess | None = None
         self.restarts = 0
         self._watch_stop = threading.Event()
@@ -155,7 +163,7 @@ class TrainerWorker:
     def _spawn(self) -> None:
         self.proc = self._ctx.Process(
             target=_child,
-            args=(self.url, self._stop, self.job, self.threads, self.nice, self.poll_s),
+            args=(self.url, self.job, self.threads, self.nice, self.poll_s, os.getpid()),
             name="hilobc-trainer",
             daemon=True,
         )
@@ -186,14 +194,15 @@ class TrainerWorker:
                     self._spawn()
 
     def stop(self, timeout: float = 10.0) -> None:
-        """Ask the child to stop (a round in training stops at its next batch and is marked
-        aborted), then terminate it if it does not."""
+        """Ask the child to stop (SIGTERM: a round in training stops at its next batch and is
+        marked aborted), then kill it if it does not."""
         self._stop.set()
         self._watch_stop.set()
-        if self.proc is not None:
+        if self.proc is not None and self.proc.is_alive():
+            self.proc.terminate()
             self.proc.join(timeout)
             if self.proc.is_alive():
-                self.proc.terminate()
+                self.proc.kill()
                 self.proc.join(5.0)
                 with contextlib.suppress(Exception):
                     recover(self.engine)  # the round it was running is marked failed

@@ -1,0 +1,167 @@
+"""`hilobc serve` as a real process: start-up errors, SIGKILL mid-episode and restart (no
+committed frame lost, the episode marked aborted), a trainer killed mid-round (the round is
+failed, the served model untouched), a round that trains, validates and is recorded."""
+
+import os
+import signal
+import socket
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def serve(db: Path, *args: str, env: dict | None = None) -> tuple[subprocess.Popen, str]:
+    port = free_port()
+    cmd = [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(port),
+           "--no-ui", "--route", "tiny-00", "--route", "tiny-01", *args]  # fmt: skip
+    e = {**os.environ, "HILOBC_MODELS_DIR": str(db.parent / "models"), **(env or {})}
+    # Output to a file, not a pipe: an unread pipe fills up and blocks the server.
+    log = open(db.parent / f"serve-{port}.log", "w")  # noqa: SIM115
+    p = subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=log, stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    t0 = time.monotonic()
+    while True:
+        if p.poll() is not None:
+            text = (db.parent / f"serve-{port}.log").read_text()
+            raise AssertionError(f"serve exited {p.returncode}: {text[-2000:]}")
+        try:
+            if httpx.get(f"{url}/api/session", timeout=1).json()["state"] == "running":
+                return p, url
+        except (httpx.HTTPError, KeyError, ValueError):
+            pass
+        if time.monotonic() - t0 > 90:
+            p.kill()
+            raise AssertionError("serve did not come up in 90 s")
+        time.sleep(0.3)
+
+
+def wait_for(cond, timeout: float = 60.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.2)
+
+
+def q(db: Path, sql: str) -> list:
+    c = sqlite3.connect(db)
+    try:
+        return c.execute(sql).fetchall()
+    finally:
+        c.close()
+
+
+def test_startup_errors(tmp_path):
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        taken = s.getsockname()[1]
+        p = subprocess.run(
+            [sys.executable, "-m", "server.cli", "serve", "--db", str(tmp_path / "x.db"),
+             "--port", str(taken), "--no-ui"],
+            cwd=ROOT, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    assert p.returncode == 2 and f"port {taken}" in p.stderr and "taken" in p.stderr
+    p = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--db", "postgresql://nobody@127.0.0.1:1/x",
+         "--port", str(free_port()), "--no-ui"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 2 and "Connection refused" in p.stderr and "Traceback" not in p.stderr
+    p = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--route", "nowhere-00", "--no-ui"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 2 and "nowhere-00" in p.stderr
+
+
+@pytest.mark.slow
+def test_sigkill_mid_episode_loses_no_committed_frame(tmp_path):
+    db = tmp_path / "live.db"
+    p, url = serve(db, "--trainer", "off")
+    try:
+        wait_for(lambda: q(db, "select count(*) from frames")[0][0] >= 60)
+        httpx.post(f"{url}/api/control/takeover")
+        time.sleep(1.0)
+        before = q(db, "select count(*) from frames")[0][0]
+        p.send_signal(signal.SIGKILL)
+        p.wait(10)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    after_kill = q(db, "select count(*) from frames")[0][0]
+    assert after_kill >= before  # everything committed before the kill is there
+    assert q(db, "select status from episodes") == [("running",)]
+    p, url = serve(db, "--trainer", "off")
+    try:
+        eps = q(db, "select id, status from episodes order by id")
+        assert eps[0] == (1, "aborted") and eps[1][1] == "running"
+        assert q(db, "select count(*) from frames where episode_id = 1")[0][0] == after_kill
+        # The takeover before the kill, and the deadman stop that followed (no input came),
+        # were stored with their frames.
+        ev = q(db, "select event, frame from supervision_events where episode_id = 1")
+        assert [e for e, _ in ev] == ["takeover", "deadman"] and ev[1][1] > ev[0][1]
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.wait(60)
+    assert q(db, "select status, failure from episodes where id = 2") == [
+        ("aborted", "server stopped")
+    ]
+
+
+@pytest.mark.slow
+def test_trainer_rounds_in_the_live_server(tmp_path):
+    """A requested round trains and is recorded; a trainer killed mid-round fails its round,
+    the served model stays, and a new trainer takes the next one."""
+    db = tmp_path / "live.db"
+    env = {"HILOBC_ROUND_SCALE": "ci", "HILOBC_EPISODE_FRAMES": "45", "HILOBC_AUTO_ROUNDS": "false"}
+    p, url = serve(db, env=env)
+    try:
+        # Two short live episodes: D_EH needs two for its split by episode.
+        wait_for(
+            lambda: q(db, "select count(*) from episodes where status = 'finished'")[0][0] >= 2
+        )
+        r = httpx.post(f"{url}/api/training/rounds")
+        assert r.status_code == 202
+        rid = r.json()["id"]
+        wait_for(lambda: httpx.get(f"{url}/api/training/rounds/{rid}").json()["status"] == "running",
+                 120)  # fmt: skip
+        pid = httpx.get(f"{url}/health").json()["trainer"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        wait_for(lambda: httpx.get(f"{url}/api/training/rounds/{rid}").json()["status"] == "failed",
+                 30)  # fmt: skip
+        assert httpx.get(f"{url}/api/session").json()["model_version"] == 1
+        wait_for(lambda: httpx.get(f"{url}/health").json()["trainer"]["alive"], 60)
+        assert httpx.get(f"{url}/health").json()["trainer"]["restarts"] == 1
+        # The next round runs to its end: trained, validated against pi_opt, recorded.
+        rid2 = httpx.post(f"{url}/api/training/rounds").json()["id"]
+        wait_for(lambda: httpx.get(f"{url}/api/training/rounds/{rid2}").json()["status"]
+                 in ("finished", "failed"), 400)  # fmt: skip
+        got = httpx.get(f"{url}/api/training/rounds/{rid2}").json()
+        assert got["status"] == "finished", got["error"]
+        s = got["summary"]
+        assert s["candidate"] >= 2 and s["parent"] == 1 and isinstance(s["promoted"], bool)
+        assert got["losses"] and got["phase"] == "done"
+        models = httpx.get(f"{url}/api/models").json()
+        cand = next(m for m in models["models"] if m["id"] == s["candidate"])
+        assert cand["status"] == ("active" if s["promoted"] else "rejected")
+        if s["promoted"]:  # the watcher swaps it in
+            wait_for(
+                lambda: httpx.get(f"{url}/api/session").json()["model_version"] == s["candidate"]
+            )
+    finally:
+        p.send_signal(signal.SIGINT)
+        p.wait(60)
