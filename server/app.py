@@ -244,10 +244,13 @@ def get_session(request: Request) -> SessionOut:
 
 
 @session_r.get("/stats")
-def session_stats(request: Request) -> dict:
+def session_stats(
+    request: Request, last: Annotated[int | None, Query(ge=1, le=20000)] = None
+) -> dict:
+    """Loop counters; tick percentiles over the recent ticks (the ``last`` ones)."""
     st = live(request).loop.stats
     return {"ticks": st.ticks, "steps": st.steps, "overruns": st.overruns,
-            "rate_hz": st.rate_hz, "tick": st.percentiles(), "swaps": st.swaps,
+            "rate_hz": st.rate_hz, "tick": st.percentiles(last), "swaps": st.swaps,
             "deadman_stops": st.deadman_stops, "illegal_requests": st.illegal_requests,
             "intervention_frames": st.intervention_frames,
             "recorder_depth": live(request).recorder.depth}  # fmt: skip

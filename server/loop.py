@@ -202,8 +202,11 @@ class LoopStats:
     rate_hz: float = 0.0
     """Achieved tick rate over the last second."""
 
-    def percentiles(self) -> dict:
+    def percentiles(self, last: int | None = None) -> dict:
+        """p50 / p99 / max tick duration [ms] over the recent ticks (the ``last`` ones)."""
         a = np.asarray(self.tick_s, dtype=np.float64)
+        if last is not None:
+            a = a[-last:]
         if a.size == 0:
             return {"p50_ms": None, "p99_ms": None, "max_ms": None, "n": 0}
         return {

@@ -3,7 +3,8 @@
 * **D_Init**: frames of expert drives (``hilobc collect --agent expert``), no supervisor;
   clean drives, or drives with steering-noise injection (``--noise``, mode ``'dart'``), whose
   frames are labelled with the expert's own action ``a_base`` (sim/hil/noise.py).
-* **D_IA**: intervention frames (prompt or manual): the corrective pairs.
+* **D_IA**: intervention frames (prompt or manual): the corrective pairs; frames that the live
+  server's deadman braked (no input came) are not corrections and are left out.
 * **D_Dep** (deployment negatives): frames of *supervised* drives of a base agent (with or
   without MOBC) where no one intervened, except the :data:`PRE_TAKEOVER_FRAMES` just before a
   takeover (the supervisor was already reacting there, so "no intervention" is not a clean
@@ -60,7 +61,7 @@ from torch.utils.data import Dataset
 
 from storage.engine import make_engine
 from storage.images import decode_jpeg, model_views
-from storage.models import N_TARGETS, Episode, Frame
+from storage.models import N_TARGETS, Episode, Frame, SupervisionEvent
 
 MOTION_FIELDS = (
     "speed", "accel", "s", "lateral", "x", "y", "heading", "heading_error", "yaw_rate", "steer", "throttle", "brake",
@@ -112,9 +113,35 @@ def d_init(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
     return _frames_index(engine, (Episode.agent == "expert") & (Episode.supervisor.is_(None)))
 
 
+def deadman_spans(engine: Engine) -> dict[int, list[tuple[int, int]]]:
+    """Per episode, the frame spans ``[start, end)`` the live server's deadman braked: from a
+    ``deadman`` event to the next ``rearm`` or ``reset`` (or the episode's end). The car was
+    stopped because no input came: no one demonstrated anything there."""
+    with engine.connect() as c:
+        rows = c.execute(
+            select(SupervisionEvent.episode_id, SupervisionEvent.frame, SupervisionEvent.event)
+            .where(SupervisionEvent.event.in_(("deadman", "rearm", "reset")))
+            .order_by(SupervisionEvent.episode_id, SupervisionEvent.id)
+        ).all()
+    out: dict[int, list[tuple[int, int]]] = {}
+    open_at: dict[int, int] = {}
+    for ep, frame, ev in rows:
+        if ev == "deadman":
+            open_at.setdefault(ep, frame)
+        elif ep in open_at:
+            out.setdefault(ep, []).append((open_at.pop(ep), frame))
+    for ep, start in open_at.items():
+        out.setdefault(ep, []).append((start, 2**62))
+    return out
+
+
 def d_ia(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
-    """Intervention frames."""
-    return _frames_index(engine, Frame.intervention != "none")
+    """Intervention frames (minus the frames a live deadman braked: :func:`deadman_spans`)."""
+    rows = _frames_index(engine, Frame.intervention != "none")
+    spans = deadman_spans(engine)
+    if not spans:
+        return rows
+    return [r for r in rows if not any(a <= r[2] < b for a, b in spans.get(r[1], ()))]
 
 
 def d_dep(

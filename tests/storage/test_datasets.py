@@ -242,3 +242,31 @@ def test_route_targets_are_recorded_and_mirrored_by_the_flip(db):
     assert a["targets"].shape == (8,) and float(a["targets"].abs().sum()) > 10.0
     assert torch.equal(b["targets"][0::2], a["targets"][0::2])  # forward unchanged
     assert torch.equal(b["targets"][1::2], -a["targets"][1::2])  # right negated
+
+
+def test_frames_a_live_deadman_braked_are_not_corrections(tmp_path):
+    """The live server records deadman braking as the supervisor's (the policy did not drive),
+    but nobody demonstrated anything there: D_IA leaves the span deadman -> rearm out."""
+    from sqlalchemy import insert
+
+    from storage.datasets import deadman_spans
+    from storage.engine import write_transaction
+    from storage.models import SupervisionEvent
+
+    e = make_engine(f"sqlite:///{tmp_path / 'dm.db'}")
+    upgrade(e)
+    ep = record_route(e, "tiny-02", "weak", supervisor="experienced", cameras=False)["episode_id"]
+    before = d_ia(e)
+    idx = sorted(r[2] for r in before)
+    a, b = idx[2], idx[6]  # the deadman braked frames a..b-1
+    rows = [
+        {"episode_id": ep, "frame": a, "time": a / 15, "event": "deadman", "src": "manual",
+         "dst": "deadman", "detail": None},
+        {"episode_id": ep, "frame": b, "time": b / 15, "event": "rearm", "src": "deadman",
+         "dst": "manual", "detail": None},
+    ]  # fmt: skip
+    write_transaction(e, lambda s: s.execute(insert(SupervisionEvent), rows))
+    assert deadman_spans(e) == {ep: [(a, b)]}
+    after = d_ia(e)
+    assert sorted(r[2] for r in after) == [i for i in idx if not a <= i < b]
+    assert len(before) - len(after) == sum(1 for i in idx if a <= i < b) > 0
