@@ -31,7 +31,7 @@ from server.control import TRANSITIONS, UNDERSTOOD, ControlEvents, HumanInput, P
 from server.settings import Settings
 from storage import registry
 from storage.engine import read_session
-from storage.models import VIEWS, Episode, Frame, SupervisionEvent, TrainingRound
+from storage.models import VIEWS, Episode, Evaluation, Frame, SupervisionEvent, TrainingRound
 
 # -- pydantic models --------------------------------------------------------------------------
 
@@ -58,6 +58,16 @@ class SessionPut(Strict):
         None, max_length=500, description="'active', a version id, a path, 'pi0' or 'none'"
     )
     playlist: list[str] | None = Field(None, min_length=1, max_length=200)
+
+
+class EvaluationIn(Strict):
+    suite: str = Field(..., min_length=1, max_length=2000,
+                       description="smoke, full, long, short, tiny or route ids (a,b,...)")  # fmt: skip
+    agent: str = Field("weak", max_length=32)
+    model: str | None = Field(
+        "active", max_length=500, description="'active', a version id, a path, 'pi0' or null"
+    )
+    seed: int = Field(0, ge=0, le=2**31 - 1)
 
 
 class RoundIn(Strict):
@@ -521,6 +531,46 @@ def cancel_round(request: Request, round_id: Id) -> dict:
     status = write_transaction(live(request).engine, cancel)
     return {"id": round_id, "status": status,
             "note": "stops at the next batch" if status == "running" else None}  # fmt: skip
+
+
+@train_r.post("/evaluations", status_code=202, dependencies=Auth)
+def start_evaluation(request: Request, body: EvaluationIn) -> dict:
+    """Queue a suite for the trainer worker's process (never the loop's)."""
+    from server.evaluations import EvaluationError, queue_evaluation
+
+    lv = live(request)
+    try:
+        eid = queue_evaluation(lv.engine, lv.settings.db_url, body.suite, body.agent,
+                               body.model, body.seed)  # fmt: skip
+    except EvaluationError as e:
+        raise HTTPException(422, str(e)) from None
+    return {"id": eid, "status": "queued", "trainer": lv.settings.trainer_mode}
+
+
+def _eval_out(ev: Evaluation) -> dict:
+    return {
+        "id": ev.id, "status": ev.status, "suite": ev.suite, "seed": ev.seed, "agent": ev.agent,
+        "model_version": ev.model_version_id, "model": (ev.spec or {}).get("model"),
+        "groups": ev.groups, "routes": ev.routes, "error": ev.error,
+        "created_at": ev.created_at.isoformat() if ev.created_at else None,
+        "finished_at": ev.finished_at.isoformat() if ev.finished_at else None,
+    }  # fmt: skip
+
+
+@train_r.get("/evaluations")
+def list_evaluations(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> dict:
+    with read_session(live(request).engine) as c:
+        rows = c.scalars(select(Evaluation).order_by(Evaluation.id.desc()).limit(limit))
+        return {"evaluations": [_eval_out(r) for r in rows]}
+
+
+@train_r.get("/evaluations/{eval_id}")
+def get_evaluation(request: Request, eval_id: Id) -> dict:
+    with read_session(live(request).engine) as c:
+        ev = c.get(Evaluation, eval_id)
+        if ev is None:
+            raise HTTPException(404, f"no evaluation {eval_id}")
+        return _eval_out(ev)
 
 
 @train_r.get("/models")

@@ -20,7 +20,7 @@ from sqlalchemy import Engine, select
 from sqlalchemy.exc import SQLAlchemyError
 
 from storage.engine import write_transaction
-from storage.models import Episode, TrainingRound
+from storage.models import Episode, Evaluation, TrainingRound
 
 RECOVERED = "its process ended without finishing (marked aborted at the next start)"
 RECOVERED_ROUND = (
@@ -82,6 +82,10 @@ def recover(engine: Engine) -> dict[str, int]:
             if not owner_alive(r.owner):
                 r.status, r.finished_at, r.error = "failed", now, RECOVERED_ROUND
                 n_rd += 1
+        for ev in s.scalars(select(Evaluation).where(Evaluation.status == "running")):
+            if not owner_alive(ev.owner):
+                ev.status, ev.finished_at, ev.error = "failed", now, RECOVERED_ROUND
+                n_rd += 1
         return {"episodes": n_ep, "rounds": n_rd}
 
     with engine.connect() as c:
@@ -89,6 +93,9 @@ def recover(engine: Engine) -> dict[str, int]:
             c.execute(select(Episode.owner).where(Episode.status == "running").limit(1000)).all()
             + c.execute(
                 select(TrainingRound.owner).where(TrainingRound.status == "running").limit(1000)
+            ).all()
+            + c.execute(
+                select(Evaluation.owner).where(Evaluation.status == "running").limit(1000)
             ).all()
         )
     if all(owner_alive(r[0]) for r in stale):

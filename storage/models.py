@@ -46,6 +46,7 @@ corrective pairs (:mod:`storage.datasets`)."""
 ROUND_STATUS = ("queued", "running", "finished", "failed", "aborted", "cancelled")
 ROUND_TRIGGER = ("capacity", "bottleneck", "request")
 MODEL_STATUS = ("candidate", "active", "retired", "rejected")
+EVALUATION_STATUS = ("queued", "running", "finished", "failed", "aborted")
 
 
 def utcnow() -> datetime:
@@ -216,3 +217,11 @@ class Evaluation(Base):
     groups: Mapped[dict] = mapped_column(JSON, default=dict)
     routes: Mapped[list] = mapped_column(JSON, default=list)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    status: Mapped[str] = mapped_column(String(16), default="finished", server_default="finished")
+    """One of ``EVALUATION_STATUS`` (queued by ``POST /api/evaluations``, run by the trainer
+    worker)."""
+    owner: Mapped[str | None] = mapped_column(String(128))
+    spec: Mapped[dict | None] = mapped_column(JSON, default=dict)
+    """What was asked: the route ids, the model spec and its resolved checkpoint."""
+    error: Mapped[str | None] = mapped_column(Text)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))

@@ -13,6 +13,8 @@ the live loop.
   rounds' logic, which lives with the server; the worker gets it as an import path
   (``module:function``, called as ``job(url, round_id, stop)``), so this module stays below
   ``server`` in the import order.
+* **Evaluations** queued by ``POST /api/evaluations`` are claimed the same way, after the
+  rounds, and run by ``server.evaluations:run_queued_evaluation``.
 * **Cancel.** A round whose metrics carry ``cancel_requested`` (``POST
   /api/training/rounds/{id}/cancel``) gets its stop event set; training stops at the next batch.
 """
@@ -32,20 +34,22 @@ from sqlalchemy import Engine, select
 
 from storage.engine import is_sqlite, write_transaction
 from storage.lifecycle import owner_token, recover
-from storage.models import TrainingRound
+from storage.models import Evaluation, TrainingRound
 
 DEFAULT_JOB = "server.rounds:run_queued_round"
+EVALUATION_JOB = "server.evaluations:run_queued_evaluation"
 NICE = 10
 """How much lower the child's OS priority is than the server's."""
 
 
-def claim_next(engine: Engine) -> int | None:
-    """Claim the oldest queued round for this process; its id, or None."""
+def claim_next(engine: Engine, table: type = TrainingRound) -> int | None:
+    """Claim the oldest queued row of ``table`` (rounds, or evaluations) for this process;
+    its id, or None."""
     owner = owner_token()
 
     def claim(s):  # noqa: ANN001, ANN202
-        q = select(TrainingRound).where(TrainingRound.status == "queued")
-        q = q.order_by(TrainingRound.id).limit(1)
+        q = select(table).where(table.status == "queued")
+        q = q.order_by(table.id).limit(1)
         if not is_sqlite(engine):
             q = q.with_for_update(skip_locked=True)
         r = s.scalars(q).first()
@@ -94,6 +98,15 @@ def worker_main(
     while not stop.is_set():
         rid = claim_next(engine)
         if rid is None:
+            eid = claim_next(engine, Evaluation)
+            if eid is not None:
+                try:
+                    _job(EVALUATION_JOB)(url, eid, stop)
+                except Exception:  # noqa: BLE001, S110  (the job records its failure on the row)
+                    pass
+                if once:
+                    return
+                continue
             if once:
                 return
             stop.wait(poll_s)

@@ -143,6 +143,29 @@ def test_training_rounds_queue_and_cancel(client):
     assert client.get("/api/training/rounds/424242").status_code == 404
 
 
+def test_evaluations_queue_and_run_in_the_worker(client):
+    from trainer.worker import worker_main
+
+    for bad in ({"suite": "nowhere"}, {"suite": "tiny-00", "agent": "pilot"},
+                {"suite": "tiny-00", "model": "/no/model"}):  # fmt: skip
+        r = client.post("/api/evaluations", json=bad)
+        assert r.status_code == 422, bad
+    r = client.post("/api/evaluations", json={"suite": "tiny-00,tiny-01", "agent": "weak"})
+    assert r.status_code == 202
+    eid = r.json()["id"]
+    assert client.get(f"/api/evaluations/{eid}").json()["status"] == "queued"
+    # The trainer worker's loop, once, in this process (the app here has trainer=off).
+    import torch
+
+    worker_main(client.app.state.settings.db_url, once=True, threads=torch.get_num_threads())
+    ev = client.get(f"/api/evaluations/{eid}").json()
+    assert ev["status"] == "finished", ev["error"]
+    assert ev["model_version"] == 1 and [r["route"] for r in ev["routes"]] == ["tiny-00", "tiny-01"]
+    assert 0 <= ev["groups"]["tiny"]["ds"] <= 100 and ev["groups"]["tiny"]["p_to_mean"] is not None
+    assert client.get("/api/evaluations").json()["evaluations"][0]["id"] == eid
+    assert client.get("/api/evaluations/99999").status_code == 404
+
+
 def test_models_activate_and_rollback(client):
     m = client.get("/api/models").json()
     assert m["active"] == 1 and m["serving"] == 1 and m["models"][0]["role"] == "pi0"
@@ -195,11 +218,11 @@ def test_token_guards_every_mutating_route(tmp_path):
     app = create_app(settings(tmp_path, api_token="s3cret", model=None))
     mutating = [(m.upper(), path) for path, ops in app.openapi()["paths"].items()
                 for m in ops if m in ("post", "put", "patch", "delete")]  # fmt: skip
-    assert len(mutating) >= 11
+    assert len(mutating) >= 12
     with TestClient(app) as c:
         for method, path in mutating:
             url = (path.replace("{action}", "pause").replace("{round_id}", "1")
-                   .replace("{version_id}", "1"))  # fmt: skip
+                   .replace("{version_id}", "1").replace("{eval_id}", "1"))  # fmt: skip
             r = c.request(method, url, json={})
             assert r.status_code == 401, (method, path, r.status_code)
             r = c.request(method, url, json={}, headers={"Authorization": "Bearer wrong"})
