@@ -118,3 +118,20 @@ def test_env_pg_url_is_the_plain_form():
         assert PG_URL.startswith("postgresql://"), PG_URL
     assert "psycopg2" not in (ROOT / ".ci" / "pg.sh").read_text()
     assert os.path.exists(ROOT / ".ci" / "pg.sh")
+
+
+def test_migrations_build_exactly_the_models(tmp_path):
+    """The schema Alembic builds (every migration, in order) is the one ``storage.models``
+    declares: a model change without its migration fails here."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from storage.engine import make_engine
+    from storage.migrate import upgrade
+    from storage.models import Base
+
+    e = make_engine(f"sqlite:///{tmp_path / 'm.db'}")
+    upgrade(e)
+    with e.connect() as c:
+        ctx = MigrationContext.configure(c, opts={"compare_type": True})
+        assert compare_metadata(ctx, Base.metadata) == []
