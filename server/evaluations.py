@@ -77,8 +77,9 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
         try:
             out = evaluate(spec["routes"], row.agent, seed=row.seed, workers=1, policy=policy)
         except BaseException as e:  # noqa: BLE001  (recorded on the row)
-            status, err = ("aborted" if not isinstance(e, Exception) else "failed"), (
-                f"{type(e).__name__}: {e}"[:2000]
+            status, err = (
+                ("aborted" if not isinstance(e, Exception) else "failed"),
+                (f"{type(e).__name__}: {e}"[:2000]),
             )
             if not isinstance(e, Exception):
                 raise

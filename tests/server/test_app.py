@@ -174,6 +174,46 @@ def test_models_activate_and_rollback(client):
     assert r.status_code == 409  # nothing to roll back to
 
 
+def test_activate_swaps_in_and_rollback_restores_from_memory(client):
+    from storage import registry
+    from storage.engine import write_transaction
+    from trainer.agent import resolve_model
+
+    lv = client.app.state.live
+    ref = resolve_model("pi0")
+    rec1 = registry.get(lv.engine, 1)
+    v2 = write_transaction(lv.engine, lambda s: registry.register_in(
+        s, ref.path, rec1.sha256, rec1.config, role="candidate", parent_id=1))  # fmt: skip
+    assert client.post(f"/api/models/{v2}/activate").json() == {"active": v2}
+    wait_for(lambda: client.get("/api/session").json()["model_version"] == v2)
+    eps = client.get("/api/episodes").json()["episodes"]
+    f = client.get(f"/api/episodes/{eps[0]['id']}", params={"limit": 1000}).json()["frames"]
+    assert {x["model_version_id"] for x in f} <= {1, v2}
+    # Roll back: v1 is still loaded, so it serves again on the next tick after the watcher looks.
+    tick0 = client.get("/api/session").json()["tick"]
+    assert client.post("/api/models/rollback").json() == {"active": 1}
+    wait_for(lambda: client.get("/api/session").json()["model_version"] == 1, 5.0)
+    assert client.get("/api/session").json()["tick"] - tick0 <= 15  # within a second
+    assert client.get("/api/models").json()["active"] == 1
+
+
+def test_capacity_trigger_queues_a_round(tmp_path):
+    with TestClient(create_app(settings(tmp_path, capacity=10, auto_rounds=True,
+                                        model=None))) as c:  # fmt: skip
+        wait_for(lambda: c.get("/api/session").json()["state"] == "running")
+        with c.websocket_connect("/api/control/ws") as ws:
+            ws.send_json({"type": "takeover"})
+            for i in range(30):  # 1.5 s of manual driving: > 10 intervention frames
+                ws.send_json({"type": "input", "throttle": 0.2, "seq": i})
+                time.sleep(0.05)
+            ws.send_json({"type": "release"})
+        wait_for(lambda: c.get("/api/training/rounds").json()["rounds"], 15.0)
+        r = c.get("/api/training/rounds").json()["rounds"][0]
+        assert r["trigger"] == "capacity" and r["status"] == "queued"
+        time.sleep(4.5)  # one open round at a time: no second one while it waits
+        assert len(c.get("/api/training/rounds").json()["rounds"]) == 1
+
+
 def test_put_session_checks_and_switches(client):
     assert client.put("/api/session", json={"route": "nope-99"}).status_code == 422
     assert client.put("/api/session", json={"agent": "expert"}).status_code == 422

@@ -1,0 +1,47 @@
+"""Claiming queued rounds: every round goes to exactly one claimer, also under contention, on
+SQLite and PostgreSQL."""
+
+import threading
+
+import pytest
+
+from server.rounds import queue_round
+from storage.engine import make_engine
+from storage.migrate import upgrade
+from tests.storage.conftest import NO_PG, PG_URL, _fresh_pg
+from trainer.worker import claim_next
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def engine(request, tmp_path):
+    if request.param == "postgresql":
+        if not PG_URL:
+            pytest.skip(NO_PG)
+        url = _fresh_pg()
+    else:
+        url = f"sqlite:///{tmp_path / 'w.db'}"
+    e = make_engine(url)
+    upgrade(e)
+    yield e
+    e.dispose()
+
+
+def test_each_round_is_claimed_once(engine):
+    ids = [queue_round(engine, "request", {"agent": "weak"}) for _ in range(20)]
+    got: list[int] = []
+    lock = threading.Lock()
+
+    def claimer() -> None:
+        while (rid := claim_next(engine)) is not None:
+            with lock:
+                got.append(rid)
+
+    ts = [threading.Thread(target=claimer) for _ in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join(60)
+    assert sorted(got) == ids  # all claimed, none twice
+    assert claim_next(engine) is None
+    with pytest.raises(ValueError, match="trigger"):
+        queue_round(engine, "whim", {})
