@@ -100,10 +100,8 @@ def worker_main(
         if rid is None:
             eid = claim_next(engine, Evaluation)
             if eid is not None:
-                try:
+                with contextlib.suppress(Exception):  # the job records its failure on the row
                     _job(EVALUATION_JOB)(url, eid, stop)
-                except Exception:  # noqa: BLE001, S110  (the job records its failure on the row)
-                    pass
                 if once:
                     return
                 continue
