@@ -21,7 +21,7 @@ from pathlib import Path as FsPath
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request, WebSocket
-from fastapi.responses import FileResponse, PlainTextResponse, Response
+from fastapi.responses import FileResponse, HTMLResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 from sqlalchemy import func, select
 from starlette.background import BackgroundTask
@@ -240,6 +240,14 @@ def health(request: Request) -> dict:
     return live(request).health()
 
 
+@ops.get("/teleop", response_class=HTMLResponse, include_in_schema=False)
+def teleop() -> HTMLResponse:
+    """The hold-to-steer supervisor page (keydown and keyup over the control WebSocket)."""
+    from importlib.resources import files
+
+    return HTMLResponse(files("webui").joinpath("teleop.html").read_text())
+
+
 @ops.get("/metrics", response_class=PlainTextResponse)
 def metrics(request: Request) -> Response:
     from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
@@ -370,7 +378,8 @@ async def control_ws(ws: WebSocket) -> None:
                 tick = s.tick
                 await ws.send_json({"type": "state", "mode": s.mode, "frame": s.frame,
                                     "input_seq": s.input_seq, "speed": s.speed,
-                                    "a_exec": s.a_exec, "alert": s.alert})  # fmt: skip
+                                    "a_exec": s.a_exec, "a_base": s.a_base,
+                                    "a_policy": s.a_policy, "alert": s.alert})  # fmt: skip
 
     pusher = asyncio.create_task(push())
     try:
@@ -496,20 +505,27 @@ def start_round(request: Request, body: RoundIn | None = None) -> dict:
             "trainer": lv.settings.trainer_mode}  # fmt: skip
 
 
+def _latest(request: Request, table: type, out, limit: int) -> list[dict]:  # noqa: ANN001
+    with read_session(live(request).engine) as c:
+        return [out(r) for r in c.scalars(select(table).order_by(table.id.desc()).limit(limit))]
+
+
+def _one(request: Request, table: type, out, row_id: int, what: str) -> dict:  # noqa: ANN001
+    with read_session(live(request).engine) as c:
+        r = c.get(table, row_id)
+        if r is None:
+            raise HTTPException(404, f"no {what} {row_id}")
+        return out(r)
+
+
 @train_r.get("/training/rounds")
 def list_rounds(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> dict:
-    with read_session(live(request).engine) as c:
-        rows = c.scalars(select(TrainingRound).order_by(TrainingRound.id.desc()).limit(limit))
-        return {"rounds": [_round_out(r) for r in rows]}
+    return {"rounds": _latest(request, TrainingRound, _round_out, limit)}
 
 
 @train_r.get("/training/rounds/{round_id}")
 def get_round(request: Request, round_id: Id) -> dict:
-    with read_session(live(request).engine) as c:
-        r = c.get(TrainingRound, round_id)
-        if r is None:
-            raise HTTPException(404, f"no training round {round_id}")
-        return _round_out(r)
+    return _one(request, TrainingRound, _round_out, round_id, "training round")
 
 
 @train_r.post("/training/rounds/{round_id}/cancel", dependencies=Auth)
@@ -559,18 +575,12 @@ def _eval_out(ev: Evaluation) -> dict:
 
 @train_r.get("/evaluations")
 def list_evaluations(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> dict:
-    with read_session(live(request).engine) as c:
-        rows = c.scalars(select(Evaluation).order_by(Evaluation.id.desc()).limit(limit))
-        return {"evaluations": [_eval_out(r) for r in rows]}
+    return {"evaluations": _latest(request, Evaluation, _eval_out, limit)}
 
 
 @train_r.get("/evaluations/{eval_id}")
 def get_evaluation(request: Request, eval_id: Id) -> dict:
-    with read_session(live(request).engine) as c:
-        ev = c.get(Evaluation, eval_id)
-        if ev is None:
-            raise HTTPException(404, f"no evaluation {eval_id}")
-        return _eval_out(ev)
+    return _one(request, Evaluation, _eval_out, eval_id, "evaluation")
 
 
 @train_r.get("/models")

@@ -107,24 +107,12 @@ def transition(phase: Phase, event: str) -> Phase:
 
 
 @dataclass(frozen=True)
-class HumanInput:
-    """The supervisor's full input state (keyboard, wheel, gamepad), normalised."""
-
-    steer: float = 0.0
-    """Steering in [-1, 1] (positive turns right, as ``sim.world.control.Action``)."""
-    throttle: float = 0.0
-    """Throttle pedal in [0, 1]."""
-    brake: float = 0.0
-    """Brake pedal in [0, 1]."""
-
-    def __post_init__(self) -> None:
-        for name, lo in (("steer", -1.0), ("throttle", 0.0), ("brake", 0.0)):
-            v = getattr(self, name)
-            if not (lo <= v <= 1.0):  # also refuses NaN
-                raise ValueError(f"{name} must be in [{lo:g}, 1], got {v!r}")
+class HumanInput(Action):
+    """The supervisor's full input state (keyboard, wheel, gamepad), normalised like an
+    :class:`sim.world.control.Action` (and checked by it: finite, in range)."""
 
     def action(self) -> Action:
-        return Action.clipped(self.steer, self.throttle, self.brake)
+        return Action(self.steer, self.throttle, self.brake)
 
 
 @dataclass(frozen=True)

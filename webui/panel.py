@@ -55,6 +55,13 @@ class Panel:
         self.views = [gui.add_image(blank, label=v, format="jpeg", jpeg_quality=80)
                       for v in ("left", "middle", "right")]  # fmt: skip
         self.hud = gui.add_markdown("")
+        api = getattr(self.lv, "settings", None)
+        if api is not None:
+            # Hold-to-steer lives in its own page (keyup events; the 3D camera keys stay
+            # viser's): an iframe, so key events never reach the viser client.
+            src = f"http://{api.host}:{api.port}/teleop"
+            gui.add_html(f'<iframe src="{src}" style="width:100%;height:260px;border:0" '
+                         'title="teleop"></iframe>')  # fmt: skip
         b_take = gui.add_button("Take over (manual)")
         b_rel = gui.add_button("Release to the policy")
         b_arm = gui.add_button("Re-arm after a deadman stop")

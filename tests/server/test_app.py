@@ -286,3 +286,10 @@ def test_settings_refusals(tmp_path):
         with pytest.raises(ValidationError):
             settings(tmp_path, **kw)
     assert settings(tmp_path, model="none").model is None
+
+
+def test_teleop_page_is_served(client):
+    r = client.get("/teleop")
+    assert r.status_code == 200 and "text/html" in r.headers["content-type"]
+    for needle in ("keydown", "keyup", "/api/control/ws", "heartbeat", "visibilitychange"):
+        assert needle in r.text

@@ -159,6 +159,10 @@ def test_hot_swaps_under_load_version_every_frame(loop_factory, pi0_models):
     a, b = pi0_models
     lp, rec = loop_factory(model=a)
     stop = threading.Event()
+    o0 = lp.stats.overruns
+    time.sleep(4.0)  # the baseline: the same loop, no swaps
+    base_overruns = lp.stats.overruns - o0
+    o1 = lp.stats.overruns
 
     def swapper() -> None:
         for i in range(50):
@@ -169,6 +173,9 @@ def test_hot_swaps_under_load_version_every_frame(loop_factory, pi0_models):
     t = threading.Thread(target=swapper)
     t.start()
     t.join(30)
+    # A swap is a pointer handed over at the top of a tick (the loading and the test inference
+    # happened before, elsewhere): 50 of them add no overruns beyond noise.
+    assert lp.stats.overruns - o1 <= base_overruns + 2
     time.sleep(0.2)
     frames = rec.of(FrameMsg)
     assert lp.stats.swaps >= 40  # some offers are replaced before a tick takes them
