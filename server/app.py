@@ -126,6 +126,8 @@ def _token_ok(settings: Settings, given: str | None) -> bool:
 
 def require_token(request: Request) -> None:
     settings: Settings = request.app.state.settings
+    if not _origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):
+        raise HTTPException(403, "requests from this origin may not control the server")
     h = request.headers.get("authorization", "")
     given = h[7:] if h.lower().startswith("bearer ") else None
     if not _token_ok(settings, given):
@@ -136,7 +138,8 @@ Auth = [Depends(require_token)]
 
 
 class BodyLimit:
-    """ASGI middleware: 413 for a body over ``limit`` bytes (declared or streamed)."""
+    """ASGI middleware: 413 for a body over ``limit`` bytes, declared (Content-Length) or
+    streamed (chunked: read here up to the limit, then replayed to the app)."""
 
     def __init__(self, app, limit: int) -> None:  # noqa: ANN001
         self.app, self.limit = app, limit
@@ -147,25 +150,24 @@ class BodyLimit:
         for k, v in scope.get("headers", []):
             if k == b"content-length" and v.isdigit() and int(v) > self.limit:
                 return await _413(send)
-        seen = 0
-
-        async def counted():  # noqa: ANN202
-            nonlocal seen
+        chunks, seen, more = [], 0, True
+        while more:
             msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge
-            return msg
+            if msg["type"] != "http.request":
+                chunks.append(msg)
+                break
+            seen += len(msg.get("body", b""))
+            if seen > self.limit:
+                return await _413(send)
+            chunks.append(msg)
+            more = msg.get("more_body", False)
+        body = b"".join(m.get("body", b"") for m in chunks if m["type"] == "http.request")
+        replay = [{"type": "http.request", "body": body, "more_body": False}]
 
-        try:
-            await self.app(scope, counted, send)
-        except _TooLarge:
-            await _413(send)
+        async def receive_again():  # noqa: ANN202
+            return replay.pop() if replay else await receive()
 
-
-class _TooLarge(Exception):
-    pass
+        await self.app(scope, receive_again, send)
 
 
 async def _413(send) -> None:  # noqa: ANN001
@@ -175,8 +177,26 @@ async def _413(send) -> None:  # noqa: ANN001
     await send({"type": "http.response.body", "body": body})
 
 
-Id = Annotated[int, Path(ge=0, le=2**62, description="a database id")]
-Offset = Annotated[int, Query(ge=0, le=2**62)]
+def _origin_ok(settings: Settings, origin: str | None, host: str | None) -> bool:
+    """Requests from browsers carry Origin: only the server's own pages (the API's, the
+    dashboard's) and configured CORS origins may act; a page elsewhere in the supervisor's
+    browser may not drive the car. Clients without Origin (curl, scripts) are not browsers."""
+    if origin is None:
+        return True
+    if origin in settings.cors_origins:
+        return True
+    from urllib.parse import urlsplit
+
+    o = urlsplit(origin)
+    if o.hostname is None:
+        return False
+    own_host = (host or "").rsplit(":", 1)[0].strip("[]")
+    local = {"127.0.0.1", "localhost", "::1", settings.host, own_host}
+    return o.hostname in local and o.port in (settings.port, settings.viser_port, None)
+
+
+Id = Annotated[int, Path(ge=0, le=2**31 - 1, description="a database id")]
+Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
 
 # -- helpers ------------------------------------------------------------------------------------
 
@@ -301,10 +321,13 @@ def put_session(request: Request, body: SessionPut) -> dict:
         spec = None if body.model.strip().lower() in ("none", "off", "") else body.model.strip()
         try:
             choice = lv.resolve_model(spec)  # loads and tests here, off the loop thread
-        except (KeyError, StartupError, ValueError) as e:
+        except (KeyError, StartupError, ValueError, OSError) as e:
             raise HTTPException(422, str(e).strip("'\"")) from None
+        lv.mailbox.pin()  # an in-flight registry offer is void from here
         lv.watcher.follow = choice.follow
         lv.loop.commands.request("model", model=choice.model)
+        if choice.follow:
+            lv.watcher.poke()
     if body.route or body.agent or body.playlist:
         lv.loop.commands.request(
             "configure", route=body.route, agent=body.agent, playlist=body.playlist
@@ -361,6 +384,9 @@ async def control_ws(ws: WebSocket) -> None:
     (mode, frame, input_seq applied, speed) each frame and ``{"type": "error", "detail"}``.
     A silent client in manual mode trips the deadman like any other."""
     settings: Settings = ws.app.state.settings
+    if not _origin_ok(settings, ws.headers.get("origin"), ws.headers.get("host")):
+        await ws.close(code=4403, reason="this origin may not control the server")
+        return
     h = ws.headers.get("authorization", "")
     given = h[7:] if h.lower().startswith("bearer ") else ws.query_params.get("token")
     if not _token_ok(settings, given):
@@ -599,6 +625,8 @@ def activate(request: Request, version_id: Id) -> dict:
         rec = registry.promote(lv.engine, version_id, reason="activate")
     except registry.RegistryError as e:
         raise HTTPException(404, str(e).strip("'\"")) from None
+    if not lv.watcher.follow:
+        lv.mailbox.pin()
     lv.watcher.follow = True
     lv.watcher.poke()
     return {"active": rec.id}
@@ -632,8 +660,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.live = lv
         app.state.metrics = LiveMetrics(lv)
         lv.loop.on_tick = app.state.metrics.on_tick
-        lv.start()
         try:
+            lv.start()
             yield
         finally:
             await asyncio.to_thread(lv.stop)

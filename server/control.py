@@ -133,14 +133,17 @@ class Transition:
 class Pending:
     """What the loop takes from :class:`ControlEvents` at the top of a tick."""
 
-    events: list[tuple[str, str | None]] = field(default_factory=list)
-    """Requested events in arrival order, with their detail (a prompt's command text)."""
+    events: list[tuple[str, str | None, float]] = field(default_factory=list)
+    """Requested events in arrival order: (event, detail (a prompt's text), request time on
+    ``time.monotonic()``)."""
     human: HumanInput = field(default_factory=HumanInput)
     """The latest input state."""
     input_seq: int = 0
     """Sequence number of the latest input (a client's own, echoed back once applied)."""
     last_input: float = 0.0
     """``time.monotonic()`` of the latest input or heartbeat."""
+    input_at: float = 0.0
+    """``time.monotonic()`` of the latest input state (not heartbeats)."""
 
 
 class ControlEvents:
@@ -148,25 +151,33 @@ class ControlEvents:
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._events: deque[tuple[str, str | None]] = deque(maxlen=64)
+        self._events: deque[tuple[str, str | None, float]] = deque(maxlen=64)
         self._human = HumanInput()
         self._seq = 0
         self._last_input = time.monotonic()
+        self._input_at = 0.0
 
     def request(self, event: str, detail: str | None = None) -> None:
         if event not in EVENTS:
             raise ValueError(f"unknown control event {event!r}")
         with self._lock:
-            self._events.append((event, detail))
-            if event in ("takeover", "rearm"):
-                # Taking over counts as input: the deadman clock starts now.
-                self._last_input = time.monotonic()
+            self._events.append((event, detail, time.monotonic()))
+
+    def neutral(self, before: float) -> None:
+        """From the loop, when control changes hands (a takeover or re-arm requested at
+        ``before``, a deadman stop): forget an input state older than that, so a stale key (a
+        release lost in a network stall, an action sent long before) is never applied; clients
+        resend their full state on a mode change. The deadman clock restarts now."""
+        with self._lock:
+            if self._input_at < before:
+                self._human = HumanInput()
+            self._last_input = time.monotonic()
 
     def set_input(self, human: HumanInput, seq: int | None = None) -> None:
         with self._lock:
             self._human = human
             self._seq = seq if seq is not None else self._seq + 1
-            self._last_input = time.monotonic()
+            self._last_input = self._input_at = time.monotonic()
 
     def heartbeat(self) -> None:
         with self._lock:
@@ -176,7 +187,7 @@ class ControlEvents:
         with self._lock:
             ev = list(self._events)
             self._events.clear()
-            return Pending(ev, self._human, self._seq, self._last_input)
+            return Pending(ev, self._human, self._seq, self._last_input, self._input_at)
 
 
 def parse_prompt(text: str) -> str:
@@ -207,9 +218,11 @@ class LiveSupervisor:
         self.alert = False
         self.ctrl: CommandController | None = None
 
-    def reset(self, route: BuiltRoute) -> None:
+    def reset(self, route: BuiltRoute, ctrl: CommandController | None = None) -> None:
+        """A new episode; ``ctrl`` is a controller built for ``route`` already (building one
+        indexes every lane: the live loop has it built off its thread)."""
         self.route = route
-        self.ctrl = CommandController(route)
+        self.ctrl = ctrl if ctrl is not None else CommandController(route)
         self.phase = Phase.AUTONOMOUS
         self.prompt_text, self._pending_command, self.prompt_done = None, None, False
         self.alert = False
@@ -237,7 +250,8 @@ class LiveSupervisor:
             self.prompt_status = (
                 f"{st.status}: {st.message}" if st and st.message else (st.status if st else None)
             )
-            held = obs.time - (self._prompt_since or obs.time) >= PROMPT_MIN_S
+            since = self._prompt_since if self._prompt_since is not None else obs.time
+            held = obs.time - since >= PROMPT_MIN_S
             self.prompt_done = st is not None and (
                 st.status == "impossible" or (st.status == "done" and held)
             )

@@ -41,7 +41,7 @@ def queue_evaluation(
     if model is not None:
         try:
             ref = resolve_model(model, url)
-        except KeyError as e:
+        except (KeyError, OSError) as e:
             raise EvaluationError(str(e).strip("'\"")) from None
     spec = {"routes": ids, "model": model,
             "checkpoint": None if ref is None else {"path": ref.path, "sha256": ref.sha256,
@@ -63,18 +63,18 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
 
     engine = open_database(url)
     try:
-        with engine.connect() as c:
-            row = c.execute(
-                select(Evaluation.agent, Evaluation.seed, Evaluation.spec).where(
-                    Evaluation.id == eval_id
-                )
-            ).one()
-        spec = row.spec or {}
-        ck = spec.get("checkpoint")
-        policy = None if not ck else ("mobc", {"path": ck["path"], "sha256": ck["sha256"],
-                                               "version": ck["version"]})  # fmt: skip
         status, err, out = "finished", None, None
         try:
+            with engine.connect() as c:
+                row = c.execute(
+                    select(Evaluation.agent, Evaluation.seed, Evaluation.spec).where(
+                        Evaluation.id == eval_id
+                    )
+                ).one()
+            spec = row.spec or {}
+            ck = spec.get("checkpoint")
+            policy = None if not ck else ("mobc", {"path": ck["path"], "sha256": ck["sha256"],
+                                                   "version": ck["version"]})  # fmt: skip
             out = evaluate(spec["routes"], row.agent, seed=row.seed, workers=1, policy=policy)
         except BaseException as e:  # noqa: BLE001  (recorded on the row)
             status, err = (

@@ -71,11 +71,25 @@ class ModelMailbox:
         self._lock = threading.Lock()
         self._slot: LoadedModel | None = None
         self._none = False
+        self.epoch = 0
+        """Bumped by :meth:`pin`: an offer made for an older epoch is dropped."""
 
-    def offer(self, model: LoadedModel | None) -> None:
-        """``None`` asks the loop to drive with the base agent alone."""
+    def offer(self, model: LoadedModel | None, epoch: int | None = None) -> bool:
+        """``None`` asks the loop to drive with the base agent alone. An offer for an older
+        ``epoch`` (the watcher started loading before a session pinned a model) is dropped."""
         with self._lock:
+            if epoch is not None and epoch != self.epoch:
+                return False
             self._slot, self._none = model, model is None
+            return True
+
+    def pin(self) -> int:
+        """A new epoch (a model chosen by hand, or following the registry again): pending
+        and in-flight offers of the old one are void."""
+        with self._lock:
+            self.epoch += 1
+            self._slot, self._none = None, False
+            return self.epoch
 
     def take(self) -> tuple[bool, LoadedModel | None]:
         """(whether there was an offer, the model)."""
@@ -137,6 +151,7 @@ class ModelWatcher:
         """One look at the registry; offers the active model if the loop serves another."""
         if not self.follow:
             return
+        epoch = self.mailbox.epoch
         rec = registry.active(self.engine)
         if rec is None or rec.id == self.served() or rec.id in self.refused:
             return
@@ -146,8 +161,8 @@ class ModelWatcher:
             self.refused[rec.id] = str(e)
             self.last_error = str(e)
             return
-        self.mailbox.offer(m)
-        self.swaps_offered += 1
+        if self.follow and self.mailbox.offer(m, epoch):
+            self.swaps_offered += 1
 
     def _run(self) -> None:
         while not self._stop.is_set():

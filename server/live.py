@@ -5,6 +5,7 @@ services (they only *request*: the loop thread consumes)."""
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 from dataclasses import dataclass
@@ -167,12 +168,19 @@ class LiveServer:
 
     def _trigger_loop(self) -> None:
         """Capacity and bottleneck triggers, off the loop thread: one look every 2 s."""
+        busy = False
         while not self._tick_stop.wait(2.0):
             if not self.settings.auto_rounds:
                 continue
             try:
                 if self.open_rounds():
+                    busy = True
                     continue
+                if busy:
+                    # A round just ended: the next window is the new reference (as after a
+                    # promotion in `hilobc rounds`), so one bad stretch fires one round.
+                    self.trigger.rebase()
+                    busy = False
                 fired = self.trigger.fired(self.new_intervention_frames())
                 if fired in ("capacity", "bottleneck"):
                     self.last_auto_round = self.request_round(fired)
@@ -196,14 +204,15 @@ class LiveServer:
             self.ui.start()
 
     def stop(self) -> None:
+        """Stop everything that started (also after a failed start), the loop before the
+        recorder so the last frames and the episode's close reach the database."""
         self._tick_stop.set()
-        if self.ui is not None:
-            self.ui.stop()
-        self.loop.stop()
-        self.recorder.stop()
-        self.watcher.stop()
-        if self.worker is not None:
-            self.worker.stop()
+        parts = [self.ui, self.loop, self.recorder, self.watcher, self.worker]
+        for part in parts:
+            if part is None:
+                continue
+            with contextlib.suppress(RuntimeError):  # a thread that never started
+                part.stop()
         self.engine.dispose()
 
     def health(self) -> dict:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import queue
 import threading
+import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -94,15 +95,26 @@ class LiveRecorder:
     def _flush_events(self) -> None:
         if not self._events:
             return
-        rows, self._events = self._events, []
+        rows = list(self._events)
         write_transaction(self.engine, lambda s: s.execute(insert(SupervisionEvent), rows))
+        del self._events[: len(rows)]  # only once committed: a failed write keeps them
 
     def _handle(self, msg: object) -> None:
         if isinstance(msg, Begin):
             if self._rec is not None:  # the loop always closes first; be safe anyway
                 self._close(Abort("superseded"))
-            self._rec = EpisodeRecorder(self.engine)
-            self.episode_id = self._rec.begin(**msg.episode)
+            rec = EpisodeRecorder(self.engine)
+            delay = 0.1
+            while True:  # no episode row, no frames: wait for the database, keep the queue
+                try:
+                    self.episode_id = rec.begin(**msg.episode)
+                    break
+                except Exception as e:  # noqa: BLE001
+                    self.errors += 1
+                    self.last_error = f"cannot start the episode row: {type(e).__name__}: {e}"
+                    time.sleep(delay)
+                    delay = min(delay * 2, 5.0)
+            self._rec = rec
         elif isinstance(msg, FrameMsg):
             if self._rec is None or self.episode_id is None:
                 return

@@ -33,6 +33,7 @@ from server.control import (
     DEADMAN_S,
     HUMAN_PHASES,
     ControlEvents,
+    HumanInput,
     IllegalTransition,
     LiveSupervisor,
     Phase,
@@ -43,6 +44,7 @@ from server.control import (
 from server.hotswap import LoadedModel, ModelMailbox
 from server.live_recorder import Abort, Begin, EventMsg, Finish, FrameMsg
 from sim.agents.base import make_agent
+from sim.agents.controller import CommandController
 from sim.hil.episode import EpisodeSession, FrameRecord
 from sim.world.core import Observation, observe
 
@@ -252,9 +254,13 @@ class SupervisionLoop:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="supervision-loop", daemon=True)
         self._builder: threading.Thread | None = None
-        self._built: EpisodeSession | None = None
+        self._built: tuple | None = None
+        self._build_gen = 0
         self._built_lock = threading.Lock()
         self.build_error: str | None = None
+        self.tick_error: str | None = None
+        """The last exception a tick raised (the episode was aborted; /health shows it)."""
+        self._tick_errors = 0
         self.latest = LatestSlot(self._blank("loading"))
         self._last_obs: Observation | None = None
         self._t_rate = (time.monotonic(), 0)
@@ -273,7 +279,7 @@ class SupervisionLoop:
         """Stop ticking, then close the open episode as aborted (its frames are kept)."""
         self._stop.set()
         self._thread.join(timeout)
-        if self.session is not None:
+        if self.session is not None and not self._thread.is_alive():
             self._close_episode(aborted="server stopped")
 
     @property
@@ -308,14 +314,19 @@ class SupervisionLoop:
         """Build the next episode's session on a helper thread (the first camera frame of a
         world sets up its renderer: far longer than a tick)."""
         route, agent, seed = self.playlist[self._route_i], self.agent, self.cfg.seed
+        with self._built_lock:
+            self._build_gen += 1
+            gen, self._built = self._build_gen, None  # an older build is never driven
 
         def build() -> None:
             try:
                 s = EpisodeSession(route, make_agent(agent, seed=seed), supervisor=None,
                                    seed=seed, cameras=True, max_steps=self.cfg.max_steps)  # fmt: skip
                 observe(s.world, cameras=True)  # warm the renderer up, off the loop thread
+                ctrl = CommandController(s.route)  # indexes every lane: not on the tick
                 with self._built_lock:
-                    self._built = s
+                    if gen == self._build_gen:
+                        self._built = (s, ctrl, agent)
                 self.build_error = None
             except Exception as e:  # noqa: BLE001  (reported in /health; the loop keeps ticking)
                 self.build_error = f"{type(e).__name__}: {e}"
@@ -325,12 +336,13 @@ class SupervisionLoop:
 
     def _take_built(self) -> bool:
         with self._built_lock:
-            s, self._built = self._built, None
-        if s is None:
+            built, self._built = self._built, None
+        if built is None:
             return False
+        s, ctrl, agent = built
         # The supervisor and the policy join on the loop thread: they are the loop's.
         s.supervisor = self.sup
-        self.sup.reset(s.route)
+        self.sup.reset(s.route, ctrl)
         s._need_priv = s.agent.privileged  # the live supervisor is a person: no look-ahead
         s.policy = self.model.policy if self.model is not None else None
         if s.policy is not None:
@@ -339,7 +351,7 @@ class SupervisionLoop:
         self._episode += 1
         self._deadman_since = None
         self.recorder.put(Begin({
-            "route": s.route.id, "agent": self.agent, "supervisor": self.cfg.supervisor,
+            "route": s.route.id, "agent": agent, "supervisor": self.cfg.supervisor,
             "mode": "live", "seed": self.cfg.seed, "model_version_id": self.served_version(),
         }))  # fmt: skip
         return True
@@ -360,10 +372,11 @@ class SupervisionLoop:
             self.on_episode(out)
 
     def _restart(self, reason: str, next_route: bool = False) -> None:
+        # The reset is stored with the episode it ends (an open intervention gets its close).
+        self._move("reset", reason, self._frame())
         self._close_episode(aborted=None if next_route else reason)
         if next_route:
             self._route_i = (self._route_i + 1) % len(self.playlist)
-        self._move("reset", None, self._frame())
         self._request_build()
 
     # -- the tick -----------------------------------------------------------------------------
@@ -380,7 +393,7 @@ class SupervisionLoop:
             self.stats.illegal_requests += 1
             return False
         self.sup.phase = dst
-        if self.session is not None and (dst != src or event in ("prompt", "reset")):
+        if self.session is not None and (dst != src or event == "prompt"):
             t = self.session.world.time
             self.recorder.put(EventMsg(Transition(frame, t, event, src, dst, detail)))
         return True
@@ -418,7 +431,8 @@ class SupervisionLoop:
     def _apply_controls(self) -> None:
         pend = self.controls.consume()
         frame = self._frame()
-        for event, detail in pend.events:
+        handed_at = None
+        for event, detail, t_req in pend.events:
             if event == "prompt":
                 try:
                     cmd = parse_prompt(detail or "")
@@ -427,16 +441,23 @@ class SupervisionLoop:
                     continue
                 if self._move("prompt", detail, frame):
                     self.sup.start_prompt(detail or "", cmd)
-            else:
-                self._move(event, detail, frame)
-        self.sup.human = pend.human
+            elif self._move(event, detail, frame) and event in ("takeover", "rearm"):
+                handed_at = t_req
         self._input_seq = pend.input_seq
+        if handed_at is not None:
+            # Control changed hands: an input state older than the request is stale, and the
+            # deadman clock starts now (a takeover queued while a world loads is not silence).
+            self.controls.neutral(before=handed_at)
+            self.sup.human = pend.human if pend.input_at >= handed_at else HumanInput()
+            return
+        self.sup.human = pend.human
         if self.sup.phase == Phase.MANUAL:
             silent = time.monotonic() - pend.last_input
             # Trip on the frame that would run past the window: the brake lands within it.
             if silent + self.period > self.cfg.deadman_s:
                 self._move("deadman", f"no input for {silent * 1e3:.0f} ms", frame)
                 self.stats.deadman_stops += 1
+                self.controls.neutral(before=time.monotonic())
 
     def _run(self) -> None:
         nxt = time.monotonic()
@@ -445,11 +466,22 @@ class SupervisionLoop:
             t0 = time.monotonic()
             try:
                 self._tick()
+                self._tick_errors = 0
             except Exception as e:  # noqa: BLE001
                 # A tick that raises (a policy's NaN, a world bug) ends the episode, not the
-                # server: it is recorded as aborted and the next one is built.
-                self.build_error = f"tick: {type(e).__name__}: {e}"
-                self._restart(f"error: {type(e).__name__}"[:32])
+                # server: it is recorded as aborted and the next one is built. A model that
+                # keeps failing is dropped (the base agent drives on).
+                self.tick_error = f"{type(e).__name__}: {e}"
+                self._tick_errors += 1
+                try:
+                    if self._tick_errors >= 3 and self.model is not None:
+                        self.tick_error += " (3 in a row: the model was dropped)"
+                        self._swap(None)
+                    self._restart(f"error: {type(e).__name__}"[:32])
+                except Exception as e2:  # noqa: BLE001  (the loop itself must survive)
+                    self.tick_error += f"; recovering failed too: {type(e2).__name__}: {e2}"
+                    self.session = None
+                    self._request_build()
             dt = time.monotonic() - t0
             st = self.stats
             st.ticks += 1
@@ -477,7 +509,8 @@ class SupervisionLoop:
             self.latest.set(self._blank("loading"))
             return
         if self.paused:
-            self.controls.consume()  # a paused world takes no driving input
+            # Requests wait for the resume (they were answered "requested"); a supervisor who
+            # went quiet meanwhile meets the deadman on the first frame after it.
             self.latest.set(self._snap(None, "paused"))
             return
         self._apply_controls()

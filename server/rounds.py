@@ -394,6 +394,7 @@ def conclude_round(
     val_ids: list[str],
     k: int,
     why: str,
+    stop: threading.Event | None = None,
 ) -> dict:
     """Steps 3-4 of a round whose candidate ``out`` (:func:`server.training.run_training`) is
     trained: validate it against pi_opt ``opt`` on ``val_ids`` (same routes, same traffic),
@@ -405,6 +406,12 @@ def conclude_round(
     cand = registry.get(engine, cand_id)
     cand_val = validate(cfg, cand, val_ids, f"validate candidate (v{cand_id})")
     registry.update_metrics(engine, cand_id, {_val_key(cfg): cand_val})
+    if stop is not None and stop.is_set():
+        # Cancelled (or stopped) while validating: nothing is promoted.
+        from trainer.train import RoundStopped
+
+        registry.set_status(engine, cand_id, "rejected")
+        raise RoundStopped("stopped before promotion")
     promoted = cand_val["ds"] >= opt_val["ds"] + cfg.margin
     if promoted:
         registry.promote(engine, cand_id, reason=f"round {rid}")
@@ -575,7 +582,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
         )  # fmt: skip
         round_progress(engine, round_id, {"phase": "validating"})
         summary = conclude_round(
-            engine, cfg, out, opt, route_sets(cfg.scale)["validate"], round_id, row.trigger
+            engine, cfg, out, opt, route_sets(cfg.scale)["validate"], round_id, row.trigger, stop
         )
         from server.training import end_round
 

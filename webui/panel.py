@@ -59,7 +59,11 @@ class Panel:
         if api is not None:
             # Hold-to-steer lives in its own page (keyup events; the 3D camera keys stay
             # viser's): an iframe, so key events never reach the viser client.
-            src = f"http://{api.host}:{api.port}/teleop"
+            # The browser reaches the API where it reaches the dashboard; a token (if any) goes
+            # along: whoever can open this dashboard on its loopback can supervise.
+            host = "127.0.0.1" if api.host in ("0.0.0.0", "::", "") else api.host
+            tok = api.api_token.get_secret_value() if api.api_token else None
+            src = f"http://{host}:{api.port}/teleop" + (f"?token={tok}" if tok else "")
             gui.add_html(f'<iframe src="{src}" style="width:100%;height:260px;border:0" '
                          'title="teleop"></iframe>')  # fmt: skip
         b_take = gui.add_button("Take over (manual)")

@@ -253,6 +253,27 @@ def test_body_limit(client):
     big = {"text": "x" * 100_000}
     assert client.post("/api/control/prompt", json=big).status_code == 413
 
+    def chunks():  # no Content-Length: the limit holds for a streamed body too
+        for _ in range(100):
+            yield b"x" * 1000
+
+    r = client.post("/api/control/prompt", content=chunks(),
+                    headers={"content-type": "application/json"})  # fmt: skip
+    assert r.status_code == 413
+
+
+def test_other_origins_cannot_control(client):
+    evil = {"Origin": "http://evil.example"}
+    assert client.post("/api/session/pause", headers=evil).status_code == 403
+    with (
+        pytest.raises(WebSocketDisconnect) as e,
+        client.websocket_connect("/api/control/ws", headers=evil) as ws,
+    ):
+        ws.receive_json()
+    assert e.value.code == 4403
+    own = {"Origin": "http://127.0.0.1:8000"}
+    assert client.post("/api/session/resume", headers=own).status_code == 200
+
 
 def test_token_guards_every_mutating_route(tmp_path):
     app = create_app(settings(tmp_path, api_token="s3cret", model=None))

@@ -79,7 +79,7 @@ def test_controls_many_requesters_one_consumer():
     for t in ts:
         t.join()
     got = ev.consume()
-    assert got.events == [("takeover", None)]
+    assert [e[:2] for e in got.events] == [("takeover", None)]
     assert got.human.throttle == 0.5
     assert ev.consume().events == []  # consumed once
     with pytest.raises(ValueError):

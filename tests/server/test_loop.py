@@ -94,9 +94,13 @@ def test_deadman_brakes_within_500ms_and_holds_until_rearm(loop_factory):
     events = [m.transition.event for m in rec.of(EventMsg)]
     assert events[:2] == ["takeover", "deadman"] and "release" not in events
     assert lp.stats.deadman_stops == 1
+    # Re-arming never applies the input state from before the stop (here: full throttle sent
+    # during the stop): control resumes neutral until the supervisor sends a new state.
     lp.controls.request("rearm")
-    lp.controls.set_input(HumanInput(throttle=0.2))
     wait_for(lambda: lp.latest.get().mode == "manual")
+    assert lp.latest.get().a_human == (0.0, 0.0, 0.0)
+    lp.controls.set_input(HumanInput(throttle=0.2))
+    wait_for(lambda: lp.latest.get().a_human == (0.0, 0.2, 0.0))
     lp.controls.request("release")
     wait_for(lambda: lp.latest.get().mode == "autonomous")
     events = [m.transition.event for m in rec.of(EventMsg)]

@@ -1,0 +1,70 @@
+"""The hold-to-steer page in a real browser (Playwright on Debian's chromium) against a real
+`hilobc serve`: keys held steer and drive the car, release recentres, blur releases."""
+
+import shutil
+import time
+
+import httpx
+import pytest
+
+from tests.e2e.test_serve import serve, wait_for
+
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)"),
+]
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    db = tmp_path_factory.mktemp("teleop") / "live.db"
+    p, url = serve(db, "--trainer", "off", "--model", "none")
+    yield url
+    p.terminate()
+    p.wait(60)
+
+
+@pytest.fixture
+def page(server):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        pg = browser.new_page()
+        pg.goto(f"{server}/teleop")
+        pg.wait_for_function("document.getElementById('mode').textContent !== 'connecting...'")
+        yield pg
+        browser.close()
+
+
+def session(url: str) -> dict:
+    return httpx.get(f"{url}/api/session", timeout=5).json()
+
+
+def test_hold_to_steer(server, page):
+    page.click("#pad")
+    page.keyboard.press("t")
+    wait_for(lambda: session(server)["mode"] == "manual", 5)
+    page.keyboard.down("w")
+    wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[1] > 0.5, 3)
+    page.keyboard.down("d")
+    wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[0] >= 0.59, 3)  # full right
+    page.keyboard.up("d")
+    t0 = time.monotonic()
+    wait_for(lambda: (session(server)["a_human"] or [1, 0, 0])[0] == 0.0, 3)
+    assert time.monotonic() - t0 < 0.3 + 0.25  # recentred within 300 ms (+ poll and a tick)
+    assert session(server)["a_human"][1] > 0.5  # still holding W
+    page.keyboard.up("w")
+    wait_for(lambda: session(server)["a_human"][1] == 0.0, 3)
+    page.keyboard.down("Space")
+    wait_for(lambda: session(server)["a_human"][2] == 1.0, 3)
+    # Focus leaves the page: every key is released at once.
+    page.evaluate("window.dispatchEvent(new Event('blur'))")
+    wait_for(lambda: session(server)["a_human"] == [0.0, 0.0, 0.0], 3)
+    page.keyboard.up("Space")
+    page.keyboard.press("r")
+    wait_for(lambda: session(server)["mode"] == "autonomous", 5)
