@@ -6,6 +6,7 @@ services (they only *request*: the loop thread consumes)."""
 from __future__ import annotations
 
 import contextlib
+import gc
 import threading
 import time
 from dataclasses import dataclass
@@ -191,6 +192,10 @@ class LiveServer:
     # -- lifecycle ------------------------------------------------------------------------------
 
     def start(self) -> None:
+        # Everything built so far (torch, the model, the road network) lives as long as the
+        # server: keep it out of the cyclic collector's full passes, which otherwise walk it
+        # all and can stall the loop thread for tens of milliseconds.
+        gc.freeze()
         self.recorder.start()
         self.loop.start()
         self.watcher.start()

@@ -123,10 +123,22 @@ def _set_parent_death_signal() -> None:
             ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
 
 
+_SIGNALLED = False
+"""Set by a worker's SIGTERM handler. A handler must take no lock: a second signal arriving
+while the first handler is inside ``Event.set`` re-entered it and deadlocked the worker on the
+Event's own lock (seen: a worker outliving its killed parent). The watchdog thread turns this
+flag into the stop Event."""
+
+
+def _on_sigterm(*_: object) -> None:
+    global _SIGNALLED
+    _SIGNALLED = True
+
+
 def _watchdog(shared_stop: Any, parent: int) -> None:
     while True:
         orphaned = os.getppid() != parent
-        if orphaned or shared_stop.is_set():
+        if orphaned or _SIGNALLED or shared_stop.is_set():
             _STOP.set()
         if orphaned:
             deadline = time.monotonic() + ORPHAN_GRACE
@@ -141,7 +153,7 @@ def _init_worker(
 ) -> None:
     _COUNTERS.update(counters)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, lambda *_: _STOP.set())
+    signal.signal(signal.SIGTERM, _on_sigterm)
     _set_parent_death_signal()
     if os.getppid() != parent:  # the parent died before the signal was armed
         os._exit(0)
@@ -150,7 +162,7 @@ def _init_worker(
 
 
 def _call(fn: Callable[[Any], Any], job: Any) -> Any:
-    if _STOP.is_set():
+    if _STOP.is_set() or _SIGNALLED:
         return None  # stopping: start no new work
     _BUSY.set()
     try:

@@ -137,12 +137,15 @@ def _child(url: str, job: str, threads: int, nice: int, poll_s: float, parent: i
     parent's next use of it), ignores the terminal's Ctrl-C (the parent stops it cleanly), and
     stops by itself when the parent is gone."""
     ev = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: ev.set())
+    got = [False]
+    # A signal handler takes no lock (a second signal inside Event.set would deadlock on the
+    # Event's own lock): it sets a flag, and this thread turns it into the stop event.
+    signal.signal(signal.SIGTERM, lambda *_: got.__setitem__(0, True))
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def orphaned() -> None:
-        while not ev.wait(1.0):
-            if os.getppid() != parent:
+        while not ev.wait(0.2):
+            if got[0] or os.getppid() != parent:
                 ev.set()
 
     threading.Thread(target=orphaned, daemon=True).start()

@@ -48,6 +48,18 @@ def serve(db: Path, *args: str, env: dict | None = None) -> tuple[subprocess.Pop
         time.sleep(0.3)
 
 
+def stop(p: subprocess.Popen, timeout: float = 60.0) -> None:
+    """SIGINT (a clean stop), and SIGKILL if it does not end: never leave a server behind."""
+    if p.poll() is None:
+        p.send_signal(signal.SIGINT)
+    try:
+        p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait(10)
+        raise
+
+
 def wait_for(cond, timeout: float = 60.0) -> None:
     t0 = time.monotonic()
     while not cond():
@@ -115,8 +127,7 @@ def test_sigkill_mid_episode_loses_no_committed_frame(tmp_path):
         ev = q(db, "select event, frame from supervision_events where episode_id = 1")
         assert [e for e, _ in ev] == ["takeover", "deadman"] and ev[1][1] > ev[0][1]
     finally:
-        p.send_signal(signal.SIGINT)
-        p.wait(60)
+        stop(p)
     assert q(db, "select status, failure from episodes where id = 2") == [
         ("aborted", "server stopped")
     ]
@@ -163,5 +174,4 @@ def test_trainer_rounds_in_the_live_server(tmp_path):
                 lambda: httpx.get(f"{url}/api/session").json()["model_version"] == s["candidate"]
             )
     finally:
-        p.send_signal(signal.SIGINT)
-        p.wait(60)
+        stop(p)

@@ -7,7 +7,7 @@ import time
 import httpx
 import pytest
 
-from tests.e2e.test_serve import serve, wait_for
+from tests.e2e.test_serve import serve, stop, wait_for
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -24,8 +24,7 @@ def server(tmp_path_factory):
     db = tmp_path_factory.mktemp("teleop") / "live.db"
     p, url = serve(db, "--trainer", "off", "--model", "none")
     yield url
-    p.terminate()
-    p.wait(60)
+    stop(p)
 
 
 @pytest.fixture
