@@ -180,6 +180,8 @@ def main() -> None:
                 "rest_latency_p50_ms": pct(lat.done["rest"], 50),
                 "rest_latency_p95_ms": pct(lat.done["rest"], 95),
                 "rest_samples": len(lat.done["rest"]),
+                "overrun_log": [o for o in after.get("overrun_log", [])
+                                if o["tick"] > before["ticks"]],
             }  # fmt: skip
             print(f"{name}: {phases[name]}", file=sys.stderr)
 

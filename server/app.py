@@ -291,7 +291,7 @@ def session_stats(
             "rate_hz": st.rate_hz, "tick": st.percentiles(last), "swaps": st.swaps,
             "deadman_stops": st.deadman_stops, "illegal_requests": st.illegal_requests,
             "intervention_frames": st.intervention_frames,
-            "recorder_depth": live(request).recorder.depth}  # fmt: skip
+            "recorder_depth": live(request).recorder.depth, "overrun_log": list(st.slow)}  # fmt: skip
 
 
 @session_r.post("/{action}", dependencies=Auth)

@@ -203,6 +203,8 @@ class LoopStats:
     """Durations of the recent ticks [s]."""
     rate_hz: float = 0.0
     """Achieved tick rate over the last second."""
+    slow: deque = field(default_factory=lambda: deque(maxlen=50))
+    """The recent overruns: {tick, frame, ms, state, mode} (to find what made them slow)."""
 
     def percentiles(self, last: int | None = None) -> dict:
         """p50 / p99 / max tick duration [ms] over the recent ticks (the ``last`` ones)."""
@@ -492,6 +494,9 @@ class SupervisionLoop:
             now = time.monotonic()
             if now > nxt:
                 st.overruns += 1
+                snap = self.latest.get()
+                st.slow.append({"tick": st.ticks, "frame": snap.frame, "ms": round(dt * 1e3, 1),
+                                "state": snap.state, "mode": snap.mode})  # fmt: skip
                 nxt = now  # restart the schedule from now: never burst to catch up
             else:
                 self._stop.wait(nxt - now)
