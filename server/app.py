@@ -27,7 +27,7 @@ from sqlalchemy import func, select
 from starlette.background import BackgroundTask
 from starlette.websockets import WebSocketDisconnect
 
-from server.control import TRANSITIONS, UNDERSTOOD, ControlEvents, HumanInput, Phase, allowed
+from server.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
 from server.settings import Settings
 from storage import registry
 from storage.engine import read_session
@@ -214,13 +214,11 @@ def session_out(lv) -> SessionOut:  # noqa: ANN001
 
 
 def _control(lv, event: str, detail: str | None = None) -> dict:  # noqa: ANN001
-    phase = Phase(lv.loop.latest.get().mode)
-    if not allowed(phase, event):
-        legal = sorted({e for (p, e) in TRANSITIONS if p == phase and e != "reset"})
-        raise HTTPException(409, f"cannot {event} while {phase.value}; allowed now: "
-                                 f"{', '.join(legal) or 'nothing'}")  # fmt: skip
-    lv.controls.request(event, detail)
-    return {"requested": event, "mode": phase.value}
+    try:
+        mode = lv.control(event, detail)
+    except IllegalTransition as e:
+        raise HTTPException(409, str(e)) from None
+    return {"requested": event, "mode": mode}
 
 
 def _round_out(r: TrainingRound) -> dict:
@@ -365,15 +363,16 @@ def action(request: Request, body: ActionIn) -> dict:
 
 @control_r.post("/prompt", dependencies=Auth)
 def prompt(request: Request, body: PromptIn) -> dict:
-    from server.control import UnknownCommand, parse_prompt
+    from server.control import UnknownCommand
 
+    lv = live(request)
     try:
-        cmd = parse_prompt(body.text)
+        cmd = lv.prompt(body.text)
     except UnknownCommand as e:
         raise HTTPException(422, {"error": str(e), "understood": list(UNDERSTOOD)}) from None
-    out = _control(live(request), "prompt", body.text)
-    out["command"] = cmd
-    return out
+    except IllegalTransition as e:
+        raise HTTPException(409, str(e)) from None
+    return {"requested": "prompt", "mode": lv.loop.latest.get().mode, "command": cmd}
 
 
 @control_r.websocket("/ws")

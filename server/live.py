@@ -132,6 +132,27 @@ class LiveServer:
         except SwapRefused as e:
             raise StartupError(str(e)) from None
 
+    # -- supervision requests (REST, WebSocket and the dashboard share these) ----------------
+
+    def control(self, event: str, detail: str | None = None) -> str:
+        """Request a phase change; :class:`server.control.IllegalTransition` (naming what is
+        allowed now) when the current phase does not allow it. Returns the current mode."""
+        from server.control import Phase, transition
+
+        phase = Phase(self.loop.latest.get().mode)
+        transition(phase, event)  # raises IllegalTransition
+        self.controls.request(event, detail)
+        return phase.value
+
+    def prompt(self, text: str) -> str:
+        """Parse a prompt (:class:`server.control.UnknownCommand` lists what is understood)
+        and request it; the controller command."""
+        from server.control import parse_prompt
+
+        cmd = parse_prompt(text)
+        self.control("prompt", text)
+        return cmd
+
     # -- rounds ---------------------------------------------------------------------------------
 
     def _max_frame_id(self) -> int:

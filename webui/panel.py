@@ -1,10 +1,14 @@
-"""The viser dashboard, minimal for now (the dashboard issue builds on it): the three live camera
-views, the mode and the HUD numbers, and buttons to take over, release and re-arm.
+"""The viser dashboard (the dashboard issue builds the rest on it): the three live camera views,
+a HUD (mode, speed, instruction, DS / RC / IS, T against its threshold with its three terms,
+P_to, the model, the tick rate, the frame age), live charts, the hold-to-steer teleop page,
+prompt commands, and a training panel (intervention buffer against capacity, start a round,
+model activation and roll back).
 
 It never steps the world: it gets the live server (``server.live.LiveServer``) and reads the
 latest snapshot from a publisher thread (latest wins: viser replaces a stale image in its send
-buffer with the newer one, so a slow browser gets the newest frame, not a backlog). Button
-callbacks run on viser's thread pool and only *request* (``ControlEvents``).
+buffer with the newer one, so a slow browser gets the newest frame, not a backlog). Callbacks
+run on viser's thread pool and only *request*, through the same services the REST routes call
+(``LiveServer.control``, ``.prompt``, ``.request_round``).
 
 Security: viser binds where we say (loopback by default) and its Share button asks the server
 to open a public tunnel without any check; that request is refused here, server-side.
@@ -15,10 +19,26 @@ from __future__ import annotations
 import contextlib
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
 PUBLISH_HZ = 15.0
+CHART_S = 30.0
+"""Seconds of history in the live charts."""
+CHART_HZ = 3.0
+"""Chart refreshes per second (each sends the whole window)."""
+BUTTONS = (
+    ("Lane left", "change to the left lane"),
+    ("Lane right", "change to the right lane"),
+    ("Slow down", "slow down"),
+    ("Stop", "stop"),
+    ("Next left", "turn left at the next intersection"),
+    ("Next right", "turn right at the next intersection"),
+    ("Straight", "go straight"),
+    ("Take exit", "take the exit"),
+)
+"""Prompt shortcuts: (button, the command text the parser understands)."""
 
 
 class PanelError(RuntimeError):
@@ -33,9 +53,63 @@ class Panel:
         self.server = None
         self.port: int | None = None
         self.frames_published = 0
+        n = int(CHART_S * PUBLISH_HZ)
+        self._hist: deque[tuple[float, float, float, float, float]] = deque(maxlen=n)
+        self._last_chart = 0.0
+        self._last_slow = 0.0
+        self.message = ""
+        """The last request's outcome, shown under the prompt box."""
+        self.last_error: str | None = None
+        """The publisher's last error (it keeps publishing)."""
+
+    # -- callbacks (viser's thread pool): requests only --------------------------------------
+
+    def request(self, event: str) -> str:
+        from server.control import IllegalTransition
+
+        try:
+            self.lv.control(event)
+            self.message = f"requested: {event}"
+        except IllegalTransition as e:
+            self.message = f"refused: {e}"
+        return self.message
+
+    def send_prompt(self, text: str) -> str:
+        from server.control import IllegalTransition, UnknownCommand
+
+        try:
+            cmd = self.lv.prompt(text)
+            self.message = f"prompt: {text!r} -> {cmd}"
+        except (UnknownCommand, IllegalTransition) as e:
+            self.message = f"refused: {e}"
+        return self.message
+
+    def start_round(self) -> str:
+        if self.lv.open_rounds():
+            self.message = "a round is already queued or running"
+        else:
+            rid = self.lv.request_round("request")
+            self.message = f"round {rid} queued"
+        return self.message
+
+    def rollback(self) -> str:
+        from storage import registry
+
+        try:
+            rec = registry.rollback(self.lv.engine)
+        except registry.RegistryError as e:
+            self.message = f"refused: {str(e).strip(chr(39))}"
+            return self.message
+        self.lv.watcher.follow = True
+        self.lv.watcher.poke()
+        self.message = f"rolled back: v{rec.id} is active"
+        return self.message
+
+    # -- building and publishing --------------------------------------------------------------
 
     def start(self) -> None:
         import viser
+        import viser.uplot
         from viser import _messages
 
         srv = viser.ViserServer(host=self.host, port=self.want_port, verbose=False)
@@ -51,28 +125,47 @@ class Panel:
         self.server = srv
         blank = np.zeros((144, 256, 3), np.uint8)
         gui = srv.gui
-        self.mode = gui.add_markdown("**loading**")
+        self.banner = gui.add_html(_banner("loading", False))
         self.views = [gui.add_image(blank, label=v, format="jpeg", jpeg_quality=80)
                       for v in ("left", "middle", "right")]  # fmt: skip
         self.hud = gui.add_markdown("")
-        api = getattr(self.lv, "settings", None)
-        if api is not None:
+        settings = getattr(self.lv, "settings", None)
+        if settings is not None:
             # Hold-to-steer lives in its own page (keyup events; the 3D camera keys stay
-            # viser's): an iframe, so key events never reach the viser client.
-            # The browser reaches the API where it reaches the dashboard; a token (if any) goes
-            # along: whoever can open this dashboard on its loopback can supervise.
-            host = "127.0.0.1" if api.host in ("0.0.0.0", "::", "") else api.host
-            tok = api.api_token.get_secret_value() if api.api_token else None
-            src = f"http://{host}:{api.port}/teleop" + (f"?token={tok}" if tok else "")
+            # viser's): an iframe, so key events never reach the viser client. The browser
+            # reaches the API where it reaches the dashboard; a token (if any) goes along:
+            # whoever can open this dashboard on its loopback can supervise.
+            host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
+            tok = settings.api_token.get_secret_value() if settings.api_token else None
+            src = f"http://{host}:{settings.port}/teleop" + (f"?token={tok}" if tok else "")
             gui.add_html(f'<iframe src="{src}" style="width:100%;height:260px;border:0" '
                          'title="teleop"></iframe>')  # fmt: skip
-        b_take = gui.add_button("Take over (manual)")
-        b_rel = gui.add_button("Release to the policy")
-        b_arm = gui.add_button("Re-arm after a deadman stop")
-        ctl = self.lv.controls
-        b_take.on_click(lambda _: ctl.request("takeover"))
-        b_rel.on_click(lambda _: ctl.request("release"))
-        b_arm.on_click(lambda _: ctl.request("rearm"))
+        with gui.add_folder("Take over"):
+            for label, event in (("Take over (manual)", "takeover"),
+                                 ("Release to the policy", "release"),
+                                 ("Re-arm after a deadman stop", "rearm")):  # fmt: skip
+                gui.add_button(label).on_click(lambda _, ev=event: self.request(ev))
+            self.prompt_box = gui.add_text("Prompt", "", hint="e.g. take the second exit")
+            gui.add_button("Send prompt").on_click(
+                lambda _: self.send_prompt(self.prompt_box.value)
+            )
+            for label, text in BUTTONS:
+                gui.add_button(label).on_click(lambda _, t=text: self.send_prompt(t))
+            self.feedback = gui.add_markdown("")
+        x = np.zeros(2)
+        self.chart = gui.add_uplot(
+            (x, x, x, x, x),
+            (viser.uplot.Series(label="t [s]"), viser.uplot.Series(label="T", stroke="red"),
+             viser.uplot.Series(label="P_to", stroke="blue"),
+             viser.uplot.Series(label="speed/10 [m/s]", stroke="green"),
+             viser.uplot.Series(label="steer", stroke="orange")),
+            title=f"last {CHART_S:.0f} s", aspect=2.0,
+        )  # fmt: skip
+        with gui.add_folder("Training"):
+            self.buffer = gui.add_progress_bar(0.0)
+            self.training = gui.add_markdown("")
+            gui.add_button("Start training round").on_click(lambda _: self.start_round())
+            gui.add_button("Roll back the model").on_click(lambda _: self.rollback())
         self._thread.start()
 
     def _publish(self) -> None:
@@ -83,25 +176,61 @@ class Panel:
             if s.tick == tick:
                 continue
             tick = s.tick
-            srv = self.server
-            assert srv is not None
-            age_ms = (time.monotonic() - s.wall) * 1e3
-            alert = " · **TAKEOVER REQUESTED**" if s.mode == "takeover_requested" else ""
-            with srv.atomic():
-                self.mode.content = f"### {s.mode.upper().replace('_', ' ')}{alert}"
-                if s.views is not None:
-                    for h, img in zip(self.views, s.views, strict=True):
-                        h.image = img
-                p_to = f"{s.p_to:.2f}" if s.p_to is not None else "-"
-                self.hud.content = (
-                    f"route **{s.route}** · {s.state} · frame {s.frame}  \n"
-                    f"speed **{s.speed * 3.6:.0f} km/h** · T {s.T:.2f} · P_to {p_to} · "
-                    f"model {s.model or 'base alone'}  \n"
-                    f"DS {s.ds:.1f} · RC {s.rc:.1f} · IS {s.is_:.2f} · {s.instruction}  \n"
-                    f"frame age {age_ms:.0f} ms"
-                )
+            try:
+                self._show(s)
+            except Exception as e:  # noqa: BLE001  (a browser hiccup must not stop the publisher)
+                self.last_error = f"{type(e).__name__}: {e}"
             self.frames_published += 1
             self._stop.wait(period / 2)
+
+    def _show(self, s) -> None:  # noqa: ANN001  (server.loop.Snapshot)
+        srv = self.server
+        assert srv is not None
+        now = time.monotonic()
+        age_ms = (now - s.wall) * 1e3
+        steer = s.a_exec[0] if s.a_exec else 0.0
+        self._hist.append((s.t, s.T, s.p_to if s.p_to is not None else 0.0, s.speed / 10, steer))
+        thr = getattr(getattr(self.lv, "settings", None), "threshold", 0.6)
+        o, pth, st = s.t_terms
+        p_to = f"{s.p_to:.2f}" if s.p_to is not None else "-"
+        unc = f"{s.uncertainty:.3f}" if s.uncertainty is not None else "-"
+        with srv.atomic():
+            self.banner.content = _banner(s.mode, s.alert)
+            if s.views is not None:
+                for h, img in zip(self.views, s.views, strict=True):
+                    h.image = img
+            self.hud.content = (
+                f"**{s.speed * 3.6:.0f} km/h** · route **{s.route}** ({s.state}, frame {s.frame}) · "
+                f"{s.instruction}  \n"
+                f"DS **{s.ds:.1f}** · RC {s.rc:.1f} · IS {s.is_:.2f} · infractions {s.infractions}  \n"
+                f"T **{s.T:.2f}** / {thr:.2f} (obstacle {o:.2f}, path {pth:.2f}, state {st:.2f}) · "
+                f"P_to **{p_to}** · uncertainty {unc}  \n"
+                f"model {s.model or 'base agent alone'} · "
+                f"{self.lv.loop.stats.rate_hz:.1f} Hz · frame age {age_ms:.0f} ms"
+            )
+            self.feedback.content = self.message
+            if now - self._last_chart >= 1.0 / CHART_HZ and len(self._hist) >= 2:
+                self._last_chart = now
+                a = np.asarray(self._hist, dtype=np.float64)
+                self.chart.data = tuple(a[:, i] for i in range(a.shape[1]))
+        if now - self._last_slow >= 2.0:  # database reads: every 2 s, off the loop thread
+            self._last_slow = now
+            self._show_training()
+
+    def _show_training(self) -> None:
+        lv = self.lv
+        cap = lv.trigger.cfg.capacity
+        try:
+            n = lv.new_intervention_frames()
+            opened = lv.open_rounds()
+        except Exception:  # noqa: BLE001  (a busy database: next time)
+            return
+        self.buffer.value = min(100.0, 100.0 * n / max(cap, 1))
+        self.training.content = (
+            f"intervention frames since the last round: **{n}** / {cap} · "
+            f"{'a round is queued or running' if opened else 'no round running'} · "
+            f"serving {'v' + str(lv.loop.served_version()) if lv.loop.served_version() else 'no model'}"
+        )
 
     def stop(self) -> None:
         self._stop.set()
@@ -109,3 +238,12 @@ class Panel:
             self._thread.join(2.0)
         if self.server is not None:
             self.server.stop()
+
+
+def _banner(mode: str, alert: bool) -> str:
+    colours = {"autonomous": "#2e7d32", "takeover_requested": "#c62828", "manual": "#1565c0",
+               "prompt": "#6a1b9a", "deadman": "#c62828", "loading": "#555"}  # fmt: skip
+    c = "#c62828" if alert else colours.get(mode, "#555")
+    text = mode.replace("_", " ").upper() + (" · TAKEOVER REQUESTED" if alert else "")
+    return (f'<div style="background:{c};color:white;padding:6px 10px;border-radius:6px;'
+            f'font-weight:bold;font-size:18px" data-mode="{mode}">{text}</div>')  # fmt: skip

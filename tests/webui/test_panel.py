@@ -1,0 +1,71 @@
+"""The viser panel against a real live server: it binds where asked (a taken port is an error,
+not a silent move), publishes frames, refuses the share tunnel, and its callbacks go through
+the same services as the REST routes."""
+
+import socket
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.settings import Settings
+from webui.panel import Panel, PanelError
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(cond, timeout: float = 20.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("condition not met in time")
+        time.sleep(0.05)
+
+
+@pytest.fixture(scope="module")
+def served(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("panel")
+    vport = free_port()
+    st = Settings(db_url=f"sqlite:///{tmp}/p.db", ui=True, viser_port=vport, trainer_mode="off",
+                  routes=["tiny-00"], models_dir=str(tmp / "m"), auto_rounds=False)  # fmt: skip
+    with TestClient(create_app(st)) as c:
+        lv = c.app.state.live
+        wait_for(lambda: lv.loop.latest.get().state == "running")
+        yield c, lv, vport
+
+
+def test_panel_binds_publishes_and_refuses_the_share_tunnel(served):
+    c, lv, vport = served
+    ui = lv.ui
+    assert ui.port == vport
+    wait_for(lambda: ui.frames_published > 10)
+    assert ui.server.request_share_url() is None
+    wait_for(lambda: "km/h" in ui.hud.content and "T " in ui.hud.content)
+    wait_for(lambda: len(ui.chart.data[0]) > 2, 5)
+    assert 'data-mode="autonomous"' in ui.banner.content
+
+
+def test_a_taken_dashboard_port_is_an_error(served):
+    _, lv, vport = served
+    with pytest.raises(PanelError, match="taken"):
+        Panel(lv, port=vport).start()
+
+
+def test_callbacks_use_the_services(served):
+    c, lv, _ = served
+    ui = lv.ui
+    assert ui.request("release").startswith("refused: cannot release while autonomous")
+    assert ui.send_prompt("do a barrel roll").startswith("refused: did not understand")
+    assert ui.send_prompt("slow down") == "prompt: 'slow down' -> slow_down"
+    wait_for(lambda: c.get("/api/session").json()["mode"] == "prompt")
+    assert ui.request("takeover") == "requested: takeover"
+    wait_for(lambda: c.get("/api/session").json()["mode"] in ("manual", "deadman"))
+    assert ui.start_round().endswith("queued")
+    assert ui.start_round() == "a round is already queued or running"
+    assert c.get("/api/training/rounds").json()["rounds"][0]["trigger"] == "request"
+    assert ui.rollback().startswith("refused")
