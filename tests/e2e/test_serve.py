@@ -23,10 +23,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def serve(db: Path, *args: str, env: dict | None = None) -> tuple[subprocess.Popen, str]:
+def serve(
+    db: Path, *args: str, env: dict | None = None, ui: bool = False
+) -> tuple[subprocess.Popen, str]:
     port = free_port()
     cmd = [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(port),
-           "--no-ui", "--route", "tiny-00", "--route", "tiny-01", *args]  # fmt: skip
+           *([] if ui else ["--no-ui"]), "--route", "tiny-00", "--route", "tiny-01", *args]  # fmt: skip
     e = {**os.environ, "HILOBC_MODELS_DIR": str(db.parent / "models"), **(env or {})}
     # Output to a file, not a pipe: an unread pipe fills up and blocks the server.
     log = open(db.parent / f"serve-{port}.log", "w")  # noqa: SIM115

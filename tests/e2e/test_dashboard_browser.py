@@ -1,0 +1,57 @@
+"""The viser dashboard in a real browser (Playwright on Debian's chromium) against a real
+`hilobc serve`: the mode banner and the HUD render and update, the camera views arrive, and
+the embedded teleop page connects."""
+
+import socket
+import time
+
+import pytest
+
+from tests.e2e.test_serve import serve, stop
+from tests.e2e.test_teleop_browser import ARGS, CHROMIUM
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)"),
+]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_dashboard_shows_the_live_session(tmp_path):
+    from playwright.sync_api import sync_playwright
+
+    vport = free_port()
+    p, url = serve(tmp_path / "live.db", "--trainer", "off", "--viser-port", str(vport), ui=True)
+    try:
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            page = browser.new_page()
+            page.goto(f"http://127.0.0.1:{vport}/")
+            page.wait_for_selector("[data-mode]", timeout=30000)
+            assert page.locator("[data-mode]").first.get_attribute("data-mode") in (
+                "autonomous", "takeover_requested", "loading")  # fmt: skip
+            page.wait_for_function(
+                "document.body.innerText.includes('km/h') && document.body.innerText.includes('P_to')",
+                timeout=20000,
+            )
+            # The three views arrive as images.
+            page.wait_for_function("document.querySelectorAll('img').length >= 3", timeout=20000)
+            t1 = page.inner_text("body")
+            time.sleep(1.0)
+            assert page.inner_text("body") != t1  # the HUD updates live
+            # The teleop iframe loads and connects to the control WebSocket.
+            frame = page.frame_locator("iframe[title=teleop]")
+            frame.locator("#mode").wait_for(timeout=20000)
+            t0 = time.monotonic()
+            while frame.locator("#mode").inner_text() in ("connecting...", "disconnected"):
+                assert time.monotonic() - t0 < 20, "teleop never connected"
+                time.sleep(0.2)
+            assert "AUTONOMOUS" in frame.locator("#mode").inner_text()
+            browser.close()
+    finally:
+        stop(p)
