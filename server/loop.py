@@ -138,6 +138,10 @@ class Snapshot:
     input_seq: int = 0
     """Sequence number of the supervisor input this frame applied."""
     infractions: int = 0
+    vehicles: tuple[tuple[float, float, float, float, float], ...] = field(default=(), repr=False)
+    """Other vehicles as (x [m], y [m], heading [rad], length [m], width [m]) (the scene)."""
+    lights: tuple[tuple[float, float, str], ...] = field(default=(), repr=False)
+    """Traffic lights as (x [m], y [m], 'red' | 'yellow' | 'green') at their stop lines."""
     views: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
     """(left, middle, right) RGB uint8 (H, W, 3), or None."""
     wall: float = 0.0
@@ -265,6 +269,7 @@ class SupervisionLoop:
         self._tick_errors = 0
         self.latest = LatestSlot(self._blank("loading"))
         self._last_obs: Observation | None = None
+        self._lights: list[tuple[tuple[str, str], float, float]] = []
         self._t_rate = (time.monotonic(), 0)
 
     # -- public, any thread ---------------------------------------------------------------
@@ -326,9 +331,10 @@ class SupervisionLoop:
                                    seed=seed, cameras=True, max_steps=self.cfg.max_steps)  # fmt: skip
                 observe(s.world, cameras=True)  # warm the renderer up, off the loop thread
                 ctrl = CommandController(s.route)  # indexes every lane: not on the tick
+                lights = _light_posts(s.world)
                 with self._built_lock:
                     if gen == self._build_gen:
-                        self._built = (s, ctrl, agent)
+                        self._built = (s, ctrl, agent, lights)
                 self.build_error = None
             except Exception as e:  # noqa: BLE001  (reported in /health; the loop keeps ticking)
                 self.build_error = f"{type(e).__name__}: {e}"
@@ -341,7 +347,7 @@ class SupervisionLoop:
             built, self._built = self._built, None
         if built is None:
             return False
-        s, ctrl, agent = built
+        s, ctrl, agent, self._lights = built
         # The supervisor and the policy join on the loop thread: they are the loop's.
         s.supervisor = self.sup
         self.sup.reset(s.route, ctrl)
@@ -563,6 +569,11 @@ class SupervisionLoop:
                 t_terms=(float(tr.obstacle), float(tr.path), float(tr.state)),
                 alert=self.sup.alert, p_to=rec.p_to, uncertainty=rec.uncertainty,
                 instruction=rec.instruction, a_base=_a(rec.a_base), a_policy=_a(rec.a_policy),
+                vehicles=tuple(
+                    (float(v.position[0]), float(v.position[1]), float(v.heading), v.LENGTH,
+                     v.WIDTH) for v in w.road.vehicles if v is not w.ego
+                ),
+                lights=tuple((x, y, w.road.light_state(k) or "green") for k, x, y in self._lights),
                 a_human=_a(rec.a_human), a_exec=_a(rec.a_exec),
                 views=tuple(o.cameras.views()) if o.cameras is not None else None,
             )  # fmt: skip
@@ -573,6 +584,16 @@ class SupervisionLoop:
                 instruction=prev.instruction,
             )  # fmt: skip
         return Snapshot(**base)
+
+
+def _light_posts(world) -> list[tuple[tuple[str, str], float, float]]:  # noqa: ANN001
+    """(road key, x, y) of each signalised approach's stop line (static per route)."""
+    out = []
+    for key in getattr(world.road, "light_of", {}):
+        lane = world.road.network.get_lane((key[0], key[1], 0))
+        x, y = lane.position(lane.length, 0.0)
+        out.append((key, float(x), float(y)))
+    return out
 
 
 def _a(a) -> tuple[float, float, float] | None:  # noqa: ANN001

@@ -28,6 +28,12 @@ CHART_S = 30.0
 """Seconds of history in the live charts."""
 CHART_HZ = 3.0
 """Chart refreshes per second (each sends the whole window)."""
+SCENE_HZ = 5.0
+"""Bird's-eye scene refreshes per second."""
+DRIVER_COLOURS = {"base": (120, 120, 120), "mobc": (30, 110, 255), "human": (255, 60, 60)}
+"""The driven trajectory's colour by who drove: the base agent (P_to <= 0.5), MOBC-gated
+(P_to > 0.5, MOBC's action weighs more in eq. 4), the supervisor."""
+LIGHT_COLOURS = {"red": (230, 30, 30), "yellow": (240, 200, 0), "green": (30, 200, 60)}
 BUTTONS = (
     ("Lane left", "change to the left lane"),
     ("Lane right", "change to the right lane"),
@@ -57,6 +63,11 @@ class Panel:
         self._hist: deque[tuple[float, float, float, float, float]] = deque(maxlen=n)
         self._last_chart = 0.0
         self._last_slow = 0.0
+        self._last_scene = 0.0
+        self._scene_episode = -1
+        self._boxes: list = []
+        self._trail: list[tuple[float, float, str]] = []
+        self._ego_prev: np.ndarray | None = None
         self.message = ""
         """The last request's outcome, shown under the prompt box."""
         self.last_error: str | None = None
@@ -161,6 +172,7 @@ class Panel:
              viser.uplot.Series(label="steer", stroke="orange")),
             title=f"last {CHART_S:.0f} s", aspect=2.0,
         )  # fmt: skip
+        self._scene_setup(srv)
         with gui.add_folder("Training"):
             self.buffer = gui.add_progress_bar(0.0)
             self.training = gui.add_markdown("")
@@ -213,9 +225,93 @@ class Panel:
                 self._last_chart = now
                 a = np.asarray(self._hist, dtype=np.float64)
                 self.chart.data = tuple(a[:, i] for i in range(a.shape[1]))
+        if now - self._last_scene >= 1.0 / SCENE_HZ:
+            self._last_scene = now
+            self._show_scene(s)
         if now - self._last_slow >= 2.0:  # database reads: every 2 s, off the loop thread
             self._last_slow = now
             self._show_training()
+
+    # -- the bird's-eye scene -----------------------------------------------------------------
+
+    def _scene_setup(self, srv) -> None:  # noqa: ANN001
+        srv.scene.set_up_direction("+z")
+        self.follow = srv.gui.add_checkbox("Camera follows the ego", True)
+
+    def _draw_route(self, srv) -> None:  # noqa: ANN001
+        """The road (lane edges) and the planned route: static per episode."""
+        session = self.lv.loop.session  # read once: the loop may replace it
+        if session is None:
+            return
+        net = session.world.road.network
+        segs = []
+        for a in net.graph:
+            for b in net.graph[a]:
+                for lane in net.graph[a][b]:
+                    n = max(2, int(lane.length / 4.0) + 1)
+                    ss = np.linspace(0.0, lane.length, n)
+                    for side in (-0.5, 0.5):
+                        w = side * lane.width_at(0.0)
+                        pts = np.array([lane.position(x, w) for x in ss])
+                        segs += [(p, q) for p, q in zip(pts[:-1], pts[1:], strict=True)]
+        if segs:
+            arr = np.array([[[p[0], p[1], 0.0], [q[0], q[1], 0.0]] for p, q in segs], np.float32)
+            srv.scene.add_line_segments("/road", arr, (200, 200, 200), thickness=0.15)
+        path = np.asarray(session.route.plan.points, np.float32)
+        if len(path) >= 2:
+            p3 = np.concatenate([path[:, :2], np.full((len(path), 1), 0.05, np.float32)], 1)
+            srv.scene.add_line_segments("/plan", np.stack([p3[:-1], p3[1:]], 1), (255, 200, 0),
+                                        thickness=0.4)  # fmt: skip
+        self._trail = []
+
+    def _show_scene(self, s) -> None:  # noqa: ANN001
+        import viser.transforms as tf
+
+        srv = self.server
+        if s.episode != self._scene_episode and s.state == "running":
+            self._scene_episode = s.episode
+            self._draw_route(srv)
+        who = (
+            "human"
+            if s.mode in ("manual", "prompt", "deadman")
+            else ("mobc" if (s.p_to or 0.0) > 0.5 else "base")
+        )
+        if s.state == "running" and (
+            not self._trail
+            or np.hypot(s.x - self._trail[-1][0], s.y - self._trail[-1][1]) > 1.0
+            or self._trail[-1][2] != who
+        ):
+            self._trail.append((s.x, s.y, who))  # a point per metre driven, or a new driver
+        with srv.atomic():
+            srv.scene.add_box("/ego", color=(0, 200, 255), dimensions=(5.0, 2.0, 1.6),
+                              position=(s.x, s.y, 0.8),
+                              wxyz=tf.SO3.from_z_radians(s.heading).wxyz)  # fmt: skip
+            for i, (x, y, h, ln, wd) in enumerate(s.vehicles):
+                if i >= len(self._boxes):
+                    self._boxes.append(srv.scene.add_box(
+                        f"/traffic/{i}", color=(170, 170, 170), dimensions=(ln, wd, 1.5)))  # fmt: skip
+                b = self._boxes[i]
+                b.position, b.wxyz, b.visible = (x, y, 0.75), tf.SO3.from_z_radians(h).wxyz, True
+            for b in self._boxes[len(s.vehicles) :]:
+                b.visible = False
+            for i, (x, y, st) in enumerate(s.lights):
+                srv.scene.add_icosphere(f"/lights/{i}", radius=0.8, color=LIGHT_COLOURS[st],
+                                        position=(x, y, 3.0))  # fmt: skip
+            if len(self._trail) >= 2:
+                t = self._trail
+                pts = np.array([[[a[0], a[1], 0.1], [b[0], b[1], 0.1]]
+                                for a, b in zip(t[:-1], t[1:], strict=True)], np.float32)  # fmt: skip
+                cols = np.array([[DRIVER_COLOURS[b[2]]] * 2 for b in t[1:]], np.uint8)
+                srv.scene.add_line_segments("/trail", pts, cols, thickness=0.6)
+        ego = np.array([s.x, s.y, 0.0])
+        if self.follow.value and self._ego_prev is not None:
+            # Follow by translation: the user's orbit (the camera's offset) is kept.
+            d = ego - self._ego_prev
+            for client in srv.get_clients().values():
+                cam = client.camera
+                cam.position = tuple(np.asarray(cam.position) + d)
+                cam.look_at = tuple(np.asarray(cam.look_at) + d)
+        self._ego_prev = ego
 
     def _show_training(self) -> None:
         lv = self.lv

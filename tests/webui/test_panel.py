@@ -50,6 +50,18 @@ def test_panel_binds_publishes_and_refuses_the_share_tunnel(served):
     assert 'data-mode="autonomous"' in ui.banner.content
 
 
+def test_birds_eye_scene_follows_the_world(served):
+    _, lv, _ = served
+    ui = lv.ui
+    wait_for(lambda: len(ui._trail) >= 3, 20)
+    snap = lv.loop.latest.get()
+    visible = [b for b in ui._boxes if b.visible]
+    assert len(ui._boxes) >= len(snap.vehicles) > 0
+    assert abs(len(visible) - len(snap.vehicles)) <= 3  # the scene lags the loop by <= 0.2 s
+    assert {w for _, _, w in ui._trail} <= {"base", "mobc", "human"}
+    assert ui.last_error is None
+
+
 def test_a_taken_dashboard_port_is_an_error(served):
     _, lv, vport = served
     with pytest.raises(PanelError, match="taken"):
