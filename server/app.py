@@ -15,6 +15,7 @@ import asyncio
 import hmac
 import json
 import tempfile
+import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path as FsPath
@@ -379,9 +380,12 @@ def prompt(request: Request, body: PromptIn) -> dict:
 async def control_ws(ws: WebSocket) -> None:
     """Input at >= 50 Hz. Client messages (JSON): ``{"type": "input", "steer", "throttle",
     "brake", "seq"}`` (the full state, on every change), ``{"type": "heartbeat"}``,
-    ``{"type": "takeover" | "release" | "rearm"}``. The server sends ``{"type": "state", ...}``
-    (mode, frame, input_seq applied, speed) each frame and ``{"type": "error", "detail"}``.
-    A silent client in manual mode trips the deadman like any other."""
+    ``{"type": "takeover" | "release" | "rearm"}``, ``{"type": "request_control"}``. The
+    server sends ``{"type": "state", ...}`` (mode, frame, input_seq applied, speed, ``wheel``:
+    'you' | 'other' | null, ``control_requested``) each frame and ``{"type": "error",
+    "detail"}``. One wheel (``server.control.Wheel``): the client that takes over holds
+    control; others observe until it releases or goes away. A silent holder in manual mode
+    trips the deadman like any other."""
     settings: Settings = ws.app.state.settings
     if not _origin_ok(settings, ws.headers.get("origin"), ws.headers.get("host")):
         await ws.close(code=4403, reason="this origin may not control the server")
@@ -394,6 +398,11 @@ async def control_ws(ws: WebSocket) -> None:
     await ws.accept()
     lv = ws.app.state.live
     ctl: ControlEvents = lv.controls
+    wheel = lv.wheel
+    me = uuid.uuid4().hex
+
+    def phase() -> Phase:
+        return Phase(lv.loop.latest.get().mode)
 
     async def push() -> None:
         tick = -1
@@ -401,10 +410,14 @@ async def control_ws(ws: WebSocket) -> None:
             s = await asyncio.to_thread(lv.loop.latest.wait_newer, tick, 0.5)
             if s.tick != tick:
                 tick = s.tick
+                h = wheel.holder
                 await ws.send_json({"type": "state", "mode": s.mode, "frame": s.frame,
                                     "input_seq": s.input_seq, "speed": s.speed,
                                     "a_exec": s.a_exec, "a_base": s.a_base,
-                                    "a_policy": s.a_policy, "alert": s.alert})  # fmt: skip
+                                    "a_policy": s.a_policy, "alert": s.alert,
+                                    "wheel": None if h is None else ("you" if h == me else "other"),
+                                    "control_requested": h == me
+                                    and wheel.requested_by is not None})  # fmt: skip
 
     pusher = asyncio.create_task(push())
     try:
@@ -417,16 +430,30 @@ async def control_ws(ws: WebSocket) -> None:
                 msg = json.loads(raw)
                 kind = msg.get("type")
                 if kind == "heartbeat":
-                    ctl.heartbeat()
+                    if wheel.may_drive(me, phase()):  # an observer's presence is not the holder's
+                        ctl.heartbeat()
                 elif kind == "input":
                     a = ActionIn(**{k: msg[k] for k in ("steer", "throttle", "brake", "seq")
                                     if k in msg})  # fmt: skip
-                    if Phase(lv.loop.latest.get().mode) == Phase.DEADMAN:
+                    if not wheel.may_drive(me, phase()):
+                        raise ValueError("another supervisor holds control: you observe "
+                                         "(send request_control)")  # fmt: skip
+                    if phase() == Phase.DEADMAN:
                         ctl.heartbeat()  # present, but the car stays stopped until re-armed
                         continue
                     ctl.set_input(HumanInput(a.steer, a.throttle, a.brake), a.seq)
-                elif kind in ("takeover", "release", "rearm"):
+                elif kind in ("takeover", "rearm"):
+                    if not wheel.claim(me, phase()):
+                        raise ValueError("another supervisor holds control: you observe "
+                                         "(send request_control)")  # fmt: skip
                     _control(lv, kind)
+                elif kind == "release":
+                    if not wheel.may_drive(me, phase()):
+                        raise ValueError("only the supervisor holding control can release it")
+                    _control(lv, kind)
+                    wheel.let_go(me)
+                elif kind == "request_control":
+                    wheel.ask(me)
                 else:
                     raise ValueError(f"unknown message type {kind!r}")
             except HTTPException as e:
@@ -436,6 +463,7 @@ async def control_ws(ws: WebSocket) -> None:
     except WebSocketDisconnect:
         pass
     finally:
+        wheel.let_go(me)  # a holder that went away: its heartbeats stop, the deadman brakes
         pusher.cancel()
 
 

@@ -190,6 +190,45 @@ class ControlEvents:
             return Pending(ev, self._human, self._seq, self._last_input, self._input_at)
 
 
+class Wheel:
+    """One wheel: of the control WebSocket clients (browsers, bridges), one supervisor holds
+    control; the others observe and may ask for it. A client claims the wheel by taking over
+    or re-arming; it holds it until it releases or disconnects (then no more heartbeats come
+    from the holder, and the deadman stops the car). While someone holds it, the others' input
+    and heartbeats are not taken. (REST clients are scripts, not browsers: they are not
+    arbitrated here.)"""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self.holder: str | None = None
+        self.requested_by: str | None = None
+
+    def claim(self, client: str, phase: Phase) -> bool:
+        with self._lock:
+            if self.holder in (None, client) or phase not in HUMAN_PHASES:
+                self.holder = client
+                if self.requested_by == client:
+                    self.requested_by = None
+                return True
+            return False
+
+    def may_drive(self, client: str, phase: Phase) -> bool:
+        with self._lock:
+            return phase not in HUMAN_PHASES or self.holder in (None, client)
+
+    def ask(self, client: str) -> None:
+        with self._lock:
+            if self.holder not in (None, client):
+                self.requested_by = client
+
+    def let_go(self, client: str) -> None:
+        with self._lock:
+            if self.holder == client:
+                self.holder = None
+            if self.requested_by == client:
+                self.requested_by = None
+
+
 def parse_prompt(text: str) -> str:
     """The controller command of a prompt; :class:`UnknownCommand` lists what is understood."""
     return parse(text)
@@ -275,6 +314,7 @@ __all__ = [
     "Phase",
     "Transition",
     "UnknownCommand",
+    "Wheel",
     "allowed",
     "parse_prompt",
     "transition",

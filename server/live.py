@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from sqlalchemy import Engine, func, select
 
-from server.control import ControlEvents
+from server.control import ControlEvents, Wheel
 from server.hotswap import LoadedModel, ModelMailbox, ModelWatcher, SwapRefused, load_verified
 from server.live_recorder import LiveRecorder
 from server.loop import LoopConfig, SupervisionLoop
@@ -69,6 +69,7 @@ class LiveServer:
             raise StartupError(str(e)) from None
         self.recovered = recover(self.engine)
         self.controls = ControlEvents()
+        self.wheel = Wheel()
         self.mailbox = ModelMailbox()
         self.recorder = LiveRecorder(self.engine, settings.jpeg_quality)
         try:

@@ -314,3 +314,35 @@ def test_teleop_page_is_served(client):
     assert r.status_code == 200 and "text/html" in r.headers["content-type"]
     for needle in ("keydown", "keyup", "/api/control/ws", "heartbeat", "visibilitychange"):
         assert needle in r.text
+
+
+def test_one_wheel_between_websocket_clients(client):
+    def until(ws, pred):
+        while not pred(m := ws.receive_json()):
+            pass
+        return m
+
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
+    with client.websocket_connect("/api/control/ws") as a, \
+            client.websocket_connect("/api/control/ws") as b:  # fmt: skip
+        a.send_json({"type": "takeover"})
+        until(a, lambda m: m["type"] == "state" and m["mode"] == "manual" and m["wheel"] == "you")
+        b.send_json({"type": "takeover"})
+        m = until(b, lambda m: m["type"] == "error")
+        assert "another supervisor holds control" in m["detail"]
+        b.send_json({"type": "input", "throttle": 1.0, "seq": 9})
+        assert "observe" in until(b, lambda m: m["type"] == "error")["detail"]
+        assert until(b, lambda m: m["type"] == "state")["wheel"] == "other"
+        b.send_json({"type": "request_control"})
+        until(a, lambda m: m["type"] == "state" and m["control_requested"])
+        # B's heartbeats do not count for A: A goes quiet, the deadman stops the car.
+        for _ in range(15):
+            b.send_json({"type": "heartbeat"})
+            time.sleep(0.05)
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "deadman", 3)
+        a.close()  # the holder leaves: the wheel is free
+        time.sleep(0.2)
+        b.send_json({"type": "rearm"})
+        until(b, lambda m: m["type"] == "state" and m["mode"] == "manual" and m["wheel"] == "you")
+        b.send_json({"type": "release"})
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
