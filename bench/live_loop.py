@@ -28,9 +28,6 @@ import asyncio
 import json
 import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,13 +37,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _serve  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class Latency:
@@ -117,7 +111,7 @@ def pct(a: list[float], q: float) -> float | None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seed-db", default=str(ROOT / "data" / "init.db"),
-                    help="a database holding D_Init (copied; hilobc pretrain's make_by commands)")  # fmt: skip
+                    help="a database holding D_Init (copied; the commands in trainer/models/pi0.json made_by)")  # fmt: skip
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--route", default="long-00")
     ap.add_argument("--out", default=str(ROOT / "results" / "live_loop.json"))
@@ -129,27 +123,10 @@ def main() -> None:
     db = tmp / "live.db"
     print(f"copying {seed} ...", file=sys.stderr)
     shutil.copyfile(seed, db)
-    port = free_port()
-    url, ws_url = f"http://127.0.0.1:{port}", f"ws://127.0.0.1:{port}/api/control/ws"
-    env = {**os.environ, "HILOBC_MODELS_DIR": str(tmp / "models"), "HILOBC_AUTO_ROUNDS": "false",
-           "HILOBC_DEADMAN_S": "0.5"}  # fmt: skip
-    log = open(tmp / "serve.log", "w")  # noqa: SIM115
-    p = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(port),
-         "--no-ui", "--route", args.route, "--model", "active"],
-        cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+    p, url = _serve.start(db, "--route", args.route, "--model", "active",
+                          env={"HILOBC_DEADMAN_S": "0.5"})  # fmt: skip
+    ws_url = url.replace("http://", "ws://") + "/api/control/ws"
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(f"{url}/api/session", timeout=2).json()["state"] == "running":
-                    break
-            except (httpx.HTTPError, KeyError, ValueError):
-                pass
-            if p.poll() is not None or time.monotonic() - t0 > 180:
-                sys.exit(f"the server did not start: {(tmp / 'serve.log').read_text()[-2000:]}")
-            time.sleep(0.5)
         time.sleep(3.0)
         n = int(args.seconds * 15)
         phases: dict[str, dict] = {}
@@ -213,11 +190,7 @@ def main() -> None:
 
         phase("swaps", swapper)
     finally:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(60)
-        except subprocess.TimeoutExpired:
-            p.kill()
+        _serve.stop(p)
         shutil.rmtree(tmp, ignore_errors=True)
     res = {"seconds": args.seconds, "route": args.route, "rate_hz": 15, "phases": phases,
            "goals": {"tick_p99_ms": 40, "overruns": 0, "latency_p95_ms": 100},

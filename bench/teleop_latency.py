@@ -17,11 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shutil
-import signal
-import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -29,6 +25,9 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _serve  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -62,27 +61,8 @@ def main() -> None:
     if chromium is None:
         sys.exit("chromium is not installed (apt-get install -y chromium)")
     tmp = Path(tempfile.mkdtemp(prefix="teleop-"))
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = s.getsockname()[1]
-    url = f"http://127.0.0.1:{port}"
-    env = {**os.environ, "HILOBC_MODELS_DIR": str(tmp / "models"), "HILOBC_AUTO_ROUNDS": "false"}
-    p = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--db", str(tmp / "t.db"), "--port", str(port),
-         "--no-ui", "--route", "long-00", "--trainer", "off"],
-        cwd=ROOT, env=env, stdout=open(tmp / "serve.log", "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
-    )  # fmt: skip
+    p, url = _serve.start(tmp / "t.db", "--route", "long-00", "--trainer", "off")
     try:
-        t0 = time.monotonic()
-        while True:
-            try:
-                if httpx.get(f"{url}/api/session", timeout=2).json()["state"] == "running":
-                    break
-            except (httpx.HTTPError, KeyError, ValueError):
-                pass
-            if p.poll() is not None or time.monotonic() - t0 > 120:
-                sys.exit(f"the server did not start: {(tmp / 'serve.log').read_text()[-2000:]}")
-            time.sleep(0.5)
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=chromium, args=ARGS)
             page = browser.new_page()
@@ -99,11 +79,7 @@ def main() -> None:
             browser.close()
         st = httpx.get(f"{url}/api/session/stats").json()
     finally:
-        p.send_signal(signal.SIGINT)
-        try:
-            p.wait(60)
-        except subprocess.TimeoutExpired:
-            p.kill()
+        _serve.stop(p)
         shutil.rmtree(tmp, ignore_errors=True)
     a = np.asarray(lat)
     res = {"presses": len(lat), "p50_ms": round(float(np.percentile(a, 50)), 1),
