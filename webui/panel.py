@@ -238,6 +238,13 @@ class Panel:
         srv.scene.set_up_direction("+z")
         self.follow = srv.gui.add_checkbox("Camera follows the ego", True)
 
+        @srv.on_client_connect
+        def _(client) -> None:  # noqa: ANN001  (a new browser starts above and behind the ego)
+            s = self.lv.loop.latest.get()
+            client.camera.look_at = (s.x, s.y, 0.0)
+            client.camera.position = (s.x - 30.0 * np.cos(s.heading),
+                                      s.y - 30.0 * np.sin(s.heading), 35.0)  # fmt: skip
+
     def _draw_route(self, srv) -> None:  # noqa: ANN001
         """The road (lane edges) and the planned route: static per episode."""
         session = self.lv.loop.session  # read once: the loop may replace it
