@@ -661,14 +661,10 @@ def activate(request: Request, version_id: Id) -> dict:
 
 @train_r.post("/models/rollback", dependencies=Auth)
 def rollback(request: Request) -> dict:
-    lv = live(request)
     try:
-        rec = registry.rollback(lv.engine)
+        return {"active": live(request).rollback()}
     except registry.RegistryError as e:
         raise HTTPException(409, str(e).strip("'\"")) from None
-    lv.watcher.follow = True
-    lv.watcher.poke()
-    return {"active": rec.id}
 
 
 # -- the app ------------------------------------------------------------------------------------

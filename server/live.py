@@ -154,6 +154,17 @@ class LiveServer:
         self.control("prompt", text)
         return cmd
 
+    def rollback(self) -> int:
+        """Roll the registry back and follow it again (the previous model is still loaded, so
+        it serves on the next tick); ``registry.RegistryError`` when there is nothing to roll
+        back to. The new active version."""
+        rec = registry.rollback(self.engine)
+        if not self.watcher.follow:
+            self.mailbox.pin()
+        self.watcher.follow = True
+        self.watcher.poke()
+        return rec.id
+
     # -- rounds ---------------------------------------------------------------------------------
 
     def _max_frame_id(self) -> int:

@@ -107,13 +107,11 @@ class Panel:
         from storage import registry
 
         try:
-            rec = registry.rollback(self.lv.engine)
+            vid = self.lv.rollback()
         except registry.RegistryError as e:
             self.message = f"refused: {str(e).strip(chr(39))}"
             return self.message
-        self.lv.watcher.follow = True
-        self.lv.watcher.poke()
-        self.message = f"rolled back: v{rec.id} is active"
+        self.message = f"rolled back: v{vid} is active"
         return self.message
 
     # -- building and publishing --------------------------------------------------------------
