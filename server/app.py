@@ -71,6 +71,17 @@ class EvaluationIn(Strict):
     seed: int = Field(0, ge=0, le=2**31 - 1)
 
 
+class RelabelIn(Strict):
+    start: int = Field(..., ge=0, le=2**31 - 1, description="first frame index of the span")
+    end: int = Field(..., ge=1, le=2**31 - 1, description="one past the span's last frame")
+    reviewer: str = Field(..., min_length=1, max_length=64)
+    action: tuple[float, float, float] | None = Field(
+        None, description="the corrective [steer, throttle, brake] for the span's frames"
+    )
+    command: str | None = Field(None, min_length=1, max_length=200,
+                                description="the corrective command (parser text)")  # fmt: skip
+
+
 class RoundIn(Strict):
     note: str | None = Field(None, max_length=200)
 
@@ -517,6 +528,29 @@ def episode(
     return out
 
 
+@data_r.post("/episodes/{episode_id}/relabels", status_code=201, dependencies=Auth)
+def add_relabel(request: Request, episode_id: Id, body: RelabelIn) -> dict:
+    """Mark a recorded span as "should have intervened"; its uncorrected frames enter D_IA as
+    type ``relabel`` with the reviewer's name."""
+    from server.control import UnknownCommand
+    from server.review import NotFound, ReviewError, relabel
+
+    try:
+        return relabel(live(request).engine, episode_id, body.start, body.end, body.reviewer,
+                       body.action, body.command)  # fmt: skip
+    except NotFound as e:
+        raise HTTPException(404, str(e)) from None
+    except (ReviewError, UnknownCommand, ValueError) as e:
+        raise HTTPException(422, str(e)) from None
+
+
+@data_r.get("/episodes/{episode_id}/relabels")
+def list_relabels(request: Request, episode_id: Id) -> dict:
+    from server.review import relabels
+
+    return {"relabels": relabels(live(request).engine, episode_id)}
+
+
 @data_r.get("/episodes/{episode_id}/frames/{index}/views/{view}.jpg",
             response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})  # fmt: skip
 def frame_view(request: Request, episode_id: Id, index: Id, view: Literal[VIEWS]) -> Response:  # type: ignore[valid-type]
@@ -647,16 +681,10 @@ def models(request: Request) -> dict:
 
 @train_r.post("/models/{version_id}/activate", dependencies=Auth)
 def activate(request: Request, version_id: Id) -> dict:
-    lv = live(request)
     try:
-        rec = registry.promote(lv.engine, version_id, reason="activate")
+        return {"active": live(request).activate(version_id)}
     except registry.RegistryError as e:
         raise HTTPException(404, str(e).strip("'\"")) from None
-    if not lv.watcher.follow:
-        lv.mailbox.pin()
-    lv.watcher.follow = True
-    lv.watcher.poke()
-    return {"active": rec.id}
 
 
 @train_r.post("/models/rollback", dependencies=Auth)

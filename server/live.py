@@ -154,6 +154,16 @@ class LiveServer:
         self.control("prompt", text)
         return cmd
 
+    def activate(self, version_id: int) -> int:
+        """Make a registered version the active one and follow the registry (it serves once
+        loaded and tested); ``registry.RegistryError`` for an unknown version."""
+        rec = registry.promote(self.engine, version_id, reason="activate")
+        if not self.watcher.follow:
+            self.mailbox.pin()
+        self.watcher.follow = True
+        self.watcher.poke()
+        return rec.id
+
     def rollback(self) -> int:
         """Roll the registry back and follow it again (the previous model is still loaded, so
         it serves on the next tick); ``registry.RegistryError`` when there is nothing to roll

@@ -142,6 +142,9 @@ class Snapshot:
     """Other vehicles as (x [m], y [m], heading [rad], length [m], width [m]) (the scene)."""
     lights: tuple[tuple[float, float, str], ...] = field(default=(), repr=False)
     """Traffic lights as (x [m], y [m], 'red' | 'yellow' | 'green') at their stop lines."""
+    desired: tuple[tuple[float, float], ...] = field(default=(), repr=False)
+    """The desired trajectory (eq. 3's: the plan's path and speed, stopping for traffic and
+    lights) over the trigger's horizon, as (x [m], y [m]) points."""
     views: tuple[np.ndarray, ...] | None = field(default=None, repr=False)
     """(left, middle, right) RGB uint8 (H, W, 3), or None."""
     wall: float = 0.0
@@ -575,6 +578,7 @@ class SupervisionLoop:
                 ),
                 lights=tuple((x, y, w.road.light_state(k) or "green") for k, x, y in self._lights),
                 a_human=_a(rec.a_human), a_exec=_a(rec.a_exec),
+                desired=tuple((float(x), float(y)) for x, y in getattr(w, "desired_points", ())),
                 views=tuple(o.cameras.views()) if o.cameras is not None else None,
             )  # fmt: skip
         else:

@@ -4,7 +4,10 @@
   clean drives, or drives with steering-noise injection (``--noise``, mode ``'dart'``), whose
   frames are labelled with the expert's own action ``a_base`` (sim/hil/noise.py).
 * **D_IA**: intervention frames (prompt or manual): the corrective pairs; frames that the live
-  server's deadman braked (no input came) are not corrections and are left out.
+  server's deadman braked (no input came) are not corrections and are left out. A reviewer's
+  relabelled spans (:class:`storage.models.Relabel`, "should have intervened here") add their
+  uncorrected frames as type ``relabel``: P_to positives, labelled with the reviewer's action
+  (a command alone trains P_to only: no action was demonstrated).
 * **D_Dep** (deployment negatives): frames of *supervised* drives of a base agent (with or
   without MOBC) where no one intervened, except the :data:`PRE_TAKEOVER_FRAMES` just before a
   takeover (the supervisor was already reacting there, so "no intervention" is not a clean
@@ -61,7 +64,7 @@ from torch.utils.data import Dataset
 
 from storage.engine import make_engine
 from storage.images import decode_jpeg, model_views
-from storage.models import N_TARGETS, Episode, Frame, SupervisionEvent
+from storage.models import N_TARGETS, RELABEL, Episode, Frame, Relabel, SupervisionEvent
 
 MOTION_FIELDS = (
     "speed", "accel", "s", "lateral", "x", "y", "heading", "heading_error", "yaw_rate", "steer", "throttle", "brake",
@@ -93,6 +96,10 @@ class SampleRef:
     perturbation that is not the expert's."""
     act_label: bool = True
     """Whether the frame's action trains the action heads (False for D_Dep: P_to only)."""
+    relabel: tuple[float, float, float] | None = None
+    """A reviewer's corrective action for this frame (a relabelled span, type ``relabel``)."""
+    relabelled: bool = False
+    """The frame is in a relabelled span: a P_to positive (I_human = 1)."""
 
 
 def _frames_index(engine: Engine, where) -> list[tuple[int, int, int, str, bool]]:  # noqa: ANN001
@@ -135,9 +142,41 @@ def deadman_spans(engine: Engine) -> dict[int, list[tuple[int, int]]]:
     return out
 
 
+def relabel_labels(engine: Engine) -> dict[int, tuple[float, float, float] | None]:
+    """Frame id -> the reviewer's corrective action (None: a command only) of every frame in a
+    relabelled span that nobody corrected live (the newest relabel of a frame wins)."""
+    with engine.connect() as c:
+        marks = c.execute(
+            select(Relabel.episode_id, Relabel.start, Relabel.end, Relabel.action).order_by(
+                Relabel.id
+            )
+        ).all()
+        out: dict[int, tuple[float, float, float] | None] = {}
+        for ep, start, end, action in marks:
+            ids = c.execute(
+                select(Frame.id).where(
+                    Frame.episode_id == ep,
+                    Frame.index >= start,
+                    Frame.index < end,
+                    Frame.intervention == "none",
+                )
+            ).scalars()
+            a = None if action is None else (float(action[0]), float(action[1]), float(action[2]))
+            out.update(dict.fromkeys(ids, a))
+    return out
+
+
 def d_ia(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
-    """Intervention frames (minus the frames a live deadman braked: :func:`deadman_spans`)."""
+    """Intervention frames (minus the frames a live deadman braked: :func:`deadman_spans`),
+    and the uncorrected frames of relabelled spans as type ``relabel``."""
     rows = _frames_index(engine, Frame.intervention != "none")
+    marked = relabel_labels(engine)
+    if marked:
+        rows += [
+            (r[0], r[1], r[2], RELABEL, r[4])
+            for r in _frames_index(engine, Frame.id.in_(sorted(marked)))
+        ]
+        rows.sort()
     spans = deadman_spans(engine)
     if not spans:
         return rows
@@ -194,7 +233,16 @@ def _plain(
     non = refs_of([r for r in init if r[0] not in seen and r[3] == "none"])
     seen |= {r.frame_id for r in non}
     non += [replace(r, act_label=False) for r in refs_of(dep) if r.frame_id not in seen]
-    return non, refs_of(ia)
+    marked = relabel_labels(engine) if any(r[3] == RELABEL for r in ia) else {}
+    iv = [
+        replace(
+            ref, relabelled=True, relabel=marked.get(r[0]), act_label=marked.get(r[0]) is not None
+        )
+        if r[3] == RELABEL
+        else ref
+        for r, ref in zip(ia, refs_of(ia), strict=True)
+    ]
+    return non, iv
 
 
 def _balance(non: list[SampleRef], iv: list[SampleRef], seed: int, ratio: float) -> list[SampleRef]:
@@ -429,9 +477,12 @@ class FrameWindowDataset(Dataset):
         motion = np.stack([np.asarray(f["motion"], np.float32) for f in frames])
         if ref.flip:
             motion = mirror_motion(motion)
-        labelled = last["intervention"] != "none"
-        if labelled:
+        live = last["intervention"] != "none"
+        labelled = live or ref.relabelled
+        if live:
             label = last["a_human"]
+        elif ref.relabel is not None:
+            label = ref.relabel
         else:
             label = last["a_base"] if ref.label_base else last["a_exec"]
         action = np.asarray(label, np.float32)
@@ -451,7 +502,7 @@ class FrameWindowDataset(Dataset):
             "a_base": torch.from_numpy(a_base),
             "brake": torch.tensor(1.0 if action[2] > BRAKE_ON else 0.0),
             "intervention": torch.tensor(1.0 if labelled else 0.0),
-            "act_mask": torch.tensor(1.0 if (labelled or ref.act_label) else 0.0),
+            "act_mask": torch.tensor(1.0 if (live or ref.act_label) else 0.0),
             "targets": torch.from_numpy(targets),
             "episode": torch.tensor(ref.episode_id, dtype=torch.int64),
         }

@@ -33,6 +33,9 @@ from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 INTERVENTIONS = ("none", "prompt", "manual")
 """Intervention kinds of a frame (mirror of ``sim.hil.episode.INTERVENTIONS``; pinned by
 tests/test_contract.py, since storage imports nothing of ours)."""
+RELABEL = "relabel"
+"""The D_IA type of a frame a reviewer marked afterwards as "should have intervened"
+(:class:`Relabel`); the frame's own ``intervention`` (what happened live) stays as recorded."""
 VIEWS = ("left", "middle", "right")
 """Camera view order, stored as ``img_<view>`` (mirror of ``sim.sensors.cameras.CAMERA_NAMES``)."""
 N_TARGETS = 4
@@ -171,6 +174,31 @@ class SupervisionEvent(Base):
     """The phase after."""
     detail: Mapped[str | None] = mapped_column(Text)
     """The prompt text, the user, or why (for example the silence before a deadman stop)."""
+
+
+class Relabel(Base):
+    """A reviewer's mark on a recorded span: "the supervisor should have intervened here", with
+    the corrective action or command (pre-intervention relabelling, as in Sirius). The span's
+    frames that nobody corrected live enter D_IA as type :data:`RELABEL`
+    (``storage.datasets``); the frames themselves are not changed."""
+
+    __tablename__ = "relabels"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode_id: Mapped[int] = mapped_column(
+        ForeignKey("episodes.id", ondelete="CASCADE"), index=True
+    )
+    start: Mapped[int] = mapped_column(Integer)
+    """First frame index of the span."""
+    end: Mapped[int] = mapped_column(Integer)
+    """Frame index one past the span's last."""
+    reviewer: Mapped[str] = mapped_column(String(64))
+    action: Mapped[list | None] = mapped_column(JSON(none_as_null=True))
+    """The corrective action [steer, throttle, brake] for every frame of the span, or None."""
+    command: Mapped[str | None] = mapped_column(Text)
+    """The corrective command (parser text), or None. A command alone labels P_to (the
+    takeover was due) but not the action heads: no action was demonstrated."""
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 
 class ModelActivation(Base):

@@ -386,6 +386,7 @@ class World:
         )  # fmt: skip
         static = ego.speed < STATIC_SPEED  # the same obstacle model for both (sim/road/plan.py)
         d_min = min_clearance(desired[0], desired[1], obstacles, velocities, static=static)
+        self.desired_points = desired[0]  # (K, 2) [m]: the dashboard draws the desired path
         d_cur = min_clearance(*current, obstacles, velocities, static=static)
         self.plan_q = PlanQuantities(
             s=self._s,

@@ -131,6 +131,28 @@ def test_episodes_frames_views_and_events(client):
     assert client.get("/api/episodes", params={"limit": 0}).status_code == 422
 
 
+def test_relabel_a_recorded_span(client):
+    ep = client.get("/api/episodes").json()["episodes"][-1]["id"]
+    wait_for(lambda: client.get(f"/api/episodes/{ep}").json()["frames_total"] > 12)
+    r = client.post(f"/api/episodes/{ep}/relabels",
+                    json={"start": 3, "end": 9, "reviewer": "ana", "action": [0.2, 0.0, 0.5]})  # fmt: skip
+    assert r.status_code == 201, r.text
+    assert r.json()["reviewer"] == "ana" and 0 <= r.json()["frames"] <= 6
+    got = client.get(f"/api/episodes/{ep}/relabels").json()["relabels"]
+    assert [(x["start"], x["end"], x["action"]) for x in got] == [(3, 9, [0.2, 0.0, 0.5])]
+    for body, code, why in (
+        ({"start": 3, "end": 9, "reviewer": "ana"}, 422, "action"),
+        ({"start": 3, "end": 9, "reviewer": "ana", "command": "fly away"}, 422, "understand"),
+        ({"start": 3, "end": 10**7, "reviewer": "ana", "command": "stop"}, 422, "at most"),
+        ({"start": 3, "end": 9, "reviewer": "ana", "action": [3, 0, 0]}, 422, "steer"),
+    ):
+        r = client.post(f"/api/episodes/{ep}/relabels", json=body)
+        assert r.status_code == code and why in r.text, r.text
+    r = client.post("/api/episodes/987654/relabels",
+                    json={"start": 0, "end": 2, "reviewer": "a", "command": "stop"})  # fmt: skip
+    assert r.status_code == 404
+
+
 def test_training_rounds_queue_and_cancel(client):
     r = client.post("/api/training/rounds")
     assert r.status_code == 202
