@@ -15,6 +15,7 @@ import asyncio
 import hmac
 import json
 import tempfile
+import time
 import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -29,6 +30,7 @@ from starlette.background import BackgroundTask
 from starlette.websockets import WebSocketDisconnect
 
 from server.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
+from server.rounds import round_out
 from server.settings import Settings
 from storage import registry
 from storage.engine import read_session
@@ -120,6 +122,8 @@ class SessionOut(BaseModel):
     a_exec: tuple[float, float, float]
     input_seq: int
     infractions: int
+    latency_ms: float | None
+    speed_capped: bool
     playlist: list[str]
     rate_hz: float
 
@@ -207,6 +211,10 @@ def _origin_ok(settings: Settings, origin: str | None, host: str | None) -> bool
     return o.hostname in local and o.port in (settings.port, settings.viser_port, None)
 
 
+PING_S = 1.0
+"""The control WebSocket pings its client this often [s] (round trip: ``server.control``)."""
+
+
 Id = Annotated[int, Path(ge=0, le=2**31 - 1, description="a database id")]
 Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
 
@@ -231,21 +239,6 @@ def _control(lv, event: str, detail: str | None = None) -> dict:  # noqa: ANN001
     except IllegalTransition as e:
         raise HTTPException(409, str(e)) from None
     return {"requested": event, "mode": mode}
-
-
-def _round_out(r: TrainingRound) -> dict:
-    m = r.metrics or {}
-    hist = m.get("history") or []
-    return {
-        "id": r.id, "status": r.status, "trigger": r.trigger,
-        "phase": (m.get("progress") or {}).get("phase"), "progress": m.get("progress") or {},
-        "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
-                   for h in hist],
-        "summary": m.get("summary"), "model_version": r.model_version_id,
-        "cancel_requested": bool(m.get("cancel_requested")),
-        "created_at": r.created_at.isoformat() if r.created_at else None,
-        "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
-    }  # fmt: skip
 
 
 def _model_out(rec: registry.ModelRecord, active_id: int | None) -> dict:
@@ -416,8 +409,12 @@ async def control_ws(ws: WebSocket) -> None:
         return Phase(lv.loop.latest.get().mode)
 
     async def push() -> None:
-        tick = -1
+        tick, pinged = -1, 0.0
         while True:
+            now = time.monotonic()
+            if now - pinged >= PING_S:  # the round trip, for the latency estimate
+                pinged = now
+                await ws.send_json({"type": "ping", "ts": now})
             s = await asyncio.to_thread(lv.loop.latest.wait_newer, tick, 0.5)
             if s.tick != tick:
                 tick = s.tick
@@ -428,7 +425,9 @@ async def control_ws(ws: WebSocket) -> None:
                                     "a_policy": s.a_policy, "alert": s.alert,
                                     "wheel": None if h is None else ("you" if h == me else "other"),
                                     "control_requested": h == me
-                                    and wheel.requested_by is not None})  # fmt: skip
+                                    and wheel.requested_by is not None,
+                                    "latency_ms": s.latency_ms,
+                                    "speed_capped": s.speed_capped})  # fmt: skip
 
     pusher = asyncio.create_task(push())
     try:
@@ -465,6 +464,9 @@ async def control_ws(ws: WebSocket) -> None:
                     wheel.let_go(me)
                 elif kind == "request_control":
                     wheel.ask(me)
+                elif kind == "pong":
+                    if wheel.holder in (None, me):  # the driving client's link counts
+                        ctl.report_rtt(time.monotonic() - float(msg["ts"]))
                 else:
                     raise ValueError(f"unknown message type {kind!r}")
             except HTTPException as e:
@@ -607,12 +609,12 @@ def _one(request: Request, table: type, out, row_id: int, what: str) -> dict:  #
 
 @train_r.get("/training/rounds")
 def list_rounds(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> dict:
-    return {"rounds": _latest(request, TrainingRound, _round_out, limit)}
+    return {"rounds": _latest(request, TrainingRound, round_out, limit)}
 
 
 @train_r.get("/training/rounds/{round_id}")
 def get_round(request: Request, round_id: Id) -> dict:
-    return _one(request, TrainingRound, _round_out, round_id, "training round")
+    return _one(request, TrainingRound, round_out, round_id, "training round")
 
 
 @train_r.post("/training/rounds/{round_id}/cancel", dependencies=Auth)

@@ -20,6 +20,12 @@ Phases::
 heartbeat). After :data:`DEADMAN_S` without it the car brakes to a stop (DEADMAN) and stays
 stopped, whatever arrives, until the supervisor re-arms. A release is refused in DEADMAN: the
 supervisor first re-arms (and so shows they are there), then hands back.
+
+**Latency.** The control WebSocket pings its client every second and measures the round trip;
+the input-to-actuation latency is estimated as half of it plus half a tick (the mean wait for
+the next tick). Above :data:`LATENCY_LIMIT_S` manual driving is capped at
+:data:`LATENCY_SPEED_CAP` (no throttle above it, a light brake well above it), as the
+teleoperation literature advises for delayed links: the supervisor still steers and brakes.
 """
 
 from __future__ import annotations
@@ -44,6 +50,12 @@ PROMPT_MIN_S = 3.0
 """A prompt holds control at least this long [s]: "slow down" or "stop" is done for the
 controller at once, but the supervisor asked for a behaviour, not a one-frame blip."""
 BRAKE = Action(steer=0.0, throttle=0.0, brake=1.0)
+LATENCY_LIMIT_S = 0.3
+"""Input-to-actuation latency above which manual driving is speed-capped [s]."""
+LATENCY_SPEED_CAP = 5.0
+"""The manual speed cap on a slow link [m/s] (18 km/h)."""
+RTT_VALID_S = 3.0
+"""A round-trip measurement older than this no longer counts [s] (pings come every second)."""
 """What the car does once the deadman has tripped: full brake, wheel straight."""
 
 
@@ -144,6 +156,8 @@ class Pending:
     """``time.monotonic()`` of the latest input or heartbeat."""
     input_at: float = 0.0
     """``time.monotonic()`` of the latest input state (not heartbeats)."""
+    rtt: float | None = None
+    """The driving client's latest measured round trip [s], if recent (:data:`RTT_VALID_S`)."""
 
 
 class ControlEvents:
@@ -156,6 +170,7 @@ class ControlEvents:
         self._seq = 0
         self._last_input = time.monotonic()
         self._input_at = 0.0
+        self._rtt: tuple[float, float] | None = None
 
     def request(self, event: str, detail: str | None = None) -> None:
         if event not in EVENTS:
@@ -183,11 +198,20 @@ class ControlEvents:
         with self._lock:
             self._last_input = time.monotonic()
 
+    def report_rtt(self, rtt: float) -> None:
+        """The driving client's measured round trip [s] (the control WebSocket's pings)."""
+        if not 0.0 <= rtt < 60.0:
+            raise ValueError(f"a round trip of {rtt} s is not a measurement")
+        with self._lock:
+            self._rtt = (rtt, time.monotonic())
+
     def consume(self) -> Pending:
         with self._lock:
             ev = list(self._events)
             self._events.clear()
-            return Pending(ev, self._human, self._seq, self._last_input, self._input_at)
+            now = time.monotonic()
+            rtt = self._rtt[0] if self._rtt and now - self._rtt[1] < RTT_VALID_S else None
+            return Pending(ev, self._human, self._seq, self._last_input, self._input_at, rtt)
 
 
 class Wheel:
@@ -256,6 +280,10 @@ class LiveSupervisor:
         self._prompt_since: float | None = None
         self.alert = False
         self.ctrl: CommandController | None = None
+        self.latency: float | None = None
+        """The estimated input-to-actuation latency [s] (None: not measured)."""
+        self.speed_capped = False
+        """This frame's manual action was capped for latency."""
 
     def reset(self, route: BuiltRoute, ctrl: CommandController | None = None) -> None:
         """A new episode; ``ctrl`` is a controller built for ``route`` already (building one
@@ -272,8 +300,20 @@ class LiveSupervisor:
 
     def step(self, obs: Observation, a_run: Action, trig: TriggerValue) -> Intervention | None:
         self.alert = self.threshold < trig.T
+        self.speed_capped = False
         if self.phase == Phase.MANUAL:
-            return Intervention("manual", self.human.action())
+            a = self.human.action()
+            v = obs.motion.speed
+            if (
+                self.latency is not None
+                and self.latency > LATENCY_LIMIT_S
+                and v > LATENCY_SPEED_CAP
+            ):
+                # A delayed link: no throttle above the cap, a light brake well above it.
+                self.speed_capped = True
+                brake = max(a.brake, 0.3 if v > LATENCY_SPEED_CAP + 1.0 else 0.0)
+                a = Action(a.steer, 0.0, brake)
+            return Intervention("manual", a)
         if self.phase == Phase.DEADMAN:
             return Intervention("manual", BRAKE)
         if self.phase == Phase.PROMPT:
@@ -304,6 +344,8 @@ __all__ = [
     "DEADMAN_S",
     "EVENTS",
     "HUMAN_PHASES",
+    "LATENCY_LIMIT_S",
+    "LATENCY_SPEED_CAP",
     "TRANSITIONS",
     "UNDERSTOOD",
     "ControlEvents",

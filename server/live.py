@@ -199,6 +199,19 @@ class LiveServer:
                 .where(TrainingRound.status.in_(("queued", "running")))
             ).scalar_one())  # fmt: skip
 
+    def recent_rounds(self, n: int = 3) -> list[dict]:
+        """The latest ``n`` rounds (newest first), as the API shows them."""
+        from server.rounds import round_out
+
+        with self.engine.connect() as c:
+            from sqlalchemy.orm import Session
+
+            with Session(bind=c) as s:
+                rows = s.scalars(
+                    select(TrainingRound).order_by(TrainingRound.id.desc()).limit(n)
+                ).all()
+                return [round_out(r) for r in rows]
+
     def request_round(self, trigger: str = "request") -> int:
         rid = queue_round(self.engine, trigger, self.live_spec())
         return rid

@@ -142,6 +142,10 @@ class Snapshot:
     """Other vehicles as (x [m], y [m], heading [rad], length [m], width [m]) (the scene)."""
     lights: tuple[tuple[float, float, str], ...] = field(default=(), repr=False)
     """Traffic lights as (x [m], y [m], 'red' | 'yellow' | 'green') at their stop lines."""
+    latency_ms: float | None = None
+    """Estimated input-to-actuation latency of the driving client [ms] (``server.control``)."""
+    speed_capped: bool = False
+    """Manual driving is capped for latency on this frame."""
     desired: tuple[tuple[float, float], ...] = field(default=(), repr=False)
     """The desired trajectory (eq. 3's: the plan's path and speed, stopping for traffic and
     lights) over the trigger's horizon, as (x [m], y [m]) points."""
@@ -455,6 +459,7 @@ class SupervisionLoop:
             elif self._move(event, detail, frame) and event in ("takeover", "rearm"):
                 handed_at = t_req
         self._input_seq = pend.input_seq
+        self.sup.latency = None if pend.rtt is None else pend.rtt / 2 + self.period / 2
         if handed_at is not None:
             # Control changed hands: an input state older than the request is stale, and the
             # deadman clock starts now (a takeover queued while a world loads is not silence).
@@ -562,6 +567,8 @@ class SupervisionLoop:
             ds=round(sc.ds, 3), rc=round(sc.rc, 3), is_=round(sc.infraction_score, 4), model_version=self.served_version(),
             model=self.model.label if self.model else None, input_seq=self._input_seq,
             infractions=len(sc.infractions), wall=time.monotonic(),
+            latency_ms=None if self.sup.latency is None else round(self.sup.latency * 1e3, 1),
+            speed_capped=self.sup.speed_capped,
         )  # fmt: skip
         if rec is not None:
             o, tr = rec.observation, rec.trigger

@@ -165,3 +165,33 @@ def relabels(engine: Engine, episode_id: int | None = None) -> list[dict]:
              "created_at": r.created_at.isoformat() if r.created_at else None}
             for r in c.scalars(q)
         ]  # fmt: skip
+
+
+def episode_track(engine: Engine, episode_id: int) -> list[tuple[int, float, float, str]]:
+    """The ego's recorded path: (frame index, x [m], y [m], who drove: 'base' | 'mobc' |
+    'human'), in frame order (the dashboard draws it coloured by driver)."""
+    from storage.datasets import MOTION_FIELDS
+
+    ix, iy = MOTION_FIELDS.index("x"), MOTION_FIELDS.index("y")
+    with read_session(engine) as c:
+        rows = c.execute(
+            select(Frame.index, Frame.motion, Frame.intervention, Frame.p_to)
+            .where(Frame.episode_id == episode_id)
+            .order_by(Frame.index)
+        ).all()
+    return [
+        (int(i), float(m[ix]), float(m[iy]),
+         "human" if iv != "none" else ("mobc" if (p or 0.0) > 0.5 else "base"))
+        for i, m, iv, p in rows
+    ]  # fmt: skip
+
+
+def recent_episodes(engine: Engine, limit: int = 20) -> list[dict]:
+    """The latest episodes with their scores (newest first)."""
+    with read_session(engine) as c:
+        eps = c.scalars(select(Episode).order_by(Episode.id.desc()).limit(limit)).all()
+        return [
+            {"id": e.id, "route": e.route, "agent": e.agent, "status": e.status, "mode": e.mode,
+             "ds": e.ds, "rc": e.rc, "is": e.is_, "model_version_id": e.model_version_id}
+            for e in eps
+        ]  # fmt: skip

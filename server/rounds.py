@@ -43,7 +43,7 @@ from sqlalchemy import Engine, func, select
 
 from storage import registry
 from storage.engine import write_transaction
-from storage.models import Frame, TrainingRound
+from storage.models import Episode, Frame, TrainingRound
 from storage.schema import open_database
 from trainer.model import MobcConfig
 
@@ -287,6 +287,58 @@ def finished_rounds(engine: Engine, key: dict) -> list[dict]:
         loop = ((metrics or {}).get("extra") or {}).get("loop") or {}
         if all(loop.get(k) == v for k, v in key.items()):
             out.append({"id": rid, **(metrics or {}).get("summary", {})})
+    return out
+
+
+def round_out(r: TrainingRound) -> dict:
+    """A round as the API and the dashboard show it."""
+    m = r.metrics or {}
+    hist = m.get("history") or []
+    return {
+        "id": r.id, "status": r.status, "trigger": r.trigger,
+        "phase": (m.get("progress") or {}).get("phase"), "progress": m.get("progress") or {},
+        "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
+                   for h in hist],
+        "summary": m.get("summary"), "model_version": r.model_version_id,
+        "cancel_requested": bool(m.get("cancel_requested")),
+        "created_at": r.created_at.isoformat() if r.created_at else None,
+        "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
+    }  # fmt: skip
+
+
+def round_history(engine: Engine, limit: int = 30) -> list[dict]:
+    """The latest finished rounds, oldest first, for charts: id, validation DS (candidate and
+    the model it had to beat), validation DA, promoted, and the intervention rate of the
+    supervised frames recorded since the round before (the share of frames a supervisor
+    drove: it should fall as the model learns)."""
+    from sqlalchemy import case
+
+    with engine.connect() as c:
+        rows = c.execute(
+            select(TrainingRound.id, TrainingRound.metrics, TrainingRound.dataset_snapshot)
+            .where(TrainingRound.status == "finished")
+            .order_by(TrainingRound.id.desc())
+            .limit(limit)
+        ).all()[::-1]
+        out, prev = [], 0
+        for rid, metrics, snap in rows:
+            upto = int((snap or {}).get("max_frame_id") or 0)
+            n, iv = c.execute(
+                select(
+                    func.count(),
+                    func.sum(case((Frame.intervention != "none", 1), else_=0)),
+                )
+                .select_from(Frame)
+                .join(Episode)
+                .where(Frame.id > prev, Frame.id <= upto, Episode.supervisor.is_not(None))
+            ).one()
+            sm = (metrics or {}).get("summary") or {}
+            out.append({
+                "id": rid, "val_ds": sm.get("val_ds"), "val_ds_opt": sm.get("val_ds_opt"),
+                "val_da": sm.get("val_da"), "promoted": sm.get("promoted"),
+                "intervention_rate": (int(iv or 0) / n) if n else None,
+            })  # fmt: skip
+            prev = max(prev, upto)
     return out
 
 

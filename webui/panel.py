@@ -1,8 +1,17 @@
-"""The viser dashboard (the dashboard issue builds the rest on it): the three live camera views,
-a HUD (mode, speed, instruction, DS / RC / IS, T against its threshold with its three terms,
-P_to, the model, the tick rate, the frame age), live charts, the hold-to-steer teleop page,
-prompt commands, and a training panel (intervention buffer against capacity, start a round,
-model activation and roll back).
+"""The viser supervision dashboard, in three tabs:
+
+* **Live**: the three camera views, a HUD (mode, speed, instruction, route progress, DS / RC /
+  IS, T against its threshold with its three terms, gauges for T, P_to and the uncertainty,
+  the model, the tick rate, the frame age and the input latency), a takeover alert (banner
+  colour, a notification in every browser, a beep in the teleop page), live charts of T, P_to,
+  speed and steer, the hold-to-steer teleop page, take-over buttons and prompt commands; and a
+  3D bird's-eye scene (road, route, desired path, ego, traffic, lights, the trail by driver).
+* **Training**: the intervention buffer against capacity, start a round, the current round's
+  phase / progress / loss, round history charts (validation DS, DA, intervention rate), the
+  model list with activate and roll back, the episode list with scores.
+* **Replay**: any recorded episode frame by frame (its views, HUD numbers, the ego's ghost and
+  trail in the scene), and relabelling a span as "should have intervened" with a corrective
+  action or command (``server.review``: into D_IA as type ``relabel``, with the reviewer's name).
 
 It never steps the world: it gets the live server (``server.live.LiveServer``) and reads the
 latest snapshot from a publisher thread (latest wins: viser replaces a stale image in its send
@@ -34,6 +43,8 @@ DRIVER_COLOURS = {"base": (120, 120, 120), "mobc": (30, 110, 255), "human": (255
 """The driven trajectory's colour by who drove: the base agent (P_to <= 0.5), MOBC-gated
 (P_to > 0.5, MOBC's action weighs more in eq. 4), the supervisor."""
 LIGHT_COLOURS = {"red": (230, 30, 30), "yellow": (240, 200, 0), "green": (30, 200, 60)}
+GAUGE_MAX_UNCERTAINTY = 0.5
+"""The uncertainty gauge's full scale (std of the action)."""
 BUTTONS = (
     ("Lane left", "change to the left lane"),
     ("Lane right", "change to the right lane"),
@@ -70,6 +81,9 @@ class Panel:
         self._ego_prev: np.ndarray | None = None
         self.message = ""
         """The last request's outcome, shown under the prompt box."""
+        self._model_ids: dict[str, int] = {}
+        self._episode_ids: dict[str, int] = {}
+        self._alerting = False
         self.last_error: str | None = None
         """The publisher's last error (it keeps publishing)."""
 
@@ -114,6 +128,100 @@ class Panel:
         self.message = f"rolled back: v{vid} is active"
         return self.message
 
+    def activate_picked(self) -> str:
+        from storage import registry
+
+        vid = self._model_ids.get(self.model_pick.value)
+        if vid is None:
+            self.message = "pick a model first"
+            return self.message
+        try:
+            self.lv.activate(vid)
+            self.message = f"activated v{vid}: it serves once loaded and tested"
+        except registry.RegistryError as e:
+            self.message = f"refused: {str(e).strip(chr(39))}"
+        return self.message
+
+    # -- replay and relabel (viser's thread pool; database reads only) -----------------------
+
+    def open_replay(self, episode_id: int | None = None) -> None:
+        from server.review import episode_track
+
+        ep = episode_id if episode_id is not None else self._episode_ids.get(self.replay_pick.value)
+        if ep is None:
+            return
+        track = episode_track(self.lv.engine, ep)
+        self.replay_episode, self.replay_track = ep, track
+        if not track:
+            self.replay_md.content = f"episode {ep} has no recorded frames yet"
+            return
+        self.replay_slider.max = max(1, len(track) - 1)
+        self.replay_slider.value = 0
+        pts = np.array([[[a[1], a[2], 0.15], [b[1], b[2], 0.15]]
+                        for a, b in zip(track[:-1], track[1:], strict=True)], np.float32)  # fmt: skip
+        if len(pts):
+            cols = np.array([[DRIVER_COLOURS[b[3]]] * 2 for b in track[1:]], np.uint8)
+            self.server.scene.add_line_segments("/replay/trail", pts, cols, thickness=0.4)
+        self.show_replay()
+
+    def _step_replay(self, d: int) -> None:
+        v = int(self.replay_slider.value) + d
+        self.replay_slider.value = min(max(v, 0), int(self.replay_slider.max))
+
+    def show_replay(self) -> str:
+        import viser.transforms as tf
+
+        from server.review import ReviewError, replay_frame
+
+        ep = getattr(self, "replay_episode", None)
+        if ep is None:
+            return ""
+        try:
+            f = replay_frame(self.lv.engine, ep, int(self.replay_slider.value))
+        except ReviewError as e:
+            self.replay_md.content = f"**{e}**"
+            return self.replay_md.content
+        srv = self.server
+        with srv.atomic():
+            if f.views is not None:
+                for h, img in zip(self.replay_views, f.views, strict=True):
+                    h.image = img
+            who = f.intervention + (" · relabelled" if f.relabelled else "")
+            p_to = f"{f.p_to:.2f}" if f.p_to is not None else "-"
+            human = "-" if f.a_human is None else "/".join(f"{v:.2f}" for v in f.a_human)
+            self.replay_md.content = (
+                f"episode **{ep}** frame **{f.index}** / {f.frames - 1} · t {f.time:.1f} s · "
+                f"**{f.speed * 3.6:.0f} km/h** · {f.instruction}  \n"
+                f"intervention **{who}** · T {f.t_value:.2f} · P_to {p_to} · "
+                f"a_exec {'/'.join(f'{v:.2f}' for v in f.a_exec)} · a_human {human}"
+                + ("" if f.views is not None else "  \n(recorded without camera views)")
+            )
+            srv.scene.add_box("/replay/ego", color=(255, 0, 200), dimensions=(5.0, 2.0, 1.6),
+                              position=(f.x, f.y, 0.8), opacity=0.6,
+                              wxyz=tf.SO3.from_z_radians(f.heading).wxyz)  # fmt: skip
+        return self.replay_md.content
+
+    def relabel_span(self) -> str:
+        from server.review import ReviewError, relabel
+
+        ep = getattr(self, "replay_episode", None)
+        if ep is None:
+            self.rl_feedback.content = "pick an episode first"
+            return self.rl_feedback.content
+        action = ((float(self.rl_steer.value), float(self.rl_throttle.value),
+                   float(self.rl_brake.value)) if self.rl_use_action.value else None)  # fmt: skip
+        try:
+            out = relabel(self.lv.engine, ep, int(self.rl_start.value), int(self.rl_end.value),
+                          self.rl_reviewer.value, action, self.rl_command.value.strip() or None)  # fmt: skip
+        except (ReviewError, ValueError) as e:  # UnknownCommand is a ValueError
+            self.rl_feedback.content = f"refused: {e}"
+            return self.rl_feedback.content
+        self.rl_feedback.content = (
+            f"relabel {out['id']}: frames {out['start']}..{out['end'] - 1} of episode {ep}; "
+            f"{out['frames']} enter D_IA as `relabel` (by {out['reviewer']})"
+        )
+        return self.rl_feedback.content
+
     # -- building and publishing --------------------------------------------------------------
 
     def start(self) -> None:
@@ -131,13 +239,30 @@ class Panel:
         with contextlib.suppress(AssertionError, AttributeError):
             srv._websock_server.unregister_handler(_messages.ShareUrlRequest)
         srv.request_share_url = lambda *a, **k: None  # type: ignore[method-assign]
+        with contextlib.suppress(TypeError):
+            srv.gui.configure_theme(show_share_button=False)
         self.server = srv
-        blank = np.zeros((144, 256, 3), np.uint8)
         gui = srv.gui
         self.banner = gui.add_html(_banner("loading", False))
+        tabs = gui.add_tab_group()
+        with tabs.add_tab("Live"):
+            self._live_tab(srv)
+        with tabs.add_tab("Training"):
+            self._training_tab(srv)
+        with tabs.add_tab("Replay"):
+            self._replay_tab(srv)
+        self._scene_setup(srv)
+        self._thread.start()
+
+    def _live_tab(self, srv) -> None:  # noqa: ANN001
+        import viser.uplot
+
+        gui = srv.gui
+        blank = np.zeros((144, 256, 3), np.uint8)
         self.views = [gui.add_image(blank, label=v, format="jpeg", jpeg_quality=80)
                       for v in ("left", "middle", "right")]  # fmt: skip
         self.hud = gui.add_markdown("")
+        self.gauges = gui.add_html(_gauges(0.0, 0.6, None, None))
         settings = getattr(self.lv, "settings", None)
         if settings is not None:
             # Hold-to-steer lives in its own page (keyup events; the 3D camera keys stay
@@ -147,8 +272,8 @@ class Panel:
             host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
             tok = settings.api_token.get_secret_value() if settings.api_token else None
             src = f"http://{host}:{settings.port}/teleop" + (f"?token={tok}" if tok else "")
-            gui.add_html(f'<iframe src="{src}" style="width:100%;height:260px;border:0" '
-                         'title="teleop"></iframe>')  # fmt: skip
+            gui.add_html(f'<iframe src="{src}" style="width:100%;height:300px;border:0" '
+                         'title="teleop" allow="gamepad; autoplay"></iframe>')  # fmt: skip
         with gui.add_folder("Take over"):
             for label, event in (("Take over (manual)", "takeover"),
                                  ("Release to the policy", "release"),
@@ -158,8 +283,15 @@ class Panel:
             gui.add_button("Send prompt").on_click(
                 lambda _: self.send_prompt(self.prompt_box.value)
             )
-            for label, text in BUTTONS:
-                gui.add_button(label).on_click(lambda _, t=text: self.send_prompt(t))
+            for (label, text), key in zip(BUTTONS, "12345678", strict=True):
+                # Buttons, and the same as commands (viser's command palette, hotkey mod+digit).
+                gui.add_button(label, hint=f"prompt: {text}").on_click(
+                    lambda _, t=text: self.send_prompt(t)
+                )
+                with contextlib.suppress(AttributeError, TypeError):
+                    gui.add_command(f"Prompt: {label}", hotkey=("mod", key)).on_click(  # type: ignore[attr-defined]
+                        lambda _, t=text: self.send_prompt(t)
+                    )
             self.feedback = gui.add_markdown("")
         x = np.zeros(2)
         self.chart = gui.add_uplot(
@@ -170,13 +302,60 @@ class Panel:
              viser.uplot.Series(label="steer", stroke="orange")),
             title=f"last {CHART_S:.0f} s", aspect=2.0,
         )  # fmt: skip
-        self._scene_setup(srv)
-        with gui.add_folder("Training"):
-            self.buffer = gui.add_progress_bar(0.0)
-            self.training = gui.add_markdown("")
-            gui.add_button("Start training round").on_click(lambda _: self.start_round())
-            gui.add_button("Roll back the model").on_click(lambda _: self.rollback())
-        self._thread.start()
+
+    def _training_tab(self, srv) -> None:  # noqa: ANN001
+        import viser.uplot
+
+        gui = srv.gui
+        self.buffer = gui.add_progress_bar(0.0)
+        self.training = gui.add_markdown("")
+        gui.add_button("Start training round").on_click(lambda _: self.start_round())
+        z = np.zeros(1)
+        self.history = gui.add_uplot(
+            (z, z, z, z),
+            (viser.uplot.Series(label="round"),
+             viser.uplot.Series(label="val DS", stroke="green"),
+             viser.uplot.Series(label="val DA [%]", stroke="blue"),
+             viser.uplot.Series(label="intervention rate [%]", stroke="red")),
+            title="rounds", aspect=2.0,
+        )  # fmt: skip
+        self.model_pick = gui.add_dropdown("Model", ("(none yet)",))
+        gui.add_button("Activate the selected model").on_click(lambda _: self.activate_picked())
+        gui.add_button("Roll back the model").on_click(lambda _: self.rollback())
+        self.models_md = gui.add_markdown("")
+        self.episodes_md = gui.add_markdown("")
+
+    def _replay_tab(self, srv) -> None:  # noqa: ANN001
+        gui = srv.gui
+        blank = np.zeros((144, 256, 3), np.uint8)
+        self.replay_pick = gui.add_dropdown("Episode", ("(none yet)",))
+        self.replay_slider = gui.add_slider("Frame", 0, 1, 1, 0)
+        with gui.add_folder("Step", expand_by_default=False):
+            gui.add_button("Previous frame").on_click(lambda _: self._step_replay(-1))
+            gui.add_button("Next frame").on_click(lambda _: self._step_replay(1))
+        self.replay_views = [gui.add_image(blank, label=f"replay {v}", format="jpeg")
+                             for v in ("left", "middle", "right")]  # fmt: skip
+        self.replay_md = gui.add_markdown("pick an episode")
+        self.replay_pick.on_update(lambda _: self.open_replay())
+        self.replay_slider.on_update(lambda _: self.show_replay())
+        with gui.add_folder("Relabel: should have intervened"):
+            self.rl_start = gui.add_number("Span start", 0, min=0, step=1)
+            self.rl_end = gui.add_number("Span end (excl.)", 1, min=1, step=1)
+            gui.add_button("Span starts here").on_click(
+                lambda _: setattr(self.rl_start, "value", int(self.replay_slider.value))
+            )
+            gui.add_button("Span ends here").on_click(
+                lambda _: setattr(self.rl_end, "value", int(self.replay_slider.value) + 1)
+            )
+            name = getattr(getattr(self.lv, "settings", None), "supervisor_name", "reviewer")
+            self.rl_reviewer = gui.add_text("Reviewer", name)
+            self.rl_command = gui.add_text("Command (optional)", "", hint="e.g. slow down")
+            self.rl_use_action = gui.add_checkbox("Give an action", True)
+            self.rl_steer = gui.add_slider("Steer", -1.0, 1.0, 0.05, 0.0)
+            self.rl_throttle = gui.add_slider("Throttle", 0.0, 1.0, 0.05, 0.0)
+            self.rl_brake = gui.add_slider("Brake", 0.0, 1.0, 0.05, 0.5)
+            gui.add_button("Relabel the span").on_click(lambda _: self.relabel_span())
+            self.rl_feedback = gui.add_markdown("")
 
     def _publish(self) -> None:
         tick = -1
@@ -204,19 +383,31 @@ class Panel:
         o, pth, st = s.t_terms
         p_to = f"{s.p_to:.2f}" if s.p_to is not None else "-"
         unc = f"{s.uncertainty:.3f}" if s.uncertainty is not None else "-"
+        if s.alert and not self._alerting:
+            self._notify(s)
+        self._alerting = s.alert
+        lat = "" if s.latency_ms is None else f" · input latency ~{s.latency_ms:.0f} ms"
+        if s.speed_capped:
+            lat += " · **slow link: speed capped**"
+        progress = 0.0
+        session = self.lv.loop.session
+        if session is not None and s.state == "running":
+            with contextlib.suppress(Exception):  # a session being replaced: next frame
+                progress = 100.0 * min(1.0, session.world.plan_q.s / session.route.plan.length)
         with srv.atomic():
             self.banner.content = _banner(s.mode, s.alert)
             if s.views is not None:
                 for h, img in zip(self.views, s.views, strict=True):
                     h.image = img
+            self.gauges.content = _gauges(s.T, thr, s.p_to, s.uncertainty)
             self.hud.content = (
-                f"**{s.speed * 3.6:.0f} km/h** · route **{s.route}** ({s.state}, frame {s.frame}) · "
-                f"{s.instruction}  \n"
+                f"**{s.speed * 3.6:.0f} km/h** · route **{s.route}** {progress:.0f} % "
+                f"({s.state}, frame {s.frame}) · {s.instruction}  \n"
                 f"DS **{s.ds:.1f}** · RC {s.rc:.1f} · IS {s.is_:.2f} · infractions {s.infractions}  \n"
                 f"T **{s.T:.2f}** / {thr:.2f} (obstacle {o:.2f}, path {pth:.2f}, state {st:.2f}) · "
                 f"P_to **{p_to}** · uncertainty {unc}  \n"
                 f"model {s.model or 'base agent alone'} · "
-                f"{self.lv.loop.stats.rate_hz:.1f} Hz · frame age {age_ms:.0f} ms"
+                f"{self.lv.loop.stats.rate_hz:.1f} Hz · frame age {age_ms:.0f} ms{lat}"
             )
             self.feedback.content = self.message
             if now - self._last_chart >= 1.0 / CHART_HZ and len(self._hist) >= 2:
@@ -229,6 +420,19 @@ class Panel:
         if now - self._last_slow >= 2.0:  # database reads: every 2 s, off the loop thread
             self._last_slow = now
             self._show_training()
+
+    def _notify(self, s) -> None:  # noqa: ANN001
+        """The takeover alert as a notification in every connected browser."""
+        o, p, st = s.t_terms
+        for client in self.server.get_clients().values():
+            with contextlib.suppress(Exception):  # a browser that just left
+                client.add_notification(
+                    "TAKEOVER REQUESTED",
+                    f"T = {s.T:.2f} (obstacle {o:.2f}, path {p:.2f}, state {st:.2f}) at "
+                    f"{s.speed * 3.6:.0f} km/h on {s.route}",
+                    color="red",
+                    auto_close_seconds=4.0,
+                )
 
     # -- the bird's-eye scene -----------------------------------------------------------------
 
@@ -302,6 +506,10 @@ class Panel:
             for i, (x, y, st) in enumerate(s.lights):
                 srv.scene.add_icosphere(f"/lights/{i}", radius=0.8, color=LIGHT_COLOURS[st],
                                         position=(x, y, 3.0))  # fmt: skip
+            if len(s.desired) >= 2:
+                d = np.array([[x, y, 0.2] for x, y in s.desired], np.float32)
+                srv.scene.add_line_segments("/desired", np.stack([d[:-1], d[1:]], 1),
+                                            (0, 230, 120), thickness=0.5)  # fmt: skip
             if len(self._trail) >= 2:
                 t = self._trail
                 pts = np.array([[[a[0], a[1], 0.1], [b[0], b[1], 0.1]]
@@ -319,19 +527,74 @@ class Panel:
         self._ego_prev = ego
 
     def _show_training(self) -> None:
+        from server.review import recent_episodes
+        from server.rounds import round_history
+        from storage import registry
+
         lv = self.lv
         cap = lv.trigger.cfg.capacity
         try:
             n = lv.new_intervention_frames()
-            opened = lv.open_rounds()
+            rounds = lv.recent_rounds(3)
+            hist = round_history(lv.engine)
+            models = registry.list_versions(lv.engine)
+            eps = recent_episodes(lv.engine, 20)
         except Exception:  # noqa: BLE001  (a busy database: next time)
             return
         self.buffer.value = min(100.0, 100.0 * n / max(cap, 1))
-        self.training.content = (
-            f"intervention frames since the last round: **{n}** / {cap} · "
-            f"{'a round is queued or running' if opened else 'no round running'} · "
-            f"serving {'v' + str(lv.loop.served_version()) if lv.loop.served_version() else 'no model'}"
+        lines = [f"intervention frames since the last round: **{n}** / {cap}"]
+        for r in rounds:
+            pr = r["progress"]
+            loss = f" · loss {pr['loss']:.3f}" if isinstance(pr.get("loss"), float) else ""
+            ep = f" · epoch {pr.get('epoch')}/{pr.get('epochs')}" if pr.get("epochs") else ""
+            sm = r.get("summary") or {}
+            out = (f" · val DS {sm['val_ds']:.1f} vs {sm['val_ds_opt']:.1f}: "
+                   f"{'promoted' if sm.get('promoted') else 'not promoted'}"
+                   if sm.get("val_ds") is not None else "")  # fmt: skip
+            lines.append(f"round **{r['id']}** {r['status']} ({r['trigger']})"
+                         f"{' · ' + r['phase'] if r.get('phase') else ''}{ep}{loss}{out}")  # fmt: skip
+        served = lv.loop.served_version()
+        lines.append(f"serving {'v' + str(served) if served else 'no registered model'}")
+        self.training.content = "  \n".join(lines)
+        if hist:
+
+            def col(k: str, scale: float = 1.0) -> np.ndarray:
+                return np.array([np.nan if h[k] is None else h[k] * scale for h in hist])
+
+            self.history.data = (np.array([h["id"] for h in hist], np.float64), col("val_ds"),
+                                 col("val_da"), col("intervention_rate", 100.0))  # fmt: skip
+        labels = {}
+        for m in reversed(models):
+            da = m.metrics.get("best_val_da") if isinstance(m.metrics, dict) else None
+            label = f"v{m.id} · {m.status} · {m.role}" + (
+                f" · val DA {da:.0f} %" if isinstance(da, float) else "")  # fmt: skip
+            labels[label] = m.id
+        if labels and labels != self._model_ids:
+            keep = self.model_pick.value
+            self._model_ids = labels
+            self.model_pick.options = tuple(labels)
+            if keep in labels:
+                self.model_pick.value = keep
+        self.models_md.content = "models: " + ", ".join(
+            f"**v{m.id}** {m.status}" for m in reversed(models[-8:])
         )
+        rows = ["| episode | route | status | DS | RC | IS |", "|---|---|---|---|---|---|"]
+        for e in eps[:8]:
+            f = [
+                ("-" if e[k] is None else f"{e[k]:.{d}f}")
+                for k, d in (("ds", 1), ("rc", 1), ("is", 2))
+            ]
+            rows.append(f"| {e['id']} | {e['route']} | {e['status']} | {' | '.join(f)} |")
+        self.episodes_md.content = "\n".join(rows)
+        ep_labels = {f"#{e['id']} {e['route']} · {e['status']}"
+                     + (f" · DS {e['ds']:.0f}" if e["ds"] is not None else ""): e["id"]
+                     for e in eps}  # fmt: skip
+        if ep_labels and set(ep_labels.values()) != set(self._episode_ids.values()):
+            keep = self.replay_pick.value
+            self._episode_ids = ep_labels
+            self.replay_pick.options = tuple(ep_labels)
+            if keep in ep_labels:
+                self.replay_pick.value = keep
 
     def stop(self) -> None:
         self._stop.set()
@@ -339,6 +602,29 @@ class Panel:
             self._thread.join(2.0)
         if self.server is not None:
             self.server.stop()
+
+
+def _gauges(T: float, thr: float, p_to: float | None, unc: float | None) -> str:
+    """Bars for T (with the threshold marked), P_to and the uncertainty."""
+
+    def bar(
+        label: str, v: float | None, full: float, colour: str, mark: float | None = None
+    ) -> str:
+        w = 0.0 if v is None else 100.0 * min(max(v / full, 0.0), 1.0)
+        txt = "-" if v is None else f"{v:.2f}"
+        m = ("" if mark is None else
+             f'<div style="position:absolute;left:{100 * mark / full:.1f}%;top:-2px;bottom:-2px;'
+             'width:2px;background:#000"></div>')  # fmt: skip
+        return (f'<div style="display:flex;align-items:center;gap:6px;font-size:12px">'
+                f'<span style="width:80px">{label} {txt}</span><div style="flex:1;height:10px;'
+                f'background:#ddd;position:relative;border-radius:3px"><div style="width:{w:.1f}%;'
+                f'height:100%;background:{colour};border-radius:3px"></div>{m}</div></div>')  # fmt: skip
+
+    full_t = max(2.0 * thr, 1.0)
+    return ('<div data-gauges="1">'
+            + bar("T", T, full_t, "#c62828" if thr < T else "#2e7d32", thr)
+            + bar("P_to", p_to, 1.0, "#1565c0", 0.5)
+            + bar("uncert.", unc, GAUGE_MAX_UNCERTAINTY, "#6a1b9a") + "</div>")  # fmt: skip
 
 
 def _banner(mode: str, alert: bool) -> str:

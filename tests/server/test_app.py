@@ -85,7 +85,8 @@ def test_websocket_drives_and_the_deadman_stops_a_quiet_client(client):
             ws.send_json({"type": "input", "steer": 0.1, "throttle": 0.3, "brake": 0.0,
                           "seq": 1000 + i})  # fmt: skip
             time.sleep(0.02)
-        st = ws.receive_json()
+        while (st := ws.receive_json())["type"] == "ping":
+            pass
         assert st["type"] == "state"
         wait_for(lambda: client.get("/api/session").json()["input_seq"] == 1029)
         assert client.get("/api/session").json()["mode"] == "manual"
@@ -107,6 +108,34 @@ def test_websocket_drives_and_the_deadman_stops_a_quiet_client(client):
         assert "rearm" in m["detail"]
         ws.send_json({"type": "rearm"})
         wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
+        ws.send_json({"type": "release"})
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
+
+
+def test_injected_link_delay_caps_manual_speed(client):
+    """A client that answers the server's pings 700 ms late (a slow link: the estimate is half
+    the round trip plus half a tick) while its input keeps flowing: the latency estimate passes
+    300 ms, and full throttle in manual mode no longer accelerates past the cap."""
+    from server.control import LATENCY_SPEED_CAP
+
+    with client.websocket_connect("/api/control/ws") as ws:
+        ws.send_json({"type": "takeover"})
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
+        t0, seq, capped, due = time.monotonic(), 0, [], []
+        while time.monotonic() - t0 < 6.0:
+            m = ws.receive_json()
+            if m["type"] == "ping":
+                due.append((time.monotonic() + 0.7, m["ts"]))  # the injected delay
+            while due and due[0][0] <= time.monotonic():
+                ws.send_json({"type": "pong", "ts": due.pop(0)[1]})
+            seq += 1
+            ws.send_json({"type": "input", "steer": 0, "throttle": 1.0, "brake": 0, "seq": seq})
+            if m["type"] == "state" and m["latency_ms"] is not None:
+                capped.append((m["latency_ms"], m["speed"], m["speed_capped"]))
+        s = client.get("/api/session").json()
+        assert s["latency_ms"] > 300 and s["mode"] == "manual"
+        assert any(c for _, _, c in capped)
+        assert max(v for _, v, _ in capped[len(capped) // 2 :]) < LATENCY_SPEED_CAP + 1.5
         ws.send_json({"type": "release"})
         wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
 
@@ -318,7 +347,7 @@ def test_token_guards_every_mutating_route(tmp_path):
         assert e.value.code == 4401
         with c.websocket_connect("/api/control/ws?token=s3cret") as ws:
             ws.send_json({"type": "heartbeat"})
-            assert ws.receive_json()["type"] == "state"
+            assert ws.receive_json()["type"] in ("ping", "state")
 
 
 def test_settings_refusals(tmp_path):

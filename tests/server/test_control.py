@@ -109,3 +109,41 @@ def test_live_supervisor_drives_by_phase():
     assert iv.kind == "prompt" and iv.prompt == "slow down"
     # A command that is done for the controller at once still holds for PROMPT_MIN_S.
     assert not sup.prompt_done
+
+
+def test_a_slow_link_caps_manual_speed():
+    """Above 300 ms estimated latency, manual driving gets no throttle above the cap (steer and
+    brake pass); below it, or unmeasured, the supervisor's action is applied as given."""
+    import dataclasses
+
+    from server.control import LATENCY_LIMIT_S, LATENCY_SPEED_CAP
+
+    sup = LiveSupervisor()
+    sup.reset(get_route("tiny-00"))
+    obs = _obs()
+    fast = dataclasses.replace(
+        obs, motion=dataclasses.replace(obs.motion, speed=LATENCY_SPEED_CAP + 3)
+    )
+    slow = dataclasses.replace(
+        obs, motion=dataclasses.replace(obs.motion, speed=LATENCY_SPEED_CAP - 1)
+    )
+    low = TriggerValue(0.1, 0.0, 0.0, 0.1)
+    sup.phase, sup.human = Phase.MANUAL, HumanInput(steer=0.4, throttle=1.0)
+    for lat in (None, LATENCY_LIMIT_S - 0.01):
+        sup.latency = lat
+        a = sup.step(fast, BRAKE, low).action
+        assert (a.steer, a.throttle, a.brake) == (0.4, 1.0, 0.0) and not sup.speed_capped
+    sup.latency = LATENCY_LIMIT_S + 0.1
+    a = sup.step(fast, BRAKE, low).action
+    assert sup.speed_capped and a.throttle == 0.0 and a.brake > 0.0 and a.steer == 0.4
+    a = sup.step(slow, BRAKE, low).action  # under the cap: drive on
+    assert not sup.speed_capped and a.throttle == 1.0
+
+
+def test_round_trips_expire():
+    ev = ControlEvents()
+    assert ev.consume().rtt is None
+    ev.report_rtt(0.42)
+    assert ev.consume().rtt == 0.42
+    with pytest.raises(ValueError):
+        ev.report_rtt(-1.0)

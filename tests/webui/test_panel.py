@@ -81,3 +81,47 @@ def test_callbacks_use_the_services(served):
     assert ui.start_round() == "a round is already queued or running"
     assert c.get("/api/training/rounds").json()["rounds"][0]["trigger"] == "request"
     assert ui.rollback().startswith("refused")
+
+
+def test_gauges_desired_path_and_training_tab(served):
+    c, lv, _ = served
+    ui = lv.ui
+    wait_for(lambda: 'data-gauges="1"' in ui.gauges.content)
+    assert "P_to" in ui.gauges.content and "uncert." in ui.gauges.content
+    snap = lv.loop.latest.get()
+    assert len(snap.desired) >= 2  # the desired trajectory is in the snapshot (the scene draws it)
+    d0 = snap.desired[0]
+    assert abs(d0[0] - snap.x) + abs(d0[1] - snap.y) < 10.0  # it starts at the car
+    wait_for(lambda: "| episode | route |" in ui.episodes_md.content, 10)
+    wait_for(lambda: any(lbl.startswith("v1 ") for lbl in ui.model_pick.options), 10)
+    ui.model_pick.value = next(lbl for lbl in ui.model_pick.options if lbl.startswith("v1 "))
+    assert ui.activate_picked().startswith("activated v1")
+    assert ui.last_error is None
+
+
+def test_replay_and_relabel_from_the_panel(served):
+    c, lv, _ = served
+    ui = lv.ui
+    ep = c.get("/api/episodes").json()["episodes"][-1]["id"]
+    wait_for(lambda: c.get(f"/api/episodes/{ep}").json()["frames_total"] > 30, 30)
+    ui.open_replay(ep)
+    assert ui.replay_slider.max >= 29
+    ui.replay_slider.value = 20
+    md = ui.show_replay()
+    assert f"episode **{ep}** frame **20**" in md and "km/h" in md
+    ui._step_replay(1)
+    assert int(ui.replay_slider.value) == 21
+    ui.rl_start.value, ui.rl_end.value = 5, 12
+    ui.rl_use_action.value = True
+    ui.rl_steer.value, ui.rl_brake.value = -0.4, 0.7
+    out = ui.relabel_span()
+    assert out.startswith("relabel ") and "enter D_IA as `relabel`" in out, out
+    got = c.get(f"/api/episodes/{ep}/relabels").json()["relabels"]
+    assert [(r["start"], r["end"], r["action"]) for r in got][-1] == (5, 12, [-0.4, 0.0, 0.7])
+    ui.rl_start.value, ui.rl_end.value = 12, 12
+    assert ui.relabel_span().startswith("refused: the span")
+    ui.replay_slider.value = 20
+    assert "relabelled" not in ui.show_replay()
+    ui.replay_slider.value = 6
+    md = ui.show_replay()
+    assert "relabelled" in md or "manual" in md or "prompt" in md
