@@ -284,14 +284,14 @@ class Panel:
                 lambda _: self.send_prompt(self.prompt_box.value)
             )
             for (label, text), key in zip(BUTTONS, "12345678", strict=True):
-                # Buttons, and the same as commands (viser's command palette, hotkey mod+digit).
                 gui.add_button(label, hint=f"prompt: {text}").on_click(
                     lambda _, t=text: self.send_prompt(t)
                 )
-                with contextlib.suppress(AttributeError, TypeError):
-                    gui.add_command(f"Prompt: {label}", hotkey=("mod", key)).on_click(  # type: ignore[attr-defined]
-                        lambda _, t=text: self.send_prompt(t)
-                    )
+                # The same as a command (viser's palette) with the hotkey Alt+digit: viser
+                # keeps W/A/S/D/Q/E and the arrows for its 3D camera, Ctrl+digit is the
+                # browser's.
+                gui.add_command(f"Prompt: {label}", description=text, hotkey=key,
+                                modifier="alt").on_trigger(lambda _, t=text: self.send_prompt(t))  # fmt: skip
             self.feedback = gui.add_markdown("")
         x = np.zeros(2)
         self.chart = gui.add_uplot(
