@@ -122,6 +122,7 @@ class SessionOut(BaseModel):
     a_exec: tuple[float, float, float]
     input_seq: int
     infractions: int
+    lane: int | None
     latency_ms: float | None
     speed_capped: bool
     playlist: list[str]
@@ -389,7 +390,9 @@ async def control_ws(ws: WebSocket) -> None:
     'you' | 'other' | null, ``control_requested``) each frame and ``{"type": "error",
     "detail"}``. One wheel (``server.control.Wheel``): the client that takes over holds
     control; others observe until it releases or goes away. A silent holder in manual mode
-    trips the deadman like any other."""
+    trips the deadman like any other; a holder whose connection closes in manual mode trips
+    it at once. The server also sends ``{"type": "ping", "ts"}`` every second: answer
+    ``{"type": "pong", "ts"}`` (the latency estimate, ``server.control``)."""
     settings: Settings = ws.app.state.settings
     if not _origin_ok(settings, ws.headers.get("origin"), ws.headers.get("host")):
         await ws.close(code=4403, reason="this origin may not control the server")
@@ -476,7 +479,10 @@ async def control_ws(ws: WebSocket) -> None:
     except WebSocketDisconnect:
         pass
     finally:
-        wheel.let_go(me)  # a holder that went away: its heartbeats stop, the deadman brakes
+        if wheel.holder == me and phase() == Phase.MANUAL:
+            # The driving supervisor's connection closed: brake now, not after the timeout.
+            ctl.request("deadman", "the supervisor's connection closed")
+        wheel.let_go(me)
         pusher.cancel()
 
 

@@ -142,6 +142,8 @@ class Snapshot:
     """Other vehicles as (x [m], y [m], heading [rad], length [m], width [m]) (the scene)."""
     lights: tuple[tuple[float, float, str], ...] = field(default=(), repr=False)
     """Traffic lights as (x [m], y [m], 'red' | 'yellow' | 'green') at their stop lines."""
+    lane: int | None = None
+    """The ego's lane on its road (0 = leftmost)."""
     latency_ms: float | None = None
     """Estimated input-to-actuation latency of the driving client [ms] (``server.control``)."""
     speed_capped: bool = False
@@ -456,8 +458,12 @@ class SupervisionLoop:
                     continue
                 if self._move("prompt", detail, frame):
                     self.sup.start_prompt(detail or "", cmd)
-            elif self._move(event, detail, frame) and event in ("takeover", "rearm"):
-                handed_at = t_req
+            elif self._move(event, detail, frame):
+                if event in ("takeover", "rearm"):
+                    handed_at = t_req
+                elif event == "deadman":  # requested: the driving client went away
+                    self.stats.deadman_stops += 1
+                    self.controls.neutral(before=time.monotonic())
         self._input_seq = pend.input_seq
         self.sup.latency = None if pend.rtt is None else pend.rtt / 2 + self.period / 2
         if handed_at is not None:
@@ -586,6 +592,7 @@ class SupervisionLoop:
                 lights=tuple((x, y, w.road.light_state(k) or "green") for k, x, y in self._lights),
                 a_human=_a(rec.a_human), a_exec=_a(rec.a_exec),
                 desired=tuple((float(x), float(y)) for x, y in getattr(w, "desired_points", ())),
+                lane=int(w.ego.lane_index[2]) if w.ego.lane_index else None,
                 views=tuple(o.cameras.views()) if o.cameras is not None else None,
             )  # fmt: skip
         else:

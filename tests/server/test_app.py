@@ -112,6 +112,23 @@ def test_websocket_drives_and_the_deadman_stops_a_quiet_client(client):
         wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
 
 
+def test_the_holder_closing_its_connection_brakes_at_once(client):
+    with client.websocket_connect("/api/control/ws") as ws:
+        ws.send_json({"type": "takeover"})
+        ws.send_json({"type": "input", "steer": 0, "throttle": 0.5, "brake": 0, "seq": 1})
+        wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
+        ws.send_json({"type": "heartbeat"})
+    t0 = time.monotonic()
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "deadman", 2.0)
+    assert time.monotonic() - t0 < 0.3  # not the 500 ms silence: the close itself
+    ev = client.get(f"/api/episodes/{client.get('/api/session').json()['episode_id']}").json()
+    assert ev["events"][-1]["detail"] == "the supervisor's connection closed"
+    client.post("/api/control/rearm")
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
+    client.post("/api/control/release")
+    wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
+
+
 def test_injected_link_delay_caps_manual_speed(client):
     """A client that answers the server's pings 700 ms late (a slow link: the estimate is half
     the round trip plus half a tick) while its input keeps flowing: the latency estimate passes

@@ -270,4 +270,3 @@ def test_frames_a_live_deadman_braked_are_not_corrections(tmp_path):
     after = d_ia(e)
     assert sorted(r[2] for r in after) == [i for i in idx if not a <= i < b]
     assert len(before) - len(after) == sum(1 for i in idx if a <= i < b) > 0
-
