@@ -23,6 +23,7 @@
 | --- | --- | --- |
 | D_Init (expert, unsupervised; noise-injected drives labelled with ``a_base``) | yes: the expert's action | negative (I_human = 0) |
 | D_IA (interventions) | yes: ``a_human`` | positive (I_human = 1) |
+| D_IA type ``relabel`` (a reviewer's span, frames nobody corrected live) | yes with the reviewer's action; no with a command alone | positive |
 | D_Dep (supervised, no intervention) | **no** (``act_mask`` = 0): the base agent's own action is not a demonstration; only that the supervisor let it drive | negative |
 | the 1 s before a takeover | no | no (not in any set) |
 

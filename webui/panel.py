@@ -157,7 +157,7 @@ class Panel:
             return
         self.replay_slider.max = max(1, len(track) - 1)
         self.replay_slider.value = 0
-        pts = np.array([[[a[1], a[2], 0.15], [b[1], b[2], 0.15]]
+        pts = np.array([[[a[1], a[2], -0.15], [b[1], b[2], -0.15]]
                         for a, b in zip(track[:-1], track[1:], strict=True)], np.float32)  # fmt: skip
         if len(pts):
             cols = np.array([[DRIVER_COLOURS[b[3]]] * 2 for b in track[1:]], np.uint8)
@@ -197,7 +197,7 @@ class Panel:
                 + ("" if f.views is not None else "  \n(recorded without camera views)")
             )
             srv.scene.add_box("/replay/ego", color=(255, 0, 200), dimensions=(5.0, 2.0, 1.6),
-                              position=(f.x, f.y, 0.8), opacity=0.6,
+                              position=(f.x, f.y, -0.8), opacity=0.6,
                               wxyz=tf.SO3.from_z_radians(f.heading).wxyz)  # fmt: skip
         return self.replay_md.content
 
@@ -437,15 +437,20 @@ class Panel:
     # -- the bird's-eye scene -----------------------------------------------------------------
 
     def _scene_setup(self, srv) -> None:  # noqa: ANN001
-        srv.scene.set_up_direction("+z")
+        # The world's frame is highway-env's: x east, y *down* the map (heading grows
+        # clockwise, a right turn). Seen from +z that is mirrored (a right turn would look
+        # left), so the scene's up is -z and everything sits at z <= 0: the map reads as
+        # highway-env draws it.
+        srv.scene.set_up_direction("-z")
         self.follow = srv.gui.add_checkbox("Camera follows the ego", True)
 
         @srv.on_client_connect
         def _(client) -> None:  # noqa: ANN001  (a new browser starts above and behind the ego)
             s = self.lv.loop.latest.get()
-            client.camera.look_at = (s.x, s.y, 0.0)
+            # Position first: viser's position setter carries look_at along with it.
             client.camera.position = (s.x - 30.0 * np.cos(s.heading),
-                                      s.y - 30.0 * np.sin(s.heading), 35.0)  # fmt: skip
+                                      s.y - 30.0 * np.sin(s.heading), -35.0)  # fmt: skip
+            client.camera.look_at = (s.x, s.y, 0.0)
 
     def _draw_route(self, srv) -> None:  # noqa: ANN001
         """The road (lane edges) and the planned route: static per episode."""
@@ -468,7 +473,7 @@ class Panel:
             srv.scene.add_line_segments("/road", arr, (200, 200, 200), thickness=0.15)
         path = np.asarray(session.route.plan.points, np.float32)
         if len(path) >= 2:
-            p3 = np.concatenate([path[:, :2], np.full((len(path), 1), 0.05, np.float32)], 1)
+            p3 = np.concatenate([path[:, :2], np.full((len(path), 1), -0.05, np.float32)], 1)
             srv.scene.add_line_segments("/plan", np.stack([p3[:-1], p3[1:]], 1), (255, 200, 0),
                                         thickness=0.4)  # fmt: skip
         self._trail = []
@@ -493,37 +498,42 @@ class Panel:
             self._trail.append((s.x, s.y, who))  # a point per metre driven, or a new driver
         with srv.atomic():
             srv.scene.add_box("/ego", color=(0, 200, 255), dimensions=(5.0, 2.0, 1.6),
-                              position=(s.x, s.y, 0.8),
+                              position=(s.x, s.y, -0.8),
                               wxyz=tf.SO3.from_z_radians(s.heading).wxyz)  # fmt: skip
             for i, (x, y, h, ln, wd) in enumerate(s.vehicles):
                 if i >= len(self._boxes):
                     self._boxes.append(srv.scene.add_box(
                         f"/traffic/{i}", color=(170, 170, 170), dimensions=(ln, wd, 1.5)))  # fmt: skip
                 b = self._boxes[i]
-                b.position, b.wxyz, b.visible = (x, y, 0.75), tf.SO3.from_z_radians(h).wxyz, True
+                b.position, b.wxyz, b.visible = (x, y, -0.75), tf.SO3.from_z_radians(h).wxyz, True
             for b in self._boxes[len(s.vehicles) :]:
                 b.visible = False
             for i, (x, y, st) in enumerate(s.lights):
                 srv.scene.add_icosphere(f"/lights/{i}", radius=0.8, color=LIGHT_COLOURS[st],
-                                        position=(x, y, 3.0))  # fmt: skip
+                                        position=(x, y, -3.0))  # fmt: skip
             if len(s.desired) >= 2:
-                d = np.array([[x, y, 0.2] for x, y in s.desired], np.float32)
+                d = np.array([[x, y, -0.2] for x, y in s.desired], np.float32)
                 srv.scene.add_line_segments("/desired", np.stack([d[:-1], d[1:]], 1),
                                             (0, 230, 120), thickness=0.5)  # fmt: skip
             if len(self._trail) >= 2:
                 t = self._trail
-                pts = np.array([[[a[0], a[1], 0.1], [b[0], b[1], 0.1]]
+                pts = np.array([[[a[0], a[1], -0.1], [b[0], b[1], -0.1]]
                                 for a, b in zip(t[:-1], t[1:], strict=True)], np.float32)  # fmt: skip
                 cols = np.array([[DRIVER_COLOURS[b[2]]] * 2 for b in t[1:]], np.uint8)
                 srv.scene.add_line_segments("/trail", pts, cols, thickness=0.6)
         ego = np.array([s.x, s.y, 0.0])
         if self.follow.value and self._ego_prev is not None:
-            # Follow by translation: the user's orbit (the camera's offset) is kept.
-            d = ego - self._ego_prev
+            # Follow: look at the ego and keep each user's orbit and zoom (the camera's offset
+            # from its look-at point, which a stale read of a moving camera still gets right;
+            # adding the ego's motion to a read-back position drifts behind).
             for client in srv.get_clients().values():
                 cam = client.camera
-                cam.position = tuple(np.asarray(cam.position) + d)
-                cam.look_at = tuple(np.asarray(cam.look_at) + d)
+                off = np.asarray(cam.position) - np.asarray(cam.look_at)
+                # One batch: the client must never apply (and echo back) a new position with
+                # the old look-at, which would shorten the offset by the ego's motion.
+                with client.atomic():
+                    cam.position = tuple(ego + off)  # the setter carries look_at along
+                    cam.look_at = tuple(ego)
         self._ego_prev = ego
 
     def _show_training(self) -> None:

@@ -1,0 +1,276 @@
+"""Supervising through the browser, end to end (Playwright on Debian's chromium against a real
+`hilobc serve` with its dashboard): the views update, the scene shows the trajectory, hold-to-
+steer turns the car and is logged as manual, a typed prompt changes lane and is logged as
+prompt, closing the page in manual mode brakes at once, the training tab starts a round, and
+a second browser observes until it is given the wheel. Screenshots go to results/e2e/."""
+
+import time
+
+import httpx
+import numpy as np
+import pytest
+
+from tests.e2e.test_dashboard_browser import free_port
+from tests.e2e.test_serve import ROOT, serve, stop, wait_for
+from tests.e2e.test_teleop_browser import ARGS, CHROMIUM
+
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)"),
+]
+SHOTS = ROOT / "results" / "e2e"
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory):
+    db = tmp_path_factory.mktemp("supervise") / "live.db"
+    vport = free_port()
+    p, url = serve(db, "--trainer", "off", "--viser-port", str(vport), ui=True)
+    yield url, vport, db
+    stop(p)
+
+
+@pytest.fixture(scope="module")
+def browser(live):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        yield b
+        b.close()
+
+
+def api(url: str, path: str = "/api/session") -> dict:
+    return httpx.get(f"{url}{path}", timeout=5).json()
+
+
+def post(url: str, path: str, **kw) -> httpx.Response:
+    return httpx.post(f"{url}{path}", timeout=5, **kw)
+
+
+def hand_back(url: str) -> None:
+    """Back to autonomous: re-arm a deadman stop and release (a REST client sends no
+    heartbeats, so a re-armed car can trip the deadman again before the release lands)."""
+    t0 = time.monotonic()
+    while (mode := api(url)["mode"]) not in ("autonomous", "takeover_requested"):
+        assert time.monotonic() - t0 < 10, f"stuck in {mode}"
+        post(url, "/api/control/rearm" if mode == "deadman" else "/api/control/release")
+        time.sleep(0.1)
+
+
+def to_route(url: str, route: str) -> None:
+    """Drive ``route`` from a fresh episode, autonomous."""
+    hand_back(url)
+    ep = api(url)["episode"]
+    # The playlist too: an episode that ends while switching restarts on this route as well.
+    r = httpx.put(f"{url}/api/session", json={"route": route, "playlist": [route]}, timeout=5)
+    assert r.status_code == 200, r.text
+    wait_for(lambda: api(url)["episode"] > ep and api(url)["state"] == "running"
+             and api(url)["route"] == route, 60)  # fmt: skip
+
+
+def dashboard(browser, vport: int):
+    page = browser.new_page(viewport={"width": 1400, "height": 1000})
+    page.goto(f"http://127.0.0.1:{vport}/")
+    page.wait_for_selector("[data-mode]", timeout=30000)
+    page.wait_for_function("document.querySelectorAll('img').length >= 3", timeout=20000)
+    return page
+
+
+def teleop(browser, url: str, own_machine: bool = True):
+    """The teleop page in its own browser context; ``own_machine``: it keeps the focus while
+    another page is used (two supervisors at two machines, each looking at their screen)."""
+    ctx = browser.new_context()
+    page = ctx.new_page()
+    if own_machine:
+        ctx.new_cdp_session(page).send("Emulation.setFocusEmulationEnabled", {"enabled": True})
+    page.goto(f"{url}/teleop")
+    page.wait_for_function("!['connecting...', 'disconnected'].includes("
+                           "document.getElementById('mode').textContent)", timeout=20000)  # fmt: skip
+    page.click("#pad")
+    return page
+
+
+def pixels(png: bytes) -> np.ndarray:
+    import cv2
+
+    return cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
+
+
+def hue(img: np.ndarray, colour: str) -> int:
+    """Pixels of the 3D scene (left of the panel) in a colour (lit, so lighter than drawn)."""
+    a = img[:, :1000].astype(int)
+    r, g, b = a[..., 0], a[..., 1], a[..., 2]
+    mask = {
+        "green": (g > r + 60) & (g > b + 30),  # the desired path (0, 230, 120)
+        "yellow": (r > 180) & (g > 140) & (b < r - 90),  # the planned route (255, 200, 0)
+        "red": (r > g + 80) & (r > b + 80),  # the supervisor's trail (255, 60, 60)
+    }[colour]
+    return int(mask.sum())
+
+
+def test_views_update_and_the_scene_shows_the_route(live, browser):
+    url, vport, _ = live
+    page = dashboard(browser, vport)
+    imgs = page.locator("img:visible")
+    views = [
+        imgs.nth(i)
+        for i in range(imgs.count())
+        if (imgs.nth(i).bounding_box() or {}).get("width", 0) > 150
+    ]
+    assert len(views) == 3  # left, middle, right
+    time.sleep(2.0)
+    first = [pixels(v.screenshot()) for v in views]
+    time.sleep(1.5)
+    second = [pixels(v.screenshot()) for v in views]
+    for a, b in zip(first, second, strict=True):
+        h, w = min(a.shape[0], b.shape[0]), min(a.shape[1], b.shape[1])  # a layout pixel or so
+        assert h > 100 and np.abs(a[:h, :w].astype(int) - b[:h, :w].astype(int)).mean() > 0.5
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    png = page.screenshot(path=str(SHOTS / "dashboard.png"))
+    assert hue(pixels(png), "yellow") > 50 and hue(pixels(png), "green") > 50
+    assert "km/h" in page.inner_text("body")
+    page.close()
+
+
+def test_hold_to_steer_turns_right_and_is_logged_as_manual(live, browser):
+    url, vport, db = live
+    to_route(url, "tiny-04")
+    dash = dashboard(browser, vport)
+    page = teleop(browser, url)
+    page.keyboard.press("t")
+    wait_for(lambda: api(url)["mode"] == "manual", 5)
+    # Slow down first (a full right turn at speed leaves the road and ends the episode).
+    page.keyboard.down("s")
+    wait_for(lambda: api(url)["speed"] < 4.0, 10)
+    page.keyboard.up("s")
+    page.keyboard.down("w")
+    s0 = api(url)
+    h0, f0, ep = s0["heading"], s0["frame"], s0["episode_id"]
+    page.keyboard.down("d")
+    time.sleep(1.0)
+    page.keyboard.up("d")
+    s = api(url)
+    ev = [(e["frame"], e["event"], e["detail"]) for e in api(url, f"/api/episodes/{ep}")["events"]]
+    assert s["episode_id"] == ep and s["mode"] == "manual", ("control was lost while steering", ev)
+    turned = (s["heading"] - h0 + np.pi) % (2 * np.pi) - np.pi
+    assert turned > 0.05, turned  # heading grows clockwise: a right turn (sim.world.control)
+    page.keyboard.up("w")
+    time.sleep(0.3)
+    png = dash.screenshot(path=str(SHOTS / "manual.png"))
+    assert hue(pixels(png), "red") > 50  # the trail where the supervisor drove
+    page.keyboard.press("r")
+    wait_for(lambda: api(url)["mode"] == "autonomous", 5)
+    wait_for(lambda: api(url, f"/api/episodes/{ep}")["frames_total"] > s["frame"], 10)
+    frames = api(url, f"/api/episodes/{ep}?limit=1000")["frames"]
+    span = [f for f in frames if f0 <= f["index"] <= s["frame"]]
+    assert span and all(f["intervention"] == "manual" and f["a_human"] is not None for f in span)
+    assert max(f["a_human"][0] for f in span) > 0.3  # the right steer, as held
+    page.context.close()
+    dash.close()
+
+
+def test_typed_prompt_changes_lane_and_is_logged_as_prompt(live, browser):
+    url, vport, _ = live
+    page = dashboard(browser, vport)
+    to_route(url, "short-03")  # a 570 m highway, starting in the right lane of three
+    wait_for(lambda: api(url)["frame"] > 15, 20)
+    s0 = api(url)
+    assert (s0["route"], s0["lane"]) == ("short-03", 2)
+    # viser renders a label beside its input (not a <label for=...>): the input after it.
+    box = page.locator("xpath=//*[normalize-space(text())='Prompt']/following::input[1]")
+    box.fill("change lane left")
+    box.press("Tab")  # viser sends a text input's value debounced: let it land first
+    time.sleep(0.5)
+    page.get_by_role("button", name="Send prompt").click()
+    page.wait_for_function("document.body.innerText.includes(\"prompt: 'change lane left'\")",
+                           timeout=5000)  # fmt: skip
+    ep = api(url)["episode_id"]
+    assert ep == s0["episode_id"], [
+        (e["id"], e["route"], e["status"], e["failure"], e["ds"])
+        for e in api(url, "/api/episodes")["episodes"][:4]
+    ]
+    try:
+        wait_for(lambda: api(url)["mode"] == "prompt" or api(url)["lane"] == 1, 5)
+        wait_for(lambda: api(url)["lane"] == 1, 20)
+    except AssertionError:
+        raise AssertionError(f"no lane change: {api(url, f'/api/episodes/{ep}')['events']}, "
+                             f"now {api(url)}") from None  # fmt: skip
+    assert "prompt" in page.inner_text("body")
+    try:
+        # (After the change the plan's lane is to the right: T may alert, the policy drives.)
+        wait_for(lambda: api(url)["mode"] in ("autonomous", "takeover_requested"), 20)
+    except AssertionError:
+        ev = api(url, f"/api/episodes/{ep}")["events"]
+        raise AssertionError(f"the prompt never finished: {[(e['event'], e['detail']) for e in ev]}"
+                             f" now {api(url)}") from None  # fmt: skip
+    frames = api(url, f"/api/episodes/{ep}?limit=1000")["frames"]
+    pf = [f for f in frames if f["intervention"] == "prompt"]
+    events = api(url, f"/api/episodes/{ep}")["events"]
+    assert len(pf) >= 15 and {f["prompt"] for f in pf} == {"change lane left"}, [
+        (e["event"], e["detail"]) for e in events
+    ]
+    page.close()
+
+
+def test_closing_the_page_in_manual_brakes_within_500_ms(live, browser):
+    url, _, _ = live
+    page = teleop(browser, url)
+    page.keyboard.press("t")
+    wait_for(lambda: api(url)["mode"] == "manual", 5)
+    page.keyboard.down("w")
+    wait_for(lambda: (api(url)["a_human"] or [0, 0, 0])[1] > 0.3, 3)
+    page.close()
+    t0 = time.monotonic()
+    wait_for(lambda: api(url)["a_exec"] == [0.0, 0.0, 1.0], 2)
+    assert time.monotonic() - t0 < 0.5
+    assert api(url)["mode"] == "deadman"
+    hand_back(url)
+
+
+def test_start_training_round_from_the_training_tab(live, browser):
+    url, vport, _ = live
+    before = {r["id"] for r in api(url, "/api/training/rounds")["rounds"]}
+    page = dashboard(browser, vport)
+    page.get_by_role("tab", name="Training").click()
+    page.get_by_role("button", name="Start training round").click()
+    wait_for(lambda: {r["id"] for r in api(url, "/api/training/rounds")["rounds"]} - before, 10)
+    new = [r for r in api(url, "/api/training/rounds")["rounds"] if r["id"] not in before]
+    assert len(new) == 1 and new[0]["trigger"] == "request" and new[0]["status"] == "queued"
+    page.wait_for_function("document.body.innerText.includes('round " + str(new[0]["id"]) + "')",
+                           timeout=10000)  # fmt: skip
+    page.screenshot(path=str(SHOTS / "training.png"))
+    httpx.post(f"{url}/api/training/rounds/{new[0]['id']}/cancel", timeout=5)
+    page.close()
+
+
+def test_a_second_browser_observes_until_given_the_wheel(live, browser):
+    url, _, _ = live
+    a, b = teleop(browser, url), teleop(browser, url)
+    a.keyboard.press("t")
+    wait_for(lambda: api(url)["mode"] == "manual", 5)
+    b.wait_for_function("document.getElementById('info').textContent.includes('observing')",
+                        timeout=5000)  # fmt: skip
+    b.keyboard.down("d")  # the observer's keys do not drive
+    a.keyboard.down("a")
+    time.sleep(0.5)
+    assert api(url)["a_human"][0] < 0
+    b.keyboard.up("d")
+    b.keyboard.press("t")  # cannot take the wheel
+    b.wait_for_function("document.getElementById('info').textContent.includes('another')",
+                        timeout=5000)  # fmt: skip
+    b.keyboard.press("q")  # asks for it
+    a.wait_for_function("document.getElementById('info').textContent.includes('asks for it')",
+                        timeout=5000)  # fmt: skip
+    a.keyboard.up("a")
+    a.keyboard.press("r")  # hands back
+    wait_for(lambda: api(url)["mode"] == "autonomous", 5)
+    b.keyboard.press("t")  # now b drives
+    wait_for(lambda: api(url)["mode"] == "manual", 5)
+    b.keyboard.down("d")
+    wait_for(lambda: (api(url)["a_human"] or [0, 0, 0])[0] > 0.3, 3)
+    b.keyboard.up("d")
+    b.keyboard.press("r")
+    wait_for(lambda: api(url)["mode"] == "autonomous", 5)
+    a.context.close()
+    b.context.close()
