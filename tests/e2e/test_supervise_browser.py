@@ -19,6 +19,8 @@ pytestmark = [
     pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)"),
 ]
 SHOTS = ROOT / "results" / "e2e"
+POLICY = ("autonomous", "takeover_requested")
+"""The modes in which the policy drives (the alert may be up after a manual stint)."""
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +54,7 @@ def hand_back(url: str) -> None:
     """Back to autonomous: re-arm a deadman stop and release (a REST client sends no
     heartbeats, so a re-armed car can trip the deadman again before the release lands)."""
     t0 = time.monotonic()
-    while (mode := api(url)["mode"]) not in ("autonomous", "takeover_requested"):
+    while (mode := api(url)["mode"]) not in POLICY:
         assert time.monotonic() - t0 < 10, f"stuck in {mode}"
         post(url, "/api/control/rearm" if mode == "deadman" else "/api/control/release")
         time.sleep(0.1)
@@ -160,7 +162,7 @@ def test_hold_to_steer_turns_right_and_is_logged_as_manual(live, browser):
     png = dash.screenshot(path=str(SHOTS / "manual.png"))
     assert hue(pixels(png), "red") > 50  # the trail where the supervisor drove
     page.keyboard.press("r")
-    wait_for(lambda: api(url)["mode"] == "autonomous", 5)
+    wait_for(lambda: api(url)["mode"] in POLICY, 5)
     wait_for(lambda: api(url, f"/api/episodes/{ep}")["frames_total"] > s["frame"], 10)
     frames = api(url, f"/api/episodes/{ep}?limit=1000")["frames"]
     span = [f for f in frames if f0 <= f["index"] <= s["frame"]]
@@ -199,7 +201,7 @@ def test_typed_prompt_changes_lane_and_is_logged_as_prompt(live, browser):
     assert "prompt" in page.inner_text("body")
     try:
         # (After the change the plan's lane is to the right: T may alert, the policy drives.)
-        wait_for(lambda: api(url)["mode"] in ("autonomous", "takeover_requested"), 20)
+        wait_for(lambda: api(url)["mode"] in POLICY, 20)
     except AssertionError:
         ev = api(url, f"/api/episodes/{ep}")["events"]
         raise AssertionError(f"the prompt never finished: {[(e['event'], e['detail']) for e in ev]}"
@@ -264,13 +266,13 @@ def test_a_second_browser_observes_until_given_the_wheel(live, browser):
                         timeout=5000)  # fmt: skip
     a.keyboard.up("a")
     a.keyboard.press("r")  # hands back
-    wait_for(lambda: api(url)["mode"] == "autonomous", 5)
+    wait_for(lambda: api(url)["mode"] in POLICY, 5)
     b.keyboard.press("t")  # now b drives
     wait_for(lambda: api(url)["mode"] == "manual", 5)
     b.keyboard.down("d")
     wait_for(lambda: (api(url)["a_human"] or [0, 0, 0])[0] > 0.3, 3)
     b.keyboard.up("d")
     b.keyboard.press("r")
-    wait_for(lambda: api(url)["mode"] == "autonomous", 5)
+    wait_for(lambda: api(url)["mode"] in POLICY, 5)
     a.context.close()
     b.context.close()
