@@ -213,6 +213,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
     )
     if res.p_to_mean is not None:
         print(f"  P_to: mean {res.p_to_mean:.3f}, > 0.5 on {100 * res.p_to_high:.1f} % of frames")
+    if res.uncertainty_mean is not None:
+        print(f"  uncertainty: mean {res.uncertainty_mean:.4f}, max {res.uncertainty_max:.4f}")
     if res.failure:
         print(f"  ended early: {res.failure}")
     if sup is not None:
@@ -326,11 +328,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
         + f" on {args.suite} (seed {args.seed})"
     )
     t = Table(title=title)
+    unc = bool(res["groups"]) and all("uncertainty_mean" in v for v in res["groups"].values())
     cols = ["group", "routes", "DS", "RC", "IS"] + (["mean P_to", "P_to > 0.5"] if policy else [])
+    cols += ["uncertainty"] if unc else []
     for col in cols:
         t.add_column(col)
     for g, v in res["groups"].items():
         extra = [f"{v['p_to_mean']:.3f}", f"{100 * v['p_to_high']:.1f} %"] if policy else []
+        extra += [f"{v['uncertainty_mean']:.4f}"] if unc else []
         t.add_row(g, str(v["n"]), f"{v['ds']:.1f}", f"{v['rc']:.1f}", f"{v['is']:.3f}", *extra)
     _console().print(t)
     return 0
@@ -488,9 +493,16 @@ def cmd_train(args: argparse.Namespace) -> int:
             max_samples=args.max_samples,
             max_frames=args.max_frames,
             workers=args.workers,
+            mode=getattr(args, "mode", "finetune"),
         )
     except (TrainingError, ValueError) as e:
         return _fail(str(e))
+    if out.get("bayes"):
+        b = out["bayes"]
+        print(f"bayes: {b['adapted_params']:,} adapted weights, posterior sigma mean "
+              f"{b['sigma_mean']:.4f} (prior {b['prior_scale']}), relative change "
+              f"{b['relative_change']:.4f}; latent expert recon MAE {b['cvae']['recon_mae']:.3f}, "
+              f"KL {b['cvae']['kl']:.2f}")  # fmt: skip
     last = out["history"][-1]
     da = "n/a (no intervention frames)" if last["val_da"] is None else f"{last['val_da']:.1f} %"
     unscored = {
@@ -954,6 +966,12 @@ def build_parser() -> argparse.ArgumentParser:
                 default="auto",
                 help="warm-start from the active model (auto: when there is one)",
             )
+            tr.add_argument(
+                "--mode", choices=["finetune", "full", "bayes"], default="finetune",
+                help="finetune: gradient descent from --init; full: from scratch; bayes: the "
+                "SGVB posterior update of the active model's last layers (a posterior and a "
+                "per-frame uncertainty)",
+            )  # fmt: skip
         tr.add_argument("--out", default="data/models", help="checkpoint directory")
         arch_args(tr)
         if name == "train":

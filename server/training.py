@@ -117,6 +117,7 @@ def run_training(
     extra: dict | None = None,
     finalize: bool = True,
     round_id: int | None = None,
+    mode: str = "finetune",
 ) -> dict:
     """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
     ``on_epoch`` and ``stop`` go to :func:`trainer.train.train_round` (a stopped round is
@@ -136,7 +137,22 @@ def run_training(
     ``finalize=False`` leaves the round ``running`` after its candidate is registered, for a
     caller that still validates it (:mod:`server.rounds`); it then calls :func:`end_round`.
     ``round_id`` fills a round row that already exists (one queued over REST and claimed by
-    the trainer worker) instead of adding one; its ``extra`` metrics are kept."""
+    the trainer worker) instead of adding one; its ``extra`` metrics are kept.
+
+    ``mode``: 'finetune' (the default: gradient descent on every weight, warm-started as
+    ``init`` says), 'full' (from scratch, whatever ``init`` says) or 'bayes' (the SGVB
+    posterior update of the active model's last layers, ``trainer.bayes``; needs an active
+    model; the checkpoint carries the posterior and the policy reports uncertainty)."""
+    from trainer.train import MODES
+
+    if mode not in MODES:
+        raise TrainingError(f"mode must be one of {', '.join(MODES)}")
+    if mode == "full":
+        init = "none"
+    elif mode == "bayes":
+        if role == "pi0":
+            raise TrainingError("mode 'bayes' updates an active model: pretrain pi_0 first")
+        init = "active"
     if trigger not in ROUND_TRIGGER:
         raise TrainingError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
     engine = open_database(url)
@@ -191,6 +207,7 @@ def run_training(
         epochs=epochs,
         max_samples=max_samples,
         workers=workers,
+        mode=mode,
     )
     ep_ids = sorted({r.episode_id for r in refs})
     if model_cfg.route_targets:
@@ -267,6 +284,7 @@ def run_training(
             parent=parent,
             dataset=snapshot,
             metrics={"history": res.history, **res.metrics},
+            posterior_std=res.posterior_std,
         )
 
         def register(s):  # noqa: ANN001, ANN202
@@ -301,6 +319,8 @@ def run_training(
         write_transaction(engine, fail)
         raise
     return {
+        "mode": mode,
+        "bayes": res.metrics.get("bayes"),
         "round": round_id,
         "model_version": mv_id,
         "checkpoint": str(path),

@@ -3,7 +3,10 @@ verified loads. Never unpickles anything.
 
 Layout: ``<name>.safetensors`` and ``<name>.json`` side by side. The manifest holds the model
 config, the sha256 of the weights file, the parent version, the dataset snapshot and the
-metrics.
+metrics. A Bayesian round's checkpoint adds ``<name>.posterior.safetensors``: the posterior
+standard deviation of each adapted weight (``trainer.bayes``); the manifest's ``posterior``
+names the file, its sha256 and the adapted tensors, and a load verifies all of it and attaches
+the spreads as ``model.posterior_std``.
 
 Writes: temp file in the same directory, fsync, ``os.replace``, then fsync the directory (so
 the rename itself survives power loss). Loads verify the sha256, the tensor names and shapes
@@ -71,8 +74,10 @@ def save_checkpoint(
     parent: int | str | None = None,
     dataset: dict | None = None,
     metrics: dict | None = None,
+    posterior_std: dict[str, torch.Tensor] | None = None,
 ) -> dict:
-    """Write ``path`` (.safetensors) and its manifest (.json); returns the manifest."""
+    """Write ``path`` (.safetensors) and its manifest (.json), and the posterior spreads when
+    given (a Bayesian round); returns the manifest."""
     path = Path(path).with_suffix(".safetensors")
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
@@ -90,9 +95,47 @@ def save_checkpoint(
         "dataset": dataset or {},
         "metrics": metrics or {},
     }
+    if posterior_std is not None:
+        post = {k: v.detach().cpu().float().contiguous() for k, v in posterior_std.items()}
+        params = dict(model.named_parameters())
+        bad = [k for k, v in post.items()
+               if k not in params or v.shape != params[k].shape or not bool((v > 0).all())
+               or not torch.isfinite(v).all()]  # fmt: skip
+        if bad:
+            raise CheckpointError(f"refusing to save an invalid posterior ({', '.join(bad[:3])})")
+        pblob = save(post)
+        ppath = path.with_name(path.stem + ".posterior.safetensors")
+        manifest["posterior"] = {"file": ppath.name, "sha256": hashlib.sha256(pblob).hexdigest(),
+                                 "params": sorted(post)}  # fmt: skip
+        _atomic_write(ppath, pblob)
     _atomic_write(path, blob)
     _atomic_write(path.with_suffix(".json"), _strict_json(manifest).encode())
     return manifest
+
+
+def _load_posterior(path: Path, manifest: dict, model: Mobc) -> dict[str, torch.Tensor] | None:
+    spec = manifest.get("posterior")
+    if spec is None:
+        return None
+    if not isinstance(spec, dict) or not isinstance(spec.get("file"), str):
+        raise CheckpointError(f"manifest of {path}: 'posterior' is not a valid entry")
+    ppath = path.with_name(Path(spec["file"]).name)  # beside the weights, never elsewhere
+    if not ppath.is_file():
+        raise CheckpointError(f"checkpoint {path}: its posterior {ppath.name} is missing")
+    blob = ppath.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != spec.get("sha256"):
+        raise CheckpointError(f"checkpoint {path}: posterior {ppath.name} is corrupted")
+    try:
+        post = load(blob)
+    except (SafetensorError, OSError) as e:
+        raise CheckpointError(f"posterior {ppath} is not a valid safetensors file: {e}") from None
+    params = dict(model.named_parameters())
+    for k, v in post.items():
+        if k not in params or v.shape != params[k].shape:
+            raise CheckpointError(f"posterior {ppath}: tensor {k} does not fit the model")
+        if not torch.isfinite(v).all() or not bool((v > 0).all()):
+            raise CheckpointError(f"posterior {ppath}: tensor {k} is not a positive spread")
+    return post
 
 
 def load_checkpoint(path: str | Path, expected_sha256: str | None = None) -> tuple[Mobc, dict]:
@@ -159,5 +202,6 @@ def load_checkpoint(path: str | Path, expected_sha256: str | None = None) -> tup
         if v.is_floating_point() and not torch.isfinite(v).all():
             raise CheckpointError(f"checkpoint {path}: tensor {k} has non-finite values")
     model.load_state_dict(state)
+    model.posterior_std = _load_posterior(path, manifest, model)  # type: ignore[assignment]
     model.eval()
     return model, manifest

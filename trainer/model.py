@@ -345,6 +345,9 @@ class Mobc(nn.Module):
         self.head_brake = nn.Linear(d, 1)
         self.head_to = nn.Linear(d, 1)
         self.register_buffer("motion_scale", MOTION_SCALE.clone(), persistent=False)
+        self.posterior_std: dict[str, torch.Tensor] | None = None
+        """The Bayesian round's posterior spread of the adapted weights (``trainer.bayes``),
+        or None: then the policy reports no uncertainty."""
 
     # -- encoders --------------------------------------------------------------------------
 
@@ -384,6 +387,17 @@ class Mobc(nn.Module):
     ) -> torch.Tensor:
         """(B, T, 3, d), (B, T, d) and the targets (B, 2 * N_TARGETS) [m] -> the action token's
         output (B, d)."""
+        return self.tail(self.body(view_feats, motion_feats, targets))
+
+    def body(
+        self,
+        view_feats: torch.Tensor,
+        motion_feats: torch.Tensor,
+        targets: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Everything up to the last Transformer layer: the tokens (B, n, d) it reads (with no
+        Transformer, the flattened token sequence (B, n * d) the MLP reads). The Bayesian
+        update (``trainer.bayes``) adapts :meth:`tail` and the heads on these, frozen."""
         B, T = view_feats.shape[:2]
         tok = (
             view_feats
@@ -409,8 +423,17 @@ class Mobc(nn.Module):
                     device=tok.device,
                 )
                 tok = torch.cat([tok, pad], dim=1)
-            return self.norm(self.mlp(tok.flatten(1)))
-        return self.norm(self.encoder(tok)[:, 0])
+            return self.mlp[:-1](tok.flatten(1))
+        for layer in self.encoder.layers[:-1]:
+            tok = layer(tok)
+        return tok
+
+    def tail(self, tok: torch.Tensor) -> torch.Tensor:
+        """:meth:`body`'s output -> the action token's output (B, d): the last Transformer
+        layer (or the MLP's last linear layer) and the final norm."""
+        if self.cfg.no_transformer:
+            return self.norm(self.mlp[-1](tok))
+        return self.norm(self.encoder.layers[-1](tok)[:, 0])
 
     def heads(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         a = self.head_act(z)

@@ -2,8 +2,10 @@
 
 ``act(observation) -> (action, p_to, uncertainty)``. It keeps its own history of the last
 ``window`` frames: the view features of past frames are cached, so each step runs the visual
-backbone only on the newest three views. ``reset()`` clears the history. Uncertainty is None
-until the Bayesian update issue provides a posterior.
+backbone only on the newest three views. ``reset()`` clears the history. The uncertainty is the
+epistemic one of a Bayesian round's posterior (``trainer.bayes.mc_uncertainty``: a few draws of
+the adapted weights through the last layer, on this frame's tokens); None for a model without
+a posterior.
 """
 
 from __future__ import annotations
@@ -22,8 +24,10 @@ class MobcPolicy:
     """Torch's thread count is the caller's to set (process-wide): the CLI sets 1 thread for
     in-process drives, rollout workers get ``OMP_NUM_THREADS=1`` (``sim/jobs.py``)."""
 
-    def __init__(self, model: Mobc) -> None:
+    def __init__(self, model: Mobc, mc_samples: int = 8, seed: int = 0) -> None:
         self.model = model.eval()
+        self.mc_samples = mc_samples
+        self._gen = torch.Generator().manual_seed(seed)  # reproducible drives
         self.reset()
 
     def reset(self) -> None:
@@ -58,16 +62,23 @@ class MobcPolicy:
         tg = None
         if targets is not None and len(targets):
             tg = torch.as_tensor(np.asarray(targets, np.float32))[None]
-        out = self.model.heads(
-            self.model.fuse(v.reshape(1, -1, N_VIEWS, v.shape[-1]), self.model.encode_motion(m), tg)
+        tok = self.model.body(
+            v.reshape(1, -1, N_VIEWS, v.shape[-1]), self.model.encode_motion(m), tg
         )
+        out = self.model.heads(self.model.tail(tok))
+        unc = None
+        post = getattr(self.model, "posterior_std", None)
+        if post:
+            from trainer.bayes import mc_uncertainty
+
+            unc = float(mc_uncertainty(self.model, post, tok, self.mc_samples, self._gen)[0])
         if float(torch.sigmoid(out["brake_logit"])[0]) > 0.5:
             # The brake decision fires: apply the regressed brake (at least the label threshold).
             throttle, brake = 0.0, max(float(out["brake"][0]), BRAKE_ON)
         else:
             throttle, brake = float(out["throttle"][0]), 0.0
         a = Action.clipped(float(out["steer"][0]), throttle, brake)
-        return a, float(torch.sigmoid(out["to_logit"])[0]), None
+        return a, float(torch.sigmoid(out["to_logit"])[0]), unc
 
     def act(self, observation):  # noqa: ANN001, ANN201
         if observation.cameras is None:

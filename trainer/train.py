@@ -33,14 +33,16 @@ from __future__ import annotations
 import math
 import sys
 import threading
+import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 from torch.utils.data import DataLoader, Subset
 
 from trainer.model import Mobc, MobcConfig
 
+MODES = ("full", "finetune", "bayes")
 SCALES = {"smoke": (4, 1, 2000), "paper": (125, 15, None)}
 """scale -> (epochs, warm-up epochs, max training samples per epoch)."""
 
@@ -62,8 +64,16 @@ class TrainConfig:
     """Cap on validation samples (default: all at paper scale, 1000 otherwise)."""
     amp: str = "auto"
     """'auto' (bf16 autocast where the device supports it natively) or 'off'."""
+    mode: str = "finetune"
+    """'full' (from scratch: the caller passes no ``init``), 'finetune' (gradient descent on
+    every weight from ``init``) or 'bayes' (the SGVB posterior update of the last layers from
+    ``init``: ``trainer.bayes``)."""
+    bayes: dict = field(default_factory=dict)
+    """``trainer.bayes.BayesConfig`` overrides for mode 'bayes'."""
 
     def __post_init__(self) -> None:
+        if self.mode not in MODES:
+            raise ValueError(f"unknown mode {self.mode!r}; use {', '.join(MODES)}")
         if self.scale not in SCALES:
             raise ValueError(f"unknown scale {self.scale!r}; use {', '.join(SCALES)}")
         if self.amp not in ("auto", "off"):
@@ -82,6 +92,8 @@ class RoundResult:
     history: list[dict]
     """One row per epoch: epoch, loss, l_act, l_brk, l_to, val_da, val_action_error, lr."""
     metrics: dict
+    posterior_std: dict | None = None
+    """Mode 'bayes': the posterior spread of the adapted weights (saved with the checkpoint)."""
 
 
 def amp_enabled(device: torch.device, mode: str = "auto") -> bool:
@@ -158,6 +170,8 @@ def train_round(
 ) -> RoundResult:
     """Train MOBC on ``dataset = (train_ds, val_ds)`` (torch Datasets yielding
     :class:`storage.datasets.FrameWindowDataset` items)."""
+    if config.mode == "bayes":
+        return bayes_round(config, dataset, init, on_epoch, stop)
     train_ds, val_ds = dataset
     torch.manual_seed(config.seed)
     g = torch.Generator().manual_seed(config.seed)
@@ -260,3 +274,51 @@ def train_round(
         "config": asdict(config) | {"model": config.model.to_dict()},
     }
     return RoundResult(model.cpu(), history, metrics)
+
+
+def bayes_round(
+    config: TrainConfig,
+    dataset,  # noqa: ANN001
+    init: dict | None,
+    on_epoch: Callable[[dict], None] | None = None,
+    stop: threading.Event | None = None,
+) -> RoundResult:
+    """Mode 'bayes': the SGVB posterior update of ``init`` (``trainer.bayes``), then the same
+    validation as a training round (DA and action error). The result's model carries
+    ``posterior_std``."""
+    from trainer.bayes import BayesConfig, bayes_update
+    from trainer.cvae import CvaeConfig
+
+    if init is None:
+        raise ValueError("mode 'bayes' updates a model: pass init (the active model's weights)")
+    train_ds, val_ds = dataset
+    torch.manual_seed(config.seed)
+    model = Mobc(config.model)
+    model.load_state_dict(init)
+    kw = dict(config.bayes)
+    if "cvae" in kw and isinstance(kw["cvae"], dict):
+        kw["cvae"] = CvaeConfig(**kw["cvae"])
+    cap = config.max_samples if config.max_samples is not None else SCALES[config.scale][2]
+    bcfg = BayesConfig(**{"seed": config.seed, "max_samples": cap, **kw})
+    if config.epochs is not None:
+        bcfg = replace(bcfg, epochs=config.epochs)
+    t0 = time.monotonic()
+    model, sigma, bm = bayes_update(model, train_ds, bcfg, stop=stop, on_epoch=on_epoch)
+    n_val = min(len(val_ds), config.max_val_samples or 1000)
+    val_idx = torch.linspace(0, len(val_ds) - 1, n_val).long().tolist() if n_val else []
+    val_loader = DataLoader(Subset(val_ds, val_idx), batch_size=config.batch_size)
+    row = {"epoch": bcfg.epochs, **bm["final_parts"], "lr": bcfg.lr,
+           "nll": bm["history"][-1]["nll"], "kl": bm["history"][-1]["kl"]}  # fmt: skip
+    row.update(evaluate_da(model, val_loader, torch.device("cpu")))
+    metrics = {
+        "epochs": bcfg.epochs,
+        "amp_bf16": False,
+        "train_samples": len(train_ds),
+        "val_samples": len(val_ds),
+        "final": row,
+        "best_val_da": row["val_da"],
+        "bayes": {k: v for k, v in bm.items() if k != "history"} | {"history": bm["history"]},
+        "wall_s": round(time.monotonic() - t0, 1),
+        "config": asdict(config) | {"model": config.model.to_dict()},
+    }
+    return RoundResult(model, [row], metrics, sigma)

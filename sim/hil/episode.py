@@ -100,6 +100,10 @@ class EpisodeResult:
     """Mean of the learned policy's P_to over the frames (None without a learned policy)."""
     p_to_high: float | None = None
     """Share of frames with P_to > 0.5, where MOBC's action weighs more than the base's."""
+    uncertainty_mean: float | None = None
+    """Mean of the learned policy's epistemic uncertainty over the frames (None without a
+    posterior: ``trainer.bayes``)."""
+    uncertainty_max: float | None = None
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -166,6 +170,7 @@ class EpisodeSession:
         self._t0 = time.perf_counter()
         self.steps = 0
         self._p_tos: list[float] = []
+        self._uncs: list[float] = []
         self._iv_frames: list[int] = []
         self._segments = 0
         self._prev_iv = False
@@ -197,6 +202,8 @@ class EpisodeSession:
             a_pol, p_to, unc = policy.act(_unprivileged(full))
             a_run = blend(a_pol, a_base, p_to)
             self._p_tos.append(p_to)
+            if unc is not None:
+                self._uncs.append(unc)
         iv = supervisor.step(full, a_run, trig) if supervisor is not None else None
         a_exec = iv.action if iv is not None else a_run
         if self.noise is not None and iv is None:
@@ -249,6 +256,8 @@ class EpisodeSession:
             interventions=self._segments,
             p_to_mean=round(sum(p_tos) / len(p_tos), 4) if p_tos else None,
             p_to_high=round(sum(p > 0.5 for p in p_tos) / len(p_tos), 4) if p_tos else None,
+            uncertainty_mean=round(sum(self._uncs) / len(self._uncs), 5) if self._uncs else None,
+            uncertainty_max=round(max(self._uncs), 5) if self._uncs else None,
         )
 
 

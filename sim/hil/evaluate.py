@@ -109,4 +109,8 @@ def aggregate(rows: list[dict]) -> dict:
         if all(r.get("p_to_mean") is not None for r in sel):
             groups[g]["p_to_mean"] = round(float(np.mean([r["p_to_mean"] for r in sel])), 4)
             groups[g]["p_to_high"] = round(float(np.mean([r["p_to_high"] for r in sel])), 4)
+        if sel and all(r.get("uncertainty_mean") is not None for r in sel):
+            groups[g]["uncertainty_mean"] = round(
+                float(np.mean([r["uncertainty_mean"] for r in sel])), 5
+            )
     return groups
