@@ -1,4 +1,6 @@
-"""MOBC speed: act() latency at batch 1 on 1 thread (tiny, resnet18), training throughput in
+"""MOBC speed: act() latency at batch 1 on 1 thread (tiny, resnet18; tiny with a Bayesian
+round's uncertainty: the closed-form head estimate the live loop uses, and 4 / 8 / 16
+Monte-Carlo draws of the whole adapted posterior), training throughput in
 samples/s on 2 threads (forward + backward + AdamW step on random batches at the model's input
 size), parameter counts, the dataset reader's throughput, and the wall time of one smoke-scale
 training round (``hilobc train --scale smoke``, end to end: D_EH index, split, 4 epochs,
@@ -28,19 +30,26 @@ from trainer.model import Mobc, MobcConfig, parameter_count
 from trainer.policy import MobcPolicy
 
 
-def act_latency(backbone: str, n: int = 200) -> list[float]:
+def act_latency(backbone: str, n: int = 200, mc_samples: int = 0) -> list[float]:
+    """act() latency; ``mc_samples`` > 0 attaches a posterior (a Bayesian round's) so each
+    step also computes the Monte-Carlo uncertainty with that many draws."""
     torch.set_num_threads(1)
     m = Mobc(MobcConfig(backbone=backbone)).eval()
-    p = MobcPolicy(m)
+    if mc_samples:
+        from trainer.bayes import adapted_names
+
+        params = dict(m.named_parameters())
+        m.posterior_std = {k: torch.full_like(params[k], 0.02) for k in adapted_names(m)}
+    p = MobcPolicy(m, mc_samples=mc_samples if mc_samples > 1 else 0)
     rng = np.random.default_rng(0)
     views = tuple(rng.integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3))
     motion = np.zeros(12, np.float32)
     for _ in range(10):
-        p.act_arrays(views, motion)
+        p.act_arrays(views, motion, np.zeros(8, np.float32))
     out = []
     for _ in range(n):
         t = time.perf_counter()
-        p.act_arrays(views, motion)
+        p.act_arrays(views, motion, np.zeros(8, np.float32))
         out.append(time.perf_counter() - t)
     return out
 
@@ -60,6 +69,7 @@ def train_throughput(batch: int = 32, steps: int = 10, amp: bool = False) -> flo
         "action": torch.rand(batch, 3),
         "brake": torch.zeros(batch),
         "intervention": torch.zeros(batch),
+        "targets": torch.randn(batch, 8),
     }
 
     def step() -> None:
@@ -154,6 +164,14 @@ def main() -> None:
         params = parameter_count(Mobc(MobcConfig(backbone=bb)))
         rows[bb] = {"params": params, "act_p50_ms": round(p50, 2), "act_p95_ms": round(p95, 2)}
         print(f"{bb:<10} {params:>10} {p50:>11.2f} {p95:>11.2f}")
+    # The Bayesian round's uncertainty: the closed-form head estimate (what the live loop
+    # runs: mc_samples=1 means "a posterior, no draws") and k full-posterior draws per step.
+    for k in (1, 4, 8, 16):
+        lat = act_latency("tiny", 200, mc_samples=k)
+        p50, p95 = statistics.median(lat) * 1e3, float(np.percentile(lat, 95) * 1e3)
+        name = "tiny+unc(head)" if k == 1 else f"tiny+unc(mc{k})"
+        rows[name] = {"act_p50_ms": round(p50, 2), "act_p95_ms": round(p95, 2)}
+        print(f"{name:<15} {'':>5} {p50:>11.2f} {p95:>11.2f}")
     from trainer.train import amp_enabled
 
     tput = train_throughput()

@@ -22,9 +22,14 @@ variational Bayes (SGVB) update of the policy's last layers, scored by the laten
   of two diagonal Gaussians in closed form (:func:`kl_diag`).
 * **New policy**: theta_{t+1} = mu. sigma is the **posterior spread**: saved with the
   checkpoint (``<name>.posterior.safetensors``, its sha256 in the manifest).
-* **Uncertainty** (:func:`mc_uncertainty`): ``samples`` (default 8) draws of theta ~ q through
-  the tail on one frame's tokens; the per-frame epistemic uncertainty is the mean standard
-  deviation of the sampled [steer, throttle, brake]. ``MobcPolicy.act`` returns it.
+* **Uncertainty**: the per-frame epistemic uncertainty is the mean standard deviation of
+  [steer, throttle, brake] under q. :func:`mc_uncertainty` estimates it with ``samples`` draws
+  of every adapted weight through the tail (the full posterior; 8 draws cost about 14 ms per
+  frame on one core, mostly drawing 1.6M normals: bench/mobc_speed.py), too slow for the 15 Hz
+  loop's budget. So ``MobcPolicy.act`` uses :func:`head_uncertainty`, the cheaper estimate:
+  the heads' part of the posterior, exact for the linear heads (the variance of a head's
+  pre-activation under mean-field weights is sum_j z_j^2 sigma_ij^2 + sigma_b^2) and carried
+  through tanh / sigmoid by the delta method, at the posterior mean of the rest (under 0.1 ms).
 """
 
 from __future__ import annotations
@@ -310,7 +315,26 @@ def mc_uncertainty(
     return a.std(0).mean(1).reshape(B)
 
 
+@torch.no_grad()
+def head_uncertainty(
+    model: nn.Module, posterior_std: dict[str, torch.Tensor], z: torch.Tensor
+) -> torch.Tensor:
+    """Per-sample epistemic uncertainty (B,) from the action head's posterior, in closed form
+    (module docstring): ``z`` is the tail's output (B, d)."""
+    sw, sb = posterior_std.get("head_act.weight"), posterior_std.get("head_act.bias")
+    if sw is None or sb is None:
+        raise ValueError("the posterior has no spread for the action head")
+    std_pre = torch.sqrt((z.float() ** 2) @ (sw.float() ** 2).T + sb.float() ** 2)  # (B, 3)
+    pre = model.head_act(z).float()  # type: ignore[operator]
+    slope = torch.stack(
+        [1 - torch.tanh(pre[:, 0]) ** 2,
+         torch.sigmoid(pre[:, 1]) * (1 - torch.sigmoid(pre[:, 1])),
+         torch.sigmoid(pre[:, 2]) * (1 - torch.sigmoid(pre[:, 2]))], 1)  # fmt: skip
+    return (slope * std_pre).mean(1)
+
+
 __all__ = [
+    "head_uncertainty",
     "BayesConfig",
     "LatentExpert",
     "MeanField",

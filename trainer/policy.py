@@ -3,9 +3,10 @@
 ``act(observation) -> (action, p_to, uncertainty)``. It keeps its own history of the last
 ``window`` frames: the view features of past frames are cached, so each step runs the visual
 backbone only on the newest three views. ``reset()`` clears the history. The uncertainty is the
-epistemic one of a Bayesian round's posterior (``trainer.bayes.mc_uncertainty``: a few draws of
-the adapted weights through the last layer, on this frame's tokens); None for a model without
-a posterior.
+epistemic one of a Bayesian round's posterior (``trainer.bayes.head_uncertainty``: the action
+head's posterior in closed form, cheap enough for the live loop; ``mc_samples`` > 0 draws the
+whole adapted posterior instead, ``trainer.bayes.mc_uncertainty``, about 1.7 ms per draw); None
+for a model without a posterior.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ class MobcPolicy:
     """Torch's thread count is the caller's to set (process-wide): the CLI sets 1 thread for
     in-process drives, rollout workers get ``OMP_NUM_THREADS=1`` (``sim/jobs.py``)."""
 
-    def __init__(self, model: Mobc, mc_samples: int = 8, seed: int = 0) -> None:
+    def __init__(self, model: Mobc, mc_samples: int = 0, seed: int = 0) -> None:
         self.model = model.eval()
         self.mc_samples = mc_samples
         self._gen = torch.Generator().manual_seed(seed)  # reproducible drives
@@ -65,13 +66,17 @@ class MobcPolicy:
         tok = self.model.body(
             v.reshape(1, -1, N_VIEWS, v.shape[-1]), self.model.encode_motion(m), tg
         )
-        out = self.model.heads(self.model.tail(tok))
+        z = self.model.tail(tok)
+        out = self.model.heads(z)
         unc = None
         post = getattr(self.model, "posterior_std", None)
         if post:
-            from trainer.bayes import mc_uncertainty
+            from trainer.bayes import head_uncertainty, mc_uncertainty
 
-            unc = float(mc_uncertainty(self.model, post, tok, self.mc_samples, self._gen)[0])
+            if self.mc_samples:
+                unc = float(mc_uncertainty(self.model, post, tok, self.mc_samples, self._gen)[0])
+            else:
+                unc = float(head_uncertainty(self.model, post, z)[0])
         if float(torch.sigmoid(out["brake_logit"])[0]) > 0.5:
             # The brake decision fires: apply the regressed brake (at least the label threshold).
             throttle, brake = 0.0, max(float(out["brake"][0]), BRAKE_ON)

@@ -139,3 +139,30 @@ def test_eval_learned_from_a_checkpoint(untrained_checkpoint):
         ).stdout
     )
     assert out["routes"][0]["agent"] == "learned"
+
+
+@pytest.mark.slow
+def test_train_mode_bayes_gives_a_posterior_and_eval_reports_uncertainty(tmp_path):
+    url = f"sqlite:///{tmp_path / 'b.db'}"
+    _run("collect", "--suite", "tiny-01,tiny-03", "--agent", "expert", "--db", url)
+    _run("collect", "--suite", "tiny-02,tiny-05,tiny-06", "--agent", "weak", "--supervisor",
+         "experienced", "--db", url)  # fmt: skip
+    out = tmp_path / "models"
+    _run("pretrain", "--db", url, "--epochs", "1", "--max-samples", "32", "--out", str(out))
+    p = _run("train", "--db", url, "--mode", "bayes", "--epochs", "1", "--max-samples", "300",
+             "--out", str(out))  # fmt: skip
+    assert "bayes:" in p.stdout and "adapted weights" in p.stdout
+    man = json.loads((out / "mobc-round2.json").read_text())
+    assert man["posterior"]["file"] == "mobc-round2.posterior.safetensors"
+    assert man["metrics"]["bayes"]["mode"] == "bayes" and man["parent"] == 1
+    model, _ = load_checkpoint(out / "mobc-round2")
+    assert model.posterior_std and all((v > 0).all() for v in model.posterior_std.values())
+    e = _run("eval", "--agent", "weak", "--model", "2", "--suite", "tiny-00", "--db", url, "--json")
+    res = json.loads(e.stdout)
+    assert res["groups"]["tiny"]["uncertainty_mean"] > 0
+    # bayes needs a model to update
+    empty = f"sqlite:///{tmp_path / 'e.db'}"
+    _run("collect", "--suite", "tiny-02,tiny-05", "--agent", "weak", "--supervisor",
+         "experienced", "--db", empty)  # fmt: skip
+    bad = _run("train", "--db", empty, "--mode", "bayes", "--epochs", "1", check=False)
+    assert bad.returncode != 0 and "active model" in bad.stderr
