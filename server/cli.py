@@ -550,7 +550,7 @@ def cmd_rounds(args: argparse.Namespace) -> int:
             url=args.db, agent=args.agent, supervisor=args.supervisor, rounds=args.rounds,
             scale=args.scale, budget=args.budget, capacity=args.capacity, margin=args.margin,
             workers=_workers(args.workers, 64, "routes"), init_model=args.init_model,
-            model=_model_config(args), out_dir=args.out,
+            model=_model_config(args), out_dir=args.out, mode=args.mode,
         )  # fmt: skip
         if args.init_model:
             _agent_spec(argparse.Namespace(agent="learned", model=args.init_model, db=None))
@@ -1022,6 +1022,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="with an empty registry: register this checkpoint (path or shipped "
                     "name, e.g. pi0) as pi_0 instead of pretraining one")  # fmt: skip
     ro.add_argument("--out", default="data/models", help="checkpoint directory")
+    ro.add_argument("--mode", choices=["finetune", "full", "bayes"], default="finetune",
+                    help="how each round updates pi_opt (see hilobc train --mode)")  # fmt: skip
     workers_arg(ro)
     ro.add_argument(
         "--threads", type=_positive_int, default=max(1, min(os.cpu_count() or 1, 8)),

@@ -190,6 +190,7 @@ class LiveServer:
     def live_spec(self) -> dict:
         s = self.settings
         return {"agent": self.loop.agent, "scale": s.round_scale, "margin": s.margin,
+                "mode": s.round_mode,
                 "models_dir": s.models_dir}  # fmt: skip
 
     def open_rounds(self) -> int:

@@ -223,11 +223,16 @@ class RoundsConfig:
     out_dir: str = "data/models"
     train_workers: int = 0
     extra: dict = field(default_factory=dict)
+    mode: str = "finetune"
+    """How a round updates pi_opt: 'finetune', 'full' or 'bayes' (``server.training``)."""
 
     def __post_init__(self) -> None:
         from sim.agents import registered_agents
         from sim.hil.supervisors import PROFILES
+        from trainer.train import MODES
 
+        if self.mode not in MODES:
+            raise ValueError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.scale not in SCALES:
             raise ValueError(f"unknown scale {self.scale!r}; use {', '.join(SCALES)}")
         if self.agent not in registered_agents() or self.agent in ("learned", "expert"):
@@ -541,7 +546,8 @@ def run_rounds(
         out = run_training(
             cfg.url, scale=sc.train_scale, init="active", out_dir=cfg.out_dir, role="candidate",
             epochs=sc.epochs, max_samples=sc.max_samples, workers=cfg.train_workers,
-            trigger=why, extra=extra, finalize=False, stop=stop,
+            trigger=why, extra={**extra, "mode": cfg.mode}, finalize=False, stop=stop,
+            mode=cfg.mode,
         )  # fmt: skip
         rid, cand_id = out["round"], out["model_version"]
         try:
@@ -613,6 +619,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             url=url, agent=live.get("agent", "weak"), supervisor=LIVE_SUPERVISOR, rounds=1,
             scale=live.get("scale", "smoke"), margin=float(live.get("margin", PROMOTION_MARGIN)),
             out_dir=live.get("models_dir", "data/models"), workers=1,
+            mode=live.get("mode", "finetune"),
         )  # fmt: skip
         opt = registry.active(engine)
         if opt is None:
@@ -629,8 +636,8 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
         out = run_training(
             url, scale=sc.train_scale, init="active", out_dir=cfg.out_dir, role="candidate",
             epochs=sc.epochs, max_samples=sc.max_samples, trigger=row.trigger,
-            extra={"loop": cfg.key}, finalize=False, stop=stop, round_id=round_id,
-            on_epoch=on_epoch, progress=False,
+            extra={"loop": cfg.key, "mode": cfg.mode}, finalize=False, stop=stop,
+            round_id=round_id, on_epoch=on_epoch, progress=False, mode=cfg.mode,
         )  # fmt: skip
         round_progress(engine, round_id, {"phase": "validating"})
         summary = conclude_round(

@@ -49,6 +49,9 @@ class Settings(BaseSettings):
     claims queued rounds; ``off``: rounds stay queued."""
     trainer_threads: int = Field(1, ge=1, le=64)
     round_scale: Literal["ci", "smoke", "full"] = "smoke"
+    round_mode: Literal["finetune", "full", "bayes"] = "finetune"
+    """How live rounds update the served model (``hilobc train --mode``); 'finetune' until
+    bayes is measured to be no worse (README)."""
     """Training and validation sizes of a round (``server.rounds.SCALES``)."""
     capacity: int | None = Field(None, ge=1)
     """Capacity trigger: intervention frames that start a round (default: the scale's)."""
