@@ -89,6 +89,10 @@ def main() -> None:
     print(f"copying {args.db} -> {db}")
     shutil.copy(args.db, db)
     url = f"sqlite:///{db}"
+    from storage.engine import make_engine
+    from storage.migrate import upgrade
+
+    upgrade(make_engine(url))  # the working copy may predate the newest migrations
     engine = open_database(url)
     opt = registry.active(engine)
     if opt is None:
