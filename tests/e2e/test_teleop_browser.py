@@ -67,3 +67,42 @@ def test_hold_to_steer(server, page):
     page.keyboard.up("Space")
     page.keyboard.press("r")
     wait_for(lambda: session(server)["mode"] == "autonomous", 5)
+
+
+def test_a_gamepad_drives_through_the_same_page(server):
+    """The Gamepad API (faked in the page: a headless browser has no pad): A takes over, the
+    left stick steers, the right trigger is throttle, B releases."""
+    from playwright.sync_api import sync_playwright
+
+    fake = """
+      window.__pad = {id: 'test pad', axes: [0, 0, 0, 0],
+                      buttons: Array.from({length: 16}, () => ({pressed: false, value: 0}))};
+      navigator.getGamepads = () => [window.__pad];
+    """
+
+    def press(pg, i: int, value: float) -> None:
+        pg.evaluate(
+            f"window.__pad.buttons[{i}] = {{pressed: {str(value > 0.5).lower()}, value: {value}}}"
+        )
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        pg = browser.new_page()
+        pg.add_init_script(fake)
+        pg.goto(f"{server}/teleop")
+        pg.wait_for_function("document.getElementById('mode').textContent !== 'connecting...'")
+        pg.click("#pad")
+        assert "test pad" in pg.inner_text("#pad-info")
+        press(pg, 0, 1.0)  # A
+        wait_for(lambda: session(server)["mode"] == "manual", 5)
+        press(pg, 0, 0.0)
+        pg.evaluate("window.__pad.axes[0] = 0.8")
+        press(pg, 7, 0.6)  # right trigger
+        wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[0] == 0.8, 3)
+        assert session(server)["a_human"][1] == 0.6
+        pg.evaluate("window.__pad.axes[0] = 0.02")  # inside the dead zone: centred
+        press(pg, 7, 0.0)
+        wait_for(lambda: (session(server)["a_human"] or [1, 1, 1])[:2] == [0.0, 0.0], 3)
+        press(pg, 1, 1.0)  # B
+        wait_for(lambda: session(server)["mode"] in ("autonomous", "takeover_requested"), 5)
+        browser.close()

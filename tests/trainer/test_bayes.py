@@ -29,7 +29,7 @@ def test_kl_matches_its_closed_form():
     assert float(got) == pytest.approx(hand, rel=1e-6)
     assert float(kl_diag(mu, torch.full_like(mu, 0.3), mu, 0.3)) == pytest.approx(0.0, abs=1e-5)
     q = MeanField({"w": mu0.clone()}, 0.3)
-    assert float(q.kl({"w": mu0}, 0.3)) == pytest.approx(0.0, abs=1e-4)
+    assert float(q.kl({"w": mu0}, 0.3).detach()) == pytest.approx(0.0, abs=1e-4)
 
 
 def _linear_posterior(n: int, seed: int = 0):

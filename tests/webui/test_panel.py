@@ -125,3 +125,31 @@ def test_replay_and_relabel_from_the_panel(served):
     ui.replay_slider.value = 6
     md = ui.show_replay()
     assert "relabelled" in md or "manual" in md or "prompt" in md
+
+
+def test_a_share_request_sent_as_a_client_would_opens_no_tunnel(served, monkeypatch):
+    """A browser's Share button sends ShareUrlRequest over viser's WebSocket; viser would open
+    a public tunnel for it (ViserTunnel) without any check. Sent here as a client sends it: no
+    tunnel is built, and the dashboard keeps publishing."""
+    import asyncio
+
+    import msgspec
+    import viser
+    import viser._viser as vv
+    import websockets
+
+    _, lv, vport = served
+    built = []
+    monkeypatch.setattr(vv, "ViserTunnel", lambda *a, **k: built.append(a) or None)
+    n0 = lv.ui.frames_published
+
+    async def share() -> None:
+        proto = f"viser-v{viser.__version__}"
+        async with websockets.connect(f"ws://127.0.0.1:{vport}", subprotocols=[proto]) as ws:
+            for _ in range(3):
+                await ws.send(msgspec.msgpack.encode({"type": "ShareUrlRequest"}))
+            await asyncio.sleep(1.5)
+
+    asyncio.run(share())
+    assert built == [] and lv.ui.server._share_tunnel is None
+    wait_for(lambda: lv.ui.frames_published > n0 + 5)
