@@ -144,7 +144,13 @@ def sgvb(
     dataset size (the KL is shared across it). Returns (mu, sigma, per-epoch history)."""
     g = torch.Generator().manual_seed(seed)
     q = MeanField(prior, init_scale or prior_scale)
-    opt = torch.optim.AdamW(q.parameters(), lr=lr, weight_decay=0.0)
+    # The spreads get a 10x learning rate: rho starts at the prior's scale and must travel
+    # several units (sigma 0.02 -> 0.002 is rho -3.9 -> -6.2) in a round's few hundred steps;
+    # at the means' rate the posterior spread never leaves the prior (measured).
+    opt = torch.optim.AdamW(
+        [{"params": list(q.mu), "lr": lr}, {"params": list(q.rho), "lr": 10 * lr}],
+        weight_decay=0.0,
+    )
     history = []
     for epoch in range(epochs):
         tot = {"nll": 0.0, "kl": 0.0}
