@@ -469,7 +469,7 @@ async def control_ws(ws: WebSocket) -> None:
                     wheel.ask(me)
                 elif kind == "pong":
                     if wheel.holder in (None, me):  # the driving client's link counts
-                        ctl.report_rtt(time.monotonic() - float(msg["ts"]))
+                        ctl.report_rtt(time.monotonic() - float(msg.get("ts")))  # bad ts: TypeError
                 else:
                     raise ValueError(f"unknown message type {kind!r}")
             except HTTPException as e:
@@ -540,15 +540,14 @@ def episode(
 def add_relabel(request: Request, episode_id: Id, body: RelabelIn) -> dict:
     """Mark a recorded span as "should have intervened"; its uncorrected frames enter D_IA as
     type ``relabel`` with the reviewer's name."""
-    from server.control import UnknownCommand
-    from server.review import NotFound, ReviewError, relabel
+    from server.review import NotFound, relabel
 
     try:
         return relabel(live(request).engine, episode_id, body.start, body.end, body.reviewer,
                        body.action, body.command)  # fmt: skip
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
-    except (ReviewError, UnknownCommand, ValueError) as e:
+    except ValueError as e:  # ReviewError, UnknownCommand, a bad action channel
         raise HTTPException(422, str(e)) from None
 
 

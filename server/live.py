@@ -158,10 +158,7 @@ class LiveServer:
         """Make a registered version the active one and follow the registry (it serves once
         loaded and tested); ``registry.RegistryError`` for an unknown version."""
         rec = registry.promote(self.engine, version_id, reason="activate")
-        if not self.watcher.follow:
-            self.mailbox.pin()
-        self.watcher.follow = True
-        self.watcher.poke()
+        self._follow_registry()
         return rec.id
 
     def rollback(self) -> int:
@@ -169,11 +166,15 @@ class LiveServer:
         it serves on the next tick); ``registry.RegistryError`` when there is nothing to roll
         back to. The new active version."""
         rec = registry.rollback(self.engine)
+        self._follow_registry()
+        return rec.id
+
+    def _follow_registry(self) -> None:
+        """Serve the registry's active model again (a pinned choice's in-flight offer is void)."""
         if not self.watcher.follow:
             self.mailbox.pin()
         self.watcher.follow = True
         self.watcher.poke()
-        return rec.id
 
     # -- rounds ---------------------------------------------------------------------------------
 
@@ -203,15 +204,11 @@ class LiveServer:
     def recent_rounds(self, n: int = 3) -> list[dict]:
         """The latest ``n`` rounds (newest first), as the API shows them."""
         from server.rounds import round_out
+        from storage.engine import read_session
 
-        with self.engine.connect() as c:
-            from sqlalchemy.orm import Session
-
-            with Session(bind=c) as s:
-                rows = s.scalars(
-                    select(TrainingRound).order_by(TrainingRound.id.desc()).limit(n)
-                ).all()
-                return [round_out(r) for r in rows]
+        with read_session(self.engine) as s:
+            q = select(TrainingRound).order_by(TrainingRound.id.desc()).limit(n)
+            return [round_out(r) for r in s.scalars(q)]
 
     def request_round(self, trigger: str = "request") -> int:
         rid = queue_round(self.engine, trigger, self.live_spec())

@@ -317,7 +317,7 @@ def bayes_round(
         "val_samples": len(val_ds),
         "final": row,
         "best_val_da": row["val_da"],
-        "bayes": {k: v for k, v in bm.items() if k != "history"} | {"history": bm["history"]},
+        "bayes": bm,
         "wall_s": round(time.monotonic() - t0, 1),
         "config": asdict(config) | {"model": config.model.to_dict()},
     }
