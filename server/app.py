@@ -110,6 +110,7 @@ class SessionOut(BaseModel):
     T: float
     t_terms: tuple[float, float, float]
     alert: bool
+    request: str | None = None
     threshold: float
     p_to: float | None
     uncertainty: float | None

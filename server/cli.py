@@ -177,8 +177,30 @@ def _supervisor(args: argparse.Namespace):  # noqa: ANN202
     from sim.hil.supervisors import make_supervisor
 
     if getattr(args, "supervisor", None) is None:
+        if getattr(args, "attention", "watch") != "watch":
+            raise _CliError("--attention needs --supervisor")
         return None
-    return make_supervisor(args.supervisor, getattr(args, "budget", None), args.seed)
+    return make_supervisor(
+        args.supervisor,
+        getattr(args, "budget", None),
+        args.seed,
+        attention=getattr(args, "attention", "watch"),
+    )
+
+
+def _gate(args: argparse.Namespace, policy: tuple | None):  # noqa: ANN202
+    """The robot gate of --gate-p-to / --gate-uncertainty (None without), or a _CliError."""
+    from sim.hil.gate import RobotGate
+
+    p, u = args.gate_p_to, args.gate_uncertainty
+    if p is None and u is None:
+        return None
+    if policy is None:
+        raise _CliError("--gate-p-to / --gate-uncertainty need --model (MOBC's signals)")
+    try:
+        return RobotGate(p, u)
+    except ValueError as e:
+        raise _CliError(str(e)) from None
 
 
 def cmd_drive(args: argparse.Namespace) -> int:
@@ -192,6 +214,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         spec, kw, policy = _agent_spec(args)
         ag = make_agent(spec, **kw)
         sup = _supervisor(args)
+        gate = _gate(args, policy)
     except _CliError as e:
         return _fail(str(e))
     except (KeyError, ValueError) as e:
@@ -201,7 +224,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(1)  # one episode: a single-sample forward pass per frame
     pol = make_policy(policy[0], **policy[1]) if policy else None
-    res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol)
+    res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate)
     model = _model_json(kw, policy)
     if args.json:
         print(json.dumps(res.to_json() | {"model": model}))
@@ -215,6 +238,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
         print(f"  P_to: mean {res.p_to_mean:.3f}, > 0.5 on {100 * res.p_to_high:.1f} % of frames")
     if res.uncertainty_mean is not None:
         print(f"  uncertainty: mean {res.uncertainty_mean:.4f}, max {res.uncertainty_max:.4f}")
+    if gate is not None:
+        print(f"  robot gate: {res.requests} takeover requests, {res.request_frames} frames")
     if res.failure:
         print(f"  ended early: {res.failure}")
     if sup is not None:
@@ -295,6 +320,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     try:
         spec, kw, policy = _agent_spec(args)
+        gate = _gate(args, policy)
+        if args.attention != "watch" and args.supervisor is None:
+            raise _CliError("--attention needs --supervisor")
     except _CliError as e:
         return _fail(str(e))
     workers = _workers(args.workers, len(ids), "routes")
@@ -312,6 +340,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             budget=args.budget,
             progress=lambda r: bar.update(1),
             policy=policy,
+            gate=gate,
+            attention=args.attention,
         )
     finally:
         bar.close()
@@ -331,11 +361,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
     unc = bool(res["groups"]) and all("uncertainty_mean" in v for v in res["groups"].values())
     cols = ["group", "routes", "DS", "RC", "IS"] + (["mean P_to", "P_to > 0.5"] if policy else [])
     cols += ["uncertainty"] if unc else []
+    cols += ["intervention frames"] if args.supervisor else []
+    cols += ["robot requests"] if gate is not None else []
     for col in cols:
         t.add_column(col)
     for g, v in res["groups"].items():
         extra = [f"{v['p_to_mean']:.3f}", f"{100 * v['p_to_high']:.1f} %"] if policy else []
         extra += [f"{v['uncertainty_mean']:.4f}"] if unc else []
+        extra += [str(v["intervention_frames"])] if args.supervisor else []
+        extra += [str(v["requests"])] if gate is not None else []
         t.add_row(g, str(v["n"]), f"{v['ds']:.1f}", f"{v['rc']:.1f}", f"{v['is']:.3f}", *extra)
     _console().print(t)
     return 0
@@ -807,6 +841,18 @@ def build_parser() -> argparse.ArgumentParser:
             help=f"simulated supervisor: {' | '.join(sups)} (default: none)",
         )  # fmt: skip
 
+    def gate_args(q: argparse.ArgumentParser) -> None:
+        from sim.hil.supervisors import ATTENTION
+
+        g = q.add_argument_group("robot-gated intervention (sim.hil.gate; needs --model)")
+        g.add_argument("--gate-p-to", type=float, default=None, metavar="P",
+                       help="MOBC requests a takeover when its P_to exceeds P (0..1)")  # fmt: skip
+        g.add_argument("--gate-uncertainty", type=float, default=None, metavar="U",
+                       help="... or when its epistemic uncertainty exceeds U (a bayes model)")  # fmt: skip
+        g.add_argument("--attention", choices=ATTENTION, default="watch",
+                       help="the simulated supervisor watches every frame (default) or acts "
+                       "only on requests: T over its threshold or the robot gate")  # fmt: skip
+
     def model_args(q: argparse.ArgumentParser) -> None:
         q.add_argument("--model", default=None, help=MODEL_HELP)
         q.add_argument(
@@ -864,6 +910,7 @@ def build_parser() -> argparse.ArgumentParser:
     model_args(d)
     sup_arg(d)
     d.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
+    gate_args(d)
     d.add_argument("--json", action="store_true", help="print the result as JSON")
     d.set_defaults(func=cmd_drive)
 
@@ -877,6 +924,7 @@ def build_parser() -> argparse.ArgumentParser:
     sup_arg(ev)
     model_args(ev)
     ev.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
+    gate_args(ev)
     workers_arg(ev)
     ev.add_argument("--json", action="store_true", help="print the result as JSON")
     ev.set_defaults(func=cmd_eval)

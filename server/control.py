@@ -262,7 +262,8 @@ class LiveSupervisor:
     """The person at the dashboard, as the ``supervisor`` of a ``sim.hil.episode.EpisodeSession``
     (the same protocol as the simulated supervisors): the loop thread sets :attr:`phase` and
     :attr:`human` from the consumed requests, and :meth:`step` turns them into this frame's
-    intervention. It also raises the takeover alert from the rule trigger T."""
+    intervention. It also raises the takeover alert: from the rule trigger T, or from the learned
+    policy's own request when a robot gate is configured (``sim.hil.gate``)."""
 
     name = "human"
     privileged = False
@@ -279,6 +280,8 @@ class LiveSupervisor:
         self.prompt_status: str | None = None
         self._prompt_since: float | None = None
         self.alert = False
+        self.request: str | None = None
+        """This frame's robot-gate request ('p_to' | 'uncertainty'), if any."""
         self.ctrl: CommandController | None = None
         self.latency: float | None = None
         """The estimated input-to-actuation latency [s] (None: not measured)."""
@@ -298,8 +301,11 @@ class LiveSupervisor:
         """The loop accepted a prompt: the controller executes ``command`` from the next frame."""
         self.prompt_text, self._pending_command, self.prompt_done = text, command, False
 
-    def step(self, obs: Observation, a_run: Action, trig: TriggerValue) -> Intervention | None:
-        self.alert = self.threshold < trig.T
+    def step(
+        self, obs: Observation, a_run: Action, trig: TriggerValue, request: str | None = None
+    ) -> Intervention | None:
+        self.request = request
+        self.alert = self.threshold < trig.T or request is not None
         self.speed_capped = False
         if self.phase == Phase.MANUAL:
             a = self.human.action()

@@ -19,6 +19,7 @@ from server.live_recorder import LiveRecorder
 from server.loop import LoopConfig, SupervisionLoop
 from server.rounds import LIVE_SUPERVISOR, SCALES, RoundTrigger, TriggerConfig, queue_round
 from server.settings import Settings
+from sim.hil.gate import RobotGate
 from storage import registry
 from storage.engine import write_transaction
 from storage.lifecycle import recover
@@ -78,6 +79,9 @@ class LiveServer:
                 seed=settings.seed, threshold=settings.threshold, deadman_s=settings.deadman_s,
                 supervisor=f"{LIVE_SUPERVISOR}:{settings.supervisor_name}",
                 max_steps=settings.episode_frames,
+                gate=RobotGate(settings.gate_p_to, settings.gate_uncertainty)
+                if settings.gate_p_to is not None or settings.gate_uncertainty is not None
+                else None,
             )  # fmt: skip
         except ValueError as e:
             raise StartupError(str(e)) from None

@@ -46,6 +46,7 @@ from server.live_recorder import Abort, Begin, EventMsg, Finish, FrameMsg
 from sim.agents.base import make_agent
 from sim.agents.controller import CommandController
 from sim.hil.episode import EpisodeSession, FrameRecord
+from sim.hil.gate import RobotGate
 from sim.world.core import Observation, observe
 
 
@@ -66,6 +67,8 @@ class LoopConfig:
     """Stored on the episodes (``human:<name>``)."""
     max_steps: int | None = None
     """End each episode after this many frames (short episodes for tests and demos)."""
+    gate: RobotGate | None = None
+    """Lets MOBC's P_to / uncertainty raise the takeover alert (``sim.hil.gate``)."""
 
     def __post_init__(self) -> None:
         from sim.agents import registered_agents
@@ -124,7 +127,9 @@ class Snapshot:
     t_terms: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """(obstacle, path, state) terms of T."""
     alert: bool = False
-    """T is over the threshold."""
+    """T is over the threshold, or the learned policy asks for a takeover (``request``)."""
+    request: str | None = None
+    """The robot gate's request this frame ('p_to' | 'uncertainty'; ``sim.hil.gate``)."""
     p_to: float | None = None
     uncertainty: float | None = None
     model_version: int | None = None
@@ -362,6 +367,7 @@ class SupervisionLoop:
         self.sup.reset(s.route, ctrl)
         s._need_priv = s.agent.privileged  # the live supervisor is a person: no look-ahead
         s.policy = self.model.policy if self.model is not None else None
+        s.gate = self.cfg.gate
         if s.policy is not None:
             s.policy.reset()
         self.session = s
@@ -553,7 +559,8 @@ class SupervisionLoop:
         # The trigger's alert and a finished prompt move the phase for the next frame.
         nf = rec.frame + 1
         if self.sup.phase == Phase.AUTONOMOUS and self.sup.alert:
-            self._move("alert", f"T={rec.trigger.T:.2f}", nf)
+            why = f"MOBC asks ({rec.request})" if rec.request else f"T={rec.trigger.T:.2f}"
+            self._move("alert", why, nf)
         elif self.sup.phase == Phase.TAKEOVER_REQUESTED and not self.sup.alert:
             self._move("clear", None, nf)
         elif self.sup.phase == Phase.PROMPT and self.sup.prompt_done:
@@ -583,7 +590,8 @@ class SupervisionLoop:
                 speed=round(m.speed, 3), heading=round(m.heading, 4), x=round(m.x, 3),
                 y=round(m.y, 3), T=round(float(tr.T), 4),
                 t_terms=(float(tr.obstacle), float(tr.path), float(tr.state)),
-                alert=self.sup.alert, p_to=rec.p_to, uncertainty=rec.uncertainty,
+                alert=self.sup.alert, request=rec.request, p_to=rec.p_to,
+                uncertainty=rec.uncertainty,
                 instruction=rec.instruction, a_base=_a(rec.a_base), a_policy=_a(rec.a_policy),
                 vehicles=tuple(
                     (float(v.position[0]), float(v.position[1]), float(v.heading), v.LENGTH,

@@ -36,6 +36,11 @@ class Settings(BaseSettings):
     seed: int = Field(0, ge=0)
     threshold: float = Field(0.6, gt=0.0)
     """Takeover alert threshold on T."""
+    gate_p_to: float | None = Field(None, gt=0.0, lt=1.0)
+    """Robot gate: MOBC's P_to above this also raises the takeover alert (None: off)."""
+    gate_uncertainty: float | None = Field(None, gt=0.0)
+    """Robot gate: MOBC's epistemic uncertainty above this also raises the alert (None: off;
+    needs a model with a posterior, ``--mode bayes``)."""
     deadman_s: float = Field(0.5, ge=0.05, le=10.0)
     supervisor_name: str = "supervisor"
     """Who supervises (stored on episodes as ``human:<name>``)."""
@@ -49,10 +54,10 @@ class Settings(BaseSettings):
     claims queued rounds; ``off``: rounds stay queued."""
     trainer_threads: int = Field(1, ge=1, le=64)
     round_scale: Literal["ci", "smoke", "full"] = "smoke"
+    """Training and validation sizes of a round (``server.rounds.SCALES``)."""
     round_mode: Literal["finetune", "full", "bayes"] = "finetune"
     """How live rounds update the served model (``hilobc train --mode``); 'finetune' until
     bayes is measured to be no worse (README)."""
-    """Training and validation sizes of a round (``server.rounds.SCALES``)."""
     capacity: int | None = Field(None, ge=1)
     """Capacity trigger: intervention frames that start a round (default: the scale's)."""
     auto_rounds: bool = True

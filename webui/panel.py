@@ -426,10 +426,12 @@ class Panel:
         o, p, st = s.t_terms
         for client in self.server.get_clients().values():
             with contextlib.suppress(Exception):  # a browser that just left
+                why = {"p_to": f"MOBC asks: P_to {s.p_to or 0:.2f}",
+                       "uncertainty": f"MOBC asks: uncertainty {s.uncertainty or 0:.3f}"}.get(
+                    s.request or "", f"T = {s.T:.2f} (obstacle {o:.2f}, path {p:.2f}, state {st:.2f})")  # fmt: skip
                 client.add_notification(
                     "TAKEOVER REQUESTED",
-                    f"T = {s.T:.2f} (obstacle {o:.2f}, path {p:.2f}, state {st:.2f}) at "
-                    f"{s.speed * 3.6:.0f} km/h on {s.route}",
+                    f"{why} at {s.speed * 3.6:.0f} km/h on {s.route}",
                     color="red",
                     auto_close_seconds=4.0,
                 )

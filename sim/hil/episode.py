@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass
 from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
+from sim.hil.gate import RobotGate
 from sim.hil.noise import SteerNoise
 from sim.hil.trigger import TriggerValue, from_plan
 from sim.road.routes import BuiltRoute, get_route
@@ -71,6 +72,9 @@ class FrameRecord:
     infractions: int
     """Infractions so far."""
     done: bool
+    request: str | None = None
+    """Why the learned policy asked for a takeover at this frame ('p_to' | 'uncertainty',
+    :mod:`sim.hil.gate`), or None (no request, or no robot gate)."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +108,14 @@ class EpisodeResult:
     """Mean of the learned policy's epistemic uncertainty over the frames (None without a
     posterior: ``trainer.bayes``)."""
     uncertainty_max: float | None = None
+    requests: int = 0
+    """Robot-gate requests: contiguous runs of frames where the learned policy asked for a
+    takeover (:mod:`sim.hil.gate`; 0 without a gate)."""
+    request_frames: int = 0
+    """Frames with a robot-gate request."""
+    attended_frames: int | None = None
+    """Frames the simulated supervisor looked at the scene (all of them when it watches;
+    ``sim.hil.supervisors`` attention), None without one."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -154,10 +166,11 @@ class EpisodeSession:
         max_steps: int | None = None,
         observer: Callable[[World], None] | None = None,
         noise: SteerNoise | None = None,
+        gate: RobotGate | None = None,
     ) -> None:
         self.route = get_route(route) if isinstance(route, str) else route
         self.agent = make_agent(agent, seed=seed) if isinstance(agent, str) else agent
-        self.supervisor, self.policy, self.noise = supervisor, policy, noise
+        self.supervisor, self.policy, self.noise, self.gate = supervisor, policy, noise, gate
         self.seed, self.cameras, self.max_steps, self.observer = seed, cameras, max_steps, observer
         self.world = World(self.route, seed=seed, config=config)
         self.agent.reset(self.route)
@@ -174,6 +187,8 @@ class EpisodeSession:
         self._iv_frames: list[int] = []
         self._segments = 0
         self._prev_iv = False
+        self._requests = self._request_frames = 0
+        self._prev_request = False
         # Simulated supervisors judge with privileged look-ahead; a live one (a person) does not.
         self._need_priv = self.agent.privileged or (
             supervisor is not None and getattr(supervisor, "privileged", True)
@@ -196,7 +211,7 @@ class EpisodeSession:
         obs = full if ag.privileged else _unprivileged(full)
         a_base = ag.act(obs)
         trig = from_plan(full.plan, full.motion.speed)
-        p_to = unc = a_pol = None
+        p_to = unc = a_pol = request = None
         a_run = a_base
         if policy is not None:
             a_pol, p_to, unc = policy.act(_unprivileged(full))
@@ -204,7 +219,13 @@ class EpisodeSession:
             self._p_tos.append(p_to)
             if unc is not None:
                 self._uncs.append(unc)
-        iv = supervisor.step(full, a_run, trig) if supervisor is not None else None
+            if self.gate is not None:
+                request = self.gate.request(p_to, unc)
+        if request is not None:
+            self._request_frames += 1
+            self._requests += not self._prev_request
+        self._prev_request = request is not None
+        iv = supervisor.step(full, a_run, trig, request) if supervisor is not None else None
         a_exec = iv.action if iv is not None else a_run
         if self.noise is not None and iv is None:
             a_exec = self.noise(a_exec, world.time, world.dt)
@@ -232,6 +253,7 @@ class EpisodeSession:
             instruction=obs.instruction.text,
             infractions=len(world.score.infractions),
             done=world.done,
+            request=request,
         )
 
     def result(self) -> EpisodeResult:
@@ -258,6 +280,9 @@ class EpisodeSession:
             p_to_high=round(sum(p > 0.5 for p in p_tos) / len(p_tos), 4) if p_tos else None,
             uncertainty_mean=round(sum(self._uncs) / len(self._uncs), 5) if self._uncs else None,
             uncertainty_max=round(max(self._uncs), 5) if self._uncs else None,
+            requests=self._requests,
+            request_frames=self._request_frames,
+            attended_frames=getattr(self.supervisor, "attended_frames", None),
         )
 
 
@@ -272,14 +297,16 @@ def run_episode(
     max_steps: int | None = None,
     observer: Callable[[World], None] | None = None,
     noise: SteerNoise | None = None,
+    gate: RobotGate | None = None,
 ) -> Generator[FrameRecord, None, EpisodeResult]:
     """Yield a :class:`FrameRecord` per frame; the generator's return value is the result
     (an :class:`EpisodeSession` driven to the end).
     ``observer`` sees the world before each step (for renderers and viewers; read-only).
     ``noise`` perturbs the executed steer while no human intervenes (expert data collection,
-    :mod:`sim.hil.noise`); ``a_base`` stays the agent's own action."""
+    :mod:`sim.hil.noise`); ``a_base`` stays the agent's own action. ``gate`` lets the learned
+    policy request takeovers (:mod:`sim.hil.gate`)."""
     session = EpisodeSession(
-        route, agent, supervisor, policy, seed, config, cameras, max_steps, observer, noise
+        route, agent, supervisor, policy, seed, config, cameras, max_steps, observer, noise, gate
     )
     while (rec := session.step()) is not None:
         yield rec
@@ -329,6 +356,7 @@ def run_route(
     observer: Callable[[World], None] | None = None,
     stop: threading.Event | None = None,
     policy: LearnedPolicy | None = None,
+    gate: RobotGate | None = None,
 ) -> EpisodeResult:
     """Drive ``route`` with ``agent`` (optionally supervised, optionally with a learned policy
     through eq. 4) until it ends (or ``stop`` is set: :class:`EpisodeStopped`)."""
@@ -342,5 +370,6 @@ def run_route(
         max_steps=max_steps,
         cameras=cameras,
         observer=observer,
+        gate=gate,
     )
     return drive(gen, on_frame, stop)

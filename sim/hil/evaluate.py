@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from sim.hil.gate import RobotGate
 from sim.jobs import effective_workers, run_pool
 from sim.road.routes import GROUPS, parse_route_id, route_id, suite_ids
 
@@ -36,18 +37,18 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
 
 
 def _run_one(args: tuple) -> dict:
-    rid, agent, seed, supervisor, budget, agent_kwargs, policy = args
+    rid, agent, seed, supervisor, budget, agent_kwargs, policy, gate, attention = args
     from sim.agents.base import make_agent, make_policy
     from sim.hil.episode import EpisodeStopped, run_route
     from sim.hil.supervisors import make_supervisor
     from sim.jobs import stop_requested
 
-    sup = make_supervisor(supervisor, budget, seed) if supervisor else None
+    sup = make_supervisor(supervisor, budget, seed, attention=attention) if supervisor else None
     ag = make_agent(agent, seed=seed, **(agent_kwargs or {}))
     pol = make_policy(policy[0], **policy[1]) if policy else None
     try:
         return run_route(
-            rid, ag, seed=seed, supervisor=sup, stop=stop_requested(), policy=pol
+            rid, ag, seed=seed, supervisor=sup, stop=stop_requested(), policy=pol, gate=gate
         ).to_json()
     except EpisodeStopped:
         return None  # stopped: an unfinished drive is not a score
@@ -63,15 +64,24 @@ def evaluate(
     budget: int | None = None,
     agent_kwargs: dict | None = None,
     policy: tuple[str, dict] | None = None,
+    gate: RobotGate | None = None,
+    attention: str = "watch",
 ) -> dict:
     """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``.
     ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent
     through eq. 4 (the groups then also report the mean P_to and the share of frames with
-    P_to > 0.5)."""
+    P_to > 0.5). ``gate`` lets the policy request takeovers (``sim.hil.gate``) and
+    ``attention`` says what the supervisor acts on (``sim.hil.supervisors.ATTENTION``)."""
+    from sim.hil.supervisors import ATTENTION
+
+    if attention not in ATTENTION:
+        raise ValueError(f"attention must be one of {ATTENTION}, got {attention!r}")
     ids = list(route_ids)
     for rid in ids:
         parse_route_id(rid)
-    jobs = [(rid, agent, seed, supervisor, budget, agent_kwargs, policy) for rid in ids]
+    jobs = [
+        (rid, agent, seed, supervisor, budget, agent_kwargs, policy, gate, attention) for rid in ids
+    ]
     # Each worker is its own process (own GIL), with torch/numpy pinned to 1 thread there;
     # a signal stops them all (sim/jobs.py).
     rows = run_pool(
@@ -86,6 +96,8 @@ def evaluate(
     return {
         "agent": agent,
         "supervisor": supervisor,
+        "attention": attention if supervisor else None,
+        "gate": gate.to_json() if gate is not None else None,
         "budget": budget,
         "seed": seed,
         "groups": aggregate(rows),
@@ -105,6 +117,8 @@ def aggregate(rows: list[dict]) -> dict:
             "rc": round(float(np.mean([r["rc"] for r in sel])), 2),
             "is": round(float(np.mean([r["is"] for r in sel])), 3),
             "n": len(sel),
+            "intervention_frames": sum(r["interventions"]["frames"] for r in sel),
+            "requests": sum(r.get("requests", 0) for r in sel),
         }
         if all(r.get("p_to_mean") is not None for r in sel):
             groups[g]["p_to_mean"] = round(float(np.mean([r["p_to_mean"] for r in sel])), 4)

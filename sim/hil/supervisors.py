@@ -15,6 +15,12 @@ cameras and the map would judge the scene) and intervenes:
   *manual* control: the expert's action plus the profile's steering and pedal noise;
 * **release**: it hands control back once the situation is resolved (T back under half the
   threshold and no foreseen infraction) for its release delay (inexperienced ones release later);
+* **attention**: ``watch`` (the paper's human-gated supervision: it watches every frame) or
+  ``requests`` (robot-gated: it looks only when called, by T over its threshold or by the
+  learned policy's request, :mod:`sim.hil.gate`, and keeps looking for :data:`ATTEND_S` after
+  the last call). A call is not an order: looking, it takes over on what it sees (its
+  foresight or T, as when watching), and a call on a scene it judges fine costs it attention,
+  not control. :attr:`SimulatedSupervisor.attended_frames` counts the frames it looked;
 * **budget**: at most ``budget`` intervention frames per episode (0 / 1500 / 3000 / 4500 /
   None = unlimited, the paper's duration ablation); or, with a ``pool`` (any object whose
   ``take()`` spends one frame and says whether one was left, e.g. ``sim.jobs.SharedCounter``),
@@ -40,6 +46,10 @@ from sim.world.control import Action
 from sim.world.core import Observation
 
 BUDGETS = (0, 1500, 3000, 4500, None)
+ATTENTION = ("watch", "requests")
+"""What a simulated supervisor acts on (module docstring)."""
+ATTEND_S = 2.0
+"""How long a called-in supervisor keeps looking after the last call [s]."""
 
 
 class FramePool(Protocol):
@@ -104,14 +114,18 @@ class Intervention:
 
 
 def make_supervisor(
-    name: str, budget: int | None = None, seed: int = 0, pool: FramePool | None = None
+    name: str,
+    budget: int | None = None,
+    seed: int = 0,
+    pool: FramePool | None = None,
+    attention: str = "watch",
 ) -> SimulatedSupervisor:
     """A supervisor by profile name; unknown names raise ``KeyError`` listing the known ones."""
     if name not in PROFILES:
         raise KeyError(f"unknown supervisor {name!r}; known: {', '.join(PROFILES)}")
     if budget is not None and budget < 0:
         raise ValueError("budget must be >= 0 or None (unlimited)")
-    return SimulatedSupervisor(PROFILES[name], budget, seed, pool)
+    return SimulatedSupervisor(PROFILES[name], budget, seed, pool, attention)
 
 
 class SimulatedSupervisor:
@@ -123,7 +137,11 @@ class SimulatedSupervisor:
         budget: int | None = None,
         seed: int = 0,
         pool: FramePool | None = None,
+        attention: str = "watch",
     ) -> None:
+        if attention not in ATTENTION:
+            raise ValueError(f"attention must be one of {ATTENTION}, got {attention!r}")
+        self.attention = attention
         self.profile = profile
         self.budget = budget
         self.pool = pool
@@ -144,6 +162,9 @@ class SimulatedSupervisor:
         self._mode: str | None = None
         self._prompt: str | None = None
         self._concern_since: float | None = None
+        self._attend_until = -1.0
+        self.attended_frames = 0
+        """Frames it looked at the scene (all of them when it watches)."""
         self._resolved_since: float | None = None
         self._active_since = 0.0
         self.events: list[SupervisorEvent] = []
@@ -182,8 +203,16 @@ class SimulatedSupervisor:
                 return ins.command
         return None
 
-    def step(self, obs: Observation, a_base: Action, trig: TriggerValue) -> Intervention | None:
-        """Decide this frame's intervention (None = let the policy drive)."""
+    def step(
+        self,
+        obs: Observation,
+        a_base: Action,
+        trig: TriggerValue,
+        request: str | None = None,
+    ) -> Intervention | None:
+        """Decide this frame's intervention (None = let the policy drive). ``request`` is the
+        learned policy's takeover request this frame (:mod:`sim.hil.gate`), if any: it calls a
+        supervisor that attends to ``requests`` (a watching one sees the scene anyway)."""
         if obs.privileged is None:
             raise ValueError("simulated supervisors need observe(world, privileged=True)")
         t = obs.time
@@ -195,7 +224,13 @@ class SimulatedSupervisor:
         concern = self._foresee(obs, a_base)
         if p.threshold < trig.T and concern is None:
             concern = "trigger"
+        if self.attention == "requests" and (p.threshold < trig.T or request is not None):
+            self._attend_until = t + ATTEND_S
+        looking = self.attention == "watch" or self.active is not None or t <= self._attend_until
+        self.attended_frames += looking
         if self.active is None:
+            if not looking:
+                concern = None  # not called: it does not see what is coming
             if concern is None:
                 self._concern_since = None
                 return None
@@ -269,6 +304,7 @@ class SimulatedSupervisor:
 
 
 __all__ = [
+    "ATTENTION",
     "BUDGETS",
     "PROFILES",
     "Intervention",
