@@ -498,6 +498,14 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _bayes_overrides(args: argparse.Namespace) -> dict:
+    """``trainer.bayes.BayesConfig`` overrides from --prior-scale (checked there)."""
+    s = getattr(args, "prior_scale", None)
+    if s is not None and getattr(args, "mode", "finetune") != "bayes":
+        raise ValueError("--prior-scale is for --mode bayes")
+    return {} if s is None else {"prior_scale": s}
+
+
 def cmd_train(args: argparse.Namespace) -> int:
     from server.training import TrainingError, ensure_d_init, run_training
 
@@ -528,6 +536,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             max_frames=args.max_frames,
             workers=args.workers,
             mode=getattr(args, "mode", "finetune"),
+            bayes=_bayes_overrides(args),
         )
     except (TrainingError, ValueError) as e:
         return _fail(str(e))
@@ -1019,6 +1028,11 @@ def build_parser() -> argparse.ArgumentParser:
                 help="finetune: gradient descent from --init; full: from scratch; bayes: the "
                 "SGVB posterior update of the active model's last layers (a posterior and a "
                 "per-frame uncertainty)",
+            )  # fmt: skip
+            tr.add_argument(
+                "--prior-scale", type=float, default=None, metavar="S",
+                help="bayes: the prior's standard deviation around the active model's weights "
+                "(default 0.02; wider lets the data shape the posterior spread more)",
             )  # fmt: skip
         tr.add_argument("--out", default="data/models", help="checkpoint directory")
         arch_args(tr)

@@ -118,6 +118,7 @@ def run_training(
     finalize: bool = True,
     round_id: int | None = None,
     mode: str = "finetune",
+    bayes: dict | None = None,
 ) -> dict:
     """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
     ``on_epoch`` and ``stop`` go to :func:`trainer.train.train_round` (a stopped round is
@@ -208,6 +209,7 @@ def run_training(
         max_samples=max_samples,
         workers=workers,
         mode=mode,
+        bayes=dict(bayes or {}),
     )
     ep_ids = sorted({r.episode_id for r in refs})
     if model_cfg.route_targets:

@@ -226,7 +226,9 @@ class SimulatedSupervisor:
             concern = "trigger"
         if self.attention == "requests" and (p.threshold < trig.T or request is not None):
             self._attend_until = t + ATTEND_S
-        looking = self.attention == "watch" or self.active is not None or t <= self._attend_until
+        looking = (
+            self.attention == "watch" or self.active is not None or t <= self._attend_until + 1e-9
+        )
         self.attended_frames += looking
         if self.active is None:
             if not looking:

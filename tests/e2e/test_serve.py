@@ -177,3 +177,43 @@ def test_trainer_rounds_in_the_live_server(tmp_path):
             )
     finally:
         stop(p)
+
+
+@pytest.mark.slow
+def test_a_bayes_round_and_the_robot_gate_in_the_live_server(tmp_path):
+    """HILOBC_ROUND_MODE=bayes: a requested round is the SGVB update of pi_opt; its candidate
+    carries a posterior and, activated, serves a per-frame uncertainty, which the robot gate
+    (HILOBC_GATE_UNCERTAINTY, set low here) turns into a takeover alert."""
+    db = tmp_path / "live.db"
+    env = {"HILOBC_ROUND_SCALE": "ci", "HILOBC_EPISODE_FRAMES": "60", "HILOBC_AUTO_ROUNDS": "false",
+           "HILOBC_ROUND_MODE": "bayes", "HILOBC_GATE_UNCERTAINTY": "0.0001"}  # fmt: skip
+    p, url = serve(db, env=env)
+    try:
+        s = httpx.get(f"{url}/api/session").json()
+        assert s["uncertainty"] is None and s["request"] is None  # pi_0 has no posterior
+
+        def prompted_episodes() -> int:  # "slow down" runs >= 3 s: demonstrations for the VAE
+            if httpx.get(f"{url}/api/session").json()["mode"] == "autonomous":
+                httpx.post(f"{url}/api/control/prompt", json={"text": "slow down"})
+            return q(db, "select count(distinct e.id) from episodes e join frames f on "
+                         "f.episode_id = e.id where e.status = 'finished' and "
+                         "f.intervention = 'prompt'")[0][0]  # fmt: skip
+
+        wait_for(lambda: prompted_episodes() >= 3, 90)
+        rid = httpx.post(f"{url}/api/training/rounds").json()["id"]
+        wait_for(lambda: httpx.get(f"{url}/api/training/rounds/{rid}").json()["status"]
+                 in ("finished", "failed"), 300)  # fmt: skip
+        got = httpx.get(f"{url}/api/training/rounds/{rid}").json()
+        assert got["status"] == "finished", got["error"]
+        cand = got["summary"]["candidate"]
+        ckpt = Path(q(db, f"select checkpoint_path from model_versions where id = {cand}")[0][0])
+        assert ckpt.with_suffix(".posterior.safetensors").is_file()
+        r = httpx.post(f"{url}/api/models/{cand}/activate")
+        assert r.status_code == 200, r.text
+        wait_for(lambda: httpx.get(f"{url}/api/session").json()["model_version"] == cand)
+        wait_for(lambda: (httpx.get(f"{url}/api/session").json()["uncertainty"] or 0) > 0)
+        wait_for(lambda: httpx.get(f"{url}/api/session").json()["request"] == "uncertainty")
+        s = httpx.get(f"{url}/api/session").json()
+        assert s["alert"] and s["mode"] in ("takeover_requested", "prompt")
+    finally:
+        stop(p)
