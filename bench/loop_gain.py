@@ -134,12 +134,18 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
 
         shutil.copyfile(args.seed_db, db)
     url = f"sqlite:///{db}"
+    if db.exists():
+        from storage.engine import make_engine
+        from storage.migrate import upgrade
+
+        upgrade(make_engine(url))  # a seed database may predate the newest migrations
     t0 = time.perf_counter()
     print(f"[{agent}] base alone on {len(ids)} evaluation routes", file=sys.stderr)
     base = _eval(agent, ids, args.workers)
     cfg = RoundsConfig(
         url=url, agent=agent, supervisor="experienced", rounds=args.rounds, scale=args.scale,
         workers=args.workers, init_model=args.init_model or None, out_dir=str(Path(args.dir) / f"{agent}-models"),
+        mode=args.mode,
     )  # fmt: skip
     run_rounds(cfg)
     engine = open_database(url, create=False)
@@ -194,6 +200,7 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
         "agent": agent,
         "rounds": args.rounds,
         "scale": args.scale,
+        "mode": args.mode,
         "pi_opt": opt.id,
         "base": base["groups"],
         "base_mobc": with_mobc["groups"],
@@ -244,6 +251,8 @@ def main() -> None:
         help="SQLite database each agent's loop starts from (its D_Init and active pi_0), copied",
     )  # fmt: skip
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--mode", default="finetune", choices=["finetune", "full", "bayes"],
+                    help="how each round updates pi_opt (hilobc rounds --mode)")  # fmt: skip
     ap.add_argument("--dir", default=str(ROOT / "results" / "loop"), help="databases and models")
     ap.add_argument("--resume", action="store_true", help="keep existing databases (resume rounds)")
     ap.add_argument("--out", default=str(ROOT / "results" / "loop_gain.json"))

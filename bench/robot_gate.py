@@ -26,11 +26,13 @@ from __future__ import annotations
 import argparse
 import json
 import shutil
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # bench._candidate, when run as a script
 
 
 def _arm(ids, agent, policy, supervisor, attention, gate, workers) -> dict:  # noqa: ANN001
@@ -90,27 +92,9 @@ def main() -> None:
     work = Path(tempfile.mkdtemp(prefix="hilobc-gate-"))
     try:
         if args.model is None:
-            from server.training import run_training
-            from storage import registry
-            from storage.engine import make_engine
-            from storage.migrate import upgrade
+            from bench._candidate import bayes_candidate
 
-            db = work / "gate.db"
-            print(f"copying {args.db} -> {db}")
-            shutil.copy(args.db, db)
-            url = f"sqlite:///{db}"
-            upgrade(make_engine(url))  # the copy may predate the newest migrations
-            t = time.monotonic()
-            out = run_training(url, scale="smoke", init="active", out_dir=str(work / "models"),
-                               role="candidate", mode="bayes", progress=False,
-                               trigger="request", extra={"bench": "robot_gate"})  # fmt: skip
-            from storage.schema import open_database
-
-            engine = open_database(url)
-            rec = next(r for r in registry.list_versions(engine) if r.id == out["model_version"])
-            engine.dispose()
-            policy = ("mobc", {"path": rec.checkpoint_path, "sha256": rec.sha256})
-            model_desc = f"bayes round from pi_opt of {args.db} ({time.monotonic() - t:.0f} s)"
+            policy, model_desc = bayes_candidate(args.db, work)
         else:
             policy = ("mobc", {"path": args.model})
             model_desc = args.model

@@ -287,6 +287,7 @@ def run_training(
             dataset=snapshot,
             metrics={"history": res.history, **res.metrics},
             posterior_std=res.posterior_std,
+            head_covariance=getattr(res.model, "head_covariance", None),
         )
 
         def register(s):  # noqa: ANN001, ANN202

@@ -23,13 +23,24 @@ variational Bayes (SGVB) update of the policy's last layers, scored by the laten
 * **New policy**: theta_{t+1} = mu. sigma is the **posterior spread**: saved with the
   checkpoint (``<name>.posterior.safetensors``, its sha256 in the manifest).
 * **Uncertainty**: the per-frame epistemic uncertainty is the mean standard deviation of
-  [steer, throttle, brake] under q. :func:`mc_uncertainty` estimates it with ``samples`` draws
-  of every adapted weight through the tail (the full posterior; 8 draws cost about 14 ms per
+  [steer, throttle, brake] under the posterior. :func:`mc_uncertainty` estimates it with
+  ``samples`` draws of every adapted weight of q through the tail (8 draws cost about 14 ms per
   frame on one core, mostly drawing 1.6M normals: bench/mobc_speed.py), too slow for the 15 Hz
   loop's budget. So ``MobcPolicy.act`` uses :func:`head_uncertainty`, the cheaper estimate:
-  the heads' part of the posterior, exact for the linear heads (the variance of a head's
-  pre-activation under mean-field weights is sum_j z_j^2 sigma_ij^2 + sigma_b^2) and carried
+  the action head's posterior, its pre-activation variance exact for a linear head and carried
   through tanh / sigmoid by the delta method, at the posterior mean of the rest (under 0.1 ms).
+* **The action head's covariance** (:func:`head_laplace`): a mean-field posterior cannot say
+  *which directions* of feature space the data covered (a weight's spread shrinks by how much
+  its one input varied, not by where the inputs lay), so its uncertainty on a frame unlike
+  D_EH's is the same as on D_EH's own (measured: a route nowhere in the data scored like the
+  training routes). After SGVB the round therefore also computes the action head's full
+  posterior covariance given the features at the posterior mean: the linearised Laplace (here
+  conjugate) posterior of a linear-Gaussian head, precision_k = I / prior_scale^2 +
+  sum_n g_nk^2 [z_n, 1][z_n, 1]^T / s_k^2 over D_EH's demonstrated frames (g the tanh /
+  sigmoid slope, s_k^2 the head's residual variance on them), one (d+1) x (d+1) matrix per
+  output. The same prior, the same data; the uncertainty it gives grows with a frame's
+  distance from the span of the training features. Saved in the posterior file
+  (:data:`HEAD_COVARIANCE`) and used by :func:`head_uncertainty` when present.
 """
 
 from __future__ import annotations
@@ -45,6 +56,13 @@ from torch import nn
 from torch.func import functional_call
 
 from trainer.cvae import CvaeConfig, LatentExpert, fit_cvae
+
+HEAD_COVARIANCE = "head_act:covariance"
+"""The posterior file's key for the action head's covariance, (3, d+1, d+1) (:func:`head_laplace`;
+not a parameter name, so it never collides with a spread)."""
+MIN_NOISE = 1e-2
+"""Floor of the head's residual standard deviation (action units) in :func:`head_laplace`: a
+head that fits its few demonstrations exactly must not claim infinite precision."""
 
 
 @dataclass(frozen=True)
@@ -283,6 +301,9 @@ def bayes_update(
         _, parts = mobc_loss(
             out, {k: cache[k] for k in ("action", "brake", "intervention", "act_mask")}
         )
+        z = model.tail(cache["tokens"])  # type: ignore[operator]
+    cov, noise = head_laplace(model, z[demo], cache["action"][demo], cfg.prior_scale)
+    model.head_covariance = cov  # type: ignore[assignment]
     moved = float(
         torch.sqrt(sum(((mu[k] - prior[k]) ** 2).sum() for k in names))
         / torch.sqrt(sum((prior[k] ** 2).sum() for k in names))
@@ -292,6 +313,7 @@ def bayes_update(
         "samples": n, "cvae": vae_metrics, "history": history, "relative_change": moved,
         "prior_scale": cfg.prior_scale, "mc_samples": cfg.mc_samples,
         "sigma_mean": history[-1]["sigma_mean"] if history else None,
+        "head_noise_std": [round(float(v), 5) for v in noise],
         "final_parts": {k: float(v) for k, v in parts.items()},
     }  # fmt: skip
     return model, sigma, metrics
@@ -321,25 +343,68 @@ def mc_uncertainty(
     return a.std(0).mean(1).reshape(B)
 
 
+def _slopes(pre: torch.Tensor) -> torch.Tensor:
+    """d action / d pre-activation of the action head (tanh, sigmoid, sigmoid), (B, 3)."""
+    return torch.stack(
+        [1 - torch.tanh(pre[:, 0]) ** 2,
+         torch.sigmoid(pre[:, 1]) * (1 - torch.sigmoid(pre[:, 1])),
+         torch.sigmoid(pre[:, 2]) * (1 - torch.sigmoid(pre[:, 2]))], 1)  # fmt: skip
+
+
+@torch.no_grad()
+def head_laplace(
+    model: nn.Module, z: torch.Tensor, actions: torch.Tensor, prior_scale: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The action head's posterior covariance given features ``z`` (N, d) of demonstrated
+    frames and their ``actions`` (N, 3), prior N(current, prior_scale^2 I) (module docstring).
+    Returns (covariance (3, d+1, d+1) over [weight row, bias], residual std (3,))."""
+    z = z.float()
+    pre = model.head_act(z).float()  # type: ignore[operator]
+    act = torch.stack(
+        [torch.tanh(pre[:, 0]), torch.sigmoid(pre[:, 1]), torch.sigmoid(pre[:, 2])], 1
+    )
+    if len(z):
+        noise = (act - actions.float()).pow(2).mean(0).sqrt().clamp_min(MIN_NOISE)  # (3,)
+    else:  # no data: the prior (the noise then scales nothing)
+        noise = torch.full((3,), MIN_NOISE)
+    z1 = torch.cat([z, torch.ones(len(z), 1)], 1).double()
+    g = _slopes(pre).double()
+    eye = torch.eye(z1.shape[1], dtype=torch.float64) / prior_scale**2
+    covs = []
+    for k in range(3):
+        j = g[:, k : k + 1] * z1
+        prec = eye + j.T @ j / float(noise[k]) ** 2
+        covs.append(torch.cholesky_inverse(torch.linalg.cholesky(prec)))
+    cov = torch.stack(covs)
+    return (0.5 * (cov + cov.transpose(1, 2))).float(), noise
+
+
 @torch.no_grad()
 def head_uncertainty(
-    model: nn.Module, posterior_std: dict[str, torch.Tensor], z: torch.Tensor
+    model: nn.Module,
+    posterior_std: dict[str, torch.Tensor],
+    z: torch.Tensor,
+    covariance: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Per-sample epistemic uncertainty (B,) from the action head's posterior, in closed form
-    (module docstring): ``z`` is the tail's output (B, d)."""
+    (module docstring): ``z`` is the tail's output (B, d). With the head's full ``covariance``
+    (:func:`head_laplace`) the pre-activation variance is [z, 1]^T C_k [z, 1]; without it, the
+    mean-field spreads' sum_j z_j^2 sigma_kj^2 + sigma_kb^2."""
+    pre = model.head_act(z).float()  # type: ignore[operator]
+    if covariance is not None:
+        z1 = torch.cat([z.float(), torch.ones(len(z), 1)], 1)
+        var = torch.einsum("bi,kij,bj->bk", z1, covariance.float(), z1)
+        return (_slopes(pre) * var.clamp_min(0).sqrt()).mean(1)
     sw, sb = posterior_std.get("head_act.weight"), posterior_std.get("head_act.bias")
     if sw is None or sb is None:
         raise ValueError("the posterior has no spread for the action head")
     std_pre = torch.sqrt((z.float() ** 2) @ (sw.float() ** 2).T + sb.float() ** 2)  # (B, 3)
-    pre = model.head_act(z).float()  # type: ignore[operator]
-    slope = torch.stack(
-        [1 - torch.tanh(pre[:, 0]) ** 2,
-         torch.sigmoid(pre[:, 1]) * (1 - torch.sigmoid(pre[:, 1])),
-         torch.sigmoid(pre[:, 2]) * (1 - torch.sigmoid(pre[:, 2]))], 1)  # fmt: skip
-    return (slope * std_pre).mean(1)
+    return (_slopes(pre) * std_pre).mean(1)
 
 
 __all__ = [
+    "HEAD_COVARIANCE",
+    "head_laplace",
     "head_uncertainty",
     "BayesConfig",
     "LatentExpert",

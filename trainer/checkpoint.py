@@ -29,6 +29,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load, save
 
 from storage.files import fsync_path
+from trainer.bayes import HEAD_COVARIANCE
 from trainer.model import MAX_PARAMS, Mobc, MobcConfig
 
 
@@ -75,9 +76,11 @@ def save_checkpoint(
     dataset: dict | None = None,
     metrics: dict | None = None,
     posterior_std: dict[str, torch.Tensor] | None = None,
+    head_covariance: torch.Tensor | None = None,
 ) -> dict:
     """Write ``path`` (.safetensors) and its manifest (.json), and the posterior spreads when
-    given (a Bayesian round); returns the manifest."""
+    given (a Bayesian round; with the action head's covariance, ``trainer.bayes.head_laplace``,
+    in the same file); returns the manifest."""
     path = Path(path).with_suffix(".safetensors")
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
@@ -103,6 +106,11 @@ def save_checkpoint(
                or not torch.isfinite(v).all()]  # fmt: skip
         if bad:
             raise CheckpointError(f"refusing to save an invalid posterior ({', '.join(bad[:3])})")
+        if head_covariance is not None:
+            cov = head_covariance.detach().cpu().float().contiguous()
+            if _covariance_problem(cov, model) is not None:
+                raise CheckpointError(f"refusing to save: {_covariance_problem(cov, model)}")
+            post[HEAD_COVARIANCE] = cov
         pblob = save(post)
         ppath = path.with_name(path.stem + ".posterior.safetensors")
         manifest["posterior"] = {"file": ppath.name, "sha256": hashlib.sha256(pblob).hexdigest(),
@@ -111,6 +119,20 @@ def save_checkpoint(
     _atomic_write(path, blob)
     _atomic_write(path.with_suffix(".json"), _strict_json(manifest).encode())
     return manifest
+
+
+def _covariance_problem(cov: torch.Tensor, model: Mobc) -> str | None:
+    """Why ``cov`` is not a valid action-head covariance for ``model`` (None if it is)."""
+    n_out, n_in = model.head_act.weight.shape
+    if tuple(cov.shape) != (n_out, n_in + 1, n_in + 1):
+        return (
+            f"the head covariance has shape {tuple(cov.shape)}, not {(n_out, n_in + 1, n_in + 1)}"
+        )
+    if not torch.isfinite(cov).all() or not torch.allclose(cov, cov.transpose(1, 2), atol=1e-6):
+        return "the head covariance is not a finite symmetric matrix"
+    if not bool((torch.diagonal(cov, dim1=1, dim2=2) > 0).all()):
+        return "the head covariance has a non-positive variance"
+    return None
 
 
 def _load_posterior(path: Path, manifest: dict, model: Mobc) -> dict[str, torch.Tensor] | None:
@@ -130,6 +152,10 @@ def _load_posterior(path: Path, manifest: dict, model: Mobc) -> dict[str, torch.
     except (SafetensorError, OSError) as e:
         raise CheckpointError(f"posterior {ppath} is not a valid safetensors file: {e}") from None
     params = dict(model.named_parameters())
+    cov = post.pop(HEAD_COVARIANCE, None)
+    if cov is not None and (why := _covariance_problem(cov, model)) is not None:
+        raise CheckpointError(f"posterior {ppath}: {why}")
+    model.head_covariance = cov  # type: ignore[assignment]
     for k, v in post.items():
         if k not in params or v.shape != params[k].shape:
             raise CheckpointError(f"posterior {ppath}: tensor {k} does not fit the model")

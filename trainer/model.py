@@ -348,6 +348,9 @@ class Mobc(nn.Module):
         self.posterior_std: dict[str, torch.Tensor] | None = None
         """The Bayesian round's posterior spread of the adapted weights (``trainer.bayes``),
         or None: then the policy reports no uncertainty."""
+        self.head_covariance: torch.Tensor | None = None
+        """The action head's full posterior covariance, (3, d+1, d+1) (``trainer.bayes.
+        head_laplace``), or None: the uncertainty then uses the mean-field spreads."""
 
     # -- encoders --------------------------------------------------------------------------
 

@@ -76,7 +76,8 @@ class MobcPolicy:
             if self.mc_samples:
                 unc = float(mc_uncertainty(self.model, post, tok, self.mc_samples, self._gen)[0])
             else:
-                unc = float(head_uncertainty(self.model, post, z)[0])
+                cov = getattr(self.model, "head_covariance", None)
+                unc = float(head_uncertainty(self.model, post, z, cov)[0])
         if float(torch.sigmoid(out["brake_logit"])[0]) > 0.5:
             # The brake decision fires: apply the regressed brake (at least the label threshold).
             throttle, brake = 0.0, max(float(out["brake"][0]), BRAKE_ON)

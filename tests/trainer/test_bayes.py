@@ -146,3 +146,46 @@ def test_arbitration_at_the_ends_of_p_to():
     assert blend(pol, base, 1.0) == pol
     mid = blend(pol, base, 0.25)
     assert mid.steer == pytest.approx(0.25 * 0.4 + 0.75 * -0.2)
+
+
+def test_head_covariance_uncertainty_matches_monte_carlo_and_round_trips(tmp_path):
+    from trainer.bayes import head_laplace, head_uncertainty
+    from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+
+    m = _tiny_model()
+    g = torch.Generator().manual_seed(0)
+    z = torch.randn(200, 32, generator=g)
+    acts = torch.rand(200, 3, generator=g) * torch.tensor([2.0, 1.0, 1.0]) - torch.tensor(
+        [1.0, 0, 0]
+    )
+    cov, noise = head_laplace(m, z, acts, prior_scale=0.05)
+    assert cov.shape == (3, 33, 33) and bool((noise > 0).all())
+    assert torch.allclose(cov, cov.transpose(1, 2)) and bool((torch.linalg.eigvalsh(cov) > 0).all())
+    # More data, tighter posterior; with none, the prior (0.05^2 on every weight).
+    cov_more, _ = head_laplace(m, torch.cat([z, z]), torch.cat([acts, acts]), 0.05)
+    assert bool(
+        (torch.diagonal(cov_more, dim1=1, dim2=2) < torch.diagonal(cov, dim1=1, dim2=2)).all()
+    )
+    cov0, _ = head_laplace(m, z[:0], acts[:0], 0.05)
+    assert torch.allclose(cov0, torch.eye(33).expand(3, 33, 33) * 0.05**2, atol=1e-9)
+    # The closed form against draws of the head's [weight row, bias] from N(mean, C_k).
+    zt = torch.randn(5, 32, generator=g)
+    w = torch.cat([m.head_act.weight, m.head_act.bias[:, None]], 1).detach()  # (3, 33)
+    draws = torch.stack([torch.distributions.MultivariateNormal(w[k], cov[k]).sample((20000,))
+                         for k in range(3)], 1)  # (S, 3, 33)  # fmt: skip
+    pre = torch.einsum("bi,ski->sbk", torch.cat([zt, torch.ones(5, 1)], 1), draws)
+    out = torch.stack([torch.tanh(pre[..., 0]), torch.sigmoid(pre[..., 1]),
+                       torch.sigmoid(pre[..., 2])], -1)  # fmt: skip
+    mc = out.std(0).mean(1)
+    post = {n: torch.full_like(p, 0.05) for n, p in m.named_parameters() if n in adapted_names(m)}
+    assert torch.allclose(head_uncertainty(m, post, zt, cov), mc, rtol=0.1)
+    # Saved beside the spreads, verified on load; a covariance of the wrong shape is refused.
+    save_checkpoint(m, tmp_path / "c", posterior_std=post, head_covariance=cov)
+    m2, man = load_checkpoint(tmp_path / "c")
+    assert (
+        torch.allclose(m2.head_covariance, cov)
+        and "head_act:covariance" in man["posterior"]["params"]
+    )
+    assert set(m2.posterior_std) == set(post)  # the covariance is not a spread
+    with pytest.raises(CheckpointError, match="covariance"):
+        save_checkpoint(m, tmp_path / "d", posterior_std=post, head_covariance=cov[:, :5, :5])
