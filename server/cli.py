@@ -503,7 +503,12 @@ def _bayes_overrides(args: argparse.Namespace) -> dict:
     s = getattr(args, "prior_scale", None)
     if s is not None and getattr(args, "mode", "finetune") != "bayes":
         raise ValueError("--prior-scale is for --mode bayes")
-    return {} if s is None else {"prior_scale": s}
+    if s is None:
+        return {}
+    from trainer.bayes import BayesConfig
+
+    BayesConfig(prior_scale=s)  # its checks, before anything is opened
+    return {"prior_scale": s}
 
 
 def cmd_train(args: argparse.Namespace) -> int:
@@ -515,6 +520,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)  # the command's choice, not the library's
     try:
         model = _model_config(args)  # checked before anything is opened or collected
+        bayes = _bayes_overrides(args)
         # pretrain may start from an empty database (it collects D_Init); train needs data.
         engine = _open_db(args.db, create=role == "pi0")
     except (_CliError, ValueError) as e:
@@ -536,7 +542,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             max_frames=args.max_frames,
             workers=args.workers,
             mode=getattr(args, "mode", "finetune"),
-            bayes=_bayes_overrides(args),
+            bayes=bayes,
         )
     except (TrainingError, ValueError) as e:
         return _fail(str(e))

@@ -53,6 +53,14 @@ def test_agents_come_from_the_registry_only():
             ("rounds", "--agent", "weak", "--supervisor", "nobody", "--rounds", "1"),
             "unknown supervisor",
         ),
+        (("drive", "--route", "tiny-00", "--gate-p-to", "0.5"), "need --model"),
+        (("drive", "--route", "tiny-00", "--model", "pi0", "--gate-p-to", "1.5"), "in (0, 1)"),
+        (
+            ("eval", "--suite", "tiny-00", "--agent", "weak", "--attention", "requests"),
+            "--attention needs --supervisor",
+        ),
+        (("train", "--db", "x.db", "--prior-scale", "0.1"), "--prior-scale is for --mode bayes"),
+        (("train", "--db", "x.db", "--mode", "bayes", "--prior-scale", "-1"), "prior_scale"),
     ],
 )
 def test_bad_values_are_refused(args, needle):

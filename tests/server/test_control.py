@@ -98,6 +98,9 @@ def test_live_supervisor_drives_by_phase():
     low, high = TriggerValue(0.1, 0.0, 0.0, 0.1), TriggerValue(0.9, 0.9, 0.0, 0.0)
     assert sup.step(obs, BRAKE, low) is None and not sup.alert
     assert sup.step(obs, BRAKE, high) is None and sup.alert  # alert only: the policy drives
+    # The robot gate's request raises the same alert with T low, and says why.
+    assert sup.step(obs, BRAKE, low, "p_to") is None and sup.alert and sup.request == "p_to"
+    assert sup.step(obs, BRAKE, low) is None and not sup.alert and sup.request is None
     sup.phase, sup.human = Phase.MANUAL, HumanInput(steer=-0.3, throttle=0.4)
     iv = sup.step(obs, BRAKE, low)
     assert iv.kind == "manual" and iv.action.steer == -0.3 and iv.action.throttle == 0.4
