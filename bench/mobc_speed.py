@@ -30,9 +30,12 @@ from trainer.model import Mobc, MobcConfig, parameter_count
 from trainer.policy import MobcPolicy
 
 
-def act_latency(backbone: str, n: int = 200, mc_samples: int = 0) -> list[float]:
+def act_latency(
+    backbone: str, n: int = 200, mc_samples: int = 0, covariance: bool = False
+) -> list[float]:
     """act() latency; ``mc_samples`` > 0 attaches a posterior (a Bayesian round's) so each
-    step also computes the Monte-Carlo uncertainty with that many draws."""
+    step also computes the Monte-Carlo uncertainty with that many draws (1: the closed-form
+    head estimate, with the head's full covariance when ``covariance``)."""
     torch.set_num_threads(1)
     m = Mobc(MobcConfig(backbone=backbone)).eval()
     if mc_samples:
@@ -40,6 +43,9 @@ def act_latency(backbone: str, n: int = 200, mc_samples: int = 0) -> list[float]
 
         params = dict(m.named_parameters())
         m.posterior_std = {k: torch.full_like(params[k], 0.02) for k in adapted_names(m)}
+        if covariance:
+            d = m.head_act.weight.shape[1] + 1
+            m.head_covariance = torch.eye(d).expand(3, d, d).contiguous() * 0.02**2
     p = MobcPolicy(m, mc_samples=mc_samples if mc_samples > 1 else 0)
     rng = np.random.default_rng(0)
     views = tuple(rng.integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3))
@@ -164,12 +170,13 @@ def main() -> None:
         params = parameter_count(Mobc(MobcConfig(backbone=bb)))
         rows[bb] = {"params": params, "act_p50_ms": round(p50, 2), "act_p95_ms": round(p95, 2)}
         print(f"{bb:<10} {params:>10} {p50:>11.2f} {p95:>11.2f}")
-    # The Bayesian round's uncertainty: the closed-form head estimate (what the live loop
-    # runs: mc_samples=1 means "a posterior, no draws") and k full-posterior draws per step.
-    for k in (1, 4, 8, 16):
-        lat = act_latency("tiny", 200, mc_samples=k)
+    # The Bayesian round's uncertainty: the closed-form head estimate with the head's
+    # covariance (what the live loop runs: mc_samples=1 means "a posterior, no draws"), with
+    # the mean-field spreads only, and k full-posterior draws per step.
+    for k, cov in ((1, True), (1, False), (4, False), (8, False), (16, False)):
+        lat = act_latency("tiny", 200, mc_samples=k, covariance=cov)
         p50, p95 = statistics.median(lat) * 1e3, float(np.percentile(lat, 95) * 1e3)
-        name = "tiny+unc(head)" if k == 1 else f"tiny+unc(mc{k})"
+        name = ("tiny+unc(head cov)" if cov else "tiny+unc(head)") if k == 1 else f"tiny+unc(mc{k})"
         rows[name] = {"act_p50_ms": round(p50, 2), "act_p95_ms": round(p95, 2)}
         print(f"{name:<15} {'':>5} {p50:>11.2f} {p95:>11.2f}")
     from trainer.train import amp_enabled

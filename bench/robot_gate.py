@@ -35,11 +35,11 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # bench._candidate, when run as a script
 
 
-def _arm(ids, agent, policy, supervisor, attention, gate, workers) -> dict:  # noqa: ANN001
+def _arm(ids, agent, policy, supervisor, attention, gate, workers, seed=0) -> dict:  # noqa: ANN001
     from sim.hil.evaluate import evaluate
 
     t = time.monotonic()
-    out = evaluate(ids, agent, seed=0, workers=workers, policy=policy,
+    out = evaluate(ids, agent, seed=seed, workers=workers, policy=policy,
                    supervisor=supervisor, attention=attention, gate=gate)  # fmt: skip
     rs = out["routes"]
     n = max(len(rs), 1)
@@ -81,6 +81,8 @@ def main() -> None:
     ap.add_argument("--p-to", default="0.3,0.35", help="P_to thresholds to try")
     ap.add_argument("--unc", default="0.055,0.06", help="uncertainty thresholds to try")
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0, help="traffic seed of the episodes")
+    ap.add_argument("--out", default=str(ROOT / "results/robot_gate.json"))
     args = ap.parse_args()
 
     import torch
@@ -108,7 +110,8 @@ def main() -> None:
                  for u in args.unc.split(",") if u]  # fmt: skip
         results = {}
         for name, attention, gate in arms:
-            r = _arm(ids, args.agent, policy, args.supervisor, attention, gate, args.workers)
+            r = _arm(ids, args.agent, policy, args.supervisor, attention, gate, args.workers,
+                     args.seed)  # fmt: skip
             results[name] = r
             print(f"{name}: DS {r['ds']:.1f}, {r['intervention_frames']} intervention frames, "
                   f"{r['infractions']} infractions, {r['requests']} requests ({r['wall_s']:.0f} s)")  # fmt: skip
@@ -124,7 +127,8 @@ def main() -> None:
     from rich.table import Table
 
     t = Table(
-        title=f"{args.agent} + MOBC + {args.supervisor} supervisor on {len(ids)} unseen tiny routes"
+        title=f"{args.agent} + MOBC + {args.supervisor} supervisor on {len(ids)} unseen tiny "
+        f"routes, traffic seed {args.seed}"
     )
     for c in ("arm", "DS", "RC", "IS", "intervention frames", "cut vs watch", "takeovers",
               "infractions", "infr. / 100 iv frames", "robot requests", "attended"):  # fmt: skip
@@ -140,8 +144,8 @@ def main() -> None:
                   f(r["attention_share_pct"]) + " %")  # fmt: skip
     Console(width=200).print(t)
     res = {"bench": "robot_gate", "db": args.db, "model": model_desc, "agent": args.agent,
-           "supervisor": args.supervisor, "routes": ids, "arms": results}  # fmt: skip
-    out_path = ROOT / "results/robot_gate.json"
+           "supervisor": args.supervisor, "seed": args.seed, "routes": ids, "arms": results}  # fmt: skip
+    out_path = Path(args.out)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     out_path.write_text(json.dumps(res, indent=2))
     print(f"wrote {out_path}")
