@@ -196,11 +196,25 @@ def _gate(args: argparse.Namespace, policy: tuple | None):  # noqa: ANN202
     if p is None and u is None:
         return None
     if policy is None:
-        raise _CliError("--gate-p-to / --gate-uncertainty need --model (MOBC's signals)")
+        raise _CliError(
+            "--gate-p-to / --gate-uncertainty need a base agent with --model beside it (eq. 4: "
+            "MOBC's P_to and uncertainty; --agent learned drives alone)"
+        )
     try:
-        return RobotGate(p, u)
+        gate = RobotGate(p, u)
     except ValueError as e:
         raise _CliError(str(e)) from None
+    if u is not None:
+        try:  # verified by _agent_spec already; the manifest says whether a posterior came
+            man = json.loads(Path(policy[1]["path"]).with_suffix(".json").read_text())
+        except (OSError, ValueError):
+            man = {}
+        if not man.get("posterior"):
+            raise _CliError(
+                "--gate-uncertainty needs a model with a posterior (hilobc train --mode bayes); "
+                f"{policy[1]['path']} has none"
+            )
+    return gate
 
 
 def cmd_drive(args: argparse.Namespace) -> int:

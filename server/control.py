@@ -295,7 +295,7 @@ class LiveSupervisor:
         self.ctrl = ctrl if ctrl is not None else CommandController(route)
         self.phase = Phase.AUTONOMOUS
         self.prompt_text, self._pending_command, self.prompt_done = None, None, False
-        self.alert = False
+        self.alert, self.request = False, None
 
     def start_prompt(self, text: str, command: str) -> None:
         """The loop accepted a prompt: the controller executes ``command`` from the next frame."""

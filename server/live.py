@@ -289,9 +289,18 @@ class LiveServer:
             problems.append(f"recorder: {self.recorder.last_error}")
         if self.worker is not None and not self.worker.alive:
             problems.append("the trainer worker is not running")
+        warnings = []
+        m = lp.model
+        if self.settings.gate_uncertainty is not None and (
+            m is None or getattr(m.policy.model, "posterior_std", None) is None
+        ):
+            # Not a fault of the loop, but the gate the operator set cannot fire: say so.
+            warnings.append("robot gate: the served model has no posterior, so its uncertainty "
+                            "asks for nothing (serve a --mode bayes model)")  # fmt: skip
         return {
             "status": "ok" if not problems else "degraded",
             "problems": problems,
+            "warnings": warnings,
             "uptime_s": round(time.time() - self.started, 1),
             "recovered": self.recovered,
             "trainer": {"mode": self.settings.trainer_mode,

@@ -85,8 +85,9 @@ class BayesConfig:
     cvae: CvaeConfig = field(default_factory=CvaeConfig)
 
     def __post_init__(self) -> None:
-        if not self.prior_scale > 0 or (self.init_scale is not None and not self.init_scale > 0):
-            raise ValueError("prior_scale and init_scale must be > 0")
+        scales = (self.prior_scale, self.init_scale if self.init_scale is not None else 1.0)
+        if not all(math.isfinite(s) and s > 0 for s in scales):
+            raise ValueError("prior_scale and init_scale must be finite and > 0")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0 or self.mc_samples < 2:
             raise ValueError("epochs >= 1, batch_size >= 1, lr > 0 and mc_samples >= 2")
         if self.supervised_weight < 0 or self.likelihood_samples < 1:
@@ -374,7 +375,10 @@ def head_laplace(
     for k in range(3):
         j = g[:, k : k + 1] * z1
         prec = eye + j.T @ j / float(noise[k]) ** 2
-        covs.append(torch.cholesky_inverse(torch.linalg.cholesky(prec)))
+        try:
+            covs.append(torch.cholesky_inverse(torch.linalg.cholesky(prec)))
+        except torch.linalg.LinAlgError as e:  # non-finite features: say so, not a traceback
+            raise ValueError(f"the action head's posterior precision is singular: {e}") from None
     cov = torch.stack(covs)
     return (0.5 * (cov + cov.transpose(1, 2))).float(), noise
 
@@ -392,9 +396,11 @@ def head_uncertainty(
     mean-field spreads' sum_j z_j^2 sigma_kj^2 + sigma_kb^2."""
     pre = model.head_act(z).float()  # type: ignore[operator]
     if covariance is not None:
-        z1 = torch.cat([z.float(), torch.ones(len(z), 1)], 1)
-        var = torch.einsum("bi,kij,bj->bk", z1, covariance.float(), z1)
-        return (_slopes(pre) * var.clamp_min(0).sqrt()).mean(1)
+        # In float64: the covariance's eigenvalues span ~1e6, and the quadratic form of
+        # well-covered directions cancels to noise in float32 (3 x 129 x 129: no cost).
+        z1 = torch.cat([z.double(), torch.ones(len(z), 1, dtype=torch.float64)], 1)
+        var = torch.einsum("bi,kij,bj->bk", z1, covariance.double(), z1)
+        return (_slopes(pre) * var.clamp_min(0).sqrt().float()).mean(1)
     sw, sb = posterior_std.get("head_act.weight"), posterior_std.get("head_act.bias")
     if sw is None or sb is None:
         raise ValueError("the posterior has no spread for the action head")

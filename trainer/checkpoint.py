@@ -4,9 +4,10 @@ verified loads. Never unpickles anything.
 Layout: ``<name>.safetensors`` and ``<name>.json`` side by side. The manifest holds the model
 config, the sha256 of the weights file, the parent version, the dataset snapshot and the
 metrics. A Bayesian round's checkpoint adds ``<name>.posterior.safetensors``: the posterior
-standard deviation of each adapted weight (``trainer.bayes``); the manifest's ``posterior``
-names the file, its sha256 and the adapted tensors, and a load verifies all of it and attaches
-the spreads as ``model.posterior_std``.
+standard deviation of each adapted weight and the action head's covariance (``trainer.bayes``,
+key ``head_act:covariance``); the manifest's ``posterior`` names the file, its sha256 and its
+tensors, and a load verifies all of it (the covariance: shape, float32, symmetric, positive
+definite) and attaches them as ``model.posterior_std`` and ``model.head_covariance``.
 
 Writes: temp file in the same directory, fsync, ``os.replace``, then fsync the directory (so
 the rename itself survives power loss). Loads verify the sha256, the tensor names and shapes
@@ -128,10 +129,15 @@ def _covariance_problem(cov: torch.Tensor, model: Mobc) -> str | None:
         return (
             f"the head covariance has shape {tuple(cov.shape)}, not {(n_out, n_in + 1, n_in + 1)}"
         )
+    if cov.dtype != torch.float32:
+        return f"the head covariance is {cov.dtype}, not float32"
     if not torch.isfinite(cov).all() or not torch.allclose(cov, cov.transpose(1, 2), atol=1e-6):
         return "the head covariance is not a finite symmetric matrix"
-    if not bool((torch.diagonal(cov, dim1=1, dim2=2) > 0).all()):
-        return "the head covariance has a non-positive variance"
+    # Positive definite (a symmetric matrix with a positive diagonal can still give negative
+    # variances: the uncertainty would read 0 and an uncertainty gate never fire).
+    eig = torch.linalg.eigvalsh(cov.double())
+    if not bool((eig > 1e-6 * eig.amax(dim=1, keepdim=True).clamp_min(1e-30)).all()):
+        return "the head covariance is not positive definite"
     return None
 
 

@@ -110,7 +110,7 @@ class EpisodeResult:
     uncertainty_max: float | None = None
     requests: int = 0
     """Robot-gate requests: contiguous runs of frames where the learned policy asked for a
-    takeover (:mod:`sim.hil.gate`; 0 without a gate)."""
+    takeover (:mod:`sim.hil.gate`; 0 without a gate), counted also while a supervisor drives."""
     request_frames: int = 0
     """Frames with a robot-gate request."""
     attended_frames: int | None = None

@@ -218,18 +218,18 @@ class SimulatedSupervisor:
         t = obs.time
         p = self.profile
         expert_a = self.expert.act(obs)
+        if self.attention == "requests" and (p.threshold < trig.T or request is not None):
+            self._attend_until = t + ATTEND_S
+        looking = (
+            self.attention == "watch" or self.active is not None or t <= self._attend_until + 1e-9
+        )
+        self.attended_frames += looking  # counted with the budget spent too: it still looks
         if self.pool_spent or (self.budget is not None and self.frames_used >= self.budget):
             self.active = None
             return None
         concern = self._foresee(obs, a_base)
         if p.threshold < trig.T and concern is None:
             concern = "trigger"
-        if self.attention == "requests" and (p.threshold < trig.T or request is not None):
-            self._attend_until = t + ATTEND_S
-        looking = (
-            self.attention == "watch" or self.active is not None or t <= self._attend_until + 1e-9
-        )
-        self.attended_frames += looking
         if self.active is None:
             if not looking:
                 concern = None  # not called: it does not see what is coming

@@ -191,6 +191,7 @@ def test_a_bayes_round_and_the_robot_gate_in_the_live_server(tmp_path):
     try:
         s = httpx.get(f"{url}/api/session").json()
         assert s["uncertainty"] is None and s["request"] is None  # pi_0 has no posterior
+        assert any("no posterior" in w for w in httpx.get(f"{url}/health").json()["warnings"])
 
         def prompted_episodes() -> int:  # "slow down" runs >= 3 s: demonstrations for the VAE
             if httpx.get(f"{url}/api/session").json()["mode"] == "autonomous":
@@ -215,5 +216,6 @@ def test_a_bayes_round_and_the_robot_gate_in_the_live_server(tmp_path):
         wait_for(lambda: httpx.get(f"{url}/api/session").json()["request"] == "uncertainty")
         s = httpx.get(f"{url}/api/session").json()
         assert s["alert"] and s["mode"] in ("takeover_requested", "prompt")
+        assert httpx.get(f"{url}/health").json()["warnings"] == []
     finally:
         stop(p)

@@ -53,7 +53,26 @@ def test_agents_come_from_the_registry_only():
             ("rounds", "--agent", "weak", "--supervisor", "nobody", "--rounds", "1"),
             "unknown supervisor",
         ),
-        (("drive", "--route", "tiny-00", "--gate-p-to", "0.5"), "need --model"),
+        (("drive", "--route", "tiny-00", "--gate-p-to", "0.5"), "need a base agent with --model"),
+        (
+            (
+                "drive",
+                "--route",
+                "tiny-00",
+                "--agent",
+                "learned",
+                "--model",
+                "pi0",
+                "--gate-p-to",
+                "0.5",
+            ),
+            "--agent learned drives alone",
+        ),  # fmt: skip
+        (
+            ("drive", "--route", "tiny-00", "--model", "pi0", "--gate-uncertainty", "0.01"),
+            "needs a model with a posterior",
+        ),
+        (("train", "--db", "x.db", "--mode", "bayes", "--prior-scale", "inf"), "finite"),
         (("drive", "--route", "tiny-00", "--model", "pi0", "--gate-p-to", "1.5"), "in (0, 1)"),
         (
             ("eval", "--suite", "tiny-00", "--agent", "weak", "--attention", "requests"),

@@ -131,6 +131,13 @@ def test_a_call_on_a_fine_scene_costs_attention_not_control():
     assert watch.result().attended_frames == 90
 
 
+def test_a_spent_budget_still_counts_the_frames_it_watched():
+    s = EpisodeSession(route_of("highway"), "weak", supervisor=make_supervisor("experienced", 0),
+                       config=EMPTY, max_steps=30)  # fmt: skip
+    recs = list(iter(s.step, None))
+    assert all(r.intervention == "none" for r in recs) and s.result().attended_frames == 30
+
+
 def test_attention_is_validated():
     with pytest.raises(ValueError, match="attention"):
         make_supervisor("experienced", attention="nap")

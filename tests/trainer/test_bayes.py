@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.bayes import MeanField, adapted_names, kl_diag, mc_uncertainty, sgvb
+from trainer.bayes import BayesConfig, MeanField, adapted_names, kl_diag, mc_uncertainty, sgvb
 from trainer.cvae import CvaeConfig, fit_cvae
 from trainer.model import Mobc, MobcConfig
 
@@ -189,3 +189,26 @@ def test_head_covariance_uncertainty_matches_monte_carlo_and_round_trips(tmp_pat
     assert set(m2.posterior_std) == set(post)  # the covariance is not a spread
     with pytest.raises(CheckpointError, match="covariance"):
         save_checkpoint(m, tmp_path / "d", posterior_std=post, head_covariance=cov[:, :5, :5])
+    # Symmetric with a positive diagonal but indefinite: negative variances. Refused on save,
+    # and on load even when the file and its manifest hash were rewritten to match.
+    bad = cov.clone()
+    bad[:, 0, 1] = bad[:, 1, 0] = 10 * float(bad.diagonal(dim1=1, dim2=2).max())
+    with pytest.raises(CheckpointError, match="positive definite"):
+        save_checkpoint(m, tmp_path / "e", posterior_std=post, head_covariance=bad)
+    import hashlib
+    import json
+
+    from safetensors.torch import load_file, save_file
+
+    pf = tmp_path / "c.posterior.safetensors"
+    tensors = load_file(pf)
+    tensors["head_act:covariance"] = bad.contiguous()
+    save_file(tensors, pf)
+    mf = tmp_path / "c.json"
+    man = json.loads(mf.read_text())
+    man["posterior"]["sha256"] = hashlib.sha256(pf.read_bytes()).hexdigest()
+    mf.write_text(json.dumps(man))
+    with pytest.raises(CheckpointError, match="positive definite"):
+        load_checkpoint(tmp_path / "c")
+    with pytest.raises(ValueError, match="finite"):
+        BayesConfig(prior_scale=float("inf"))
