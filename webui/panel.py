@@ -395,7 +395,7 @@ class Panel:
             with contextlib.suppress(Exception):  # a session being replaced: next frame
                 progress = 100.0 * min(1.0, session.world.plan_q.s / session.route.plan.length)
         with srv.atomic():
-            self.banner.content = _banner(s.mode, s.alert)
+            self.banner.content = _banner(s.mode, s.alert, s.request)
             if s.views is not None:
                 for h, img in zip(self.views, s.views, strict=True):
                     h.image = img
@@ -424,11 +424,11 @@ class Panel:
     def _notify(self, s) -> None:  # noqa: ANN001
         """The takeover alert as a notification in every connected browser."""
         o, p, st = s.t_terms
+        why = {"p_to": f"MOBC asks: P_to {s.p_to or 0:.2f}",
+               "uncertainty": f"MOBC asks: uncertainty {s.uncertainty or 0:.3f}"}.get(
+            s.request or "", f"T = {s.T:.2f} (obstacle {o:.2f}, path {p:.2f}, state {st:.2f})")  # fmt: skip
         for client in self.server.get_clients().values():
             with contextlib.suppress(Exception):  # a browser that just left
-                why = {"p_to": f"MOBC asks: P_to {s.p_to or 0:.2f}",
-                       "uncertainty": f"MOBC asks: uncertainty {s.uncertainty or 0:.3f}"}.get(
-                    s.request or "", f"T = {s.T:.2f} (obstacle {o:.2f}, path {p:.2f}, state {st:.2f})")  # fmt: skip
                 client.add_notification(
                     "TAKEOVER REQUESTED",
                     f"{why} at {s.speed * 3.6:.0f} km/h on {s.route}",
@@ -639,10 +639,14 @@ def _gauges(T: float, thr: float, p_to: float | None, unc: float | None) -> str:
             + bar("uncert.", unc, GAUGE_MAX_UNCERTAINTY, "#6a1b9a") + "</div>")  # fmt: skip
 
 
-def _banner(mode: str, alert: bool) -> str:
+def _banner(mode: str, alert: bool, request: str | None = None) -> str:
     colours = {"autonomous": "#2e7d32", "takeover_requested": "#c62828", "manual": "#1565c0",
                "prompt": "#6a1b9a", "deadman": "#c62828", "loading": "#555"}  # fmt: skip
     c = "#c62828" if alert else colours.get(mode, "#555")
-    text = mode.replace("_", " ").upper() + (" · TAKEOVER REQUESTED" if alert else "")
+    text = mode.replace("_", " ").upper()
+    if alert and mode != "takeover_requested":  # that mode says it already
+        text += " · TAKEOVER REQUESTED"
+    if alert and request:
+        text += f" · MOBC ASKS ({ {'p_to': 'P_to'}.get(request, request) })"
     return (f'<div style="background:{c};color:white;padding:6px 10px;border-radius:6px;'
             f'font-weight:bold;font-size:18px" data-mode="{mode}">{text}</div>')  # fmt: skip

@@ -153,3 +153,14 @@ def test_a_share_request_sent_as_a_client_would_opens_no_tunnel(served, monkeypa
     asyncio.run(share())
     assert built == [] and lv.ui.server._share_tunnel is None
     wait_for(lambda: lv.ui.frames_published > n0 + 5)
+
+
+def test_the_banner_says_takeover_requested_once_and_why():
+    from webui.panel import _banner
+
+    b = _banner("takeover_requested", True, "p_to")
+    assert b.count("TAKEOVER REQUESTED") == 1 and "MOBC ASKS (P_to)" in b
+    assert _banner("manual", True).count("TAKEOVER REQUESTED") == 1
+    assert "MOBC" not in _banner("takeover_requested", True) and "TAKEOVER" not in _banner(
+        "autonomous", False
+    )
