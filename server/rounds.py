@@ -443,6 +443,20 @@ def _end_failed(engine: Engine, rid: int, e: BaseException) -> None:
     )  # fmt: skip
 
 
+def settle_candidate(
+    engine: Engine, rid: int, cand_id: int, cand_val: dict, opt_val: dict, margin: float
+) -> bool:
+    """Step 4, given both validation results (:func:`validate`: ``ds`` and per-route DS):
+    promote candidate ``cand_id`` (it becomes active, so it is served) when it beats pi_opt by
+    the rule, or mark it ``rejected`` (pi_opt stays active). Returns whether it was promoted."""
+    promoted = cand_val["ds"] >= opt_val["ds"] + margin
+    if promoted:
+        registry.promote(engine, cand_id, reason=f"round {rid}")
+    else:
+        registry.set_status(engine, cand_id, "rejected")
+    return promoted
+
+
 def conclude_round(
     engine: Engine,
     cfg: RoundsConfig,
@@ -469,11 +483,7 @@ def conclude_round(
 
         registry.set_status(engine, cand_id, "rejected")
         raise RoundStopped("stopped before promotion")
-    promoted = cand_val["ds"] >= opt_val["ds"] + cfg.margin
-    if promoted:
-        registry.promote(engine, cand_id, reason=f"round {rid}")
-    else:
-        registry.set_status(engine, cand_id, "rejected")
+    promoted = settle_candidate(engine, rid, cand_id, cand_val, opt_val, cfg.margin)
     last = out["history"][-1]
     return {
         "round": k, "round_id": rid, "trigger": why, "candidate": cand_id,
