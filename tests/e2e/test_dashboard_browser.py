@@ -7,12 +7,14 @@ import time
 
 import pytest
 
+from tests.conftest import CHROMIUM
 from tests.e2e.test_serve import serve, stop
-from tests.e2e.test_teleop_browser import ARGS, CHROMIUM
+from tests.e2e.test_teleop_browser import ARGS
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)"),
+    pytest.mark.e2e,
+    pytest.mark.usefixtures("browser_required"),  # skips, or fails with HILOBC_REQUIRE_BROWSER
 ]
 
 

@@ -10,13 +10,15 @@ import httpx
 import numpy as np
 import pytest
 
+from tests.conftest import CHROMIUM
 from tests.e2e.test_dashboard_browser import free_port
 from tests.e2e.test_serve import ROOT, serve, stop, wait_for
-from tests.e2e.test_teleop_browser import ARGS, CHROMIUM
+from tests.e2e.test_teleop_browser import ARGS
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)"),
+    pytest.mark.e2e,
+    pytest.mark.usefixtures("browser_required"),  # skips, or fails with HILOBC_REQUIRE_BROWSER
 ]
 SHOTS = ROOT / "results" / "e2e"
 POLICY = ("autonomous", "takeover_requested")

@@ -1,21 +1,21 @@
 """The hold-to-steer page in a real browser (Playwright on Debian's chromium) against a real
 `hilobc serve`: keys held steer and drive the car, release recentres, blur releases."""
 
-import shutil
 import time
 
 import httpx
 import pytest
 
+from tests.conftest import CHROMIUM
 from tests.e2e.test_serve import serve, stop, wait_for
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]  # fmt: skip
 
 pytestmark = [
     pytest.mark.slow,
-    pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (.ci/run installs it)"),
+    pytest.mark.e2e,
+    pytest.mark.usefixtures("browser_required"),  # skips, or fails with HILOBC_REQUIRE_BROWSER
 ]
 
 

@@ -1,7 +1,12 @@
-"""Run `hilobc` as a real process (python -m server.cli) for the CLI tests."""
+"""Run `hilobc` for the CLI tests: in this process (:func:`cli`, through ``server.cli.main``
+with capsys; the fast tier) or as a real process (:func:`run_cli`, python -m server.cli: exit
+codes, pipes, signals and worker processes)."""
 
+import signal
 import subprocess
 import sys
+
+import pytest
 
 
 def run_cli(*args: str, check: bool = True, timeout: float = 900) -> subprocess.CompletedProcess:
@@ -9,6 +14,35 @@ def run_cli(*args: str, check: bool = True, timeout: float = 900) -> subprocess.
     p = subprocess.run(
         [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=timeout
     )
+    if check:
+        assert p.returncode == 0, p.stderr[-2000:]
+    return p
+
+
+def cli(
+    capsys: pytest.CaptureFixture, *args: str, check: bool = True
+) -> subprocess.CompletedProcess:
+    """``hilobc args`` in this process: ``server.cli.main`` with stdout and stderr captured by
+    ``capsys``; the exit code is the ``SystemExit`` it raises. What the command changes in the
+    process (signal handlers, torch's thread count) is put back."""
+    import torch
+
+    from server.cli import main
+
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
+    threads = torch.get_num_threads()
+    capsys.readouterr()  # what came before is not this command's
+    try:
+        main(list(args))
+        code = 0
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        for s, h in handlers.items():
+            signal.signal(s, h)
+        torch.set_num_threads(threads)
+    out, err = capsys.readouterr()
+    p = subprocess.CompletedProcess(["hilobc", *args], code, out, err)
     if check:
         assert p.returncode == 0, p.stderr[-2000:]
     return p

@@ -1,4 +1,8 @@
-"""The command line at its edges: what users type, and what they pipe the output into."""
+"""The command line at its edges: what users type, and what they pipe the output into.
+
+The refusals run in this process (``server.cli.main`` through :func:`tests.server.helpers.cli`);
+two real processes check what only a process shows: the exit code and output through a pipe,
+and a closed pipe."""
 
 from __future__ import annotations
 
@@ -8,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.server.helpers import run_cli
-from tests.storage.conftest import NO_PG, PG_URL
+from tests.server.helpers import cli, run_cli
+from tests.storage.conftest import PG_URL
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -21,9 +25,14 @@ def _one_error(p: subprocess.CompletedProcess, code: int, *needles: str) -> None
         assert n in p.stderr, p.stderr[-1500:]
 
 
+@pytest.mark.process
 def test_agents_come_from_the_registry_only():
+    """A real process: the exit code, one error line, and nothing imported (``this`` prints)."""
     p = run_cli("drive", "--route", "tiny-00", "--agent", "this:x", check=False)
     _one_error(p, 2, "unknown agent 'this:x'", "learned")
+    assert [ln for ln in p.stderr.splitlines() if ln.strip()] == [
+        ln for ln in p.stderr.splitlines() if ln.startswith("hilobc: error")
+    ]
     assert "Beautiful is better" not in p.stdout + p.stderr  # nothing was imported
 
 
@@ -82,52 +91,62 @@ def test_agents_come_from_the_registry_only():
         (("train", "--db", "x.db", "--mode", "bayes", "--prior-scale", "-1"), "prior_scale"),
     ],
 )
-def test_bad_values_are_refused(args, needle):
-    _one_error(run_cli(*args, check=False), 2, needle)
+def test_bad_values_are_refused(args, needle, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a relative --db that were opened lands here, and is seen
+    _one_error(cli(capsys, *args, check=False), 2, needle)
+    assert list(tmp_path.iterdir()) == []  # refused before anything was created
 
 
-def test_explicit_route_ids_are_canonical(tmp_path):
+def test_explicit_route_ids_are_canonical(tmp_path, capsys):
     db = tmp_path / "c.db"
-    run_cli(
-        "collect", "--suite", "s007/tiny-00", "--agent", "expert", "--no-images", "--db", str(db)
+    cli(
+        capsys,
+        "collect",
+        "--suite",
+        "s007/tiny-00",
+        "--agent",
+        "expert",
+        "--no-images",
+        "--db",
+        str(db),
     )
     import sqlite3
 
     assert sqlite3.connect(db).execute("select route from episodes").fetchall() == [("s7/tiny-00",)]
 
 
-def test_workers_are_capped_and_it_is_said(tmp_path):
-    p = run_cli(
-        "collect", "--suite", "tiny-00", "--agent", "expert", "--no-images",
+def test_workers_are_capped_and_it_is_said(tmp_path, capsys):
+    p = cli(
+        capsys, "collect", "--suite", "tiny-00", "--agent", "expert", "--no-images",
         "--db", str(tmp_path / "w.db"), "--workers", "999",
     )  # fmt: skip
     assert "--workers 999 capped to 1 (1 routes" in p.stderr
 
 
-def test_reading_commands_never_create_a_database(tmp_path):
+def test_reading_commands_never_create_a_database(tmp_path, capsys):
     missing = tmp_path / "nonexistent" / "dir" / "x.db"
     for args in (
         ("export", "--db", f"sqlite:///{missing}", "--out", str(tmp_path / "o")),
         ("drive", "--route", "tiny-00", "--agent", "learned", "--db", f"sqlite:///{missing}"),
         ("train", "--db", str(missing)),
     ):
-        _one_error(run_cli(*args, check=False), 2, "does not exist")
+        _one_error(cli(capsys, *args, check=False), 2, "does not exist")
     assert not (tmp_path / "nonexistent").exists()
 
 
-def test_uri_form_creates_no_file_directory(tmp_path):
-    p = subprocess.run(
-        [sys.executable, "-m", "server.cli", "export", "--db", "sqlite:///file:x.db?mode=ro&uri=true", "--out", "o"],
-        cwd=tmp_path, capture_output=True, text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
-    )  # fmt: skip
+def test_uri_form_creates_no_file_directory(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    p = cli(capsys, "export", "--db", "sqlite:///file:x.db?mode=ro&uri=true", "--out", "o",
+            check=False)  # fmt: skip
     _one_error(p, 2, "does not exist")
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.process
 def test_a_read_only_database_in_collect_workers_is_one_message(tmp_path):
     db = tmp_path / "ro.db"
     run_cli("db", "upgrade", "--db", str(db))
-    p = run_cli(
+    p = run_cli(  # two routes, two worker processes
         "collect", "--suite", "tiny-00,tiny-01", "--agent", "expert", "--no-images",
         "--db", f"sqlite:///file:{db}?mode=ro&uri=true", check=False,
     )  # fmt: skip
@@ -135,63 +154,66 @@ def test_a_read_only_database_in_collect_workers_is_one_message(tmp_path):
     assert [ln for ln in p.stderr.splitlines() if ln.startswith("hilobc: error")].__len__() == 1
 
 
-def test_postgresql_passwords_never_appear(tmp_path):
+def test_postgresql_passwords_never_appear(tmp_path, capsys):
     url = "postgresql://lab:s3cretpw@127.0.0.1:1/none"
     for args in (("export", "--db", url, "--out", str(tmp_path)), ("db", "revision", "--db", url)):
-        p = run_cli(*args, check=False)
+        p = cli(capsys, *args, check=False)
         assert p.returncode == 2 and "s3cretpw" not in p.stderr + p.stdout, p.stderr
         assert "Traceback" not in p.stderr
 
 
-def test_a_plain_path_works_as_a_database(tmp_path):
-    p = subprocess.run(
-        [sys.executable, "-m", "server.cli", "collect", "--suite", "tiny-00", "--agent", "expert",
-         "--no-images", "--db", "data/x.db"],
-        cwd=tmp_path, capture_output=True, text=True, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"},
-    )  # fmt: skip
-    assert p.returncode == 0, p.stderr[-1500:]
+def test_a_plain_path_works_as_a_database(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    cli(capsys, "collect", "--suite", "tiny-00", "--agent", "expert", "--no-images",
+        "--db", "data/x.db")  # fmt: skip
     assert (tmp_path / "data" / "x.db").is_file()
 
 
-@pytest.mark.skipif(not PG_URL, reason=NO_PG)
-def test_the_plain_postgresql_url_runs_collect_and_export(tmp_path):
+@pytest.mark.usefixtures("pg_required")
+def test_the_plain_postgresql_url_runs_collect_and_export(tmp_path, capsys):
     from sqlalchemy import make_url
 
     from tests.storage.conftest import _fresh_pg
 
     _fresh_pg()
     plain = make_url(PG_URL).set(drivername="postgresql").render_as_string(hide_password=False)
-    run_cli("collect", "--suite", "tiny-00", "--agent", "expert", "--db", plain)
-    p = run_cli("export", "--db", plain, "--out", str(tmp_path))
+    cli(capsys, "collect", "--suite", "tiny-00", "--agent", "expert", "--db", plain)
+    p = cli(capsys, "export", "--db", plain, "--out", str(tmp_path))
     assert "exported 1 episodes" in p.stdout
 
 
+@pytest.mark.process
 def test_piped_tables_are_not_cut_to_80_columns():
     p = subprocess.run(
-        f"{sys.executable} -m server.cli routes | cat", shell=True, cwd=ROOT, capture_output=True, text=True
+        f"set -o pipefail; {sys.executable} -m server.cli routes | cat", shell=True,
+        executable="/bin/bash", cwd=ROOT, capture_output=True, text=True,
     )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-1500:]
     rows = [ln for ln in p.stdout.splitlines() if "long-00" in ln]
     assert rows and "…" not in p.stdout and max(len(ln) for ln in p.stdout.splitlines()) > 80
 
 
+@pytest.mark.process
 def test_a_closed_pipe_is_not_a_traceback():
     p = subprocess.run(
         f"set -o pipefail; {sys.executable} -m server.cli routes --seed 3 --json | head -c 20",
         shell=True, executable="/bin/bash", cwd=ROOT, capture_output=True, text=True,
     )  # fmt: skip
     assert len(p.stdout) == 20 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr
+    # 141 when the write met the closed pipe; 0 when all 13 kB were in the pipe before head left
+    assert p.returncode in (0, 141), (p.returncode, p.stderr[-1500:])
 
 
-def test_help_lists_choices_defaults_and_an_example():
-    assert run_cli("--version").stdout.startswith("hilobc ")
-    h = run_cli("collect", "--help").stdout
+def test_help_lists_choices_defaults_and_an_example(capsys):
+    assert cli(capsys, "--version").stdout.startswith("hilobc ")
+    h = cli(capsys, "collect", "--help").stdout
     for needle in ("weak", "experienced", "example:", "hilobc collect", "default: 2", "smoke ="):
         assert needle in h, needle
-    assert "intervention frames" in run_cli("eval", "--help").stdout  # what --budget means
-    assert "parquet" in run_cli("export", "--help").stdout
+    assert "intervention frames" in cli(capsys, "eval", "--help").stdout  # what --budget means
+    assert "parquet" in cli(capsys, "export", "--help").stdout
 
 
-def test_models_command_lists_activates_and_rolls_back(tmp_path):
+def test_models_command_lists_activates_and_rolls_back(tmp_path, capsys):
     import json as _json
 
     from storage import registry
@@ -209,14 +231,18 @@ def test_models_command_lists_activates_and_rolls_back(tmp_path):
         )
         for i, role in enumerate(["pi0", "candidate"])
     ]
-    rows = _json.loads(run_cli("models", "--db", url, "--json").stdout)
+    rows = _json.loads(cli(capsys, "models", "--db", url, "--json").stdout)
     assert [(r["id"], r["status"]) for r in rows] == [(ids[0], "active"), (ids[1], "candidate")]
-    assert "active" in run_cli("models", "activate", str(ids[1]), "--db", url).stdout
+    assert "active" in cli(capsys, "models", "activate", str(ids[1]), "--db", url).stdout
     assert registry.active(e).id == ids[1]
-    assert f"version {ids[0]} is active again" in run_cli("models", "rollback", "--db", url).stdout
-    _one_error(
-        run_cli("models", "activate", "42", "--db", url, check=False), 2, "no model version 42"
+    assert (
+        f"version {ids[0]} is active again" in cli(capsys, "models", "rollback", "--db", url).stdout
     )
-    _one_error(run_cli("models", "rollback", "--db", url, check=False), 2, "first one activated")
-    table = run_cli("models", "--db", url).stdout
+    _one_error(
+        cli(capsys, "models", "activate", "42", "--db", url, check=False), 2, "no model version 42"
+    )
+    _one_error(
+        cli(capsys, "models", "rollback", "--db", url, check=False), 2, "first one activated"
+    )
+    table = cli(capsys, "models", "--db", url).stdout
     assert "rejected" in table and "pi0" in table

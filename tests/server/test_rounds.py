@@ -9,7 +9,7 @@ import threading
 import pytest
 
 from server.rounds import SCALES, RoundsConfig, RoundTrigger, TriggerConfig, route_sets
-from tests.server.helpers import run_cli
+from tests.server.helpers import cli, run_cli
 
 
 def test_capacity_trigger_fires_at_n_new_intervention_frames():
@@ -57,17 +57,18 @@ def test_route_sets_are_disjoint_from_each_other_and_from_the_evaluation_suite()
                 assert not a & b
 
 
-def test_bad_configs_are_refused():
+def test_bad_configs_are_refused(tmp_path, capsys):
     for kw in (
         dict(agent="expert"), dict(agent="learned"), dict(supervisor="nobody"),
         dict(rounds=0), dict(scale="huge"), dict(margin=-1.0), dict(capacity=0),
     ):  # fmt: skip
-        base = dict(url="x.db", agent="weak", supervisor="experienced", rounds=1)
+        base = dict(url=str(tmp_path / "x.db"), agent="weak", supervisor="experienced", rounds=1)
         with pytest.raises(ValueError):
             RoundsConfig(**(base | kw))
-    p = run_cli("rounds", "--agent", "weak", "--supervisor", "experienced", "--rounds", "1",
-                "--db", "x.db", "--init-model", "no-such-model", check=False)  # fmt: skip
+    p = cli(capsys, "rounds", "--agent", "weak", "--supervisor", "experienced", "--rounds", "1",
+            "--db", str(tmp_path / "x.db"), "--init-model", "no-such-model", check=False)  # fmt: skip
     assert p.returncode == 2 and "no such checkpoint" in p.stderr
+    assert list(tmp_path.iterdir()) == []
 
 
 def _q(db, sql):  # noqa: ANN001, ANN202

@@ -2,12 +2,11 @@
 
 PostgreSQL tests run against a real server whose URL is in ``HILOBC_TEST_PG_URL`` (``.ci/run``
 starts one on loopback with ``.ci/pg.sh``). Without it they are skipped, and the skip reason
-says so in the test output.
+says so in the test output; with ``HILOBC_REQUIRE_PG=1`` (``.ci/run``) they fail instead
+(:func:`tests.conftest.need_pg`).
 """
 
 from __future__ import annotations
-
-import os
 
 import pytest
 from sqlalchemy import text
@@ -15,9 +14,9 @@ from sqlalchemy import text
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from storage.models import Base
+from tests.conftest import NO_PG, PG_URL, need_pg
 
-PG_URL = os.environ.get("HILOBC_TEST_PG_URL")
-NO_PG = "no PostgreSQL server available: set HILOBC_TEST_PG_URL (.ci/run starts one via .ci/pg.sh)"
+__all__ = ["NO_PG", "PG_URL", "need_pg"]
 
 
 def _fresh_pg() -> str:
@@ -32,8 +31,7 @@ def _fresh_pg() -> str:
 @pytest.fixture(params=["sqlite", "postgresql"])
 def url(request, tmp_path):
     if request.param == "postgresql":
-        if not PG_URL:
-            pytest.skip(NO_PG)
+        need_pg()
         return _fresh_pg()
     return f"sqlite:///{tmp_path / 'test.db'}"
 

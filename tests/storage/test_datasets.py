@@ -17,15 +17,14 @@ from storage.datasets import (
 )
 from storage.engine import make_engine
 from storage.migrate import upgrade
-from tests.storage.conftest import NO_PG, PG_URL, _fresh_pg
+from tests.storage.conftest import _fresh_pg, need_pg
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
 def db(request, tmp_path_factory):
     """The same recorded drives in SQLite and in the real PostgreSQL (.ci/run starts one)."""
     if request.param == "postgresql":
-        if not PG_URL:
-            pytest.skip(NO_PG)
+        need_pg()
         url = _fresh_pg()
     else:
         url = f"sqlite:///{tmp_path_factory.mktemp('ds') / 'ds.db'}"

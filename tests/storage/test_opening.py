@@ -14,7 +14,7 @@ import pytest
 from storage.engine import DatabaseError, make_engine, normalize_url, redact, redact_text
 from storage.migrate import SchemaError, head_revision
 from storage.schema import open_database
-from tests.storage.conftest import NO_PG, PG_URL
+from tests.storage.conftest import PG_URL
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -98,7 +98,7 @@ def test_a_missing_driver_is_one_clear_message():
         make_engine("postgresql+pg8000://u@127.0.0.1/x")
 
 
-@pytest.mark.skipif(not PG_URL, reason=NO_PG)
+@pytest.mark.usefixtures("pg_required")
 def test_plain_postgresql_url_works_against_the_real_server():
     from sqlalchemy import make_url
 

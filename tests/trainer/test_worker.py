@@ -8,15 +8,14 @@ import pytest
 from server.rounds import queue_round
 from storage.engine import make_engine
 from storage.migrate import upgrade
-from tests.storage.conftest import NO_PG, PG_URL, _fresh_pg
+from tests.storage.conftest import _fresh_pg, need_pg
 from trainer.worker import claim_next
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
 def engine(request, tmp_path):
     if request.param == "postgresql":
-        if not PG_URL:
-            pytest.skip(NO_PG)
+        need_pg()
         url = _fresh_pg()
     else:
         url = f"sqlite:///{tmp_path / 'w.db'}"

@@ -1,0 +1,98 @@
+"""Suite-wide checks.
+
+* **The work tree stays clean.** Every test writes under ``tmp_path``; a file the suite leaves
+  in the repository (a relative ``--db x.db``, a ``data/`` database, an export) fails the run
+  at the end, named in the report. Files that were already there are left out, and so are
+  caches (``__pycache__``, ``.pytest_cache``, ``.ruff_cache``) and the virtualenv; edits to
+  tracked files are not counted (someone may be editing while the suite runs).
+* **Services that CI provides are required there.** The PostgreSQL variants need
+  ``HILOBC_TEST_PG_URL`` and the browser tests need chromium; locally they skip and say why
+  (:func:`need_pg`, :func:`need_browser`). ``.ci/run`` sets ``HILOBC_REQUIRE_PG=1`` and
+  ``HILOBC_REQUIRE_BROWSER=1``, which turn those skips into failures, so no lost coverage hides
+  in CI as a skip.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PG_URL = os.environ.get("HILOBC_TEST_PG_URL")
+NO_PG = "no PostgreSQL server available: set HILOBC_TEST_PG_URL (.ci/run starts one via .ci/pg.sh)"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+NO_BROWSER = "chromium is not installed (.ci/run installs it)"
+
+
+def _missing(reason: str, required_by: str) -> None:
+    if os.environ.get(required_by) == "1":
+        pytest.fail(f"{reason}; {required_by}=1 requires it (a skip here would hide coverage)",
+                    pytrace=False)  # fmt: skip
+    pytest.skip(reason)
+
+
+def need_pg() -> str:
+    """The PostgreSQL URL for a test; skips without one, fails with ``HILOBC_REQUIRE_PG=1``."""
+    if not PG_URL:
+        _missing(NO_PG, "HILOBC_REQUIRE_PG")
+    return PG_URL  # type: ignore[return-value]
+
+
+def need_browser() -> str:
+    """Chromium's path for a browser test; skips without it, fails with
+    ``HILOBC_REQUIRE_BROWSER=1``."""
+    if CHROMIUM is None:
+        _missing(NO_BROWSER, "HILOBC_REQUIRE_BROWSER")
+    return CHROMIUM  # type: ignore[return-value]
+
+
+@pytest.fixture
+def pg_required() -> str:
+    return need_pg()
+
+
+@pytest.fixture
+def browser_required() -> str:
+    return need_browser()
+
+
+_BEFORE = pytest.StashKey[set[str] | None]()
+_EXCLUDE = (".venv", "**/__pycache__/**", ".pytest_cache", ".ruff_cache", "*.egg-info")
+
+
+def new_files() -> set[str] | None:
+    """Untracked and ignored files in the work tree (None outside a git checkout)."""
+    try:
+        p = subprocess.run(
+            ["git", "status", "--porcelain", "--ignored", "--untracked-files=all", "--", "."]
+            + [f":(exclude){x}" for x in _EXCLUDE],
+            cwd=ROOT, capture_output=True, text=True, timeout=60,
+        )  # fmt: skip
+    except (OSError, subprocess.TimeoutExpired):
+        return None
+    if p.returncode != 0:
+        return None
+    return {ln[3:] for ln in p.stdout.splitlines() if ln[:2] in ("??", "!!")}
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    session.config.stash[_BEFORE] = new_files()
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    before = session.config.stash.get(_BEFORE, None)
+    after = new_files()
+    if before is None or after is None:
+        return
+    left = sorted(after - before)
+    if left:
+        tr = session.config.pluginmanager.get_plugin("terminalreporter")
+        msg = "the suite left files in the work tree (write under tmp_path): " + ", ".join(left)
+        if tr is not None:
+            tr.write_line("")
+            tr.write_line(f"FAILED work tree: {msg}", red=True, bold=True)
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
