@@ -1,26 +1,31 @@
-"""The hilobc CLI as a real process: routes, drive, render, and its errors."""
+"""The hilobc CLI: routes, drive, render, eval and its errors (in this process through
+server.cli.main; eval with worker processes as a real process)."""
 
 import json
 from pathlib import Path
 
 import cv2
+import pytest
 
+from tests.server.helpers import cli
 from tests.server.helpers import run_cli as _run
 
 
-def test_routes_json_lists_64():
-    rows = json.loads(_run("routes", "--json").stdout)
+def test_routes_json_lists_64(capsys):
+    rows = json.loads(cli(capsys, "routes", "--json").stdout)
     assert len(rows) == 64
     assert {"id", "group", "scenarios", "length_m", "condition", "instructions"} <= set(rows[0])
 
 
-def test_routes_other_seed():
-    rows = json.loads(_run("routes", "--seed", "777", "--json").stdout)
+def test_routes_other_seed(capsys):
+    rows = json.loads(cli(capsys, "routes", "--seed", "777", "--json").stdout)
     assert rows[0]["id"] == "s777/long-00" and len(rows) == 64
 
 
-def test_drive_tiny_route_json_fields():
-    out = json.loads(_run("drive", "--route", "tiny-03", "--agent", "expert", "--json").stdout)
+def test_drive_tiny_route_json_fields(capsys):
+    out = json.loads(
+        cli(capsys, "drive", "--route", "tiny-03", "--agent", "expert", "--json").stdout
+    )
     for k in ("route", "agent", "ds", "rc", "is", "infractions", "steps", "duration_s"):
         assert k in out
     assert out["route"] == "tiny-03" and out["agent"] == "expert"
@@ -28,23 +33,24 @@ def test_drive_tiny_route_json_fields():
     assert 0 <= out["ds"] <= 100
 
 
-def test_unknown_route_and_agent_exit_2():
-    p = _run("drive", "--route", "tiny-42", check=False)
+def test_unknown_route_and_agent_exit_2(capsys):
+    p = cli(capsys, "drive", "--route", "tiny-42", check=False)
     assert p.returncode == 2 and "unknown route" in p.stderr
-    p = _run("drive", "--route", "tiny-01", "--agent", "nobody", check=False)
+    p = cli(capsys, "drive", "--route", "tiny-01", "--agent", "nobody", check=False)
     assert p.returncode == 2 and "unknown agent" in p.stderr and "expert" in p.stderr
-    p = _run("render", "--route", "tiny-01", "--frames", "0", "--out", "/tmp/x", check=False)
+    p = cli(capsys, "render", "--route", "tiny-01", "--frames", "0", "--out", "/tmp/x", check=False)
     assert p.returncode == 2
 
 
-def test_render_writes_pngs(tmp_path: Path):
-    _run("render", "--route", "tiny-00", "--frames", "3", "--out", str(tmp_path))
+def test_render_writes_pngs(tmp_path: Path, capsys):
+    cli(capsys, "render", "--route", "tiny-00", "--frames", "3", "--out", str(tmp_path))
     files = sorted(tmp_path.glob("*.png"))
     assert len(files) == 12
     img = cv2.imread(str(files[0]))
     assert img is not None and img.std() > 5
 
 
+@pytest.mark.process
 def test_eval_smoke_json_groups_and_routes():
     out = json.loads(
         _run("eval", "--suite", "smoke", "--agent", "greedy", "--workers", "2", "--json").stdout
@@ -55,20 +61,23 @@ def test_eval_smoke_json_groups_and_routes():
     assert len(out["routes"]) == 6 and all("ds" in r for r in out["routes"])
 
 
-def test_eval_bad_names_exit_2():
-    p = _run("eval", "--suite", "huge", "--agent", "weak", check=False)
+def test_eval_bad_names_exit_2(capsys):
+    p = cli(capsys, "eval", "--suite", "huge", "--agent", "weak", check=False)
     assert p.returncode == 2 and "unknown suite" in p.stderr
-    p = _run("eval", "--suite", "smoke", "--agent", "nobody", check=False)
+    p = cli(capsys, "eval", "--suite", "smoke", "--agent", "nobody", check=False)
     assert p.returncode == 2 and "unknown agent" in p.stderr
-    p = _run("eval", "--suite", "smoke", "--agent", "weak", "--supervisor", "sleepy", check=False)
+    p = cli(
+        capsys, "eval", "--suite", "smoke", "--agent", "weak", "--supervisor", "sleepy", check=False
+    )
     assert p.returncode == 2 and "unknown supervisor" in p.stderr
-    p = _run("eval", "--suite", "smoke", "--agent", "weak", "--workers", "0", check=False)
+    p = cli(capsys, "eval", "--suite", "smoke", "--agent", "weak", "--workers", "0", check=False)
     assert p.returncode == 2
 
 
-def test_drive_with_supervisor_reports_interventions():
+def test_drive_with_supervisor_reports_interventions(capsys):
     out = json.loads(
-        _run(
+        cli(
+            capsys,
             "drive",
             "--route",
             "tiny-02",

@@ -8,7 +8,7 @@ import sqlite3
 
 import pytest
 
-from tests.server.helpers import run_cli
+from tests.server.helpers import cli
 
 
 @pytest.fixture(scope="module")
@@ -37,11 +37,11 @@ def registered(tmp_path_factory):
     return url, d / "m.safetensors", vid
 
 
-def test_drive_base_plus_mobc_reports_the_model_and_p_to(registered):
+def test_drive_base_plus_mobc_reports_the_model_and_p_to(registered, capsys):
     url, path, vid = registered
     out = json.loads(
-        run_cli(
-            "drive", "--route", "tiny-00", "--agent", "weak", "--model", str(path), "--json"
+        cli(
+            capsys, "drive", "--route", "tiny-00", "--agent", "weak", "--model", str(path), "--json"
         ).stdout
     )
     assert out["model"] == {
@@ -52,7 +52,8 @@ def test_drive_base_plus_mobc_reports_the_model_and_p_to(registered):
     }
     assert 0.0 <= out["p_to_mean"] <= 1.0 and 0.0 <= out["p_to_high"] <= 1.0
     by_id = json.loads(
-        run_cli(
+        cli(
+            capsys,
             "drive",
             "--route",
             "tiny-00",
@@ -68,15 +69,16 @@ def test_drive_base_plus_mobc_reports_the_model_and_p_to(registered):
     assert by_id["model"]["version"] == vid and by_id["p_to_mean"] == pytest.approx(
         out["p_to_mean"]
     )
-    alone = json.loads(run_cli("drive", "--route", "tiny-00", "--agent", "weak", "--json").stdout)
+    alone = json.loads(
+        cli(capsys, "drive", "--route", "tiny-00", "--agent", "weak", "--json").stdout
+    )
     assert alone["model"] is None and alone["p_to_mean"] is None
 
 
-def test_eval_base_plus_active_model_names_it_per_group(registered):
+def test_eval_base_plus_active_model_names_it_per_group(registered, capsys):
     url, _, vid = registered
     out = json.loads(
-        run_cli(
-            "eval", "--suite", "tiny-00,short-00", "--agent", "weak", "--model", "active",
+        cli(capsys, "eval", "--suite", "tiny-00,short-00", "--agent", "weak", "--model", "active",
             "--db", url, "--workers", "2", "--json",
         ).stdout
     )  # fmt: skip
@@ -85,10 +87,9 @@ def test_eval_base_plus_active_model_names_it_per_group(registered):
         assert 0.0 <= out["groups"][g]["p_to_mean"] <= 1.0 and "p_to_high" in out["groups"][g]
 
 
-def test_collect_records_the_version_and_p_to_on_every_frame(registered):
+def test_collect_records_the_version_and_p_to_on_every_frame(registered, capsys):
     url, _, vid = registered
-    run_cli(
-        "collect", "--suite", "tiny-02", "--agent", "weak", "--model", "active",
+    cli(capsys, "collect", "--suite", "tiny-02", "--agent", "weak", "--model", "active",
         "--supervisor", "experienced", "--db", url,
     )  # fmt: skip
     con = sqlite3.connect(url.removeprefix("sqlite:///"))
@@ -104,12 +105,12 @@ def test_collect_records_the_version_and_p_to_on_every_frame(registered):
     assert any(json.loads(r[2]) != json.loads(r[3]) for r in plain)
 
 
-def test_bad_model_references_are_refused(registered):
+def test_bad_model_references_are_refused(registered, capsys):
     url, _, _ = registered
     for args, needle in (
         (("--model", "99", "--db", url), "no model version 99"),
         (("--model", "active"), "add --db URL"),
         (("--model", "/nope/m.safetensors"), "no such checkpoint"),
     ):
-        p = run_cli("drive", "--route", "tiny-00", "--agent", "weak", *args, check=False)
+        p = cli(capsys, "drive", "--route", "tiny-00", "--agent", "weak", *args, check=False)
         assert p.returncode == 2 and needle in p.stderr and "Traceback" not in p.stderr, p.stderr

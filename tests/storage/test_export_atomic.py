@@ -110,10 +110,10 @@ def test_sigkill_mid_reexport_keeps_the_previous_export(sqlite_url, tmp_path):
     assert sorted(p.name for p in out.iterdir()) == ["episodes.parquet", "frames.parquet"]
 
 
-def test_cli_export_refuses_an_empty_out(tmp_path):
-    from tests.server.helpers import run_cli
+def test_cli_export_refuses_an_empty_out(tmp_path, capsys):
+    from tests.server.helpers import cli
 
-    p = run_cli("export", "--db", str(tmp_path / "x.db"), "--out", "", check=False)
+    p = cli(capsys, "export", "--db", str(tmp_path / "x.db"), "--out", "", check=False)
     assert p.returncode == 2 and "--out" in p.stderr
 
 

@@ -10,7 +10,7 @@ import pytest
 import torch
 from safetensors.torch import save
 
-from tests.server.helpers import run_cli
+from tests.server.helpers import cli
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from trainer.model import Mobc, MobcConfig
 
@@ -81,20 +81,28 @@ def test_a_manifest_cannot_ask_for_pretrained_downloads(ckpt, tmp_path):
     assert model.cfg.pretrained is False
 
 
-def test_cli_refuses_a_bad_checkpoint_with_one_line(ckpt, tmp_path):
+def test_cli_refuses_a_bad_checkpoint_with_one_line(ckpt, tmp_path, capsys):
     bad = _with_config(ckpt, tmp_path, window=10**9)
-    p = run_cli(
-        "drive", "--route", "tiny-00", "--agent", "learned", "--model", str(bad), check=False
+    p = cli(
+        capsys,
+        "drive",
+        "--route",
+        "tiny-00",
+        "--agent",
+        "learned",
+        "--model",
+        str(bad),
+        check=False,
     )
     assert p.returncode == 2 and "Traceback" not in p.stderr
     assert p.stderr.count("\n") == 1 and "window must be an integer" in p.stderr
-    p = run_cli(
-        "eval", "--suite", "tiny-00", "--agent", "learned", "--model", str(bad), check=False
+    p = cli(
+        capsys, "eval", "--suite", "tiny-00", "--agent", "learned", "--model", str(bad), check=False
     )
     assert p.returncode == 2 and "Traceback" not in p.stderr and "window" in p.stderr
 
 
-def test_db_model_whose_file_changed_since_registration_is_refused(ckpt, tmp_path):
+def test_db_model_whose_file_changed_since_registration_is_refused(ckpt, tmp_path, capsys):
     """--agent learned --db: the file and its manifest were both replaced (so the manifest's
     own sha matches), but the registry's record does not."""
     from storage.engine import write_transaction
@@ -117,11 +125,20 @@ def test_db_model_whose_file_changed_since_registration_is_refused(ckpt, tmp_pat
         )
 
     write_transaction(engine, reg)
-    ok = run_cli(
-        "drive", "--route", "tiny-00", "--agent", "learned", "--db", url, "--json", check=False
+    ok = cli(
+        capsys,
+        "drive",
+        "--route",
+        "tiny-00",
+        "--agent",
+        "learned",
+        "--db",
+        url,
+        "--json",
+        check=False,
     )
     assert ok.returncode == 0, ok.stderr
     torch.manual_seed(1)
     save_checkpoint(Mobc(MobcConfig()), path)  # another model, self-consistent on disk
-    p = run_cli("drive", "--route", "tiny-00", "--agent", "learned", "--db", url, check=False)
+    p = cli(capsys, "drive", "--route", "tiny-00", "--agent", "learned", "--db", url, check=False)
     assert p.returncode == 2 and "changed since it was registered" in p.stderr, p.stderr

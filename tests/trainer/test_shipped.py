@@ -3,7 +3,7 @@ a base agent from a fresh clone with `--model pi0` (no database, no training).""
 
 import json
 
-from tests.server.helpers import run_cli
+from tests.server.helpers import cli
 from trainer.agent import SHIPPED_DIR, resolve_model, shipped_models
 from trainer.checkpoint import load_checkpoint
 
@@ -19,8 +19,8 @@ def test_pi0_is_shipped_and_passes_its_checks():
     assert (SHIPPED_DIR / "pi0.safetensors").stat().st_size < 10 * 2**20  # a few MB
 
 
-def test_drive_with_the_shipped_pi0_beside_a_base_agent():
-    p = run_cli("drive", "--route", "tiny-00", "--agent", "weak", "--model", "pi0", "--json")
+def test_drive_with_the_shipped_pi0_beside_a_base_agent(capsys):
+    p = cli(capsys, "drive", "--route", "tiny-00", "--agent", "weak", "--model", "pi0", "--json")
     out = json.loads(p.stdout)
     assert out["model"]["arbitration"] == "eq4" and out["model"]["path"].endswith("pi0.safetensors")
     assert out["p_to_mean"] is not None and out["steps"] > 0
