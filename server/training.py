@@ -119,6 +119,9 @@ def run_training(
     round_id: int | None = None,
     mode: str = "finetune",
     bayes: dict | None = None,
+    options: dict | None = None,
+    fusion: dict | None = None,
+    calibrate: bool = True,
 ) -> dict:
     """One round on the database at ``url``; ``role`` is 'candidate' (D_EH) or 'pi0' (D_Init).
     ``on_epoch`` and ``stop`` go to :func:`trainer.train.train_round` (a stopped round is
@@ -143,7 +146,13 @@ def run_training(
     ``mode``: 'finetune' (the default: gradient descent on every weight, warm-started as
     ``init`` says), 'full' (from scratch, whatever ``init`` says) or 'bayes' (the SGVB
     posterior update of the active model's last layers, ``trainer.bayes``; needs an active
-    model; the checkpoint carries the posterior and the policy reports uncertainty)."""
+    model; the checkpoint carries the posterior and the policy reports uncertainty).
+
+    ``options`` are further :class:`trainer.train.TrainConfig` fields (``lr``, ``gamma_to``,
+    ``iv_weight``, ``freeze_trunk``, ``batch_size``). A candidate's P_to is then calibrated
+    on the held-out validation episodes (``calibrate``; ``trainer.calibration``) and the
+    calibration, with ``fusion`` (a ``sim.hil.fusion.FusionConfig`` as JSON), goes into its
+    manifest."""
     from trainer.train import MODES
 
     if mode not in MODES:
@@ -210,6 +219,7 @@ def run_training(
         workers=workers,
         mode=mode,
         bayes=dict(bayes or {}),
+        **(options or {}),
     )
     ep_ids = sorted({r.episode_id for r in refs})
     if model_cfg.route_targets:
@@ -279,6 +289,22 @@ def run_training(
             on_epoch=on_epoch,
             stop=stop,
         )
+        settings: dict = {}
+        if fusion:
+            from sim.hil.fusion import FusionConfig
+
+            settings["fusion"] = FusionConfig.from_json(fusion).to_json()
+        if calibrate and role != "pi0":
+            from trainer.calibration import calibrate as fit_calibration
+            from trainer.calibration import takeover_logits
+
+            held = takeover_logits(
+                res.model, FrameWindowDataset(url, val, w, image_hw=cfg.model.image_hw)
+            )
+            cal, p_to_report = fit_calibration(held)
+            settings["calibration"] = {"a": cal[0], "b": cal[1], "method": "platt"}
+            res.metrics["p_to"] = p_to_report
+            res.history[-1]["p_to"] = p_to_report
         path = Path(out_dir) / f"mobc-round{round_id}.safetensors"
         manifest = save_checkpoint(
             res.model,
@@ -288,6 +314,7 @@ def run_training(
             metrics={"history": res.history, **res.metrics},
             posterior_std=res.posterior_std,
             head_covariance=getattr(res.model, "head_covariance", None),
+            settings=settings,
         )
 
         def register(s):  # noqa: ANN001, ANN202
@@ -330,4 +357,5 @@ def run_training(
         "history": res.history,
         "role": role,
         "dataset": snapshot,
+        "p_to": res.metrics.get("p_to"),
     }

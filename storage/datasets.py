@@ -8,28 +8,35 @@
   relabelled spans (:class:`storage.models.Relabel`, "should have intervened here") add their
   uncorrected frames as type ``relabel``: P_to positives, labelled with the reviewer's action
   (a command alone trains P_to only: no action was demonstrated).
-* **D_Dep** (deployment negatives): frames of *supervised* drives of a base agent (with or
-  without MOBC) where no one intervened, except the :data:`PRE_TAKEOVER_FRAMES` just before a
-  takeover (the supervisor was already reacting there, so "no intervention" is not a clean
-  label either way; they train nothing).
-* **D_EH** = D_Init U D_IA U D_Dep (DAgger aggregation), balanced so that intervention :
-  non-intervention samples are about **1 : 4**: the short side is oversampled, and every
-  repeat of an intervention frame is augmented (horizontal flip and/or a small rotation), so
-  repeats are not copies.
+* **D_Dep** (deployment frames): frames of *supervised* drives of a base agent (with or without
+  MOBC). Those where no one intervened, at least :data:`NEGATIVE_MARGIN` frames before a
+  takeover, are P_to's negatives. The :data:`LEAD_UP_FRAMES` just before each takeover are
+  P_to's **positives** (the supervisor's look-ahead already saw the failure coming there; the
+  paper's 1:4 is intervention frames against frames where the agent drives without
+  intervention); the frames between the two windows train nothing.
+* **D_EH** = D_Init U D_IA U D_Dep (DAgger aggregation). The P_to side (positives: D_IA and the
+  lead-ups; negatives: D_Dep) is balanced to about **1 : 4** by oversampling the short side;
+  D_Init rides along for the action heads, capped at ``init_share`` of the deployment side so
+  a 190K-frame D_Init does not drown the few thousand deployment frames.
 
 **What trains what.**
 
 | frames | action heads (steer, throttle, brake regression; brake decision) | takeover head (P_to) |
 | --- | --- | --- |
-| D_Init (expert, unsupervised; noise-injected drives labelled with ``a_base``) | yes: the expert's action | negative (I_human = 0) |
-| D_IA (interventions) | yes: ``a_human`` | positive (I_human = 1) |
+| D_Init (expert, unsupervised; noise-injected drives labelled with ``a_base``) | yes: the expert's action | **no** (``to_mask`` = 0): the expert's distribution is not the base agent's |
+| D_IA (interventions) | yes: ``a_human`` (weight ``iv_weight``), except segments that end in a collision | positive (I_human = 1) |
 | D_IA type ``relabel`` (a reviewer's span, frames nobody corrected live) | yes with the reviewer's action; no with a command alone | positive |
-| D_Dep (supervised, no intervention) | **no** (``act_mask`` = 0): the base agent's own action is not a demonstration; only that the supervisor let it drive | negative |
-| the 1 s before a takeover | no | no (not in any set) |
+| lead-up: the :data:`LEAD_UP_FRAMES` before a takeover | no | positive |
+| D_Dep (supervised, no intervention, away from takeovers) | **no** (``act_mask`` = 0): the base agent's own action is not a demonstration | negative |
+| the margin between the lead-up and the negatives | no | no (not in any set) |
 
 So the action heads learn only from the expert and the humans, never from a base agent's
-mistakes, and P_to learns where the supervisor steps in *and* where, on the same kind of
-drive, it did not.
+mistakes, and P_to learns, on the base agent's own drives, where the supervisor steps in (or is
+about to) against where it lets the agent drive.
+
+**Augmentation**: every sample of either class is flipped with probability 1/2 and rotated with
+probability 1/2, and repeats of oversampled samples are drawn the same way: when only one class
+is mirrored, "mirrored scene => takeover" is a free cue for the takeover head.
 
 **Flip**: a horizontal flip mirrors the scene: the left and right views swap and each view is
 mirrored, and every lateral quantity changes sign: steer in every action, and the motion state's
@@ -78,8 +85,15 @@ BRAKE_ON = 0.05
 """A label brakes (``y_brk`` = 1) when its brake exceeds this (0.4 m/s^2; trainer/losses.py)."""
 TARGET_RATIO = 4.0
 """Non-intervention samples per intervention sample in D_EH."""
+LEAD_UP_FRAMES = 22
+"""Frames (1.5 s at 15 Hz) before each takeover that are P_to positives (module docstring)."""
+NEGATIVE_MARGIN = 45
+"""Frames (3 s) before a takeover that are never P_to negatives: the lead-up and a margin
+beyond it."""
 PRE_TAKEOVER_FRAMES = 15
-"""Frames (1 s at 15 Hz) before each intervention segment that D_Dep leaves out."""
+"""The second before a takeover (``bench/loop_gain.py`` reports P_to there)."""
+INIT_SHARE = 1.0
+"""D_Init samples per deployment-side sample in D_EH, at most."""
 
 
 @dataclass(frozen=True)
@@ -101,6 +115,10 @@ class SampleRef:
     """A reviewer's corrective action for this frame (a relabelled span, type ``relabel``)."""
     relabelled: bool = False
     """The frame is in a relabelled span: a P_to positive (I_human = 1)."""
+    lead_up: bool = False
+    """The frame is in the lead-up before a takeover: a P_to positive without an action."""
+    to_label: bool = True
+    """Whether the frame trains the takeover head (False for D_Init)."""
 
 
 def _frames_index(engine: Engine, where) -> list[tuple[int, int, int, str, bool]]:  # noqa: ANN001
@@ -185,21 +203,53 @@ def d_ia(engine: Engine) -> list[tuple[int, int, int, str, bool]]:
 
 
 def d_dep(
-    engine: Engine, margin: int = PRE_TAKEOVER_FRAMES
-) -> list[tuple[int, int, int, str, bool]]:
-    """Non-intervention frames of supervised drives, minus the ``margin`` frames before each
-    intervention segment (module docstring)."""
+    engine: Engine, margin: int = NEGATIVE_MARGIN, lead_up: int = LEAD_UP_FRAMES
+) -> tuple[list[tuple[int, int, int, str, bool]], list[tuple[int, int, int, str, bool]]]:
+    """(negatives, lead-ups) of supervised drives: non-intervention frames at least ``margin``
+    frames before any takeover, and the ``lead_up`` non-intervention frames just before each
+    takeover (module docstring)."""
+    if lead_up > margin:
+        raise ValueError("the lead-up window must lie inside the negative margin")
     rows = _frames_index(engine, Episode.supervisor.is_not(None))
     by_ep: dict[int, list[tuple[int, int, int, str, bool]]] = {}
     for r in rows:
         by_ep.setdefault(r[1], []).append(r)
-    out = []
+    neg, up = [], []
     for ep_rows in by_ep.values():
         iv_idx = {r[2] for r in ep_rows if r[3] != "none"}
         starts = [i for i in iv_idx if i - 1 not in iv_idx]
         near = {k for st in starts for k in range(st - margin, st)}
-        out += [r for r in ep_rows if r[3] == "none" and r[2] not in near]
-    return sorted(out)
+        ups = {k for st in starts for k in range(st - lead_up, st)}
+        neg += [r for r in ep_rows if r[3] == "none" and r[2] not in near]
+        up += [r for r in ep_rows if r[3] == "none" and r[2] in ups]
+    return sorted(neg), sorted(up)
+
+
+def crashed_segments(engine: Engine, after: int = 15) -> set[tuple[int, int]]:
+    """``(episode, frame index)`` of the intervention frames whose segment ends in a collision
+    (one during it, or within ``after`` frames of its end): a demonstration that crashed is not
+    one to imitate."""
+    with engine.connect() as c:
+        eps = c.execute(
+            select(Episode.id, Episode.infractions).where(Episode.supervisor.is_not(None))
+        ).all()
+        out: set[tuple[int, int]] = set()
+        for ep, infs in eps:
+            hits = [int(i["frame"]) for i in (infs or []) if str(i.get("type", "")).startswith(
+                "collision")]  # fmt: skip
+            if not hits:
+                continue
+            idx = sorted(c.execute(select(Frame.index).where(
+                Frame.episode_id == ep, Frame.intervention != "none")).scalars())  # fmt: skip
+            seg: list[int] = []
+            for k in [*idx, None]:
+                if seg and (k is None or k != seg[-1] + 1):
+                    if any(seg[0] <= h <= seg[-1] + after for h in hits):
+                        out.update((ep, i) for i in seg)
+                    seg = []
+                if k is not None:
+                    seg.append(k)
+    return out
 
 
 def scored_episodes(engine: Engine) -> list[tuple[int, str, str, float, float, float]]:
@@ -220,53 +270,62 @@ def refs_of(rows: list[tuple[int, int, int, str, bool]]) -> list[SampleRef]:
 
 def _plain(
     engine: Engine, episodes: set[int] | None, deployment: bool = True
-) -> tuple[list[SampleRef], list[SampleRef]]:
-    """Un-augmented (non-intervention frames of D_Init and D_Dep, frames of D_IA), each
-    frame once; D_Dep frames carry ``act_label=False``."""
+) -> tuple[list[SampleRef], list[SampleRef], list[SampleRef]]:
+    """Un-augmented (P_to negatives of D_Dep, P_to positives: D_IA and the lead-ups, D_Init's
+    action-only frames), each frame once (module docstring's table)."""
     init = d_init(engine)
     ia = d_ia(engine)
-    dep = d_dep(engine) if deployment else []
+    dep, ups = d_dep(engine) if deployment else ([], [])
     if episodes is not None:
         init = [r for r in init if r[1] in episodes]
         ia = [r for r in ia if r[1] in episodes]
         dep = [r for r in dep if r[1] in episodes]
+        ups = [r for r in ups if r[1] in episodes]
     seen = {r[0] for r in ia}
-    non = refs_of([r for r in init if r[0] not in seen and r[3] == "none"])
+    base = [replace(ref, to_label=False) for r, ref in zip(init, refs_of(init), strict=True)
+            if r[0] not in seen and r[3] == "none"]  # fmt: skip
+    seen |= {r.frame_id for r in base}
+    non = [replace(r, act_label=False) for r in refs_of(dep) if r.frame_id not in seen]
     seen |= {r.frame_id for r in non}
-    non += [replace(r, act_label=False) for r in refs_of(dep) if r.frame_id not in seen]
+    crashed = crashed_segments(engine) if ia else set()
     marked = relabel_labels(engine) if any(r[3] == RELABEL for r in ia) else {}
-    iv = [
-        replace(
-            ref, relabelled=True, relabel=marked.get(r[0]), act_label=marked.get(r[0]) is not None
-        )
-        if r[3] == RELABEL
-        else ref
-        for r, ref in zip(ia, refs_of(ia), strict=True)
+    iv = []
+    for r, ref in zip(ia, refs_of(ia), strict=True):
+        if r[3] == RELABEL:
+            iv.append(replace(ref, relabelled=True, relabel=marked.get(r[0]),
+                              act_label=marked.get(r[0]) is not None))  # fmt: skip
+        else:
+            iv.append(replace(ref, act_label=(r[1], r[2]) not in crashed))
+    iv += [
+        replace(r, lead_up=True, act_label=False) for r in refs_of(ups) if r.frame_id not in seen
     ]
-    return non, iv
+    return non, iv, base
 
 
-def _balance(non: list[SampleRef], iv: list[SampleRef], seed: int, ratio: float) -> list[SampleRef]:
-    """``non + iv`` oversampled to ``1 : ratio`` (intervention : non-intervention)."""
+def _augmented(ref: SampleRef, rng: np.random.Generator) -> SampleRef:
+    rot = float(rng.uniform(-3.0, 3.0)) if rng.random() < 0.5 else 0.0
+    return replace(ref, flip=bool(rng.random() < 0.5), rotate_deg=rot)
+
+
+def _balance(
+    non: list[SampleRef], iv: list[SampleRef], seed: int, ratio: float,
+    init: list[SampleRef] = (), init_share: float = INIT_SHARE,
+) -> list[SampleRef]:  # fmt: skip
+    """``non + iv`` oversampled to ``1 : ratio`` (P_to positives : negatives), plus up to
+    ``init_share`` x that many D_Init samples; every sample of either class augmented alike."""
     rng = np.random.default_rng(seed)
-    if not iv or not non:
-        return non + iv
-    want_iv = int(round(len(non) / ratio))
-    out = list(non)
-    if want_iv > len(iv):
-        out += iv
-        # Oversample interventions with augmentation: every repeat is flipped and/or rotated.
-        for k in range(want_iv - len(iv)):
-            base = iv[int(rng.integers(len(iv)))]
-            flip = bool(k % 2 == 0) or bool(rng.random() < 0.5)
-            rot = float(rng.uniform(-3.0, 3.0)) if (k % 2 == 1 or rng.random() < 0.5) else 0.0
-            out.append(replace(base, flip=flip, rotate_deg=rot))
-    else:
-        out += iv
-        # Too many interventions for the ratio: oversample the non-intervention side.
-        for _ in range(int(len(iv) * ratio) - len(non)):
-            out.append(non[int(rng.integers(len(non)))])
-    return out
+    out = list(non) + list(iv)
+    if iv and non:
+        want_iv = int(round(len(non) / ratio))
+        short, n_more = (iv, want_iv - len(iv)) if want_iv > len(iv) else (
+            non, int(len(iv) * ratio) - len(non))  # fmt: skip
+        out += [short[int(rng.integers(len(short)))] for _ in range(max(n_more, 0))]
+    init = list(init)
+    if init:
+        cap = len(init) if not out else min(len(init), int(round(init_share * len(out))))
+        pick = rng.choice(len(init), size=cap, replace=False) if cap < len(init) else range(cap)
+        out += [init[int(i)] for i in pick]
+    return [_augmented(r, rng) for r in out]
 
 
 def d_eh(
@@ -278,7 +337,8 @@ def d_eh(
 ) -> list[SampleRef]:
     """D_Init U D_IA U D_Dep, balanced to ``1 : ratio`` (intervention : non-intervention);
     ``deployment=False`` leaves D_Dep out (the ablation)."""
-    return _balance(*_plain(engine, episodes, deployment), seed, ratio)
+    non, iv, init = _plain(engine, episodes, deployment)
+    return _balance(non, iv, seed, ratio, init)
 
 
 def split_by_episode(
@@ -308,11 +368,12 @@ def d_eh_split(
     ``1 : ratio`` with augmented repeats; the validation side holds each frame of D_EH's
     episodes once, un-augmented, at its natural ratio (so validation numbers are not
     computed on copies)."""
-    non, iv = _plain(engine, episodes, deployment)
+    non, iv, init = _plain(engine, episodes, deployment)
     train_non, val_non = split_by_episode(non, val_fraction, seed)
     train_iv, val_iv = split_by_episode(iv, val_fraction, seed)
-    train = _balance(train_non, train_iv, seed, ratio)
-    return train, sorted(val_non + val_iv, key=lambda r: r.frame_id)
+    train_init, val_init = split_by_episode(init, val_fraction, seed)
+    train = _balance(train_non, train_iv, seed, ratio, train_init)
+    return train, sorted(val_non + val_iv + val_init, key=lambda r: r.frame_id)
 
 
 def mirror_views(
@@ -363,6 +424,7 @@ class FrameWindowDataset(Dataset):
     * ``action``: (3,) the label: ``a_human`` on intervention frames, else the executed action;
     * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > ``BRAKE_ON``; ``intervention``: () 0/1;
     * ``act_mask``: () 1.0 when the label trains the action heads (0 for D_Dep, P_to only);
+    * ``to_mask``: () 1.0 when the frame trains the takeover head (0 for D_Init);
     * ``targets``: (2 * N_TARGETS,) float32 route target points of the last frame [m] (zeros
       on frames recorded before targets were stored);
     * ``episode``: () int64, the episode id (validation reports DA per trajectory).
@@ -479,7 +541,7 @@ class FrameWindowDataset(Dataset):
         if ref.flip:
             motion = mirror_motion(motion)
         live = last["intervention"] != "none"
-        labelled = live or ref.relabelled
+        labelled = live or ref.relabelled or ref.lead_up
         if live:
             label = last["a_human"]
         elif ref.relabel is not None:
@@ -503,7 +565,8 @@ class FrameWindowDataset(Dataset):
             "a_base": torch.from_numpy(a_base),
             "brake": torch.tensor(1.0 if action[2] > BRAKE_ON else 0.0),
             "intervention": torch.tensor(1.0 if labelled else 0.0),
-            "act_mask": torch.tensor(1.0 if (live or ref.act_label) else 0.0),
+            "act_mask": torch.tensor(1.0 if ref.act_label else 0.0),
+            "to_mask": torch.tensor(1.0 if ref.to_label else 0.0),
             "targets": torch.from_numpy(targets),
             "episode": torch.tensor(ref.episode_id, dtype=torch.int64),
         }

@@ -128,8 +128,12 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
 
 def load_policy(ref: ModelRef) -> MobcPolicy:
     """The verified checkpoint as a driving policy (for eq. 4 beside a base agent)."""
-    net, _ = load_checkpoint(ref.path, expected_sha256=ref.sha256)
-    return MobcPolicy(net)
+    from sim.hil.fusion import FusionConfig
+    from trainer.calibration import calibration_of
+
+    net, manifest = load_checkpoint(ref.path, expected_sha256=ref.sha256)
+    fusion = FusionConfig.from_json(manifest["fusion"]) if manifest.get("fusion") else None
+    return MobcPolicy(net, calibration=calibration_of(manifest), fusion=fusion)
 
 
 def policy(path: str, sha256: str | None = None, version: int | None = None) -> MobcPolicy:

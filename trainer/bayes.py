@@ -58,6 +58,8 @@ from torch.func import functional_call
 from trainer.cvae import CvaeConfig, LatentExpert, fit_cvae
 
 HEAD_COVARIANCE = "head_act:covariance"
+LABEL_KEYS = ("action", "brake", "intervention", "act_mask", "to_mask")
+"""The labels :func:`cache_tokens` keeps beside the tokens (``storage.datasets`` items)."""
 """The posterior file's key for the action head's covariance, (3, d+1, d+1) (:func:`head_laplace`;
 not a parameter name, so it never collides with a spread)."""
 MIN_NOISE = 1e-2
@@ -227,7 +229,7 @@ def cache_tokens(model: nn.Module, dataset, max_samples: int | None, batch_size:
 
     n = len(dataset) if max_samples is None else min(len(dataset), max_samples)
     idx = torch.linspace(0, len(dataset) - 1, n).long().tolist() if n else []
-    keys = ("action", "brake", "intervention", "act_mask")
+    keys = LABEL_KEYS
     out: dict[str, list[torch.Tensor]] = {k: [] for k in ("tokens", "cond", *keys)}
     model.eval()
     for b in DataLoader(Subset(dataset, idx), batch_size=batch_size):
@@ -237,8 +239,8 @@ def cache_tokens(model: nn.Module, dataset, max_samples: int | None, batch_size:
         tok = model.body(v, model.encode_motion(motion), b.get("targets"))
         out["tokens"].append(tok.float())
         out["cond"].append(model.tail(tok).float())
-        for k in keys:
-            out[k].append(b[k].float())
+        for k in keys:  # a dataset without to_mask trains P_to on every frame
+            out[k].append(b[k].float() if k in b else torch.ones(B))
     if not out["tokens"]:
         raise ValueError("the Bayesian update needs samples")
     return {k: torch.cat(v) for k, v in out.items()}
@@ -282,7 +284,7 @@ def bayes_update(
         out = tail_heads(model, theta, cache["tokens"][idx])
         ll = vae.log_likelihood(cache["cond"][idx], _action(out), k=cfg.likelihood_samples)
         if cfg.supervised_weight:
-            batch = {k: cache[k][idx] for k in ("action", "brake", "intervention", "act_mask")}
+            batch = {k: cache[k][idx] for k in LABEL_KEYS}
             sup, _ = mobc_loss(out, batch)
             ll = ll - cfg.supervised_weight * sup
         return ll
@@ -299,9 +301,7 @@ def bayes_update(
     model.posterior_std = sigma  # type: ignore[assignment]
     with torch.no_grad():  # eq. 5's parts at the posterior mean, over the cached samples
         out = tail_heads(model, mu, cache["tokens"])
-        _, parts = mobc_loss(
-            out, {k: cache[k] for k in ("action", "brake", "intervention", "act_mask")}
-        )
+        _, parts = mobc_loss(out, {k: cache[k] for k in LABEL_KEYS})
         z = model.tail(cache["tokens"])  # type: ignore[operator]
     cov, noise = head_laplace(model, z[demo], cache["action"][demo], cfg.prior_scale)
     model.head_covariance = cov  # type: ignore[assignment]

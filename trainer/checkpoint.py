@@ -78,10 +78,12 @@ def save_checkpoint(
     metrics: dict | None = None,
     posterior_std: dict[str, torch.Tensor] | None = None,
     head_covariance: torch.Tensor | None = None,
+    settings: dict | None = None,
 ) -> dict:
     """Write ``path`` (.safetensors) and its manifest (.json), and the posterior spreads when
-    given (a Bayesian round; with the action head's covariance, ``trainer.bayes.head_laplace``,
-    in the same file); returns the manifest."""
+        given (a Bayesian round; with the action head's covariance, ``trainer.bayes.head_laplace``,
+        in the same file); ``settings`` (``calibration``, ``fusion``) go into the manifest as they are;
+    returns the manifest."""
     path = Path(path).with_suffix(".safetensors")
     state = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     bad = [k for k, v in state.items() if v.is_floating_point() and not torch.isfinite(v).all()]
@@ -98,6 +100,9 @@ def save_checkpoint(
         "parent": parent,
         "dataset": dataset or {},
         "metrics": metrics or {},
+        # How the model is served: P_to's calibration (trainer.calibration) and the fusion
+        # (sim.hil.fusion) it was chosen with; read by trainer.agent.load_policy.
+        **(settings or {}),
     }
     if posterior_std is not None:
         post = {k: v.detach().cpu().float().contiguous() for k, v in posterior_std.items()}

@@ -18,7 +18,13 @@
   ``FL(p_t) = -alpha_t (1 - p_t)^gamma log(p_t)``, averaged over the batch. alpha = 0.5 weighs
   both classes alike (Lin et al.'s 0.25 down-weights the positives): both probabilities are
   used against fixed thresholds (brake decision and DA at 0.5; P_to in eq. 4 arbitration), so
-  they must not be biased low; gamma = 2 does the focusing on hard frames.
+  they must not be biased low; gamma = 2 does the focusing on hard frames. ``gamma_to`` sets
+  the takeover head's gamma (an option: with gamma = 2 the loss-optimal output for a true rate
+  of 1 % is about 0.15, which the round's calibration, ``trainer.calibration``, then undoes).
+* **Options** (issue "learn"): ``to_mask`` (a batch key) limits ``L_to`` to the frames that
+  train P_to (D_Init's expert frames do not: ``storage.datasets``); ``iv_weight`` weighs the
+  demonstrated intervention frames in ``L_act`` and ``L_brk`` (the supervisor's corrections are
+  what the action head must stand in for).
 """
 
 from __future__ import annotations
@@ -56,7 +62,10 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
 
 
 def mobc_loss(
-    out: dict[str, torch.Tensor], batch: dict[str, torch.Tensor]
+    out: dict[str, torch.Tensor],
+    batch: dict[str, torch.Tensor],
+    gamma_to: float = GAMMA,
+    iv_weight: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """The total loss and its parts (``l_act``, ``l_brk``, ``l_to``), in fp32 (also under
     bf16 autocast)."""
@@ -65,9 +74,16 @@ def mobc_loss(
     pred = torch.stack([out["steer"], out["throttle"], out["brake"]], dim=1)
     mask = batch.get("act_mask")
     mask = None if mask is None else mask.float()
+    if iv_weight != 1.0:
+        w = 1.0 + (iv_weight - 1.0) * batch["intervention"].float()
+        mask = w if mask is None else mask * w
     l_act = _masked_mean(((pred - target[:, :3]) ** 2).mean(dim=1), mask)
     l_brk = _masked_mean(focal_terms(out["brake_logit"], batch["brake"]), mask)
-    l_to = focal_loss(out["to_logit"], batch["intervention"])
+    to_mask = batch.get("to_mask")
+    l_to = _masked_mean(
+        focal_terms(out["to_logit"], batch["intervention"], gamma=gamma_to),
+        None if to_mask is None else to_mask.float(),
+    )
     total = G_ACT * l_act + G_BRK * l_brk + G_TO * l_to
     return total, {
         "loss": total.detach(),

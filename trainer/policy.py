@@ -7,6 +7,13 @@ epistemic one of a Bayesian round's posterior (``trainer.bayes.head_uncertainty`
 head's posterior in closed form, cheap enough for the live loop; ``mc_samples`` > 0 draws the
 whole adapted posterior instead, ``trainer.bayes.mc_uncertainty``, about 1.7 ms per draw); None
 for a model without a posterior.
+
+**P_to calibration**: a round calibrates the takeover head on held-out deployment episodes
+(``trainer.calibration``: Platt scaling, ``p = sigmoid(a * logit + b)``), stores ``(a, b)`` in
+the manifest, and the policy applies it, so every consumer (the arbitration, the robot gate,
+the recorded P_to, the dashboard) sees the calibrated probability. **Fusion**: the manifest's
+``fusion`` setting (``sim.hil.fusion.FusionConfig``) is the arbitration the model was chosen
+with; the episode runner uses it unless told otherwise.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ from collections import deque
 import numpy as np
 import torch
 
+from sim.hil.fusion import FusionConfig
 from storage.datasets import BRAKE_ON
 from storage.images import model_views
 from trainer.model import N_VIEWS, Mobc
@@ -25,9 +33,20 @@ class MobcPolicy:
     """Torch's thread count is the caller's to set (process-wide): the CLI sets 1 thread for
     in-process drives, rollout workers get ``OMP_NUM_THREADS=1`` (``sim/jobs.py``)."""
 
-    def __init__(self, model: Mobc, mc_samples: int = 0, seed: int = 0) -> None:
+    def __init__(
+        self,
+        model: Mobc,
+        mc_samples: int = 0,
+        seed: int = 0,
+        calibration: tuple[float, float] = (1.0, 0.0),
+        fusion: FusionConfig | None = None,
+    ) -> None:
         self.model = model.eval()
         self.mc_samples = mc_samples
+        self.calibration = (float(calibration[0]), float(calibration[1]))
+        """Platt scaling ``(a, b)`` of the takeover logit (identity: (1, 0))."""
+        self.fusion = fusion
+        """The model's own arbitration setting (None: the runner's default, eq. 4)."""
         self._gen = torch.Generator().manual_seed(seed)  # reproducible drives
         self.reset()
 
@@ -84,7 +103,9 @@ class MobcPolicy:
         else:
             throttle, brake = float(out["throttle"][0]), 0.0
         a = Action.clipped(float(out["steer"][0]), throttle, brake)
-        return a, float(torch.sigmoid(out["to_logit"])[0]), unc
+        ca, cb = self.calibration
+        p_to = float(torch.sigmoid(ca * out["to_logit"][0].float() + cb))
+        return a, p_to, unc
 
     def act(self, observation):  # noqa: ANN001, ANN201
         if observation.cameras is None:

@@ -40,6 +40,7 @@ from dataclasses import asdict, dataclass, field, replace
 import torch
 from torch.utils.data import DataLoader, Subset
 
+from trainer.losses import mobc_loss
 from trainer.model import Mobc, MobcConfig
 
 MODES = ("full", "finetune", "bayes")
@@ -70,8 +71,22 @@ class TrainConfig:
     ``init``: ``trainer.bayes``)."""
     bayes: dict = field(default_factory=dict)
     """``trainer.bayes.BayesConfig`` overrides for mode 'bayes'."""
+    gamma_to: float = 2.0
+    """Focal gamma of the takeover loss (``trainer.losses``; 0 = cross-entropy)."""
+    iv_weight: float = 1.0
+    """Weight of demonstrated intervention frames in the action losses."""
+    freeze_trunk: bool = False
+    """Mode 'finetune': train only the last Transformer layer, the final norm and the heads
+    (``trainer.bayes.adapted_names``) on cached trunk tokens: a round then costs one
+    forward pass of the backbone per sample, and cannot forget what the trunk knows."""
 
     def __post_init__(self) -> None:
+        import math as _m
+
+        for k in ("gamma_to", "iv_weight"):
+            v = getattr(self, k)
+            if not isinstance(v, int | float) or not _m.isfinite(v) or v < 0 or v > 100:
+                raise ValueError(f"{k} must be a finite number in [0, 100], got {v!r}")
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r}; use {', '.join(MODES)}")
         if self.scale not in SCALES:
@@ -131,7 +146,11 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
         e_s = (out["steer"] - a[:, 0]).abs()
         e_t = (out["throttle"] - a[:, 1]).abs()
         brake_ok = (out["brake_logit"] > 0) == (b["brake"] > 0.5)  # y_brk is 0/1
-        iv = b["intervention"] > 0.5
+        # DA counts the demonstrated interventions (a lead-up frame is a P_to positive with no
+        # action to match); the P_to figures cover the frames that train P_to.
+        m = b["act_mask"] > 0.5 if "act_mask" in b else torch.ones_like(b["intervention"] > 0)
+        pos = b["intervention"] > 0.5
+        iv = pos & m
         ok = iv & (torch.sigmoid(out["to_logit"]) > 0.5) & (e_s <= 0.1) & (e_t <= 0.15) & brake_ok
         eps = b["episode"].tolist() if "episode" in b else [0] * len(a)
         for ep, i, o in zip(eps, iv.tolist(), ok.tolist(), strict=True):
@@ -139,11 +158,11 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
             c[0] += int(i)
             c[1] += int(o)
         p_to = torch.sigmoid(out["to_logit"]).float()
-        for k, sel in ((0, iv), (1, ~iv)):
+        tm = b["to_mask"] > 0.5 if "to_mask" in b else torch.ones_like(pos)
+        for k, sel in ((0, pos & tm), (1, ~pos & tm)):
             p_sum[k] += float(p_to[sel].sum())
             p_n[k] += int(sel.sum())
         # Action error over the frames whose action is a label (not D_Dep's P_to-only ones).
-        m = b["act_mask"] > 0.5 if "act_mask" in b else torch.ones_like(iv)
         err_sum += float(((e_s + e_t)[m]).sum() / 2)
         n += int(m.sum())
     with_iv = [c for c in per_ep.values() if c[0]]
@@ -172,6 +191,10 @@ def train_round(
     :class:`storage.datasets.FrameWindowDataset` items)."""
     if config.mode == "bayes":
         return bayes_round(config, dataset, init, on_epoch, stop)
+    if config.freeze_trunk:
+        from trainer.heads import heads_round
+
+        return heads_round(config, dataset, init, on_epoch, stop)
     train_ds, val_ds = dataset
     torch.manual_seed(config.seed)
     g = torch.Generator().manual_seed(config.seed)
@@ -231,7 +254,9 @@ def train_round(
             for pg in opt.param_groups:
                 pg["lr"] = lr_at(step, total, warm_steps, config.lr)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                loss, info = model(b)
+                out = model.predict(b["images"], b["motion"], b.get("targets"))
+            loss, parts = mobc_loss(out, b, config.gamma_to, config.iv_weight)
+            info = {k: float(v) for k, v in parts.items()}
             opt.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -11,7 +11,16 @@ the basis of the simulated supervisors.
   path corridor as leader, and virtual stopped leaders at red (or stoppable yellow) stop lines
   and at busy roundabout entries.
 * Lane changes: while a planned lane change is ahead and the target lane has a vehicle alongside
-  or closing from behind, it holds its current lane (and slows a little to open a gap).
+  or closing from behind, it holds its current lane (and slows a little to open a gap); a change
+  already under way is aborted (back to the origin lane) while a vehicle overlaps the ego in the
+  target lane, instead of committing into the occupied gap.
+* **Safety layer** (:func:`safety_brake`, also applied to a simulated supervisor's manual
+  control): the leader is the nearer of the plan-corridor leader and the vehicle on the
+  *current* trajectory (the present heading and yaw rate, which is where the car goes while it
+  is still off the plan); below :data:`TTC_FULL_BRAKE` of time to contact, or when stopping
+  needs more than :data:`HARD_DECEL`, it brakes fully; when stopping needs more than
+  :data:`SOFT_DECEL` it cuts the throttle and brakes at least that hard (with a 30 % margin).
+  IDM alone brakes late after a cut-in or after a takeover handed it a car closing fast.
 """
 
 from __future__ import annotations
@@ -28,6 +37,61 @@ from sim.world.core import Observation, World, wrap
 from sim.world.traffic import ring_busy
 
 HALF_WB = 2.5  # highway-env's LENGTH / 2 [m]
+TTC_FULL_BRAKE = 1.5
+"""Time to contact [s] below which the safety layer brakes fully."""
+HARD_DECEL = 5.0
+"""Deceleration needed to stop behind the leader [m/s^2] above which it brakes fully."""
+SOFT_DECEL = 1.5
+"""... above which it cuts the throttle and brakes at least that hard [m/s^2]."""
+STOP_MARGIN = 1.5
+"""Bumper gap [m] the safety layer plans to stop at."""
+
+
+def trajectory_leader(w: World) -> tuple[float | None, float]:
+    """Bumper gap [m] and closing speed [m/s] of the nearest vehicle on the ego's *current*
+    trajectory (its heading bent by the present yaw rate), within 60 m."""
+    ego = w.ego
+    v = float(ego.speed)
+    obstacles, velocities = w.obstacle_states(60.0)
+    if len(obstacles) == 0:
+        return None, 0.0
+    h = float(ego.heading)
+    c, s_ = math.cos(h), math.sin(h)
+    rel = obstacles - np.asarray(ego.position, dtype=np.float64)
+    dx = rel[:, 0] * c + rel[:, 1] * s_
+    dy = -rel[:, 0] * s_ + rel[:, 1] * c
+    k = float(w.motion.yaw_rate) / max(v, 3.0) if w.motion is not None else 0.0
+    lat = dy - 0.5 * k * dx * dx  # offset from the arc of constant curvature
+    on = (dx > 0.0) & (np.abs(lat) < 2.2)
+    if not on.any():
+        return None, 0.0
+    j = int(np.argmin(np.where(on, dx, np.inf)))
+    v_along = float(velocities[j, 0] * c + velocities[j, 1] * s_)
+    return max(float(dx[j]) - 5.0, 0.0), v - v_along
+
+
+def stopping_need(gap: float | None, closing: float) -> tuple[float, float]:
+    """(deceleration needed to stop ``STOP_MARGIN`` behind a leader [m/s^2], time to contact
+    [s]) for a bumper ``gap`` and ``closing`` speed; (0, inf) when nothing closes in."""
+    if gap is None or closing <= 0.0:
+        return 0.0, math.inf
+    return closing * closing / (2.0 * max(gap - STOP_MARGIN, 0.3)), gap / closing
+
+
+def safety_brake(w: World, action: Action, plan_leader: tuple[float | None, float]) -> Action:
+    """``action`` with the safety layer applied (module docstring). ``plan_leader`` is the
+    plan-corridor leader's (gap, speed along the path), :meth:`ExpertAgent._leader`."""
+    v = float(w.ego.speed)
+    g1, vl = plan_leader
+    need, ttc = stopping_need(g1, v - vl)
+    g2, closing = trajectory_leader(w)
+    need2, ttc2 = stopping_need(g2, closing)
+    need, ttc = max(need, need2), min(ttc, ttc2)
+    if ttc < TTC_FULL_BRAKE or need > HARD_DECEL:
+        return Action.clipped(action.steer, 0.0, 1.0)
+    if need > SOFT_DECEL:
+        return Action.clipped(action.steer, 0.0, max(action.brake, 1.3 * need / BRAKE_DECEL))
+    return action
 
 
 def pursuit_steer(ex: float, ey: float, heading: float, tx: float, ty: float) -> float:
@@ -122,7 +186,7 @@ class ExpertAgent:
                 if gap is None or d_end < gap:
                     gap, v_lead = max(d_end, 0.05), 0.0
         acc = idm(v, v0, gap, v_lead)
-        return accel_to_action(steer, acc)
+        return safety_brake(w, accel_to_action(steer, acc), self._leader(w, s, v))
 
     def _leader(self, w: World, s: float, v: float) -> tuple[float | None, float]:
         """Bumper gap [m] and speed along the path [m/s] of the nearest vehicle in the corridor
@@ -169,8 +233,7 @@ class ExpertAgent:
                 return None
             origin, target = graph[a], graph[b]
             lon_o, lat_o = origin.local_coordinates(ego.position)
-            if abs(lat_o) > 3.0:  # nearly in the target lane: commit
-                return None
+            committed = abs(lat_o) > 3.0  # nearly in the target lane: commit, unless blocked
             lon_e = target.local_coordinates(ego.position)[0]
             for o in w.road.vehicles:
                 if o is ego:
@@ -180,7 +243,10 @@ class ExpertAgent:
                     continue
                 rel = lon - lon_e
                 closing = max(float(o.speed) - v, 0.0)
-                if -(8.0 + 2.5 * closing) < rel < 8.0:
+                if committed:
+                    if abs(rel) < 5.5:  # it overlaps the ego: abort rather than merge into it
+                        return origin
+                elif -(8.0 + 2.5 * closing) < rel < 8.0:
                     return origin
             return None
         return None

@@ -5,9 +5,10 @@ Pure computation: no I/O and no sleeping, so the same runner serves evaluation, 
 and (paced by the server) live supervision.
 
 Per frame: the base agent proposes ``a_base``; a learned policy (if any) proposes its action and
-P_to, and the arbitration of the paper (eq. 4) blends them:
-``a = P_to * a_policy + (1 - P_to) * a_base``; a supervisor's action, when it intervenes,
-overrides both (``a_exec = a_human``).
+P_to, and the arbitration (:mod:`sim.hil.fusion`) combines them: by default the paper's eq. 4,
+``a = P_to * a_policy + (1 - P_to) * a_base``, or the gate; a policy that carries its own
+``fusion`` setting (a model's manifest) is arbitrated by it unless one is passed. A supervisor's
+action, when it intervenes, overrides both (``a_exec = a_human``).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from dataclasses import asdict, dataclass
 from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
+from sim.hil.fusion import Arbiter, FusionConfig
 from sim.hil.gate import RobotGate
 from sim.hil.noise import SteerNoise
 from sim.hil.trigger import TriggerValue, from_plan
@@ -75,6 +77,9 @@ class FrameRecord:
     request: str | None = None
     """Why the learned policy asked for a takeover at this frame ('p_to' | 'uncertainty',
     :mod:`sim.hil.gate`), or None (no request, or no robot gate)."""
+    authority: float | None = None
+    """MOBC's weight in the arbitration this frame, 0..1 (:mod:`sim.hil.fusion`; None without
+    a learned policy). With ``blend`` it is P_to."""
 
 
 @dataclass(frozen=True)
@@ -116,6 +121,11 @@ class EpisodeResult:
     attended_frames: int | None = None
     """Frames the simulated supervisor looked at the scene (all of them when it watches;
     ``sim.hil.supervisors`` attention), None without one."""
+    mobc_share: float | None = None
+    """Share of frames on which MOBC held control (authority > 0.5, :mod:`sim.hil.fusion`),
+    None without a learned policy."""
+    fusion: str | None = None
+    """The arbitration used (``FusionConfig.describe``), None without a learned policy."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -167,12 +177,17 @@ class EpisodeSession:
         observer: Callable[[World], None] | None = None,
         noise: SteerNoise | None = None,
         gate: RobotGate | None = None,
+        fusion: FusionConfig | None = None,
     ) -> None:
         self.route = get_route(route) if isinstance(route, str) else route
         self.agent = make_agent(agent, seed=seed) if isinstance(agent, str) else agent
         self.supervisor, self.policy, self.noise, self.gate = supervisor, policy, noise, gate
         self.seed, self.cameras, self.max_steps, self.observer = seed, cameras, max_steps, observer
         self.world = World(self.route, seed=seed, config=config)
+        if fusion is None:
+            fusion = getattr(policy, "fusion", None)  # the model's own setting, if it has one
+        self.arbiter = Arbiter(fusion, self.world.dt)
+        self._held = 0
         self.agent.reset(self.route)
         if supervisor is not None:
             supervisor.reset(self.route)
@@ -211,11 +226,13 @@ class EpisodeSession:
         obs = full if ag.privileged else _unprivileged(full)
         a_base = ag.act(obs)
         trig = from_plan(full.plan, full.motion.speed)
-        p_to = unc = a_pol = request = None
+        p_to = unc = a_pol = request = authority = None
         a_run = a_base
         if policy is not None:
             a_pol, p_to, unc = policy.act(_unprivileged(full))
-            a_run = blend(a_pol, a_base, p_to)
+            a_run = self.arbiter(a_pol, a_base, p_to)
+            authority = self.arbiter.authority
+            self._held += authority > 0.5
             self._p_tos.append(p_to)
             if unc is not None:
                 self._uncs.append(unc)
@@ -254,6 +271,7 @@ class EpisodeSession:
             infractions=len(world.score.infractions),
             done=world.done,
             request=request,
+            authority=authority,
         )
 
     def result(self) -> EpisodeResult:
@@ -283,6 +301,8 @@ class EpisodeSession:
             requests=self._requests,
             request_frames=self._request_frames,
             attended_frames=getattr(self.supervisor, "attended_frames", None),
+            mobc_share=round(self._held / len(p_tos), 4) if p_tos else None,
+            fusion=self.arbiter.config.describe() if self.policy is not None else None,
         )
 
 
@@ -298,6 +318,7 @@ def run_episode(
     observer: Callable[[World], None] | None = None,
     noise: SteerNoise | None = None,
     gate: RobotGate | None = None,
+    fusion: FusionConfig | None = None,
 ) -> Generator[FrameRecord, None, EpisodeResult]:
     """Yield a :class:`FrameRecord` per frame; the generator's return value is the result
     (an :class:`EpisodeSession` driven to the end).
@@ -306,7 +327,18 @@ def run_episode(
     :mod:`sim.hil.noise`); ``a_base`` stays the agent's own action. ``gate`` lets the learned
     policy request takeovers (:mod:`sim.hil.gate`)."""
     session = EpisodeSession(
-        route, agent, supervisor, policy, seed, config, cameras, max_steps, observer, noise, gate
+        route,
+        agent,
+        supervisor,
+        policy,
+        seed,
+        config,
+        cameras,
+        max_steps,
+        observer,
+        noise,
+        gate,
+        fusion,
     )
     while (rec := session.step()) is not None:
         yield rec
@@ -357,6 +389,7 @@ def run_route(
     stop: threading.Event | None = None,
     policy: LearnedPolicy | None = None,
     gate: RobotGate | None = None,
+    fusion: FusionConfig | None = None,
 ) -> EpisodeResult:
     """Drive ``route`` with ``agent`` (optionally supervised, optionally with a learned policy
     through eq. 4) until it ends (or ``stop`` is set: :class:`EpisodeStopped`)."""
@@ -371,5 +404,6 @@ def run_route(
         cameras=cameras,
         observer=observer,
         gate=gate,
+        fusion=fusion,
     )
     return drive(gen, on_frame, stop)

@@ -10,6 +10,7 @@ from collections.abc import Callable, Iterable
 
 import numpy as np
 
+from sim.hil.fusion import FusionConfig
 from sim.hil.gate import RobotGate
 from sim.jobs import effective_workers, run_pool
 from sim.road.routes import GROUPS, parse_route_id, route_id, suite_ids
@@ -37,7 +38,7 @@ def resolve_suite(suite: str, seed: int = 0) -> list[str]:
 
 
 def _run_one(args: tuple) -> dict:
-    rid, agent, seed, supervisor, budget, agent_kwargs, policy, gate, attention = args
+    rid, agent, seed, supervisor, budget, agent_kwargs, policy, gate, attention, fusion = args
     from sim.agents.base import make_agent, make_policy
     from sim.hil.episode import EpisodeStopped, run_route
     from sim.hil.supervisors import make_supervisor
@@ -48,7 +49,14 @@ def _run_one(args: tuple) -> dict:
     pol = make_policy(policy[0], **policy[1]) if policy else None
     try:
         return run_route(
-            rid, ag, seed=seed, supervisor=sup, stop=stop_requested(), policy=pol, gate=gate
+            rid,
+            ag,
+            seed=seed,
+            supervisor=sup,
+            stop=stop_requested(),
+            policy=pol,
+            gate=gate,
+            fusion=fusion,
         ).to_json()
     except EpisodeStopped:
         return None  # stopped: an unfinished drive is not a score
@@ -66,12 +74,14 @@ def evaluate(
     policy: tuple[str, dict] | None = None,
     gate: RobotGate | None = None,
     attention: str = "watch",
+    fusion: FusionConfig | None = None,
 ) -> dict:
     """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``.
     ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent
     through eq. 4 (the groups then also report the mean P_to and the share of frames with
     P_to > 0.5). ``gate`` lets the policy request takeovers (``sim.hil.gate``) and
-    ``attention`` says what the supervisor acts on (``sim.hil.supervisors.ATTENTION``)."""
+    ``attention`` says what the supervisor acts on (``sim.hil.supervisors.ATTENTION``);
+    ``fusion`` overrides the arbitration (``sim.hil.fusion``; default: the model's own)."""
     from sim.hil.supervisors import ATTENTION
 
     if attention not in ATTENTION:
@@ -80,7 +90,8 @@ def evaluate(
     for rid in ids:
         parse_route_id(rid)
     jobs = [
-        (rid, agent, seed, supervisor, budget, agent_kwargs, policy, gate, attention) for rid in ids
+        (rid, agent, seed, supervisor, budget, agent_kwargs, policy, gate, attention, fusion)
+        for rid in ids
     ]
     # Each worker is its own process (own GIL), with torch/numpy pinned to 1 thread there;
     # a signal stops them all (sim/jobs.py).
@@ -98,11 +109,21 @@ def evaluate(
         "supervisor": supervisor,
         "attention": attention if supervisor else None,
         "gate": gate.to_json() if gate is not None else None,
+        "fusion": fusion.to_json() if fusion is not None else None,
         "budget": budget,
         "seed": seed,
         "groups": aggregate(rows),
         "routes": rows,
     }
+
+
+def _by_kind(rows: list[dict]) -> dict[str, int]:
+    """Infractions of ``rows`` counted by kind (``collision_vehicle``, ``red_light``, ...)."""
+    out: dict[str, int] = {}
+    for r in rows:
+        for inf in r.get("infractions", ()):
+            out[inf["type"]] = out.get(inf["type"], 0) + 1
+    return dict(sorted(out.items()))
 
 
 def aggregate(rows: list[dict]) -> dict:
@@ -119,10 +140,13 @@ def aggregate(rows: list[dict]) -> dict:
             "n": len(sel),
             "intervention_frames": sum(r["interventions"]["frames"] for r in sel),
             "requests": sum(r.get("requests", 0) for r in sel),
+            "infractions": _by_kind(sel),
         }
         if all(r.get("p_to_mean") is not None for r in sel):
             groups[g]["p_to_mean"] = round(float(np.mean([r["p_to_mean"] for r in sel])), 4)
             groups[g]["p_to_high"] = round(float(np.mean([r["p_to_high"] for r in sel])), 4)
+            if all(r.get("mobc_share") is not None for r in sel):
+                groups[g]["mobc_share"] = round(float(np.mean([r["mobc_share"] for r in sel])), 4)
         if sel and all(r.get("uncertainty_mean") is not None for r in sel):
             groups[g]["uncertainty_mean"] = round(
                 float(np.mean([r["uncertainty_mean"] for r in sel])), 5

@@ -37,12 +37,18 @@ from typing import Protocol
 import numpy as np
 
 from sim.agents.controller import BRANCH_COMMANDS, CommandController
-from sim.agents.expert import ExpertAgent
+from sim.agents.expert import (
+    HARD_DECEL,
+    ExpertAgent,
+    safety_brake,
+    stopping_need,
+    trajectory_leader,
+)
 from sim.hil.episode import INTERVENTIONS
 from sim.hil.trigger import TriggerValue
 from sim.road.plan import CLEARANCE_CAP
 from sim.road.routes import BuiltRoute
-from sim.world.control import Action
+from sim.world.control import BRAKE_DECEL, THROTTLE_ACCEL, Action
 from sim.world.core import Observation
 
 BUDGETS = (0, 1500, 3000, 4500, None)
@@ -60,6 +66,14 @@ class FramePool(Protocol):
 
 COLLISION_CLEARANCE = 1.0
 """A collision is foreseen when the current trajectory's clearance falls below this [m]."""
+TTC_TAKEOVER = 3.0
+"""... or when the time to contact with the leader falls below this [s] while the policy does
+not brake as hard as stopping needs (a margin for the reaction time and the brake)."""
+TAKEOVER_DECEL = 3.0
+"""... and stopping needs more than this [m/s^2]: a leader merely closing in is no concern."""
+GRACE_S = 0.4
+"""A concern that lapses for less than this [s] keeps its reaction timer running: flickering
+concerns (a term of T dipping under the threshold for a frame) do not restart the clock."""
 
 
 @dataclass(frozen=True)
@@ -162,6 +176,7 @@ class SimulatedSupervisor:
         self._mode: str | None = None
         self._prompt: str | None = None
         self._concern_since: float | None = None
+        self._last_concern = -1.0
         self._attend_until = -1.0
         self.attended_frames = 0
         """Frames it looked at the scene (all of them when it watches)."""
@@ -186,6 +201,8 @@ class SimulatedSupervisor:
         # while the plan's trajectory would not, on the planned lane or off it.
         if q.d < COLLISION_CLEARANCE and q.d_min - q.d > 0.5:
             return "collision"
+        if w is not None and self._closing_unsafely(w, obs, a_base, TAKEOVER_DECEL, TTC_TAKEOVER):
+            return "collision"
         if (
             w is not None
             and w.ego.speed < 0.2
@@ -194,6 +211,27 @@ class SimulatedSupervisor:
         ):
             return "stalled"
         return None
+
+    def _closing_unsafely(
+        self,
+        w,
+        obs: Observation,
+        a_base: Action,
+        min_need: float,
+        ttc_max: float,  # noqa: ANN001
+    ) -> bool:
+        """The policy's action does not brake as hard as stopping behind the nearer of the
+        plan's leader and the current trajectory's needs, with contact within ``ttc_max`` s
+        (or stopping needing more than :data:`sim.agents.expert.HARD_DECEL`)."""
+        v = float(w.ego.speed)
+        g1, vl = self.expert._leader(w, obs.plan.s, v)
+        need, ttc = stopping_need(g1, v - vl)
+        need2, ttc2 = stopping_need(*trajectory_leader(w))
+        need, ttc = max(need, need2), min(ttc, ttc2)
+        if need <= min_need or (ttc > ttc_max and need <= HARD_DECEL):
+            return False
+        accel = THROTTLE_ACCEL * a_base.throttle - BRAKE_DECEL * a_base.brake
+        return -accel < need
 
     def _pending_manoeuvre(self, obs: Observation) -> str | None:
         """The current instruction's command, if it is a manoeuvre still at least 20 m ahead."""
@@ -234,8 +272,10 @@ class SimulatedSupervisor:
             if not looking:
                 concern = None  # not called: it does not see what is coming
             if concern is None:
-                self._concern_since = None
+                if self._concern_since is not None and t - self._last_concern > GRACE_S:
+                    self._concern_since = None
                 return None
+            self._last_concern = t
             if self._concern_since is None:
                 self._concern_since = t
                 self.events.append(SupervisorEvent(t, "concern", concern))
@@ -271,13 +311,19 @@ class SimulatedSupervisor:
                 expert_a.brake
                 + (self.rng.normal(0.0, p.pedal_noise) if expert_a.brake > 0 else 0.0),
             )
+            # The safety layer after the noise: a noisy foot still brakes when it must.
+            w = obs.privileged
+            a = safety_brake(w, a, self.expert._leader(w, obs.plan.s, float(w.ego.speed)))
             done = False
             iv = Intervention("manual", a, None)
         # Resolved: nothing foreseen, T low, and either nothing near the planned trajectory or
-        # the policy brakes for it (while the supervisor brakes, T is low *because* it brakes:
-        # handing back to a policy that accelerates into the car ahead is no resolution).
+        # the policy's own action keeps a safe gap to the leader (while the supervisor brakes,
+        # T is low *because* it brakes: handing back to a policy that accelerates into the car
+        # ahead, or brakes too gently for it, is no resolution).
         q = obs.plan
-        road_clear = q.d_min >= CLEARANCE_CAP - 1e-6 or a_base.brake > 0.05
+        road_clear = q.d_min >= CLEARANCE_CAP - 1e-6 or not self._closing_unsafely(
+            obs.privileged, obs, a_base, 0.5, 6.0
+        )
         resolved = concern is None and 0.5 * p.threshold > trig.T and road_clear
         if done or resolved:
             if self._resolved_since is None:

@@ -30,8 +30,8 @@ def test_relabelled_span_enters_d_ia_with_the_reviewers_label(tmp_path):
     got = {r[2]: r[3] for r in after}
     assert all(got[i] == RELABEL for i in span)
     assert len(after) == len(before) + len(span)
-    non, iv = _plain(e, None)
-    assert {r[2] for r in d_dep(e)} & set(span)  # supervised frames nobody corrected live...
+    non, iv, _ = _plain(e, None)
+    assert {r[2] for r in d_dep(e)[0]} & set(span)  # supervised frames nobody corrected live...
     assert not {r.index for r in non} & set(span)  # ...but none stays a P_to negative
     refs = [r for r in iv if r.relabelled]
     assert sorted(r.index for r in refs) == span
@@ -41,7 +41,7 @@ def test_relabelled_span_enters_d_ia_with_the_reviewers_label(tmp_path):
     assert torch.allclose(item["action"], torch.tensor([0.3, 0.0, 0.8]))
     # A command alone: P_to positive, no action label.
     relabel(e, ep, span[0], span[0] + 1, "bo", command="slow down")
-    _, iv = _plain(e, None)
+    _, iv, _ = _plain(e, None)
     r0 = next(r for r in iv if r.index == span[0])
     item = FrameWindowDataset(e.url.render_as_string(hide_password=False), [r0], window=1)[0]
     assert float(item["intervention"]) == 1.0 and float(item["act_mask"]) == 0.0

@@ -37,22 +37,30 @@ def db(request, tmp_path_factory):
 
 
 def test_d_init_d_ia_and_balance(db):
+    """P_to's side of D_EH (positives: interventions and lead-ups; negatives: supervised frames
+    away from takeovers) is balanced 1 : 4; D_Init trains the action only; both classes are
+    flipped alike (a flip only on positives would be a free cue for P_to)."""
     url, e = db
     init, ia = d_init(e), d_ia(e)
     assert init and ia
     assert all(r[3] != "none" for r in ia)
     refs = d_eh(e, seed=0)
-    n_iv = sum(1 for r in refs if r.frame_id in {x[0] for x in ia})
-    n_non = len(refs) - n_iv
-    assert n_non / n_iv == pytest.approx(4.0, rel=0.05)
-    # Repeats of intervention frames are augmented, never plain copies.
-    seen = set()
-    for r in refs:
-        if r.frame_id in {x[0] for x in ia}:
-            key = (r.frame_id, r.flip, r.rotate_deg)
-            if (r.frame_id, False, 0.0) in seen and not (r.flip or r.rotate_deg):
-                pytest.fail("un-augmented duplicate of an intervention frame")
-            seen.add(key)
+    init_ids = {x[0] for x in init}
+    pos = [r for r in refs if r.to_label and (r.frame_id in {x[0] for x in ia} or r.lead_up)]
+    neg = [r for r in refs if r.to_label and r not in pos]
+    assert pos and neg
+    assert len(neg) / len(pos) == pytest.approx(4.0, rel=0.05)
+    # D_Init frames train the action heads only; lead-ups train P_to only.
+    assert all(not r.to_label and r.act_label for r in refs if r.frame_id in init_ids)
+    assert sum(r.frame_id in init_ids for r in refs) > 0
+    ups = [r for r in refs if r.lead_up]
+    assert ups and all(r.to_label and not r.act_label for r in ups)
+    # Supervised negatives never demonstrate an action.
+    assert all(not r.act_label for r in neg)
+    # The same augmentation for both classes: flip and rotation rates match within noise.
+    for sel in (pos, neg):
+        assert np.mean([r.flip for r in sel]) == pytest.approx(0.5, abs=0.1)
+        assert np.mean([r.rotate_deg != 0 for r in sel]) == pytest.approx(0.5, abs=0.1)
 
 
 def test_split_is_by_episode(db):
@@ -147,6 +155,9 @@ def test_small_cache_never_loses_a_batch_frame(db):
             assert torch.equal(b["motion"], ref_ds[i]["motion"])
     # Consecutive frames of one episode: windows are distinct frames, oldest first.
     # Overlapping batches: the second needs frames the first cached plus new ones.
+    from storage.datasets import refs_of
+
+    refs = refs_of(d_init(e))  # every frame of each episode, in order
     run = [i for i, r in enumerate(refs) if r.episode_id == refs[0].episode_id][10:14]
     small = FrameWindowDataset(url, refs, window=4, cache_frames=6)
     small.__getitems__(run[:2])
@@ -197,38 +208,48 @@ def test_a_smoke_training_round_reads_this_database(db, tmp_path):
     assert st == "finished" and mv == "active"
 
 
-def test_deployment_negatives_train_p_to_only_and_skip_the_second_before_a_takeover(db):
-    """Supervised frames without intervention (D_Dep) are P_to negatives with the action
-    masked; the PRE_TAKEOVER_FRAMES before each takeover are in no set."""
+def test_deployment_labels_lead_up_positives_and_margin_negatives(db):
+    """Supervised frames without intervention (D_Dep) are P_to negatives with the action masked,
+    but only NEGATIVE_MARGIN frames or more before a takeover; the LEAD_UP_FRAMES just before
+    each takeover are P_to positives with no action; the frames between are in no set."""
     from sqlalchemy import select
 
-    from storage.datasets import PRE_TAKEOVER_FRAMES, d_dep, refs_of
+    from storage.datasets import LEAD_UP_FRAMES, NEGATIVE_MARGIN, d_dep, refs_of
     from storage.models import Frame
 
     url, e = db
     ia = d_ia(e)
     sup_ep = {x[1] for x in ia}
-    dep = d_dep(e)
+    dep, ups = d_dep(e)
     assert dep and {r[1] for r in dep} <= sup_ep and all(r[3] == "none" for r in dep)
     with e.connect() as c:
         idx = c.execute(
             select(Frame.index, Frame.intervention).where(Frame.episode_id.in_(sup_ep))
         ).all()
     iv_idx = {i for i, k in idx if k != "none"}
+    none_idx = {i for i, k in idx if k == "none"}
     starts = [i for i in iv_idx if i - 1 not in iv_idx]
-    near = {k for st in starts for k in range(st - PRE_TAKEOVER_FRAMES, st)}
-    assert starts and near
-    assert {r[2] for r in dep} == {i for i, k in idx if k == "none"} - near
+    near = {k for st in starts for k in range(st - NEGATIVE_MARGIN, st)}
+    lead = {k for st in starts for k in range(st - LEAD_UP_FRAMES, st)}
+    assert starts and lead
+    assert {r[2] for r in dep} == none_idx - near
+    assert {r[2] for r in ups} == none_idx & lead
     refs = d_eh(e)
-    dep_refs = [r for r in refs if not r.act_label]
+    dep_refs = [r for r in refs if not r.act_label and not r.lead_up and r.to_label]
     assert {r.frame_id for r in dep_refs} == {r[0] for r in dep}
     assert not {r.frame_id for r in dep_refs} & {x[0] for x in ia}
-    ds = FrameWindowDataset(url, dep_refs[:4] + refs_of(ia)[:1] + refs_of(d_init(e))[:1], 2)
+    up_refs = [r for r in refs if r.lead_up]
+    assert {r.frame_id for r in up_refs} == {r[0] for r in ups}
+    plain = [r for r in (dep_refs[:3] + up_refs[:1]) if True]
+    plain = [SampleRef(r.frame_id, r.episode_id, r.index, act_label=r.act_label,
+                       lead_up=r.lead_up) for r in plain]  # fmt: skip
+    ds = FrameWindowDataset(url, plain + refs_of(ia)[:1] + refs_of(d_init(e))[:1], 2)
     items = [ds[i] for i in range(6)]
-    assert all(it["act_mask"] == 0 and it["intervention"] == 0 for it in items[:4])
+    assert all(it["act_mask"] == 0 and it["intervention"] == 0 for it in items[:3])
+    assert items[3]["act_mask"] == 0 and items[3]["intervention"] == 1  # a lead-up frame
     assert items[4]["act_mask"] == 1 and items[4]["intervention"] == 1
     assert items[5]["act_mask"] == 1 and items[5]["intervention"] == 0
-    assert all(r.act_label for r in d_eh(e, deployment=False))
+    assert all(r.act_label for r in d_eh(e, deployment=False) if not r.lead_up)
 
 
 def test_route_targets_are_recorded_and_mirrored_by_the_flip(db):

@@ -1,0 +1,136 @@
+"""Arbitration between the base agent and MOBC's learned human policy: who drives each frame.
+
+* ``blend`` is the paper's eq. 4 exactly: ``a = P_to * a_policy + (1 - P_to) * a_base`` on every
+  channel, every frame. MOBC then has partial authority everywhere and full authority nowhere:
+  pedals average (a half brake against a base on the throttle is no braking at all) and steering
+  lands between "straight" and "turn".
+* ``gate`` (beyond the paper): MOBC takes the wheel when P_to rises above ``tau_on`` and keeps
+  it until P_to falls below ``tau_off`` (hysteresis), for at least ``dwell_s`` once it took it;
+  its authority ramps 0 -> 1 (and back) over ``ramp_s`` so control changes hands without a jolt.
+  Between the two the base agent drives alone.
+* ``brake_safe`` (either mode): the brake is the larger of the two proposals that have a say
+  this frame, and there is no throttle while either brakes: a blend never averages a brake away.
+* ``steer_only`` (either mode): MOBC's authority applies to the steering only; the base keeps
+  the pedals (a diagnostic of issue "learn").
+
+The authority (0..1, MOBC's weight this frame) is reported per frame, so an evaluation can say
+on what share of frames MOBC held control. A live human input overrides all of this
+(``sim.hil.episode``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+from sim.world.control import Action
+
+FUSIONS = ("blend", "gate")
+BRAKING = 0.05
+"""A proposal brakes when its brake exceeds this (the training label's threshold,
+``storage.datasets.BRAKE_ON``): then no throttle under ``brake_safe``."""
+SAYS = 0.05
+"""Authority above which MOBC's proposal counts as one 'that has a say' for ``brake_safe``."""
+
+
+@dataclass(frozen=True)
+class FusionConfig:
+    """How base and MOBC share control. Validated on construction."""
+
+    mode: str = "blend"
+    """'blend' (eq. 4) or 'gate' (module docstring)."""
+    tau_on: float = 0.5
+    """Gate: MOBC takes control when P_to rises above this."""
+    tau_off: float = 0.3
+    """Gate: and hands it back when P_to falls below this (<= ``tau_on``)."""
+    dwell_s: float = 1.0
+    """Gate: once MOBC has control it keeps it at least this long [s]."""
+    ramp_s: float = 0.2
+    """Gate: authority ramps between 0 and 1 over this [s] (0 = a hard switch)."""
+    brake_safe: bool = False
+    """The larger brake wins and no throttle while either brakes."""
+    steer_only: bool = False
+    """MOBC's authority on the steering only; the base keeps the pedals."""
+
+    def __post_init__(self) -> None:
+        if self.mode not in FUSIONS:
+            raise ValueError(f"fusion must be one of {', '.join(FUSIONS)}, got {self.mode!r}")
+        for k in ("tau_on", "tau_off", "dwell_s", "ramp_s"):
+            v = getattr(self, k)
+            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
+                raise ValueError(f"{k} must be a finite number, got {v!r}")
+        if not (0.0 <= self.tau_off <= self.tau_on <= 1.0):
+            raise ValueError("need 0 <= tau_off <= tau_on <= 1")
+        if self.dwell_s < 0 or self.ramp_s < 0 or self.dwell_s > 60 or self.ramp_s > 10:
+            raise ValueError("dwell_s must be in [0, 60] and ramp_s in [0, 10] seconds")
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict | None) -> FusionConfig:
+        """From :meth:`to_json` output (a manifest's ``fusion``); unknown keys are refused."""
+        if not d:
+            return cls()
+        unknown = set(d) - set(cls.__dataclass_fields__)
+        if unknown:
+            raise ValueError(f"unknown fusion settings: {', '.join(sorted(unknown))}")
+        return cls(**d)
+
+    def describe(self) -> str:
+        s = self.mode
+        if self.mode == "gate":
+            s += f" (on {self.tau_on:g}, off {self.tau_off:g}, dwell {self.dwell_s:g} s)"
+        if self.brake_safe:
+            s += " + brake-safe"
+        if self.steer_only:
+            s += " (steer only)"
+        return s
+
+
+class Arbiter:
+    """Stateful arbitration for one episode (the gate's hysteresis, dwell and ramp)."""
+
+    def __init__(self, config: FusionConfig | None = None, dt: float = 1 / 15) -> None:
+        self.config = config or FusionConfig()
+        self.dt = dt
+        self.reset()
+
+    def reset(self) -> None:
+        self._on = False
+        self._since = -math.inf
+        self._t = 0.0
+        self.authority = 0.0
+        """MOBC's weight on the last frame (0 = the base drove alone)."""
+
+    def __call__(self, a_policy: Action, a_base: Action, p_to: float) -> Action:
+        """The executed action for this frame (advances the gate's clock by ``dt``)."""
+        c = self.config
+        p = min(max(float(p_to), 0.0), 1.0)
+        if c.mode == "blend":
+            w = p
+        else:
+            if not self._on and p > c.tau_on:
+                self._on, self._since = True, self._t
+            elif self._on and p < c.tau_off and self._t - self._since >= c.dwell_s - 1e-9:
+                self._on = False
+            target = 1.0 if self._on else 0.0
+            step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s
+            w = self.authority + max(-step, min(step, target - self.authority))
+        self._t += self.dt
+        self.authority = w
+        steer = w * a_policy.steer + (1 - w) * a_base.steer
+        wp = 0.0 if c.steer_only else w
+        throttle = wp * a_policy.throttle + (1 - wp) * a_base.throttle
+        brake = wp * a_policy.brake + (1 - wp) * a_base.brake
+        if c.brake_safe:
+            says = [a_base] if wp < 1.0 - 1e-9 else []
+            if wp > SAYS:
+                says.append(a_policy)
+            brake = max([brake, *(a.brake for a in says)])
+            if brake > BRAKING or any(a.brake > BRAKING for a in says):
+                throttle = 0.0
+        return Action.clipped(steer, throttle, brake)
+
+
+__all__ = ["FUSIONS", "Arbiter", "FusionConfig"]

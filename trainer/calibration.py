@@ -1,0 +1,159 @@
+"""P_to as a calibrated takeover predictor: Platt scaling and the figures that judge it.
+
+* **Platt scaling** (:func:`fit_platt`): ``p = sigmoid(a * logit + b)``, fitted by logistic
+  regression (scikit-learn) of the held-out labels on the takeover head's logits. Temperature
+  scaling is the special case ``b = 0``. Fitted on *held-out deployment episodes*, never on the
+  frames the head was trained on, whose logits are over-confident.
+* **AUROC** of the positives (lead-up and intervention frames) against ordinary frames: does P_to
+  rank the frames where a supervisor steps in above the others (0.5 = chance)?
+* **ECE**, the expected calibration error over ``bins`` equal-width bins: does a P_to of 0.3 mean
+  a takeover 30 % of the time?
+* The mean calibrated P_to on ordinary frames: how much authority eq. 4 hands MOBC where nobody
+  needed it.
+
+The calibration is stored in the model's manifest (:data:`MANIFEST_KEY`) and applied by
+``trainer.policy.MobcPolicy`` wherever P_to is used.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+MANIFEST_KEY = "calibration"
+IDENTITY = (1.0, 0.0)
+
+
+def fit_platt(logits: np.ndarray, labels: np.ndarray) -> tuple[float, float]:
+    """``(a, b)`` of Platt scaling from held-out ``logits`` and 0/1 ``labels``; the identity
+    when the held-out set has one class only (nothing to calibrate against)."""
+    from sklearn.linear_model import LogisticRegression
+
+    x = np.asarray(logits, np.float64).reshape(-1, 1)
+    y = np.asarray(labels).astype(int).ravel()
+    if len(x) != len(y):
+        raise ValueError("logits and labels differ in length")
+    if len(np.unique(y)) < 2 or not np.isfinite(x).all():
+        return IDENTITY
+    lr = LogisticRegression(C=1e4, max_iter=1000)  # almost unregularised: two parameters
+    lr.fit(x, y)
+    a, b = float(lr.coef_[0, 0]), float(lr.intercept_[0])
+    if not (math.isfinite(a) and math.isfinite(b)) or a <= 0:
+        return IDENTITY  # a head that ranks backwards is not rescued by flipping it
+    return a, b
+
+
+def apply(logits: np.ndarray, cal: tuple[float, float]) -> np.ndarray:
+    z = cal[0] * np.asarray(logits, np.float64) + cal[1]
+    return 1.0 / (1.0 + np.exp(-z))
+
+
+def auroc(scores: np.ndarray, labels: np.ndarray) -> float | None:
+    """Area under the ROC curve (None with one class only)."""
+    from sklearn.metrics import roc_auc_score
+
+    y = np.asarray(labels).astype(int).ravel()
+    if len(np.unique(y)) < 2:
+        return None
+    return float(roc_auc_score(y, np.asarray(scores, np.float64).ravel()))
+
+
+def ece(probs: np.ndarray, labels: np.ndarray, bins: int = 10) -> float | None:
+    """Expected calibration error: the frame-weighted mean |mean P - rate| over bins."""
+    p = np.asarray(probs, np.float64).ravel()
+    y = np.asarray(labels, np.float64).ravel()
+    if len(p) == 0:
+        return None
+    idx = np.minimum((p * bins).astype(int), bins - 1)
+    err = 0.0
+    for k in range(bins):
+        m = idx == k
+        if m.any():
+            err += m.sum() * abs(p[m].mean() - y[m].mean())
+    return float(err / len(p))
+
+
+def report(logits: np.ndarray, labels: np.ndarray, ordinary: np.ndarray,
+           cal: tuple[float, float]) -> dict:  # fmt: skip
+    """The figures of issue "learn" on held-out frames: ``labels`` 1 for lead-up and
+    intervention frames, ``ordinary`` marks the frames far from any takeover (the rest of the
+    negatives are the margin frames, in no set)."""
+    p = apply(logits, cal)
+    y = np.asarray(labels).astype(int)
+    o = np.asarray(ordinary, bool)
+    keep = o | (y == 1)
+    return {
+        "frames": int(keep.sum()),
+        "positives": int((y[keep] == 1).sum()),
+        "auroc": _r(auroc(p[keep], y[keep])),
+        "ece": _r(ece(p[keep], y[keep])),
+        "ece_raw": _r(ece(apply(logits, IDENTITY)[keep], y[keep])),
+        "p_to_ordinary": _r(float(p[o].mean()) if o.any() else None),
+        "p_to_positive": _r(float(p[y == 1].mean()) if (y == 1).any() else None),
+        "calibration": [round(cal[0], 5), round(cal[1], 5)],
+    }
+
+
+def _r(v: float | None) -> float | None:
+    return None if v is None else round(v, 4)
+
+
+def calibration_of(manifest: dict) -> tuple[float, float]:
+    """The manifest's Platt scaling, checked (identity when it has none)."""
+    c = manifest.get(MANIFEST_KEY)
+    if not c:
+        return IDENTITY
+    try:
+        a, b = float(c["a"]), float(c["b"])
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(
+            f"manifest calibration {c!r} is not {{'a': number, 'b': number}}"
+        ) from None
+    if not (math.isfinite(a) and math.isfinite(b)) or a <= 0:
+        raise ValueError(f"manifest calibration must have finite a > 0 and b, got {c!r}")
+    return a, b
+
+
+__all__ = ["MANIFEST_KEY", "apply", "auroc", "calibration_of", "ece", "fit_platt", "report"]
+
+
+def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: int = 32) -> dict:  # noqa: ANN001
+    """The takeover head's logits on the P_to frames (``to_mask``) of ``dataset``
+    (``storage.datasets.FrameWindowDataset``), with their labels and episodes, as numpy."""
+    import torch
+    from torch.utils.data import DataLoader, Subset
+
+    n = len(dataset) if max_samples is None else min(len(dataset), max_samples)
+    idx = np.linspace(0, len(dataset) - 1, n).astype(int).tolist() if n else []
+    logits, labels, eps = [], [], []
+    model.eval()
+    with torch.inference_mode():
+        for b in DataLoader(Subset(dataset, idx), batch_size=batch_size):
+            keep = (
+                b["to_mask"] > 0.5 if "to_mask" in b else torch.ones(len(b["action"]), dtype=bool)
+            )
+            if not keep.any():
+                continue
+            out = model.predict(b["images"][keep], b["motion"][keep], b["targets"][keep])
+            logits.append(out["to_logit"].float().numpy())
+            labels.append(b["intervention"][keep].numpy())
+            eps.append(b["episode"][keep].numpy())
+    if not logits:
+        return {"logits": np.zeros(0), "labels": np.zeros(0), "episodes": np.zeros(0, int)}
+    return {"logits": np.concatenate(logits), "labels": np.concatenate(labels),
+            "episodes": np.concatenate(eps)}  # fmt: skip
+
+
+def calibrate(held: dict) -> tuple[tuple[float, float], dict]:
+    """Platt scaling fitted on half of the held-out episodes, reported on the other half (both
+    halves the same when there is one episode only): ``(calibration, report)``."""
+    eps = np.unique(held["episodes"])
+    fit = np.isin(held["episodes"], eps[0::2])
+    rep = np.isin(held["episodes"], eps[1::2]) if len(eps) > 1 else fit
+    cal = fit_platt(held["logits"][fit], held["labels"][fit])
+    y = held["labels"][rep]
+    out = report(held["logits"][rep], y, y < 0.5, cal)
+    out["fit_frames"] = int(fit.sum())
+    out["episodes"] = int(len(eps))
+    return cal, out
