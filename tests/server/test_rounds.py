@@ -99,10 +99,11 @@ def test_rounds_from_an_empty_database_resume_and_fail_orphans(tmp_path):
     n, with_version, with_p_to, with_prop, no_budget = dep[0]
     assert n > 0 and with_version == n and with_p_to == n and with_prop == n and no_budget == 1
     assert r["new_intervention_frames"] >= 1 and r["deployment_negatives"] > 0
-    # The candidate was validated against pi_opt and promoted or rejected by the margin.
+    # The candidate was validated against pi_opt and promoted or rejected, as recorded (the
+    # rule itself, on both sides, is tests/server/test_promotion.py's).
     status = _q(db, f"select status from model_versions where id = {r['candidate']}")[0][0]
     assert status == ("active" if r["promoted"] else "rejected")
-    assert r["promoted"] == (r["val_ds"] >= r["val_ds_opt"] + r["margin"])
+    assert r["val_ds"] is not None and r["val_ds_opt"] is not None
     rounds = _q(db, "select id, status, trigger, model_version_id from training_rounds "
                     "order by id")  # fmt: skip
     assert rounds[-1][1:] == ("finished", "capacity", r["candidate"])
