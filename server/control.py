@@ -33,6 +33,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -161,14 +162,18 @@ class Pending:
 
 
 class ControlEvents:
-    """Locked request/consume object: many requesters, one consumer (the loop)."""
+    """Locked request/consume object: many requesters, one consumer (the loop).
 
-    def __init__(self) -> None:
+    ``clock`` gives every timestamp here, and the loop's deadman reads the same clock
+    (:meth:`clock`); ``time.monotonic`` unless a test counts in ticks with its own."""
+
+    def __init__(self, clock: Callable[[], float] = time.monotonic) -> None:
+        self.clock = clock
         self._lock = threading.Lock()
         self._events: deque[tuple[str, str | None, float]] = deque(maxlen=64)
         self._human = HumanInput()
         self._seq = 0
-        self._last_input = time.monotonic()
+        self._last_input = self.clock()
         self._input_at = 0.0
         self._rtt: tuple[float, float] | None = None
 
@@ -176,7 +181,7 @@ class ControlEvents:
         if event not in EVENTS:
             raise ValueError(f"unknown control event {event!r}")
         with self._lock:
-            self._events.append((event, detail, time.monotonic()))
+            self._events.append((event, detail, self.clock()))
 
     def neutral(self, before: float) -> None:
         """From the loop, when control changes hands (a takeover or re-arm requested at
@@ -186,30 +191,30 @@ class ControlEvents:
         with self._lock:
             if self._input_at < before:
                 self._human = HumanInput()
-            self._last_input = time.monotonic()
+            self._last_input = self.clock()
 
     def set_input(self, human: HumanInput, seq: int | None = None) -> None:
         with self._lock:
             self._human = human
             self._seq = seq if seq is not None else self._seq + 1
-            self._last_input = self._input_at = time.monotonic()
+            self._last_input = self._input_at = self.clock()
 
     def heartbeat(self) -> None:
         with self._lock:
-            self._last_input = time.monotonic()
+            self._last_input = self.clock()
 
     def report_rtt(self, rtt: float) -> None:
         """The driving client's measured round trip [s] (the control WebSocket's pings)."""
         if not 0.0 <= rtt < 60.0:
             raise ValueError(f"a round trip of {rtt} s is not a measurement")
         with self._lock:
-            self._rtt = (rtt, time.monotonic())
+            self._rtt = (rtt, self.clock())
 
     def consume(self) -> Pending:
         with self._lock:
             ev = list(self._events)
             self._events.clear()
-            now = time.monotonic()
+            now = self.clock()
             rtt = self._rtt[0] if self._rtt and now - self._rtt[1] < RTT_VALID_S else None
             return Pending(ev, self._human, self._seq, self._last_input, self._input_at, rtt)
 

@@ -469,7 +469,7 @@ class SupervisionLoop:
                     handed_at = t_req
                 elif event == "deadman":  # requested: the driving client went away
                     self.stats.deadman_stops += 1
-                    self.controls.neutral(before=time.monotonic())
+                    self.controls.neutral(before=self.controls.clock())
         self._input_seq = pend.input_seq
         self.sup.latency = None if pend.rtt is None else pend.rtt / 2 + self.period / 2
         if handed_at is not None:
@@ -480,12 +480,12 @@ class SupervisionLoop:
             return
         self.sup.human = pend.human
         if self.sup.phase == Phase.MANUAL:
-            silent = time.monotonic() - pend.last_input
+            silent = self.controls.clock() - pend.last_input
             # Trip on the frame that would run past the window: the brake lands within it.
             if silent + self.period > self.cfg.deadman_s:
                 self._move("deadman", f"no input for {silent * 1e3:.0f} ms", frame)
                 self.stats.deadman_stops += 1
-                self.controls.neutral(before=time.monotonic())
+                self.controls.neutral(before=self.controls.clock())
 
     def _run(self) -> None:
         nxt = time.monotonic()

@@ -68,6 +68,7 @@ def test_config_refusals():
             LoopConfig(**{"routes": ("tiny-00",), **kw})
 
 
+@pytest.mark.timing
 def test_deadman_brakes_within_500ms_and_holds_until_rearm(loop_factory):
     lp, rec = loop_factory()
     ticks: list[tuple[float, str, tuple]] = []
@@ -108,6 +109,69 @@ def test_deadman_brakes_within_500ms_and_holds_until_rearm(loop_factory):
     # Frames driven in DEADMAN are recorded as the supervisor's (the car was not the policy's).
     dm = [m.record for m in rec.of(FrameMsg) if m.record.a_exec == BRAKE]
     assert dm and all(r.intervention == "manual" for r in dm)
+
+
+class TickClock:
+    """The deadman's clock, advanced by one period per loop tick (on the loop thread), so the
+    deadman is counted in ticks whatever the machine's load; ``script`` runs there too, with
+    the tick number, before the clock moves on."""
+
+    def __init__(self, period: float, script) -> None:  # noqa: ANN001
+        self.t, self.period, self.script, self.tick = 1000.0, period, script, 0
+        self.modes: list[str] = []
+
+    def __call__(self) -> float:
+        return self.t
+
+    def on_tick(self, snap, dt) -> None:  # noqa: ANN001
+        self.modes.append(snap.mode)
+        self.script(self.tick)
+        self.tick += 1
+        self.t += self.period
+
+
+def _ticking(loop_factory, script, ticks: int) -> tuple[SupervisionLoop, TickClock]:
+    from server.control import ControlEvents
+
+    clock = TickClock(1.0 / 15.0, lambda k: None)
+    lp, _ = loop_factory(controls=ControlEvents(clock=clock), cfg={"rate_hz": 15.0})
+    start = clock.tick
+    clock.script = lambda k: script(lp, k - start)
+    lp.on_tick = clock.on_tick
+    wait_for(lambda: clock.tick >= start + ticks, timeout=120)
+    return lp, clock
+
+
+def test_the_deadman_trips_on_the_tick_its_window_ends(loop_factory):
+    """0.5 s at 15 Hz: the last input's tick is followed by 6 manual ticks (0.40 s of silence
+    + the next period is still within 0.5 s); the 7th would run past it, so it brakes."""
+    last = 10
+
+    def script(lp, k):  # noqa: ANN001, ANN202
+        if k == 0:
+            lp.controls.request("takeover")
+        elif 0 < k <= last:
+            lp.controls.set_input(HumanInput(throttle=0.5))
+
+    lp, clock = _ticking(loop_factory, script, 40)
+    # The takeover lands on script tick 1, the first manual one; inputs follow on ticks 1..10.
+    modes = clock.modes[clock.modes.index("manual") :]  # modes[i]: the mode of script tick i+1
+    first_dm = modes.index("deadman")
+    assert set(modes[:first_dm]) == {"manual"}
+    assert first_dm - last == 6, modes[: first_dm + 2]  # ticks 11..16 manual, 17 brakes
+    assert set(modes[first_dm:]) == {"deadman"} and lp.stats.deadman_stops == 1
+
+
+def test_no_deadman_with_10hz_heartbeats_over_5s(loop_factory):
+    def script(lp, k):  # noqa: ANN001, ANN202
+        if k == 0:
+            lp.controls.request("takeover")
+        elif k % 3 != 2:  # 10 Hz on a 15 Hz clock: two of every three ticks
+            lp.controls.heartbeat()
+
+    lp, clock = _ticking(loop_factory, script, 5 * 15 + 2)
+    assert "manual" in clock.modes and "deadman" not in clock.modes
+    assert lp.stats.deadman_stops == 0 and lp.latest.get().mode == "manual"
 
 
 def test_manual_input_is_applied_with_its_sequence_number(loop_factory):
