@@ -32,6 +32,8 @@ from collections import deque
 
 import numpy as np
 
+from webui.tunnel import refuse_share_tunnel
+
 PUBLISH_HZ = 15.0
 CHART_S = 30.0
 """Seconds of history in the live charts."""
@@ -236,9 +238,7 @@ class Panel:
             raise PanelError(f"dashboard port {self.want_port} is taken (viser moved to "
                              f"{self.port}); choose another with --viser-port")  # fmt: skip
         # No public share tunnel from any browser: drop the handler and the method.
-        with contextlib.suppress(AssertionError, AttributeError):
-            srv._websock_server.unregister_handler(_messages.ShareUrlRequest)
-        srv.request_share_url = lambda *a, **k: None  # type: ignore[method-assign]
+        refuse_share_tunnel(srv, _messages, PanelError)
         with contextlib.suppress(TypeError):
             srv.gui.configure_theme(show_share_button=False)
         self.server = srv

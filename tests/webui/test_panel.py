@@ -127,32 +127,97 @@ def test_replay_and_relabel_from_the_panel(served):
     assert "relabelled" in md or "manual" in md or "prompt" in md
 
 
-def test_a_share_request_sent_as_a_client_would_opens_no_tunnel(served, monkeypatch):
-    """A browser's Share button sends ShareUrlRequest over viser's WebSocket; viser would open
-    a public tunnel for it (ViserTunnel) without any check. Sent here as a client sends it: no
-    tunnel is built, and the dashboard keeps publishing."""
+def _send_share_requests(port: int) -> None:
+    """What a browser's Share button sends: ShareUrlRequest over viser's WebSocket (3 times)."""
     import asyncio
 
     import msgspec
     import viser
-    import viser._viser as vv
     import websockets
-
-    _, lv, vport = served
-    built = []
-    monkeypatch.setattr(vv, "ViserTunnel", lambda *a, **k: built.append(a) or None)
-    n0 = lv.ui.frames_published
 
     async def share() -> None:
         proto = f"viser-v{viser.__version__}"
-        async with websockets.connect(f"ws://127.0.0.1:{vport}", subprotocols=[proto]) as ws:
+        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[proto]) as ws:
             for _ in range(3):
                 await ws.send(msgspec.msgpack.encode({"type": "ShareUrlRequest"}))
             await asyncio.sleep(1.5)
 
     asyncio.run(share())
-    assert built == [] and lv.ui.server._share_tunnel is None
+
+
+class _FakeTunnel:
+    """Stands in for viser's ViserTunnel (no network): records that one was built."""
+
+    built: list = []
+
+    def __init__(self, *a, **k) -> None:
+        _FakeTunnel.built.append(a)
+
+    def get_status(self) -> str:
+        return "failed"
+
+    def __getattr__(self, name):  # on_connect, on_disconnect, ...: no-ops
+        return lambda *a, **k: (lambda f: f) if name.startswith("on_") else None
+
+
+@pytest.fixture
+def fake_tunnel(monkeypatch):
+    import viser._viser as vv
+
+    _FakeTunnel.built = []
+    monkeypatch.setattr(vv, "ViserTunnel", _FakeTunnel)
+    return _FakeTunnel
+
+
+def test_a_share_request_builds_a_tunnel_on_a_plain_viser_server(fake_tunnel):
+    """The positive control: the very message the next test sends does build a tunnel on a
+    viser server without the panel's refusal, so that test's 'no tunnel' can fail."""
+    import viser
+
+    srv = viser.ViserServer(host="127.0.0.1", port=free_port(), verbose=False)
+    try:
+        _send_share_requests(srv.get_port())
+        wait_for(lambda: fake_tunnel.built, 5)
+    finally:
+        srv.stop()
+
+
+def test_a_share_request_sent_as_a_client_would_opens_no_tunnel(served, fake_tunnel):
+    """A browser's Share button sends ShareUrlRequest over viser's WebSocket; viser would open
+    a public tunnel for it (ViserTunnel) without any check. Sent here as a client sends it: no
+    tunnel is built, and the dashboard keeps publishing."""
+    _, lv, vport = served
+    n0 = lv.ui.frames_published
+    _send_share_requests(vport)
+    assert fake_tunnel.built == [] and lv.ui.server._share_tunnel is None
+    assert lv.ui.server.request_share_url() is None
     wait_for(lambda: lv.ui.frames_published > n0 + 5)
+
+
+@pytest.mark.parametrize("where", ["handled under another message", "no unregister_handler"])
+def test_the_panel_does_not_start_when_the_share_hook_is_missing(served, monkeypatch, where):
+    """A viser release that moves the hook the refusal needs: the dashboard refuses to start
+    (loudly), rather than start with a working Share button; its port is freed."""
+    import viser._messages as vm
+    from viser.infra import _infra
+
+    _, lv, _ = served
+    cls = _infra.WebsockMessageHandler
+    if where == "handled under another message":
+        renamed = type("ShareUrlRequested", (vm.ShareUrlRequest,), {})
+        real = cls.register_handler
+
+        def register(self, message_cls, callback):  # noqa: ANN001, ANN202
+            real(self, renamed if message_cls is vm.ShareUrlRequest else message_cls, callback)
+
+        monkeypatch.setattr(cls, "register_handler", register)
+    else:
+        monkeypatch.delattr(cls, "unregister_handler")
+    port = free_port()
+    with pytest.raises(PanelError, match="cannot refuse viser's share tunnel"):
+        Panel(lv, port=port).start()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", port))  # the half-started server let go of it
 
 
 def test_the_banner_says_takeover_requested_once_and_why():
