@@ -2,29 +2,32 @@
 
 For each base agent (weak, medium, strong by default), in its own database:
 
-1. the base alone on the evaluation suite (the fixed seed-0 suite; nothing in the loop ever
-   drives it), DS / RC / IS per group;
+1. on the evaluation suite (the fixed seed-0 suite; nothing in the loop ever drives it): the
+   base alone, and the base with the experienced simulated supervisor (the ceiling, measured
+   on every run since it moves with the supervisor), DS / RC / IS and infractions by type;
 2. ``R`` online rounds (:func:`server.rounds.run_rounds`, the code behind ``hilobc rounds``)
-   with the experienced simulated supervisor, starting from pi_0: ``--seed-db`` copies a
-   database holding D_Init and its active pi_0 (the shipped pi_0's ``data/init.db``), so D_EH
-   has the expert's frames; otherwise ``--init-model`` (the shipped ``pi0`` by default) is
-   registered in an empty database, and D_EH then holds deployment frames only;
-3. the base + pi_opt (the active model after the rounds) through eq. 4 on the evaluation
-   suite, no supervisor;
-4. the learning curve: per round the deployment intervention rate, the validation DS of the
-   candidate and of pi_opt, the validation DA and whether the candidate was promoted;
-5. **P_to before takeovers**: the round-1 candidate's P_to, recomputed offline on the
-   deployment frames recorded *after* it was trained (round 2's), in the second before each
-   takeover vs on ordinary frames without intervention vs on the intervention frames.
+   with the experienced supervisor, starting from pi_0: ``--seed-db`` copies a database holding
+   D_Init and its active pi_0; otherwise ``--init-model`` (the shipped ``pi0`` by default) is
+   registered in an empty database, and D_EH then holds deployment frames only. The rounds'
+   options (``--freeze-trunk``, ``--lr``, ``--epochs``, ``--fusion`` ...) are those of
+   ``hilobc rounds``;
+3. the base + pi_0 and the base + pi_opt (the active model after the rounds), with the loop's
+   fusion, on the evaluation suite, no supervisor; the share of frames MOBC held control;
+4. per round: the trigger, the deployment intervention rate, P_to on held-out deployment
+   episodes (AUROC, ECE, mean on ordinary frames: ``trainer.calibration``), the validation DA,
+   the paired validation dDS +- SE and dIS, and whether the candidate was promoted;
+5. the learning efficiency: evaluation DS gained on the target group per minute of supervisor
+   intervention in the loop's deployments.
 
-Target (issue "loop"): on long routes, with IS not lower, DS(base + MOBC) >= the lower of
-1.3 x DS(base) and DS(base) + half the way to the supervised ceiling (the DS the same base
-reaches with the experienced supervisor at test time, ``results/eval_<agent>_experienced_full.json``).
+Target (issue "learn"): on long routes, DS(base + pi_opt) >= the lower of 1.3 x DS(base) and
+DS(base) + half the way to the supervised ceiling, with IS >= IS(base) - 0.02.
 
-Prints a table and writes JSON (``results/loop_gain.json``).
+Prints tables (markdown), writes JSON (``results/loop_gain.json``) and the learning curves
+(``docs/loop_gain.png``).
 
     python bench/loop_gain.py [--agents weak,medium,strong] [--rounds 2] [--scale smoke]
                               [--init-model pi0] [--suite full] [--workers 2]
+                              [--freeze-trunk] [--fusion gate --tau-on 0.5 --tau-off 0.3]
 """
 
 from __future__ import annotations
@@ -38,98 +41,36 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _eval(agent: str, ids: list[str], workers: int, policy=None) -> dict:  # noqa: ANN001
+def _eval(agent: str, ids: list[str], workers: int, policy=None, fusion=None) -> dict:  # noqa: ANN001
     from sim.hil.evaluate import evaluate
 
-    out = evaluate(ids, agent, seed=0, workers=workers, policy=policy)
+    out = evaluate(ids, agent, seed=0, workers=workers, policy=policy, fusion=fusion)
     return {"groups": out["groups"], "routes": out["routes"]}
 
 
-def p_to_before_takeovers(url: str, candidate: int, episodes: list[int]) -> dict:
-    """Mean P_to of model ``candidate`` on frames of ``episodes``: the second (15 frames)
-    before each takeover, ordinary frames without intervention, and intervention frames."""
-    import torch
-    from sqlalchemy import select
-    from torch.utils.data import DataLoader
+def _ceiling(agent: str, ids: list[str], workers: int, out_dir: Path) -> dict:
+    """The supervised ceiling: the base with the experienced supervisor at test time, on the
+    evaluation routes (no learned policy, so no cameras: cheap). Measured on every run, since
+    it moves with the simulated supervisor (``bench/supervisor_safety.py``)."""
+    from sim.hil.evaluate import evaluate
 
-    from storage import registry
-    from storage.datasets import PRE_TAKEOVER_FRAMES, FrameWindowDataset, SampleRef
-    from storage.models import Frame
-    from storage.schema import open_database
-    from trainer.checkpoint import load_checkpoint
-
-    engine = open_database(url, create=False)
-    rec = registry.get(engine, candidate)
-    model, _ = load_checkpoint(rec.checkpoint_path, expected_sha256=rec.sha256)
-    with engine.connect() as c:
-        rows = c.execute(
-            select(Frame.id, Frame.episode_id, Frame.index, Frame.intervention)
-            .where(Frame.episode_id.in_(episodes))
-            .order_by(Frame.episode_id, Frame.index)
-        ).all()
-    by_ep: dict[int, dict[int, str]] = {}
-    for _, ep, ix, kind in rows:
-        by_ep.setdefault(ep, {})[ix] = kind
-    pre: set[tuple[int, int]] = set()
-    for ep, idx in by_ep.items():
-        for ix, kind in idx.items():
-            if kind != "none" and idx.get(ix - 1, "none") == "none":
-                pre |= {
-                    (ep, k) for k in range(ix - PRE_TAKEOVER_FRAMES, ix) if idx.get(k) == "none"
-                }
-    refs = [SampleRef(fid, ep, ix) for fid, ep, ix, _ in rows]
-    kinds = [
-        "pre" if (ep, ix) in pre else ("intervention" if kind != "none" else "other")
-        for _, ep, ix, kind in rows
-    ]
-    ds = FrameWindowDataset(url, refs, model.cfg.window, image_hw=model.cfg.image_hw)
-    ps: list[float] = []
-    with torch.inference_mode():
-        for b in DataLoader(ds, batch_size=32):
-            out = model.predict(b["images"], b["motion"], b["targets"])
-            ps += torch.sigmoid(out["to_logit"]).tolist()
-    res: dict[str, dict] = {}
-    for k in ("pre", "other", "intervention"):
-        sel = [p for p, kk in zip(ps, kinds, strict=True) if kk == k]
-        res[k] = {
-            "frames": len(sel),
-            "p_to_mean": round(sum(sel) / len(sel), 4) if sel else None,
-            "share_over_0.5": round(sum(p > 0.5 for p in sel) / len(sel), 4) if sel else None,
-        }
-    return res
-
-
-def _ceiling(agent: str, ids: list[str], workers: int) -> float | None:
-    """Long-route DS of the base with the experienced supervisor at test time (measured here,
-    and saved, when ``results/eval_<agent>_experienced_full.json`` is missing)."""
-    p = ROOT / "results" / f"eval_{agent}_experienced_full.json"
-    if not p.exists():
-        from sim.hil.evaluate import evaluate, resolve_suite
-
-        full = resolve_suite("full", 0)
-        if sorted(ids) != sorted(full):
-            return None  # a reduced evaluation suite: no ceiling of its own
-        print(
-            f"[{agent}] supervised ceiling (experienced) on the evaluation suite", file=sys.stderr
-        )
-        out = evaluate(full, agent, seed=0, workers=workers, supervisor="experienced")
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(out))
-    return float(json.loads(p.read_text())["groups"]["long"]["ds"])
+    print(f"[{agent}] supervised ceiling (experienced) on {len(ids)} routes", file=sys.stderr)
+    out = evaluate(ids, agent, seed=0, workers=workers, supervisor="experienced")
+    (out_dir / f"ceiling_{agent}.json").write_text(json.dumps(out))
+    return out["groups"]
 
 
 def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
-    from server.rounds import RoundsConfig, run_rounds
+    from server.rounds import RoundsConfig, finished_rounds, round_history, run_rounds
     from storage import registry
-    from storage.models import Episode, TrainingRound
     from storage.schema import open_database
 
     db = Path(args.dir) / f"{agent}.db"
     if db.exists() and not args.resume:
         db.unlink()
     if args.seed_db and not db.exists():
-        # Start from a database that holds D_Init (and its pi_0): D_EH = D_Init U D_IA U D_Dep
-        # needs the expert's frames, or the action heads learn from interventions alone.
+        # Start from a database that holds D_Init (and its pi_0): the action heads then also
+        # learn from the expert's frames, not from interventions alone.
         import shutil
 
         shutil.copyfile(args.seed_db, db)
@@ -140,80 +81,93 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
 
         upgrade(make_engine(url))  # a seed database may predate the newest migrations
     t0 = time.perf_counter()
+    fusion = _fusion(args)
     print(f"[{agent}] base alone on {len(ids)} evaluation routes", file=sys.stderr)
     base = _eval(agent, ids, args.workers)
+    ceiling = _ceiling(agent, ids, args.workers, Path(args.dir))
+    train_options = {"freeze_trunk": args.freeze_trunk}
+    if args.lr is not None:
+        train_options["lr"] = args.lr
+    if args.epochs is not None:
+        train_options["epochs"] = args.epochs
     cfg = RoundsConfig(
         url=url, agent=agent, supervisor="experienced", rounds=args.rounds, scale=args.scale,
-        workers=args.workers, init_model=args.init_model or None, out_dir=str(Path(args.dir) / f"{agent}-models"),
-        mode=args.mode,
+        workers=args.workers, init_model=args.init_model or None,
+        out_dir=str(Path(args.dir) / f"{agent}-models"), mode=args.mode,
+        train_options=train_options, fusion=fusion.to_json() if fusion else None,
     )  # fmt: skip
+    t_loop = time.perf_counter()
     run_rounds(cfg)
+    loop_s = time.perf_counter() - t_loop
     engine = open_database(url, create=False)
-    from server.rounds import finished_rounds
-
     curve = finished_rounds(engine, cfg.key)
+    history = {h["id"]: h for h in round_history(engine, limit=1000)}
+    summaries = _summaries(engine, [c["id"] for c in curve])
     opt = registry.active(engine)
+    pi0 = next(r for r in registry.list_versions(engine) if r.parent_id is None)
     assert opt is not None
-    print(f"[{agent}] base + MOBC v{opt.id} on the evaluation routes", file=sys.stderr)
-    pol = ("mobc", {"path": opt.checkpoint_path, "sha256": opt.sha256, "version": opt.id})
-    with_mobc = _eval(agent, ids, args.workers, pol)
-    anticipation = None
-    if len(curve) >= 2:
-        from sqlalchemy import select
-
-        with engine.connect() as c:
-            created = c.execute(
-                select(TrainingRound.created_at).where(TrainingRound.id == curve[1]["id"])
-            ).scalar_one()
-            r1_end = c.execute(
-                select(TrainingRound.finished_at).where(TrainingRound.id == curve[0]["id"])
-            ).scalar_one()
-            eps = [
-                e
-                for (e,) in c.execute(
-                    select(Episode.id).where(
-                        Episode.supervisor.is_not(None),
-                        Episode.started_at > r1_end,
-                        Episode.started_at < created,
-                    )
-                ).all()
-            ]
-        if eps:
-            anticipation = p_to_before_takeovers(url, curve[0]["candidate"], eps)
-            anticipation["episodes"] = len(eps)
-            anticipation["model"] = curve[0]["candidate"]
-    g0 = (
-        "long" if "long" in base["groups"] else next(iter(base["groups"]))
-    )  # long on the full suite
-    b, m = base["groups"][g0], with_mobc["groups"][g0]
-    ceil = _ceiling(agent, ids, args.workers)
-    target = 1.3 * b["ds"] if ceil is None else min(1.3 * b["ds"], b["ds"] + 0.5 * (ceil - b["ds"]))
-    frames = {
-        k: v
-        for k, v in zip(
-            ("d_init", "deployment", "intervention"),
-            _frame_counts(engine),
-            strict=True,
-        )
-    }
+    rows = {"base": base, "ceiling": {"groups": ceiling}}
+    for name, rec in (("pi0", pi0), ("pi_opt", opt)):
+        if name == "pi_opt" and opt.id == pi0.id:
+            rows["pi_opt"] = rows["pi0"]  # nothing was promoted: the same drive
+            continue
+        print(f"[{agent}] base + {name} (v{rec.id}) on the evaluation routes", file=sys.stderr)
+        pol = ("mobc", {"path": rec.checkpoint_path, "sha256": rec.sha256, "version": rec.id})
+        rows[name] = _eval(agent, ids, args.workers, pol, fusion)
+    g0 = "long" if "long" in base["groups"] else next(iter(base["groups"]))
+    b, m, c = base["groups"][g0], rows["pi_opt"]["groups"][g0], ceiling[g0]
+    target = min(1.3 * b["ds"], b["ds"] + 0.5 * (c["ds"] - b["ds"]))
+    frames = dict(zip(("d_init", "deployment", "intervention"), _frame_counts(engine),
+                      strict=True))  # fmt: skip
+    iv_min = frames["intervention"] / 15.0 / 60.0
     return {
         "agent": agent,
         "rounds": args.rounds,
         "scale": args.scale,
         "mode": args.mode,
+        "train_options": train_options,
+        "fusion": fusion.to_json() if fusion else None,
+        "pi0": pi0.id,
         "pi_opt": opt.id,
-        "base": base["groups"],
-        "base_mobc": with_mobc["groups"],
-        "supervised_ceiling_long": ceil,
+        "groups": {k: v["groups"] for k, v in rows.items()},
         "target_group": g0,
-        "target_long_ds": round(target, 2),
-        "target_met": m["ds"] >= target and m["is"] >= b["is"],
-        "curve": curve,
-        "p_to_before_takeovers": anticipation,
+        "target_ds": round(target, 2),
+        "target_met": m["ds"] >= target and m["is"] >= b["is"] - 0.02,
+        "halfway_met": m["ds"] >= b["ds"] + 0.5 * (c["ds"] - b["ds"]),
+        "curve": [
+            c | {"summary": summaries.get(c["id"], {}), "history": history.get(c["id"], {})}
+            for c in curve
+        ],  # fmt: skip
         "frames": frames,
+        "intervention_minutes": round(iv_min, 2),
+        "ds_per_intervention_minute": round((m["ds"] - b["ds"]) / iv_min, 3) if iv_min else None,
+        "loop_s": round(loop_s, 1),
         "wall_s": round(time.perf_counter() - t0, 1),
-        "routes": {"base": base["routes"], "base_mobc": with_mobc["routes"]},
+        "routes": {k: v.get("routes") for k, v in rows.items() if "routes" in v},
     }
+
+
+def _summaries(engine, ids: list[int]) -> dict[int, dict]:  # noqa: ANN001
+    from sqlalchemy import select
+
+    from storage.models import TrainingRound
+
+    with engine.connect() as c:
+        got = c.execute(
+            select(TrainingRound.id, TrainingRound.metrics).where(TrainingRound.id.in_(ids))
+        ).all()
+    return {i: (m or {}).get("summary") or {} for i, m in got}
+
+
+def _fusion(args: argparse.Namespace):  # noqa: ANN202
+    from sim.hil.fusion import FusionConfig
+
+    if args.fusion is None:
+        return None
+    kw = {"mode": args.fusion, "brake_safe": args.brake_safe, "steer_only": args.steer_only}
+    if args.fusion == "gate":
+        kw |= {"tau_on": args.tau_on, "tau_off": args.tau_off}
+    return FusionConfig(**kw)
 
 
 def _frame_counts(engine) -> tuple[int, int, int]:  # noqa: ANN001
@@ -253,6 +207,15 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--mode", default="finetune", choices=["finetune", "full", "bayes"],
                     help="how each round updates pi_opt (hilobc rounds --mode)")  # fmt: skip
+    ap.add_argument("--freeze-trunk", action="store_true", help="hilobc rounds --freeze-trunk")
+    ap.add_argument("--lr", type=float, default=None, help="a round's learning rate")
+    ap.add_argument("--epochs", type=int, default=None, help="a round's epochs")
+    ap.add_argument("--fusion", choices=["blend", "gate"], default=None)
+    ap.add_argument("--tau-on", type=float, default=0.5)
+    ap.add_argument("--tau-off", type=float, default=0.3)
+    ap.add_argument("--brake-safe", action="store_true")
+    ap.add_argument("--steer-only", action="store_true")
+    ap.add_argument("--png", default=str(ROOT / "docs" / "loop_gain.png"))
     ap.add_argument("--dir", default=str(ROOT / "results" / "loop"), help="databases and models")
     ap.add_argument("--resume", action="store_true", help="keep existing databases (resume rounds)")
     ap.add_argument("--out", default=str(ROOT / "results" / "loop_gain.json"))
@@ -272,67 +235,90 @@ def main() -> None:
         out_path.parent.mkdir(parents=True, exist_ok=True)
         out_path.write_text(json.dumps({"suite": args.suite, "agents": results}, indent=1))
     _table(results)
-    print(f"wrote {out_path}")
+    _plot(results, Path(args.png))
+    print(f"wrote {out_path} and {args.png}")
+
+
+def _fmt(g: dict | None) -> str:
+    if not g:
+        return "-"
+    inf = ", ".join(f"{k.replace('collision_', 'coll. ')} {v}" for k, v in g.get("infractions",
+                    {}).items())  # fmt: skip
+    return f"{g['ds']:.1f} / {g['rc']:.1f} / {g['is']:.3f}" + (f" ({inf})" if inf else "")
 
 
 def _table(results: dict) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
-    t = Table(title="base vs base + MOBC (eq. 4) on the evaluation suite, after the online rounds")
-    for c in (
-        "agent",
-        "rounds",
-        "group",
-        "DS base",
-        "DS +MOBC",
-        "IS base",
-        "IS +MOBC",
-        "target (long)",
-        "met",
-    ):
-        t.add_column(c)
+    print("\n| agent | group | base (DS / RC / IS, infractions) | + supervisor (ceiling) | "
+          "+ pi_0 | + pi_opt | MOBC drives (pi_opt) |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- |")
     for a, r in results.items():
-        for g in r["base"]:
-            b, m = r["base"][g], r["base_mobc"][g]
-            long_ = g == r.get("target_group", "long")
-            t.add_row(
-                a, str(r["rounds"]), g, f"{b['ds']:.1f}", f"{m['ds']:.1f}", f"{b['is']:.3f}",
-                f"{m['is']:.3f}", f"{r['target_long_ds']:.1f}" if long_ else "",
-                ("yes" if r["target_met"] else "no") if long_ else "",
-            )  # fmt: skip
-    Console().print(t)
-    c = Table(title="learning curve (per round)")
-    for col in (
-        "agent",
-        "round",
-        "trigger",
-        "deploy iv rate",
-        "val DS cand",
-        "val DS pi_opt",
-        "val DA",
-        "promoted",
-    ):
-        c.add_column(col)
+        gs = r["groups"]
+        for g in gs["base"]:
+            share = gs["pi_opt"].get(g, {}).get("mobc_share")
+            print(f"| {a} | {g} | {_fmt(gs['base'].get(g))} | {_fmt(gs['ceiling'].get(g))} | "
+                  f"{_fmt(gs['pi0'].get(g))} | {_fmt(gs['pi_opt'].get(g))} | "
+                  f"{'-' if share is None else f'{100 * share:.1f} %'} |")  # fmt: skip
+    print(
+        "\n| agent | target (long DS) | met | halfway | DS per intervention minute | loop [min] |"
+    )
+    print("| --- | --- | --- | --- | --- | --- |")
     for a, r in results.items():
-        for s in r["curve"]:
-            rate = s["deployments"][-1]["intervention_rate"] if s.get("deployments") else None
+        print(f"| {a} | {r['target_ds']:.1f} | {'yes' if r['target_met'] else 'no'} | "
+              f"{'yes' if r['halfway_met'] else 'no'} | {r['ds_per_intervention_minute']} | "
+              f"{r['loop_s'] / 60:.1f} |")  # fmt: skip
+    print("\n| agent | round | trigger | deploy iv rate | P_to AUROC / ECE / ordinary | val DA | "
+          "val dDS +- SE | dIS | promoted |")  # fmt: skip
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for a, r in results.items():
+        for c in r["curve"]:
+            s = c.get("summary") or {}
+            dep = s.get("deployments") or []
+            rate = dep[-1]["intervention_rate"] if dep else None
+            p = s.get("p_to") or {}
             da = s.get("val_da")
-            c.add_row(
-                a, str(s["round"]), s["trigger"], "" if rate is None else f"{100 * rate:.1f} %",
-                f"{s['val_ds']:.1f}", f"{s['val_ds_opt']:.1f}", "n/a" if da is None else f"{da:.1f} %",
-                "yes" if s["promoted"] else "no",
-            )  # fmt: skip
-    Console().print(c)
+            d, se = s.get("delta_ds"), s.get("delta_ds_se")
+            print(f"| {a} | {s.get('round')} | {s.get('trigger')} | "
+                  f"{'-' if rate is None else f'{100 * rate:.1f} %'} | "
+                  f"{p.get('auroc')} / {p.get('ece')} / {p.get('p_to_ordinary')} | "
+                  f"{'n/a' if da is None else f'{da:.1f} %'} | "
+                  f"{'-' if d is None else f'{d:+.2f} +- {se:.2f}'} | {s.get('delta_is')} | "
+                  f"{'yes' if s.get('promoted') else 'no'} |")  # fmt: skip
+
+
+def _plot(results: dict, path: Path) -> None:
+    """Learning curves: pi_opt's validation DS and the deployment intervention rate per round,
+    one line per agent."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
     for a, r in results.items():
-        p = r.get("p_to_before_takeovers")
-        if p:
-            print(
-                f"{a}: round-1 candidate's P_to on {p['episodes']} later deployment episodes: "
-                f"1 s before takeovers {p['pre']['p_to_mean']} ({p['pre']['frames']} frames), "
-                f"ordinary frames {p['other']['p_to_mean']} ({p['other']['frames']}), "
-                f"interventions {p['intervention']['p_to_mean']} ({p['intervention']['frames']})"
-            )
+        xs, ds, iv = [], [], []
+        for c in r["curve"]:
+            s = c.get("summary") or {}
+            if not xs:
+                xs.append(0)
+                ds.append(s.get("val_ds_opt"))
+            xs.append(s.get("round"))
+            ds.append(s.get("val_ds") if s.get("promoted") else ds[-1])
+            dep = s.get("deployments") or []
+            iv.append(100 * dep[-1]["intervention_rate"] if dep else None)
+        ax1.plot(xs, ds, marker="o", label=a)
+        ax2.plot(xs[1:], iv, marker="o", label=a)
+    ax1.set(xlabel="round", ylabel="validation DS of pi_opt [0-100]",
+            title="pi_opt on the validation routes")  # fmt: skip
+    ax2.set(xlabel="round", ylabel="intervention frames in deployment [%]",
+            title="supervisor interventions")  # fmt: skip
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend()
+        ax.xaxis.get_major_locator().set_params(integer=True)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

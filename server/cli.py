@@ -217,6 +217,25 @@ def _gate(args: argparse.Namespace, policy: tuple | None):  # noqa: ANN202
     return gate
 
 
+def _fusion(args: argparse.Namespace, policy: tuple | None):  # noqa: ANN202
+    """The arbitration of --fusion and its options (None: the model's own, else eq. 4)."""
+    from sim.hil.fusion import FusionConfig
+
+    given = {k: getattr(args, k) for k in ("tau_on", "tau_off", "dwell_s") if getattr(args, k)
+             is not None}  # fmt: skip
+    flags = {k: True for k in ("brake_safe", "steer_only") if getattr(args, k)}
+    if args.fusion is None and not given and not flags:
+        return None
+    if policy is None:
+        raise _CliError("--fusion and its options arbitrate a base agent and MOBC: add --model")
+    if given and args.fusion != "gate":
+        raise _CliError("--tau-on / --tau-off / --dwell-s are options of --fusion gate")
+    try:
+        return FusionConfig(mode=args.fusion or "blend", **given, **flags)
+    except (ValueError, TypeError) as e:
+        raise _CliError(str(e)) from None
+
+
 def cmd_drive(args: argparse.Namespace) -> int:
     from sim.agents import make_agent
     from sim.agents.base import make_policy
@@ -229,6 +248,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         ag = make_agent(spec, **kw)
         sup = _supervisor(args)
         gate = _gate(args, policy)
+        fusion = _fusion(args, policy)
     except _CliError as e:
         return _fail(str(e))
     except (KeyError, ValueError) as e:
@@ -238,7 +258,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(1)  # one episode: a single-sample forward pass per frame
     pol = make_policy(policy[0], **policy[1]) if policy else None
-    res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate)
+    res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate, fusion=fusion)
     model = _model_json(kw, policy)
     if args.json:
         print(json.dumps(res.to_json() | {"model": model}))
@@ -250,6 +270,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     )
     if res.p_to_mean is not None:
         print(f"  P_to: mean {res.p_to_mean:.3f}, > 0.5 on {100 * res.p_to_high:.1f} % of frames")
+        print(f"  fusion {res.fusion}: MOBC held control on {100 * res.mobc_share:.1f} % of frames")
     if res.uncertainty_mean is not None:
         print(f"  uncertainty: mean {res.uncertainty_mean:.4f}, max {res.uncertainty_max:.4f}")
     if gate is not None:
@@ -335,6 +356,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     try:
         spec, kw, policy = _agent_spec(args)
         gate = _gate(args, policy)
+        fusion = _fusion(args, policy)
         if args.attention != "watch" and args.supervisor is None:
             raise _CliError("--attention needs --supervisor")
     except _CliError as e:
@@ -356,6 +378,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             policy=policy,
             gate=gate,
             attention=args.attention,
+            fusion=fusion,
         )
     finally:
         bar.close()
@@ -373,14 +396,19 @@ def cmd_eval(args: argparse.Namespace) -> int:
     )
     t = Table(title=title)
     unc = bool(res["groups"]) and all("uncertainty_mean" in v for v in res["groups"].values())
-    cols = ["group", "routes", "DS", "RC", "IS"] + (["mean P_to", "P_to > 0.5"] if policy else [])
+    cols = ["group", "routes", "DS", "RC", "IS"]
+    cols += ["mean P_to", "P_to > 0.5", "MOBC drives"] if policy else []
     cols += ["uncertainty"] if unc else []
     cols += ["intervention frames"] if args.supervisor else []
     cols += ["robot requests"] if gate is not None else []
     for col in cols:
         t.add_column(col)
     for g, v in res["groups"].items():
-        extra = [f"{v['p_to_mean']:.3f}", f"{100 * v['p_to_high']:.1f} %"] if policy else []
+        extra = (
+            [f"{v['p_to_mean']:.3f}", f"{100 * v['p_to_high']:.1f} %",
+             f"{100 * v.get('mobc_share', 0.0):.1f} %"]
+            if policy else []
+        )  # fmt: skip
         extra += [f"{v['uncertainty_mean']:.4f}"] if unc else []
         extra += [str(v["intervention_frames"])] if args.supervisor else []
         extra += [str(v["requests"])] if gate is not None else []
@@ -601,6 +629,20 @@ def _model_config(args: argparse.Namespace):  # noqa: ANN202
     return MobcConfig(**given) if given else None
 
 
+def _train_options(args: argparse.Namespace) -> dict:
+    """``TrainConfig`` fields given on the command line (``hilobc rounds``)."""
+    out = {k: getattr(args, k) for k in ("lr", "epochs", "gamma_to", "iv_weight")
+           if getattr(args, k) is not None}  # fmt: skip
+    if args.freeze_trunk:
+        out["freeze_trunk"] = True
+    return out
+
+
+def _rounds_fusion(args: argparse.Namespace) -> dict | None:
+    f = _fusion(args, ("mobc", {}))
+    return None if f is None else f.to_json()
+
+
 def cmd_rounds(args: argparse.Namespace) -> int:
     import torch
 
@@ -614,6 +656,8 @@ def cmd_rounds(args: argparse.Namespace) -> int:
             scale=args.scale, budget=args.budget, capacity=args.capacity, margin=args.margin,
             workers=_workers(args.workers, 64, "routes"), init_model=args.init_model,
             model=_model_config(args), out_dir=args.out, mode=args.mode,
+            se_factor=args.se_factor, is_tolerance=args.is_tolerance,
+            train_options=_train_options(args), fusion=_rounds_fusion(args),
         )  # fmt: skip
         if args.init_model:
             _agent_spec(argparse.Namespace(agent="learned", model=args.init_model, db=None))
@@ -881,6 +925,19 @@ def build_parser() -> argparse.ArgumentParser:
         g.add_argument("--attention", choices=ATTENTION, default="watch",
                        help="the simulated supervisor watches every frame (default) or acts "
                        "only on requests: T over its threshold or the robot gate")  # fmt: skip
+        from sim.hil.fusion import FUSIONS
+
+        f = q.add_argument_group("arbitration of base and MOBC (sim.hil.fusion; needs --model)")
+        f.add_argument("--fusion", choices=FUSIONS, default=None,
+                       help="blend: the paper's eq. 4; gate: MOBC drives while P_to is high "
+                       "(default: the model's manifest, else blend)")  # fmt: skip
+        f.add_argument("--tau-on", type=float, default=None, help="gate: take over above (0.5)")
+        f.add_argument("--tau-off", type=float, default=None, help="gate: hand back below (0.3)")
+        f.add_argument("--dwell-s", type=float, default=None, help="gate: hold at least [s] (1)")
+        f.add_argument("--brake-safe", action="store_true",
+                       help="the larger brake wins, no throttle while either brakes")  # fmt: skip
+        f.add_argument("--steer-only", action="store_true",
+                       help="MOBC's authority on the steering only")  # fmt: skip
 
     def model_args(q: argparse.ArgumentParser) -> None:
         q.add_argument("--model", default=None, help=MODEL_HELP)
@@ -1112,6 +1169,27 @@ def build_parser() -> argparse.ArgumentParser:
         help="torch threads for training",
     )  # fmt: skip
     ro.add_argument("--json", action="store_true", help="print the rounds as JSON")
+    g = ro.add_argument_group("learning (issue 'learn'; defaults: the paper's)")
+    g.add_argument("--freeze-trunk", action="store_true",
+                   help="finetune the last layer and heads on cached trunk tokens")  # fmt: skip
+    g.add_argument("--lr", type=float, default=None, help="learning rate of a round")
+    g.add_argument("--epochs", type=_positive_int, default=None, help="epochs of a round")
+    g.add_argument("--gamma-to", type=float, default=None, help="focal gamma of P_to's loss")
+    g.add_argument("--iv-weight", type=float, default=None,
+                   help="weight of intervention frames in the action loss")  # fmt: skip
+    g.add_argument("--se-factor", type=float, default=2.0,
+                   help="promote when the mean paired dDS exceeds this many standard errors")  # fmt: skip
+    g.add_argument("--is-tolerance", type=float, default=0.01,
+                   help="... and the mean IS falls at most this much")  # fmt: skip
+    from sim.hil.fusion import FUSIONS
+
+    g.add_argument("--fusion", choices=FUSIONS, default=None,
+                   help="arbitration candidates are validated and served with (default blend)")  # fmt: skip
+    g.add_argument("--tau-on", type=float, default=None, help="gate: take over above (0.5)")
+    g.add_argument("--tau-off", type=float, default=None, help="gate: hand back below (0.3)")
+    g.add_argument("--dwell-s", type=float, default=None, help="gate: hold at least [s] (1)")
+    g.add_argument("--brake-safe", action="store_true", help="the larger brake wins")
+    g.add_argument("--steer-only", action="store_true", help="MOBC steers, the base pedals")
     arch_args(ro)
     ro.set_defaults(func=cmd_rounds)
 

@@ -13,8 +13,11 @@ same functions):
 3. **validate** the candidate, A + candidate with no supervisor, on the *validation* routes
    and compare its mean DS with pi_opt's (the active model; its validation DS is measured
    once, with the same routes and traffic seeds, and kept on its registry record);
-4. **promote** it when its validation DS beats pi_opt's by at least ``margin`` DS points
-   (:data:`PROMOTION_MARGIN`); otherwise it is marked ``rejected`` and pi_opt keeps driving;
+4. **promote** it when it wins pair by pair (:func:`promotion_decision`): the mean over the
+   validation routes of the candidate's DS minus pi_opt's on the same route and traffic exceeds
+   ``se_factor`` (2) standard errors of that mean and ``margin`` DS points, and the mean IS does
+   not fall by more than ``is_tolerance`` (0.01); otherwise it is marked ``rejected`` and pi_opt
+   keeps driving;
 5. record the round: trigger, frames used, losses, DA, validation DS of both, promoted or not.
 
 **Routes** (``sim.hil.evaluate``): D_Init comes from the seed-1 suite, deployments from seed 3,
@@ -50,7 +53,18 @@ from trainer.model import MobcConfig
 LIVE_SUPERVISOR = "human"
 """The supervisor of the live server's rounds: people at the dashboard deploy, not ``rounds``."""
 PROMOTION_MARGIN = 1.0
-"""DS points (on the 0-100 scale) by which a candidate must beat pi_opt on validation."""
+"""DS points (on the 0-100 scale) by which a candidate's mean paired gain must beat pi_opt."""
+SE_FACTOR = 2.0
+"""... and the mean paired gain must exceed this many of its standard errors."""
+IS_TOLERANCE = 0.01
+"""The candidate's mean validation IS may fall at most this much below pi_opt's."""
+VALIDATION_S4 = ",".join(
+    [f"s4/long-{i:02d}" for i in range(4)]
+    + [f"s4/short-{i:02d}" for i in range(6)]
+    + [f"s4/tiny-{i:02d}" for i in range(6)]
+)
+"""16 validation routes of the seed-4 suite, 4 of them long (disjoint from deployment, D_Init and
+evaluation): one collision moves a 4-route mean by 10 points; 16 paired routes can see a gain."""
 
 
 @dataclass(frozen=True)
@@ -87,7 +101,7 @@ SCALES = {
     # Two rounds for one base agent in about 15 minutes on a 2-core CPU (README).
     "smoke": RoundScale(
         deploy=("smoke", 3),
-        validate=("s4/short-00,s4/short-01,s4/tiny-00,s4/tiny-01", 4),
+        validate=(VALIDATION_S4, 4),
         d_init=("smoke", 1),
         capacity=300,
         max_deploys=2,
@@ -95,10 +109,7 @@ SCALES = {
     ),
     "full": RoundScale(
         deploy=("full", 3),
-        validate=(
-            ",".join(f"s4/{g}-{i:02d}" for g in ("long", "short", "tiny") for i in range(4)),
-            4,
-        ),
+        validate=(VALIDATION_S4, 4),
         d_init=("full", 1),
         capacity=3000,
         max_deploys=2,
@@ -225,6 +236,14 @@ class RoundsConfig:
     extra: dict = field(default_factory=dict)
     mode: str = "finetune"
     """How a round updates pi_opt: 'finetune', 'full' or 'bayes' (``server.training``)."""
+    se_factor: float = SE_FACTOR
+    is_tolerance: float = IS_TOLERANCE
+    train_options: dict = field(default_factory=dict)
+    """Further ``trainer.train.TrainConfig`` fields for the rounds' training (``lr``,
+    ``gamma_to``, ``iv_weight``, ``freeze_trunk``)."""
+    fusion: dict | None = None
+    """The arbitration the candidates are validated and served with
+    (``sim.hil.fusion.FusionConfig`` as JSON; None: eq. 4). Stored in each manifest."""
 
     def __post_init__(self) -> None:
         from sim.agents import registered_agents
@@ -251,6 +270,15 @@ class RoundsConfig:
             raise ValueError("--capacity must be >= 1")
         if not 0.0 <= self.margin <= 100.0:
             raise ValueError("--margin must be in [0, 100] DS points")
+        if not (0.0 <= self.se_factor <= 10.0 and 0.0 <= self.is_tolerance <= 1.0):
+            raise ValueError("--se-factor must be in [0, 10] and --is-tolerance in [0, 1]")
+        if self.fusion is not None:
+            from sim.hil.fusion import FusionConfig
+
+            FusionConfig.from_json(self.fusion)  # refuses bad settings here, not mid-round
+        from trainer.train import TrainConfig
+
+        TrainConfig(**self.train_options)
 
     @property
     def key(self) -> dict:
@@ -362,6 +390,7 @@ def validate(cfg: RoundsConfig, rec: registry.ModelRecord, ids: list[str], desc:
         out = evaluate(
             ids, cfg.agent, seed=0, workers=cfg.workers, policy=_policy_of(rec),
             progress=lambda r: (bar.update(1), bar.set_postfix(ds=f"{r['ds']:.0f}")),
+            fusion=_fusion_of(cfg),
         )  # fmt: skip
     rows = out["routes"]
     return {
@@ -369,8 +398,51 @@ def validate(cfg: RoundsConfig, rec: registry.ModelRecord, ids: list[str], desc:
         "rc": round(sum(r["rc"] for r in rows) / len(rows), 2),
         "is": round(sum(r["is"] for r in rows) / len(rows), 4),
         "routes": {r["route"]: r["ds"] for r in rows},
+        "routes_is": {r["route"]: r["is"] for r in rows},
+        "mobc_share": round(sum(r.get("mobc_share") or 0.0 for r in rows) / len(rows), 4),
         "groups": out["groups"],
     }
+
+
+def _fusion_of(cfg: RoundsConfig):  # noqa: ANN202
+    from sim.hil.fusion import FusionConfig
+
+    return FusionConfig.from_json(cfg.fusion) if cfg.fusion else None
+
+
+def promotion_decision(
+    cand_val: dict, opt_val: dict, margin: float = PROMOTION_MARGIN,
+    se_factor: float = SE_FACTOR, is_tolerance: float = IS_TOLERANCE,
+) -> dict:  # fmt: skip
+    """The paired rule (module docstring, step 4) on two :func:`validate` results: per route
+    the candidate's DS minus pi_opt's, on routes both drove. Returns the decision with its
+    figures: ``promoted``, ``delta_ds`` (mean), ``se`` (its standard error), ``delta_is``,
+    ``routes`` and ``why``."""
+    import math
+
+    common = sorted(set(cand_val["routes"]) & set(opt_val["routes"]))
+    if not common:
+        return {"promoted": False, "delta_ds": None, "se": None, "delta_is": None, "routes": 0,
+                "why": "no validation route in common"}  # fmt: skip
+    d = [float(cand_val["routes"][r]) - float(opt_val["routes"][r]) for r in common]
+    n = len(d)
+    mean = sum(d) / n
+    sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1)) if n > 1 else 0.0
+    se = sd / math.sqrt(n)
+    ci, oi = cand_val.get("routes_is"), opt_val.get("routes_is")
+    if ci and oi and all(r in ci and r in oi for r in common):
+        d_is = sum(float(ci[r]) - float(oi[r]) for r in common) / n
+    else:
+        d_is = float(cand_val.get("is", 0.0)) - float(opt_val.get("is", 0.0))
+    wins = mean > se_factor * se and mean >= margin
+    safe = d_is >= -is_tolerance
+    why = (
+        f"mean paired dDS {mean:+.2f} {'>' if mean > se_factor * se else '<='} {se_factor:g} x SE "
+        f"{se:.2f}; {'>=' if mean >= margin else '<'} margin {margin:g}; dIS {d_is:+.3f} "
+        f"{'>=' if safe else '<'} -{is_tolerance:g} over {n} routes"
+    )
+    return {"promoted": bool(wins and safe), "delta_ds": round(mean, 3), "se": round(se, 3),
+            "delta_is": round(d_is, 4), "routes": n, "why": why}  # fmt: skip
 
 
 def _val_key(cfg: RoundsConfig) -> str:
@@ -444,17 +516,19 @@ def _end_failed(engine: Engine, rid: int, e: BaseException) -> None:
 
 
 def settle_candidate(
-    engine: Engine, rid: int, cand_id: int, cand_val: dict, opt_val: dict, margin: float
-) -> bool:
-    """Step 4, given both validation results (:func:`validate`: ``ds`` and per-route DS):
-    promote candidate ``cand_id`` (it becomes active, so it is served) when it beats pi_opt by
-    the rule, or mark it ``rejected`` (pi_opt stays active). Returns whether it was promoted."""
-    promoted = cand_val["ds"] >= opt_val["ds"] + margin
+    engine: Engine, rid: int, cand_id: int, cand_val: dict, opt_val: dict, cfg: RoundsConfig
+) -> dict:
+    """Step 4, given both validation results (:func:`validate`: ``ds`` and per-route DS and
+    IS): promote candidate ``cand_id`` (it becomes active, so it is served) when it wins by
+    :func:`promotion_decision`, or mark it ``rejected`` (pi_opt stays active). Returns the
+    decision."""
+    decision = promotion_decision(cand_val, opt_val, cfg.margin, cfg.se_factor, cfg.is_tolerance)
+    promoted = decision["promoted"]
     if promoted:
         registry.promote(engine, cand_id, reason=f"round {rid}")
     else:
         registry.set_status(engine, cand_id, "rejected")
-    return promoted
+    return decision
 
 
 def conclude_round(
@@ -483,7 +557,8 @@ def conclude_round(
 
         registry.set_status(engine, cand_id, "rejected")
         raise RoundStopped("stopped before promotion")
-    promoted = settle_candidate(engine, rid, cand_id, cand_val, opt_val, cfg.margin)
+    decision = settle_candidate(engine, rid, cand_id, cand_val, opt_val, cfg)
+    promoted = decision["promoted"]
     last = out["history"][-1]
     return {
         "round": k, "round_id": rid, "trigger": why, "candidate": cand_id,
@@ -494,6 +569,11 @@ def conclude_round(
         "val_p_to_other": last.get("val_p_to_other"),
         "samples": out["dataset"]["samples"],
         "deployment_negatives": out["dataset"].get("deployment_negatives"),
+        "delta_ds": decision["delta_ds"], "delta_ds_se": decision["se"],
+        "delta_is": decision["delta_is"], "why": decision["why"],
+        "val_is": cand_val.get("is"), "val_is_opt": opt_val.get("is"),
+        "val_mobc_share": cand_val.get("mobc_share"), "p_to": out.get("p_to"),
+        "val_routes": cand_val.get("routes"), "val_routes_opt": opt_val.get("routes"),
     }  # fmt: skip
 
 
@@ -557,7 +637,7 @@ def run_rounds(
             cfg.url, scale=sc.train_scale, init="active", out_dir=cfg.out_dir, role="candidate",
             epochs=sc.epochs, max_samples=sc.max_samples, workers=cfg.train_workers,
             trigger=why, extra={**extra, "mode": cfg.mode}, finalize=False, stop=stop,
-            mode=cfg.mode,
+            mode=cfg.mode, options=cfg.train_options, fusion=cfg.fusion,
         )  # fmt: skip
         rid, cand_id = out["round"], out["model_version"]
         try:

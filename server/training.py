@@ -210,17 +210,10 @@ def run_training(
                     "architecture; a warm start keeps it: drop them or use --init none"
                 )
             init_state, parent, model_cfg = mobc.state_dict(), row.id, mobc.cfg
-    cfg = TrainConfig(
-        model=model_cfg,
-        scale=scale,
-        seed=seed,
-        epochs=epochs,
-        max_samples=max_samples,
-        workers=workers,
-        mode=mode,
-        bayes=dict(bayes or {}),
-        **(options or {}),
-    )
+    cfg = TrainConfig(**({
+        "model": model_cfg, "scale": scale, "seed": seed, "epochs": epochs,
+        "max_samples": max_samples, "workers": workers, "mode": mode, "bayes": dict(bayes or {}),
+    } | dict(options or {})))  # fmt: skip
     ep_ids = sorted({r.episode_id for r in refs})
     if model_cfg.route_targets:
         with engine.connect() as c:

@@ -30,6 +30,9 @@ from trainer.model import Mobc
 
 HEADS_EPOCHS = 30
 """Epochs over the cached tokens when the config gives none."""
+HEADS_MAX_SAMPLES = 16000
+"""Samples cached when the config gives no cap (the scale's per-epoch cap is about the cost of
+backbone passes, which this round makes once)."""
 
 
 def heads_round(
@@ -39,7 +42,7 @@ def heads_round(
     on_epoch: Callable[[dict], None] | None = None,
     stop: threading.Event | None = None,
 ):  # noqa: ANN201  (trainer.train.RoundResult)
-    from trainer.train import SCALES, RoundResult, RoundStopped, evaluate_da, lr_at
+    from trainer.train import RoundResult, RoundStopped, evaluate_da, lr_at
 
     if init is None:
         raise ValueError("freeze_trunk fine-tunes a model: pass init (the parent's weights)")
@@ -49,7 +52,7 @@ def heads_round(
     model = Mobc(config.model)
     model.load_state_dict(init)
     model.eval()  # dropout off in the frozen trunk and while caching
-    cap = config.max_samples if config.max_samples is not None else SCALES[config.scale][2]
+    cap = config.max_samples if config.max_samples is not None else HEADS_MAX_SAMPLES
     cache = cache_tokens(model, train_ds, cap, batch_size=max(config.batch_size, 32))
     cache_s = time.monotonic() - t0
     names = set(adapted_names(model))
