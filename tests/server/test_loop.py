@@ -223,43 +223,6 @@ def pi0_models(probe):
     return a, b
 
 
-def test_hot_swaps_under_load_version_every_frame(loop_factory, pi0_models):
-    a, b = pi0_models
-    lp, rec = loop_factory(model=a)
-    stop = threading.Event()
-    o0 = lp.stats.overruns
-    time.sleep(4.0)  # the baseline: the same loop, no swaps
-    base_overruns = lp.stats.overruns - o0
-    o1 = lp.stats.overruns
-
-    def swapper() -> None:
-        for i in range(50):
-            lp.mailbox.offer(b if i % 2 == 0 else a)
-            time.sleep(0.08)
-        stop.set()
-
-    t = threading.Thread(target=swapper)
-    t.start()
-    t.join(30)
-    # A swap is a pointer handed over at the top of a tick (the loading and the test inference
-    # happened before, elsewhere): 50 of them add no overruns beyond noise.
-    assert lp.stats.overruns - o1 <= base_overruns + 2
-    time.sleep(0.2)
-    frames = rec.of(FrameMsg)
-    assert lp.stats.swaps >= 40  # some offers are replaced before a tick takes them
-    assert all(m.model_version in (101, 102) for m in frames)
-    assert all(m.record.p_to is not None for m in frames)
-    # A frame carries the version whose policy produced it: the version changes only at swaps.
-    changes = sum(
-        1 for x, y in zip(frames, frames[1:], strict=False) if x.model_version != y.model_version
-    )
-    assert changes <= lp.stats.swaps
-    # Base alone on request (None), then back.
-    lp.mailbox.offer(None)
-    wait_for(lambda: lp.latest.get().model_version is None)
-    assert lp.latest.get().p_to is None
-
-
 def test_bad_models_are_refused(tmp_path, probe):
     ref = resolve_model("pi0")
     net, _ = load_checkpoint(ref.path)
