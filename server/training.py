@@ -25,7 +25,7 @@ from storage.lifecycle import owner_token
 from storage.models import ROUND_TRIGGER, Episode, Frame, TrainingRound
 from storage.schema import open_database
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
-from trainer.model import MobcConfig
+from trainer.model import Mobc, MobcConfig
 from trainer.train import RoundStopped, TrainConfig, train_round
 
 PRETRAIN_NOISE = 0.15
@@ -296,6 +296,15 @@ def run_training(
             )
             cal, p_to_report = fit_calibration(held)
             settings["calibration"] = {"a": cal[0], "b": cal[1], "method": "platt"}
+            if init_state is not None:  # the parent on the same held-out frames, as served
+                from trainer.calibration import auroc
+
+                par = Mobc(model_cfg)
+                par.load_state_dict(init_state)
+                pl = takeover_logits(
+                    par, FrameWindowDataset(url, val, w, image_hw=cfg.model.image_hw)
+                )
+                p_to_report["parent_auroc"] = auroc(pl["logits"], pl["labels"])
             res.metrics["p_to"] = p_to_report
             res.history[-1]["p_to"] = p_to_report
         path = Path(out_dir) / f"mobc-round{round_id}.safetensors"

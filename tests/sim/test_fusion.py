@@ -1,0 +1,103 @@
+"""Arbitration (sim.hil.fusion): eq. 4 exactly, the gate's hysteresis, dwell and ramp, the
+brake-safe variant and steer-only, and the share of frames MOBC holds control."""
+
+import pytest
+
+from sim.hil.episode import EpisodeSession, blend
+from sim.hil.fusion import Arbiter, FusionConfig
+from sim.world.control import Action
+from tests.sim.helpers import EMPTY
+
+POL = Action(0.6, 0.0, 0.5)  # MOBC: steer right, brake
+BASE = Action(-0.2, 0.8, 0.0)  # base: steer left, throttle
+
+
+@pytest.mark.parametrize("p", [0.0, 0.2, 0.5, 1.0])
+def test_blend_is_eq4_exactly(p):
+    a = Arbiter(FusionConfig("blend"))(POL, BASE, p)
+    assert a == blend(POL, BASE, p)
+    assert a.steer == pytest.approx(p * 0.6 + (1 - p) * -0.2)
+    assert a.brake == pytest.approx(p * 0.5)
+
+
+def test_gate_hysteresis_dwell_and_ramp():
+    cfg = FusionConfig("gate", tau_on=0.6, tau_off=0.3, dwell_s=1.0, ramp_s=0.0)
+    arb = Arbiter(cfg, dt=0.1)
+    assert arb(POL, BASE, 0.55) == BASE and arb.authority == 0.0  # below tau_on: base alone
+    assert arb(POL, BASE, 0.65) == POL and arb.authority == 1.0  # above: MOBC alone
+    # Between the thresholds it keeps control; below tau_off it still holds until the dwell.
+    assert arb(POL, BASE, 0.45) == POL
+    held = [arb(POL, BASE, 0.1) == POL for _ in range(12)]
+    assert held[:7] == [True] * 7, "released before the 1 s dwell"
+    assert not held[-1], "never released below tau_off"
+    assert arb.authority == 0.0
+
+
+def test_gate_ramps_authority():
+    arb = Arbiter(FusionConfig("gate", tau_on=0.5, tau_off=0.3, ramp_s=0.2), dt=0.05)
+    ws = []
+    for _ in range(6):
+        arb(POL, BASE, 0.9)
+        ws.append(arb.authority)
+    assert ws[:4] == pytest.approx([0.25, 0.5, 0.75, 1.0]) and ws[-1] == 1.0
+
+
+def test_brake_safe_never_averages_a_brake_away():
+    plain = Arbiter(FusionConfig("blend"))(POL, BASE, 0.3)
+    safe = Arbiter(FusionConfig("blend", brake_safe=True))(POL, BASE, 0.3)
+    assert plain.throttle > 0.5 and plain.brake < 0.2  # the blend: almost no braking
+    assert safe.brake == pytest.approx(0.5) and safe.throttle == 0.0
+    # With the gate off, MOBC has no say: its brake does not count.
+    off = Arbiter(FusionConfig("gate", brake_safe=True))(POL, BASE, 0.1)
+    assert off == BASE
+
+
+def test_steer_only_keeps_the_base_pedals():
+    a = Arbiter(FusionConfig("gate", steer_only=True, ramp_s=0.0))(POL, BASE, 0.9)
+    assert a.steer == pytest.approx(0.6) and a.throttle == pytest.approx(0.8) and a.brake == 0.0
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {"mode": "vote"},
+        {"tau_on": 0.2, "tau_off": 0.5},
+        {"tau_on": float("nan")},
+        {"dwell_s": -1.0},
+        {"tau_on": True},
+    ],  # fmt: skip
+)
+def test_bad_settings_are_refused(kw):
+    with pytest.raises(ValueError):
+        FusionConfig(**kw)
+    with pytest.raises(ValueError, match="unknown fusion settings"):
+        FusionConfig.from_json({"mode": "gate", "typo": 1})
+
+
+class _Const:
+    """A policy with a fixed proposal and P_to, and a fusion of its own (as from a manifest)."""
+
+    def __init__(self, p_to: float, fusion: FusionConfig | None) -> None:
+        self.p_to, self.fusion = p_to, fusion
+
+    def reset(self) -> None:
+        pass
+
+    def act(self, observation):  # noqa: ANN001, ANN201
+        return Action(0.0, 0.0, 1.0), self.p_to, None
+
+
+def test_the_session_uses_the_models_fusion_and_reports_who_drove():
+    gate = FusionConfig("gate", tau_on=0.5, tau_off=0.3, ramp_s=0.0)
+    s = EpisodeSession("tiny-00", "expert", policy=_Const(0.4, gate), config=EMPTY, max_steps=20)
+    recs = [s.step() for _ in range(20)]
+    assert all(r.authority == 0.0 and r.a_exec == r.a_base for r in recs)  # gated off at 0.4
+    assert s.result().mobc_share == 0.0 and s.result().fusion.startswith("gate")
+    # The same P_to under eq. 4 gives MOBC 40 % of every frame; an explicit fusion wins.
+    s2 = EpisodeSession("tiny-00", "expert", policy=_Const(0.4, gate), config=EMPTY,
+                        max_steps=5, fusion=FusionConfig("blend"))  # fmt: skip
+    r = s2.step()
+    assert r.authority == pytest.approx(0.4) and r.a_exec.brake == pytest.approx(0.4)
+    s3 = EpisodeSession("tiny-00", "expert", policy=_Const(0.9, gate), config=EMPTY, max_steps=10)
+    recs = [s3.step() for _ in range(10)]
+    assert all(r.a_exec.brake == 1.0 for r in recs) and s3.result().mobc_share == 1.0
