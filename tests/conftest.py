@@ -10,6 +10,9 @@
   (:func:`need_pg`, :func:`need_browser`). ``.ci/run`` sets ``HILOBC_REQUIRE_PG=1`` and
   ``HILOBC_REQUIRE_BROWSER=1``, which turn those skips into failures, so no lost coverage hides
   in CI as a skip.
+* **No process outlives the session.** Servers and other long-lived processes start through
+  :func:`tests.reaper.spawn` (their own process group); the reaper installed here stops what is
+  left at the end, at exit, and when pytest gets SIGTERM or SIGINT.
 """
 
 from __future__ import annotations
@@ -20,6 +23,8 @@ import subprocess
 from pathlib import Path
 
 import pytest
+
+from tests import reaper
 
 ROOT = Path(__file__).resolve().parents[1]
 PG_URL = os.environ.get("HILOBC_TEST_PG_URL")
@@ -81,17 +86,21 @@ def new_files() -> set[str] | None:
 
 def pytest_sessionstart(session: pytest.Session) -> None:
     session.config.stash[_BEFORE] = new_files()
+    reaper.install()
 
 
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    left = reaper.reap()
+    tr = session.config.pluginmanager.get_plugin("terminalreporter")
+    if left and tr is not None:
+        tr.write_line(f"reaper: stopped {len(left)} process group(s) a test left running: {left}")
     before = session.config.stash.get(_BEFORE, None)
     after = new_files()
     if before is None or after is None:
         return
-    left = sorted(after - before)
-    if left:
-        tr = session.config.pluginmanager.get_plugin("terminalreporter")
-        msg = "the suite left files in the work tree (write under tmp_path): " + ", ".join(left)
+    files = sorted(after - before)
+    if files:
+        msg = "the suite left files in the work tree (write under tmp_path): " + ", ".join(files)
         if tr is not None:
             tr.write_line("")
             tr.write_line(f"FAILED work tree: {msg}", red=True, bold=True)

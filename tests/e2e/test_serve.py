@@ -14,6 +14,8 @@ from pathlib import Path
 import httpx
 import pytest
 
+from tests.reaper import spawn
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -32,7 +34,8 @@ def serve(
     e = {**os.environ, "HILOBC_MODELS_DIR": str(db.parent / "models"), **(env or {})}
     # Output to a file, not a pipe: an unread pipe fills up and blocks the server.
     log = open(db.parent / f"serve-{port}.log", "w")  # noqa: SIM115
-    p = subprocess.Popen(cmd, cwd=ROOT, env=e, stdout=log, stderr=subprocess.STDOUT, text=True)
+    # Its own process group, stopped by the session's reaper if the test cannot (tests/reaper.py).
+    p = spawn(cmd, cwd=ROOT, env=e, stdout=log, stderr=subprocess.STDOUT, text=True)
     url = f"http://127.0.0.1:{port}"
     t0 = time.monotonic()
     while True:

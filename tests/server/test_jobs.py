@@ -16,17 +16,19 @@ from pathlib import Path
 
 import pytest
 
+from tests.reaper import spawn
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
 def _start(*args: str) -> subprocess.Popen:
-    return subprocess.Popen(
+    """``hilobc args`` in its own process group (the session's reaper stops it if left)."""
+    return spawn(
         [sys.executable, "-m", "server.cli", *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        start_new_session=True,
     )
 
 

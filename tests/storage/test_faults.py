@@ -12,12 +12,13 @@ from sqlalchemy import func, select
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from storage.models import Frame
+from tests.reaper import spawn
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
 def _proc(role: str, url: str, seconds: float) -> subprocess.Popen:
-    return subprocess.Popen(
+    return spawn(
         [sys.executable, "-m", "tests.storage.procs", role, url, str(seconds)],
         cwd=ROOT,
         stdout=subprocess.PIPE,
