@@ -108,7 +108,10 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
     assert opt is not None
     rows = {"base": base, "ceiling": {"groups": ceiling}}
     for name, rec in (("pi0", pi0), ("pi_opt", opt)):
-        if name == "pi_opt" and opt.id == pi0.id:
+        if name == "pi0" and args.skip_pi0:
+            rows["pi0"] = {"groups": {}, "skipped": True}
+            continue
+        if name == "pi_opt" and opt.id == pi0.id and not args.skip_pi0:
             rows["pi_opt"] = rows["pi0"]  # nothing was promoted: the same drive
             continue
         print(f"[{agent}] base + {name} (v{rec.id}) on the evaluation routes", file=sys.stderr)
@@ -216,6 +219,9 @@ def main() -> None:
     ap.add_argument("--brake-safe", action="store_true")
     ap.add_argument("--steer-only", action="store_true")
     ap.add_argument("--png", default=str(ROOT / "docs" / "loop_gain.png"))
+    ap.add_argument("--skip-pi0", action="store_true",
+                    help="do not evaluate base + pi_0 (under the gate, pi_0's P_to of ~0.006 "
+                    "never takes control: the drive is the base's)")  # fmt: skip
     ap.add_argument("--dir", default=str(ROOT / "results" / "loop"), help="databases and models")
     ap.add_argument("--resume", action="store_true", help="keep existing databases (resume rounds)")
     ap.add_argument("--out", default=str(ROOT / "results" / "loop_gain.json"))

@@ -45,6 +45,8 @@ SOFT_DECEL = 1.5
 """... above which it cuts the throttle and brakes at least that hard [m/s^2]."""
 STOP_MARGIN = 1.5
 """Bumper gap [m] the safety layer plans to stop at."""
+CREEP_GAP = 1.0
+"""Bumper gap [m] to a vehicle ahead below which the safety layer allows no throttle."""
 
 
 def trajectory_leader(w: World) -> tuple[float | None, float]:
@@ -62,12 +64,14 @@ def trajectory_leader(w: World) -> tuple[float | None, float]:
     dy = -rel[:, 0] * s_ + rel[:, 1] * c
     k = float(w.motion.yaw_rate) / max(v, 3.0) if w.motion is not None else 0.0
     lat = dy - 0.5 * k * dx * dx  # offset from the arc of constant curvature
-    on = (dx > 0.0) & (np.abs(lat) < 2.2)
+    v_along = velocities[:, 0] * c + velocities[:, 1] * s_
+    # Oncoming traffic is left out: on a curve the arc sweeps the opposite lane, and braking
+    # for a car that passes in its own lane is a false stop.
+    on = (dx > 0.0) & (np.abs(lat) < 2.2) & (v_along > -1.0)
     if not on.any():
         return None, 0.0
     j = int(np.argmin(np.where(on, dx, np.inf)))
-    v_along = float(velocities[j, 0] * c + velocities[j, 1] * s_)
-    return max(float(dx[j]) - 5.0, 0.0), v - v_along
+    return max(float(dx[j]) - 5.0, 0.0), v - float(v_along[j])
 
 
 def stopping_need(gap: float | None, closing: float) -> tuple[float, float]:
@@ -87,7 +91,10 @@ def safety_brake(w: World, action: Action, plan_leader: tuple[float | None, floa
     g2, closing = trajectory_leader(w)
     need2, ttc2 = stopping_need(g2, closing)
     need, ttc = max(need, need2), min(ttc, ttc2)
-    if ttc < TTC_FULL_BRAKE or need > HARD_DECEL:
+    touching = min(g for g in (g1, g2) if g is not None) < CREEP_GAP if (g1 or g2) else False
+    if ttc < TTC_FULL_BRAKE or need > HARD_DECEL or (touching and action.throttle > 0):
+        # Within CREEP_GAP of a vehicle ahead no throttle at all: alternating throttle and
+        # brake at a standstill creeps into it.
         return Action.clipped(action.steer, 0.0, 1.0)
     if need > SOFT_DECEL:
         return Action.clipped(action.steer, 0.0, max(action.brake, 1.3 * need / BRAKE_DECEL))
