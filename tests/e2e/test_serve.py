@@ -16,6 +16,8 @@ import pytest
 
 from tests.reaper import spawn
 
+pytestmark = pytest.mark.e2e
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

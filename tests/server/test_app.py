@@ -14,6 +14,8 @@ from starlette.websockets import WebSocketDisconnect
 from server.app import create_app
 from server.settings import Settings
 
+pytestmark = pytest.mark.server
+
 SESSION_FIELDS = ("frame", "route", "agent", "mode", "speed", "heading", "x", "y", "ds", "rc",
                   "is", "t", "p_to", "model_version")  # fmt: skip
 

@@ -1,17 +1,18 @@
-"""hilobc db / collect / export as real processes, against a real SQLite file."""
+"""hilobc db / collect / export in this process (server.cli.main), against a real SQLite file."""
 
 import json
 import sqlite3
 
 import pyarrow.parquet as pq
 
-from tests.server.helpers import run_cli as _run
+from tests.server.helpers import cli
 
 
-def test_collect_then_export_round_trip(tmp_path):
+def test_collect_then_export_round_trip(tmp_path, capsys):
     db = tmp_path / "x.db"
     url = f"sqlite:///{db}"
-    out = _run(
+    out = cli(
+        capsys,
         "collect",
         "--suite",
         "tiny-02,tiny-03",
@@ -35,7 +36,7 @@ def test_collect_then_export_round_trip(tmp_path):
     assert bad == 0
     con.close()
     exp = tmp_path / "export"
-    _run("export", "--db", url, "--out", str(exp), "--format", "parquet")
+    cli(capsys, "export", "--db", url, "--out", str(exp), "--format", "parquet")
     t = pq.read_table(exp / "frames.parquet")
     assert t.num_rows == n_frames
     assert sum(1 for v in t.column("intervention").to_pylist() if v != "none") == n_iv
@@ -46,37 +47,39 @@ def test_collect_then_export_round_trip(tmp_path):
     json.loads(eps.column("infractions")[0].as_py())
 
 
-def test_db_upgrade_and_unknown_revision_refused(tmp_path):
+def test_db_upgrade_and_unknown_revision_refused(tmp_path, capsys):
     db = tmp_path / "y.db"
     url = f"sqlite:///{db}"
-    assert "at revision" in _run("db", "upgrade", "--db", url).stdout
+    assert "at revision" in cli(capsys, "db", "upgrade", "--db", url).stdout
     con = sqlite3.connect(db)
     con.execute("update alembic_version set version_num = 'zzzz'")
     con.commit()
     con.close()
-    p = _run("export", "--db", url, "--out", str(tmp_path / "e"), check=False)
+    p = cli(capsys, "export", "--db", url, "--out", str(tmp_path / "e"), check=False)
     assert p.returncode == 2 and "unknown revision 'zzzz'" in p.stderr
-    p = _run("collect", "--suite", "tiny-01", "--agent", "weak", "--db", url, check=False)
+    p = cli(capsys, "collect", "--suite", "tiny-01", "--agent", "weak", "--db", url, check=False)
     assert p.returncode == 2 and "unknown revision" in p.stderr
 
 
-def test_collect_bad_input(tmp_path):
+def test_collect_bad_input(tmp_path, capsys):
     url = f"sqlite:///{tmp_path / 'z.db'}"
-    p = _run("collect", "--suite", "tiny-99", "--agent", "weak", "--db", url, check=False)
+    p = cli(capsys, "collect", "--suite", "tiny-99", "--agent", "weak", "--db", url, check=False)
     assert p.returncode == 2 and "unknown route" in p.stderr
-    p = _run("export", "--db", url, "--out", str(tmp_path / "e"), "--format", "csv", check=False)
+    p = cli(
+        capsys, "export", "--db", url, "--out", str(tmp_path / "e"), "--format", "csv", check=False
+    )
     assert p.returncode == 2 and "parquet" in p.stderr
 
 
-def test_noisy_expert_drives_are_labelled_with_the_experts_action(tmp_path):
+def test_noisy_expert_drives_are_labelled_with_the_experts_action(tmp_path, capsys):
     import numpy as np
 
     from storage.datasets import FrameWindowDataset, d_init, refs_of
     from storage.schema import open_database
 
     url = f"sqlite:///{tmp_path / 'n.db'}"
-    _run("collect", "--suite", "tiny-01", "--agent", "expert", "--noise", "0.2", "--db", url)
-    _run("collect", "--suite", "tiny-03", "--agent", "expert", "--db", url)
+    cli(capsys, "collect", "--suite", "tiny-01", "--agent", "expert", "--noise", "0.2", "--db", url)
+    cli(capsys, "collect", "--suite", "tiny-03", "--agent", "expert", "--db", url)
     con = sqlite3.connect(tmp_path / "n.db")
     assert con.execute("select mode from episodes order by id").fetchall() == [
         ("dart",),
@@ -107,7 +110,8 @@ def test_noisy_expert_drives_are_labelled_with_the_experts_action(tmp_path):
         label = ds[i]["action"].numpy()
         assert np.allclose(label, a_base) and not np.allclose(label, a_exec)
     # Bad noise values are refused with a reason.
-    p = _run(
+    p = cli(
+        capsys,
         "collect",
         "--suite",
         "tiny-01",

@@ -9,6 +9,8 @@ from hypothesis import HealthCheck, given, settings
 from server.app import create_app
 from server.settings import Settings
 
+pytestmark = pytest.mark.server
+
 
 @pytest.fixture(scope="module")
 def live_app(tmp_path_factory):

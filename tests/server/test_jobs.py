@@ -18,6 +18,8 @@ import pytest
 
 from tests.reaper import spawn
 
+pytestmark = pytest.mark.process  # signals to real hilobc processes and their workers
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from tests.server.helpers import cli
 from tests.server.helpers import run_cli as _run
 from trainer.checkpoint import load_checkpoint
 
@@ -85,18 +86,19 @@ def test_pretrain_then_train_registers_models(tmp_path):
     assert parent == rows[0][0]
 
 
-def test_train_on_empty_database_fails_clearly(tmp_path):
+def test_train_on_empty_database_fails_clearly(tmp_path, capsys):
     url = f"sqlite:///{tmp_path / 'e.db'}"
-    p = _run("train", "--db", url, check=False)
+    p = cli(capsys, "train", "--db", url, check=False)
     assert p.returncode == 2 and "empty" in p.stderr
-    p = _run("train", "--db", url, "--init", "active", check=False)
+    p = cli(capsys, "train", "--db", url, "--init", "active", check=False)
     assert p.returncode == 2
 
 
-def test_learned_agent_needs_a_model(tmp_path):
-    p = _run("drive", "--route", "tiny-01", "--agent", "learned", check=False)
+def test_learned_agent_needs_a_model(tmp_path, capsys):
+    p = cli(capsys, "drive", "--route", "tiny-01", "--agent", "learned", check=False)
     assert p.returncode == 2 and "--model" in p.stderr
-    p = _run(
+    p = cli(
+        capsys,
         "drive",
         "--route",
         "tiny-01",
@@ -109,9 +111,10 @@ def test_learned_agent_needs_a_model(tmp_path):
     assert p.returncode != 0
 
 
-def test_learned_agent_drives_from_a_checkpoint(untrained_checkpoint):
+def test_learned_agent_drives_from_a_checkpoint(untrained_checkpoint, capsys):
     out = json.loads(
-        _run(
+        cli(
+            capsys,
             "drive",
             "--route",
             "tiny-03",
@@ -125,9 +128,11 @@ def test_learned_agent_drives_from_a_checkpoint(untrained_checkpoint):
     assert out["agent"] == "learned" and out["steps"] > 0
 
 
-def test_eval_learned_from_a_checkpoint(untrained_checkpoint):
+@pytest.mark.slow  # an untrained model rarely ends the route: it drives to the time limit
+def test_eval_learned_from_a_checkpoint(untrained_checkpoint, capsys):
     out = json.loads(
-        _run(
+        cli(
+            capsys,
             "eval",
             "--suite",
             "tiny-03",

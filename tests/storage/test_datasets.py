@@ -185,6 +185,7 @@ def test_d_eh_split_balances_training_only_and_never_validates_on_copies(db):
     assert seen_iv_in_val
 
 
+@pytest.mark.slow
 def test_a_smoke_training_round_reads_this_database(db, tmp_path):
     """The whole read path (index queries, batched window fetches, JPEG decode) under a real
     round, on SQLite and on PostgreSQL; the round and its model are registered."""

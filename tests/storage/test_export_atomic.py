@@ -86,6 +86,7 @@ export_parquet(engine, sys.argv[2], chunk=20)
 """
 
 
+@pytest.mark.process
 def test_sigkill_mid_reexport_keeps_the_previous_export(sqlite_url, tmp_path):
     from storage.schema import open_database
 

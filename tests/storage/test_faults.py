@@ -14,6 +14,8 @@ from storage.migrate import upgrade
 from storage.models import Frame
 from tests.reaper import spawn
 
+pytestmark = pytest.mark.process  # writers and trainers as real processes, SIGKILLed
+
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 

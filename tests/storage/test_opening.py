@@ -29,6 +29,7 @@ print("ok")
 """
 
 
+@pytest.mark.process
 def test_processes_opening_a_new_database_at_once_all_succeed(tmp_path):
     # Six processes released at the same instant onto a database that does not exist yet.
     for attempt in range(3):

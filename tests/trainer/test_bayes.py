@@ -72,6 +72,7 @@ def test_posterior_moves_from_the_prior_to_the_data_as_the_data_grows():
     assert big[1].max() < small[1].min()  # more data, less epistemic spread
 
 
+@pytest.mark.slow
 def test_latent_expert_scores_expert_actions_higher():
     g = torch.Generator().manual_seed(0)
     c = torch.randn(600, 8, generator=g)
@@ -92,6 +93,7 @@ def _tiny_model():
     return Mobc(MobcConfig(d_model=32, layers=2, heads=2, image_hw=(36, 64))).eval()
 
 
+@pytest.mark.slow
 def test_posterior_round_trip_and_uncertainty(tmp_path):
     from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
     from trainer.policy import MobcPolicy

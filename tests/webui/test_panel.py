@@ -12,6 +12,8 @@ from server.app import create_app
 from server.settings import Settings
 from webui.panel import Panel, PanelError
 
+pytestmark = pytest.mark.server
+
 
 def free_port() -> int:
     with socket.socket() as s:
