@@ -321,8 +321,9 @@ class SimulatedSupervisor:
         # T is low *because* it brakes: handing back to a policy that accelerates into the car
         # ahead, or brakes too gently for it, is no resolution).
         q = obs.plan
-        road_clear = q.d_min >= CLEARANCE_CAP - 1e-6 or not self._closing_unsafely(
-            obs.privileged, obs, a_base, 0.5, 6.0
+        road_clear = q.d_min >= CLEARANCE_CAP - 1e-6 or (
+            a_base.brake > 0.05
+            and not self._closing_unsafely(obs.privileged, obs, a_base, 0.5, 6.0)
         )
         resolved = concern is None and 0.5 * p.threshold > trig.T and road_clear
         if done or resolved:
