@@ -28,7 +28,7 @@ from trainer.bayes import LABEL_KEYS, adapted_names, cache_tokens
 from trainer.losses import mobc_loss
 from trainer.model import Mobc
 
-HEADS_EPOCHS = 30
+HEADS_EPOCHS = 20
 """Epochs over the cached tokens when the config gives none."""
 HEADS_MAX_SAMPLES = 16000
 """Samples cached when the config gives no cap (the scale's per-epoch cap is about the cost of

@@ -436,7 +436,14 @@ class Mobc(nn.Module):
         layer (or the MLP's last linear layer) and the final norm."""
         if self.cfg.no_transformer:
             return self.norm(self.mlp[-1](tok))
-        return self.norm(self.encoder.layers[-1](tok)[:, 0])
+        # Only the action token's output is read: the last layer is computed for that one
+        # query (the same maths as the full pre-norm layer's token 0, about 10x cheaper).
+        layer = self.encoder.layers[-1]
+        h = layer.norm1(tok)
+        a = layer.self_attn(h[:, :1], h, h, need_weights=False)[0]
+        x = tok[:, :1] + layer.dropout1(a)
+        x = x + layer._ff_block(layer.norm2(x))
+        return self.norm(x[:, 0])
 
     def heads(self, z: torch.Tensor) -> dict[str, torch.Tensor]:
         a = self.head_act(z)
