@@ -115,14 +115,23 @@ def test_sigkill_mid_episode_loses_no_committed_frame(tmp_path):
         wait_for(lambda: q(db, "select count(*) from frames")[0][0] >= 60)
         httpx.post(f"{url}/api/control/takeover")
         time.sleep(1.0)
-        before = q(db, "select count(*) from frames")[0][0]
+        # What the server acknowledged, in its own words, right before the kill: the frames
+        # the loop produced less those its recorder still holds (stats reads the step count
+        # first, so a frame produced in between only lowers the figure; one frame may be
+        # counted and not yet handed to the recorder: the - 1 below).
+        st = httpx.get(f"{url}/api/session/stats").json()
         p.send_signal(signal.SIGKILL)
         p.wait(10)
     finally:
         if p.poll() is None:
             p.kill()
+    acked = st["steps"] - st["recorder_depth"] - 1
+    assert acked >= 60 and st["recorder_depth"] <= 30, st  # the recorder kept up with the loop
     after_kill = q(db, "select count(*) from frames")[0][0]
-    assert after_kill >= before  # everything committed before the kill is there
+    assert after_kill >= acked, (after_kill, st)  # every acknowledged frame survived the kill
+    # ... and the frames are the loop's, one per frame index, with nothing missing before
+    n, lo, hi = q(db, 'select count(distinct "index"), min("index"), max("index") from frames')[0]
+    assert n == after_kill and lo == 0 and hi == after_kill - 1
     assert q(db, "select status from episodes") == [("running",)]
     p, url = serve(db, "--trainer", "off")
     try:

@@ -51,7 +51,10 @@ def test_session_reports_the_frame(client):
     f0 = s["frame"]
     wait_for(lambda: client.get("/api/session").json()["frame"] >= f0 + 5)
     s = client.get("/api/session").json()
-    assert s["speed"] >= 0 and 0 <= s["p_to"] <= 1 and 0 <= s["ds"] <= 100
+    # The shipped pi_0 beside the weak agent, a few frames into tiny-00: moving, P_to a real
+    # probability (not saturated), the running DS the route completion times the penalty.
+    assert s["speed"] > 0 and 0 < s["p_to"] < 1 and 0 < s["rc"] < 100
+    assert s["ds"] == pytest.approx(s["rc"] * s["is"], abs=0.01), s
     assert client.get("/health").json()["status"] == "ok"
 
 
@@ -185,7 +188,11 @@ def test_relabel_a_recorded_span(client):
     r = client.post(f"/api/episodes/{ep}/relabels",
                     json={"start": 3, "end": 9, "reviewer": "ana", "action": [0.2, 0.0, 0.5]})  # fmt: skip
     assert r.status_code == 201, r.text
-    assert r.json()["reviewer"] == "ana" and 0 <= r.json()["frames"] <= 6
+    # Frames of the span nobody corrected live enter D_IA: exactly those, and there are some.
+    fr = client.get(f"/api/episodes/{ep}", params={"limit": 20}).json()["frames"]
+    uncorrected = sum(1 for f in fr if 3 <= f["index"] < 9 and f["intervention"] == "none")
+    assert uncorrected > 0
+    assert r.json()["reviewer"] == "ana" and r.json()["frames"] == uncorrected
     got = client.get(f"/api/episodes/{ep}/relabels").json()["relabels"]
     assert [(x["start"], x["end"], x["action"]) for x in got] == [(3, 9, [0.2, 0.0, 0.5])]
     for body, code, why in (
@@ -231,7 +238,15 @@ def test_evaluations_queue_and_run_in_the_worker(client):
     ev = client.get(f"/api/evaluations/{eid}").json()
     assert ev["status"] == "finished", ev["error"]
     assert ev["model_version"] == 1 and [r["route"] for r in ev["routes"]] == ["tiny-00", "tiny-01"]
-    assert 0 <= ev["groups"]["tiny"]["ds"] <= 100 and ev["groups"]["tiny"]["p_to_mean"] is not None
+    # The worker's figures are the evaluation's: the same routes, agent, model and seed run here
+    from sim.hil.evaluate import evaluate
+    from storage import registry
+
+    v1 = registry.get(client.app.state.live.engine, 1)
+    want = evaluate(["tiny-00", "tiny-01"], "weak", seed=0, workers=1, policy=(
+        "mobc", {"path": v1.checkpoint_path, "sha256": v1.sha256, "version": 1}))  # fmt: skip
+    assert ev["groups"]["tiny"]["ds"] == pytest.approx(want["groups"]["tiny"]["ds"], abs=1e-6)
+    assert ev["groups"]["tiny"]["p_to_mean"] is not None
     assert client.get("/api/evaluations").json()["evaluations"][0]["id"] == eid
     assert client.get("/api/evaluations/99999").status_code == 404
 

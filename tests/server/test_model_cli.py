@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
+from pathlib import Path
 
 import pytest
 
@@ -13,18 +14,20 @@ from tests.server.helpers import cli
 
 @pytest.fixture(scope="module")
 def registered(tmp_path_factory):
-    """A database whose registry holds an (untrained) active MOBC: enough to exercise eq. 4."""
-    import torch
+    """A database whose registry holds an active MOBC (a copy of the shipped pi_0: it ends its
+    routes, where an untrained model drives to the time limit): enough to exercise eq. 4."""
+    import shutil
 
     from storage import registry
     from storage.engine import write_transaction
     from storage.schema import open_database
-    from trainer.checkpoint import save_checkpoint
-    from trainer.model import Mobc, MobcConfig
+    from trainer.agent import resolve_model
 
     d = tmp_path_factory.mktemp("reg")
-    torch.manual_seed(0)
-    man = save_checkpoint(Mobc(MobcConfig()), d / "m.safetensors")
+    src = Path(resolve_model("pi0").path)
+    for suffix in (".safetensors", ".json"):
+        shutil.copy(src.with_suffix(suffix), d / f"m{suffix}")
+    man = json.loads((d / "m.json").read_text())
     url = f"sqlite:///{d / 'r.db'}"
     e = open_database(url)
     vid = write_transaction(
@@ -75,6 +78,7 @@ def test_drive_base_plus_mobc_reports_the_model_and_p_to(registered, capsys):
     assert alone["model"] is None and alone["p_to_mean"] is None
 
 
+@pytest.mark.slow  # two routes in worker processes, with MOBC
 def test_eval_base_plus_active_model_names_it_per_group(registered, capsys):
     url, _, vid = registered
     out = json.loads(
@@ -87,10 +91,11 @@ def test_eval_base_plus_active_model_names_it_per_group(registered, capsys):
         assert 0.0 <= out["groups"][g]["p_to_mean"] <= 1.0 and "p_to_high" in out["groups"][g]
 
 
+@pytest.mark.slow  # collect with a model: ~0.4 s a frame
 def test_collect_records_the_version_and_p_to_on_every_frame(registered, capsys):
     url, _, vid = registered
-    cli(capsys, "collect", "--suite", "tiny-02", "--agent", "weak", "--model", "active",
-        "--supervisor", "experienced", "--db", url,
+    cli(capsys, "collect", "--suite", "tiny-01", "--agent", "weak", "--model", "active",
+        "--supervisor", "experienced", "--db", url, "--no-images",
     )  # fmt: skip
     con = sqlite3.connect(url.removeprefix("sqlite:///"))
     ((ep, ep_version),) = con.execute("select id, model_version_id from episodes").fetchall()

@@ -124,9 +124,13 @@ def test_replay_and_relabel_from_the_panel(served):
     assert ui.relabel_span().startswith("refused: the span")
     ui.replay_slider.value = 20
     assert "relabelled" not in ui.show_replay()
+    # Frame 6 is in the span: relabelled when nobody corrected it live, else what it was.
+    live_iv = next(f["intervention"] for f in c.get(f"/api/episodes/{ep}").json()["frames"]
+                   if f["index"] == 6)  # fmt: skip
     ui.replay_slider.value = 6
     md = ui.show_replay()
-    assert "relabelled" in md or "manual" in md or "prompt" in md
+    want = "none · relabelled" if live_iv == "none" else live_iv
+    assert f"intervention **{want}**" in md, (live_iv, md)
 
 
 def _send_share_requests(port: int) -> None:
