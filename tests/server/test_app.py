@@ -123,11 +123,14 @@ def test_the_holder_closing_its_connection_brakes_at_once(client):
         ws.send_json({"type": "input", "steer": 0, "throttle": 0.5, "brake": 0, "seq": 1})
         wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
         ws.send_json({"type": "heartbeat"})
-    t0 = time.monotonic()
+        f_open = client.get("/api/session").json()["frame"]  # the last frame seen before closing
     wait_for(lambda: client.get("/api/session").json()["mode"] == "deadman", 2.0)
-    assert time.monotonic() - t0 < 0.3  # not the 500 ms silence: the close itself
     ev = client.get(f"/api/episodes/{client.get('/api/session').json()['episode_id']}").json()
-    assert ev["events"][-1]["detail"] == "the supervisor's connection closed"
+    dm = ev["events"][-1]
+    assert dm["event"] == "deadman" and dm["detail"] == "the supervisor's connection closed"
+    # Counted in the server's frames (15 Hz), not in this client's polling: the stop came with
+    # the close, within 4 frames (0.27 s), not after the deadman's 0.5 s (8 frames) of silence.
+    assert 0 <= dm["frame"] - f_open <= 4, (f_open, dm)
     client.post("/api/control/rearm")
     wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
     client.post("/api/control/release")

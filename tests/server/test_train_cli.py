@@ -108,7 +108,7 @@ def test_learned_agent_needs_a_model(tmp_path, capsys):
         str(tmp_path / "none"),
         check=False,
     )
-    assert p.returncode != 0
+    assert p.returncode == 2 and "no such checkpoint" in p.stderr and "Traceback" not in p.stderr
 
 
 def test_learned_agent_drives_from_a_checkpoint(untrained_checkpoint, capsys):
@@ -170,4 +170,4 @@ def test_train_mode_bayes_gives_a_posterior_and_eval_reports_uncertainty(tmp_pat
     _run("collect", "--suite", "tiny-02,tiny-05", "--agent", "weak", "--supervisor",
          "experienced", "--db", empty)  # fmt: skip
     bad = _run("train", "--db", empty, "--mode", "bayes", "--epochs", "1", check=False)
-    assert bad.returncode != 0 and "active model" in bad.stderr
+    assert bad.returncode in (1, 2) and "active model" in bad.stderr, bad.stderr
