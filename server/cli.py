@@ -563,6 +563,15 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         model = _model_config(args)  # checked before anything is opened or collected
         bayes = _bayes_overrides(args)
+        opts = {}
+        if role != "pi0":
+            opts = {k: getattr(args, k) for k in ("lr", "gamma_to", "iv_weight")
+                    if getattr(args, k) is not None}  # fmt: skip
+            if args.freeze_trunk:
+                opts["freeze_trunk"] = True
+            from trainer.train import TrainConfig
+
+            TrainConfig(**opts)  # refused here, before the database is read
         # pretrain may start from an empty database (it collects D_Init); train needs data.
         engine = _open_db(args.db, create=role == "pi0")
     except (_CliError, ValueError) as e:
@@ -585,6 +594,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             workers=args.workers,
             mode=getattr(args, "mode", "finetune"),
             bayes=bayes,
+            options=opts,
         )
     except (TrainingError, ValueError) as e:
         return _fail(str(e))
@@ -613,6 +623,11 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"  last epoch: loss {last['loss']:.3f}  L_act {last['l_act']:.3f}  L_brk {last['l_brk']:.3f}  "
         f"L_to {last['l_to']:.3f}  val DA {da}  val action error {last['val_action_error']:.3f}"
     )
+    p = out.get("p_to")
+    if p:
+        print(f"  P_to on {p['frames']} held-out deployment frames ({p['positives']} takeover): "
+              f"AUROC {p['auroc']} (parent {p.get('parent_auroc')}), ECE {p['ece']} "
+              f"(uncalibrated {p['ece_raw']}), mean on ordinary frames {p['p_to_ordinary']}")  # fmt: skip
     return 0
 
 
@@ -1118,6 +1133,12 @@ def build_parser() -> argparse.ArgumentParser:
                 "--no-deployment-negatives", action="store_true",
                 help="leave supervised frames without intervention out of D_EH (ablation)",
             )  # fmt: skip
+            tr.add_argument("--freeze-trunk", action="store_true",
+                            help="finetune the last layer and heads on cached trunk tokens")  # fmt: skip
+            tr.add_argument("--lr", type=float, default=None, help="learning rate")
+            tr.add_argument("--gamma-to", type=float, default=None, help="focal gamma of L_to")
+            tr.add_argument("--iv-weight", type=float, default=None,
+                            help="weight of intervention frames in the action loss")  # fmt: skip
         tr.add_argument(
             "--epochs", type=_positive_int, default=None, help="override the scale's epochs"
         )

@@ -304,7 +304,8 @@ def run_training(
                 pl = takeover_logits(
                     par, FrameWindowDataset(url, val, w, image_hw=cfg.model.image_hw)
                 )
-                p_to_report["parent_auroc"] = auroc(pl["logits"], pl["labels"])
+                pa = auroc(pl["logits"], pl["labels"])
+                p_to_report["parent_auroc"] = None if pa is None else round(pa, 4)
             res.metrics["p_to"] = p_to_report
             res.history[-1]["p_to"] = p_to_report
         path = Path(out_dir) / f"mobc-round{round_id}.safetensors"

@@ -4,7 +4,7 @@ whose takeover head never saw a positive) does, on episodes it was not trained o
 
 import pytest
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(1200)]
 
 ROUTES = [f"s3/tiny-{i:02d}" for i in range(8)]
 
