@@ -2,9 +2,13 @@
 `hilobc serve` with its dashboard): the views update, the scene shows the trajectory, hold-to-
 steer turns the car and is logged as manual, a typed prompt changes lane and is logged as
 prompt, closing the page in manual mode brakes at once, the training tab starts a round, and
-a second browser observes until it is given the wheel. Screenshots go to results/e2e/."""
+a second browser observes until it is given the wheel. Screenshots go to $HILOBC_E2E_SHOTS
+(default: hilobc-e2e in the temporary directory; never into the work tree)."""
 
+import os
+import tempfile
 import time
+from pathlib import Path
 
 import httpx
 import numpy as np
@@ -12,7 +16,7 @@ import pytest
 
 from tests.conftest import CHROMIUM
 from tests.e2e.test_dashboard_browser import free_port
-from tests.e2e.test_serve import ROOT, serve, stop, wait_for
+from tests.e2e.test_serve import serve, stop, wait_for
 from tests.e2e.test_teleop_browser import ARGS
 
 pytestmark = [
@@ -20,7 +24,7 @@ pytestmark = [
     pytest.mark.e2e,
     pytest.mark.usefixtures("browser_required"),  # skips, or fails with HILOBC_REQUIRE_BROWSER
 ]
-SHOTS = ROOT / "results" / "e2e"
+SHOTS = Path(os.environ.get("HILOBC_E2E_SHOTS") or Path(tempfile.gettempdir()) / "hilobc-e2e")
 POLICY = ("autonomous", "takeover_requested")
 """The modes in which the policy drives (the alert may be up after a manual stint)."""
 
