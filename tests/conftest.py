@@ -3,8 +3,9 @@
 * **The work tree stays clean.** Every test writes under ``tmp_path``; a file the suite leaves
   in the repository (a relative ``--db x.db``, a ``data/`` database, an export) fails the run
   at the end, named in the report. Files that were already there are left out, and so are
-  caches (``__pycache__``, ``.pytest_cache``, ``.ruff_cache``) and the virtualenv; edits to
-  tracked files are not counted (someone may be editing while the suite runs).
+  caches (``__pycache__``, ``.pytest_cache``, ``.ruff_cache``), the virtualenv and the
+  benchmarks' ``results/``; edits to tracked files are not counted (someone may be editing
+  while the suite runs).
 * **Services that CI provides are required there.** The PostgreSQL variants need
   ``HILOBC_TEST_PG_URL`` and the browser tests need chromium; locally they skip and say why
   (:func:`need_pg`, :func:`need_browser`). ``.ci/run`` sets ``HILOBC_REQUIRE_PG=1`` and
@@ -66,7 +67,10 @@ def browser_required() -> str:
 
 
 _BEFORE = pytest.StashKey[set[str] | None]()
-_EXCLUDE = (".venv", "**/__pycache__/**", ".pytest_cache", ".ruff_cache", "*.egg-info")
+_EXCLUDE = (".venv", "**/__pycache__/**", ".pytest_cache", ".ruff_cache", "*.egg-info",
+            "results")  # fmt: skip
+"""Left out of the check: caches, the virtualenv, and ``results/`` (ignored; benchmarks write
+there and may run beside the suite; no test does)."""
 
 
 def new_files() -> set[str] | None:
