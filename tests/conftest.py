@@ -21,6 +21,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -28,6 +29,11 @@ import pytest
 from tests import reaper
 
 ROOT = Path(__file__).resolve().parents[1]
+# Hypothesis (under schemathesis, tests/server/test_fuzz.py) keeps a cache in ./.hypothesis:
+# not in the work tree.
+os.environ.setdefault(
+    "HYPOTHESIS_STORAGE_DIRECTORY", str(Path(tempfile.gettempdir()) / "hilobc-hypothesis")
+)
 PG_URL = os.environ.get("HILOBC_TEST_PG_URL")
 NO_PG = "no PostgreSQL server available: set HILOBC_TEST_PG_URL (.ci/run starts one via .ci/pg.sh)"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
