@@ -62,13 +62,15 @@ def need_browser() -> str:
     return CHROMIUM  # type: ignore[return-value]
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def pg_required() -> str:
+    """Session-scoped, so it runs before any module fixture that would start a server."""
     return need_pg()
 
 
-@pytest.fixture
+@pytest.fixture(scope="session")
 def browser_required() -> str:
+    """Session-scoped, so it skips (or fails) before a module fixture starts a browser."""
     return need_browser()
 
 
