@@ -2,18 +2,28 @@
 with capsys; the fast tier) or as a real process (:func:`run_cli`, python -m server.cli: exit
 codes, pipes, signals and worker processes)."""
 
+import os
 import signal
 import subprocess
 import sys
 
 import pytest
 
+from tests.reaper import spawn
+
 
 def run_cli(*args: str, check: bool = True, timeout: float = 900) -> subprocess.CompletedProcess:
-    """Run the CLI with ``args``; with ``check``, assert exit 0 (showing stderr's tail)."""
-    p = subprocess.run(
-        [sys.executable, "-m", "server.cli", *args], capture_output=True, text=True, timeout=timeout
-    )
+    """Run the CLI with ``args``; with ``check``, assert exit 0 (showing stderr's tail). In its
+    own process group, which the session's reaper stops if pytest is interrupted meanwhile."""
+    cmd = [sys.executable, "-m", "server.cli", *args]
+    proc = spawn(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    p = subprocess.CompletedProcess(cmd, proc.returncode, out, err)
     if check:
         assert p.returncode == 0, p.stderr[-2000:]
     return p
