@@ -30,7 +30,9 @@ def test_drive_tiny_route_json_fields(capsys):
         assert k in out
     assert out["route"] == "tiny-03" and out["agent"] == "expert"
     assert isinstance(out["infractions"], list) and out["steps"] > 0
-    assert 0 <= out["ds"] <= 100
+    # The expert drives tiny-03 clean: the whole route, no infraction, so DS = RC = 100.
+    assert out["infractions"] == [] and out["rc"] == 100.0 and out["is"] == 1.0
+    assert out["ds"] == 100.0
 
 
 def test_unknown_route_and_agent_exit_2(capsys):
