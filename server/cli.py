@@ -153,16 +153,20 @@ def _agent_spec(args: argparse.Namespace) -> tuple[str, dict, tuple[str, dict] |
     )
 
 
-def _model_json(kw: dict, policy: tuple[str, dict] | None) -> dict | None:
-    """What the JSON of drive/eval says about the model that drove (None without one)."""
+def _model_json(
+    kw: dict, policy: tuple[str, dict] | None, fusion: str | None = None
+) -> dict | None:
+    """What the JSON of drive/eval says about the model that drove (None without one);
+    ``fusion`` is the arbitration that ran (``EpisodeResult.fusion``)."""
     src = policy[1] if policy else (kw if "model" in kw else None)
     if src is None:
         return None
+    arb = "alone" if not policy else ("eq4" if fusion in (None, "blend") else fusion)
     return {
         "path": src.get("path") or src.get("model"),
         "version": src.get("version"),
         "sha256": src.get("sha256"),
-        "arbitration": "eq4" if policy else "alone",
+        "arbitration": arb,
     }
 
 
@@ -259,7 +263,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
         torch.set_num_threads(1)  # one episode: a single-sample forward pass per frame
     pol = make_policy(policy[0], **policy[1]) if policy else None
     res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate, fusion=fusion)
-    model = _model_json(kw, policy)
+    model = _model_json(kw, policy, res.fusion)
     if args.json:
         print(json.dumps(res.to_json() | {"model": model}))
         return 0
@@ -382,7 +386,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
-    res["model"] = _model_json(kw, policy)
+    res["model"] = _model_json(kw, policy, (res["routes"] or [{}])[0].get("fusion"))
     if args.json:
         print(json.dumps(res))
         return 0
