@@ -24,3 +24,17 @@ def test_drive_with_the_shipped_pi0_beside_a_base_agent(capsys):
     out = json.loads(p.stdout)
     assert out["model"]["arbitration"] == "eq4" and out["model"]["path"].endswith("pi0.safetensors")
     assert out["p_to_mean"] is not None and out["steps"] > 0
+
+
+def test_weak_opt_is_shipped_with_its_calibration_and_fusion():
+    """weak-opt (issue "learn"): verified like pi_0, and its manifest chooses the steer-only
+    gate and carries P_to's calibration and the commands that made it."""
+    from trainer.agent import load_policy
+
+    assert "weak-opt" in shipped_models()
+    ref = resolve_model("weak-opt")
+    _, manifest = load_checkpoint(ref.path)
+    pol = load_policy(ref)
+    assert pol.fusion is not None and pol.fusion.mode == "gate" and pol.fusion.steer_only
+    assert pol.calibration == (manifest["calibration"]["a"], manifest["calibration"]["b"])
+    assert manifest["parent"] is not None and manifest["shipped"]["made_by"]
