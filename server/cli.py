@@ -267,7 +267,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res.to_json() | {"model": model}))
         return 0
-    with_model = f" + MOBC {model['version'] or model['path']} (eq. 4)" if policy else ""
+    with_model = f" + MOBC {model['version'] or model['path']} ({res.fusion})" if policy else ""
     print(
         f"{res.route} with {res.agent}{with_model}: DS {res.ds:.1f}  RC {res.rc:.1f}  IS {res.is_:.3f}  "
         f"({res.steps} steps, {res.duration_s:.1f} s simulated, {res.wall_s:.1f} s wall)"
