@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
-from sim.hil.fusion import Arbiter, FusionConfig
+from sim.hil.fusion import Arbiter, FusionConfig, blend  # noqa: F401  (re-exported: eq. 4)
 from sim.hil.gate import RobotGate
 from sim.hil.noise import SteerNoise
 from sim.hil.trigger import TriggerValue, from_plan
@@ -139,20 +139,10 @@ class EpisodeResult:
         return d
 
 
-def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
-    """Eq. 4: ``P_to * a_policy + (1 - P_to) * a_base``, per channel.
-
-    **Brake fusion**: the brake is blended like steer and throttle. MOBC's own brake is already
-    a decision (its brake head fires -> the regressed brake, throttle 0; else brake 0), so at
-    P_to = 1 the car brakes exactly as MOBC decided, at P_to = 0 as the base agent did, and in
-    between the pedals mix linearly (both may be > 0; ``sim.world.control`` maps throttle and brake
-    to one acceleration, ``4 throttle - 8 brake`` m/s^2, so a mix is a milder braking)."""
-    p = min(max(p_to, 0.0), 1.0)
-    return Action.clipped(
-        p * a_policy.steer + (1 - p) * a_base.steer,
-        p * a_policy.throttle + (1 - p) * a_base.throttle,
-        p * a_policy.brake + (1 - p) * a_base.brake,
-    )
+# Eq. 4 (``sim.hil.fusion.blend``, re-exported here). **Brake fusion**: the brake is blended
+# like steer and throttle; MOBC's own brake is already a decision (its brake head fires -> the
+# regressed brake, throttle 0), so at P_to = 1 the car brakes as MOBC decided, at 0 as the base
+# did, and in between the pedals mix linearly (``--brake-safe`` is the alternative).
 
 
 class EpisodeSession:

@@ -88,6 +88,16 @@ class FusionConfig:
         return s
 
 
+def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
+    """Eq. 4: ``P_to * a_policy + (1 - P_to) * a_base``, per channel (brake included)."""
+    p = min(max(p_to, 0.0), 1.0)
+    return Action.clipped(
+        p * a_policy.steer + (1 - p) * a_base.steer,
+        p * a_policy.throttle + (1 - p) * a_base.throttle,
+        p * a_policy.brake + (1 - p) * a_base.brake,
+    )
+
+
 class Arbiter:
     """Stateful arbitration for one episode (the gate's hysteresis, dwell and ramp)."""
 
@@ -119,6 +129,8 @@ class Arbiter:
             w = self.authority + max(-step, min(step, target - self.authority))
         self._t += self.dt
         self.authority = w
+        if not (c.brake_safe or c.steer_only):
+            return blend(a_policy, a_base, w)
         steer = w * a_policy.steer + (1 - w) * a_base.steer
         wp = 0.0 if c.steer_only else w
         throttle = wp * a_policy.throttle + (1 - wp) * a_base.throttle
@@ -133,4 +145,4 @@ class Arbiter:
         return Action.clipped(steer, throttle, brake)
 
 
-__all__ = ["FUSIONS", "Arbiter", "FusionConfig"]
+__all__ = ["FUSIONS", "Arbiter", "FusionConfig", "blend"]
