@@ -228,11 +228,26 @@ def test_closing_the_page_in_manual_brakes_within_500_ms(live, browser):
     wait_for(lambda: api(url)["mode"] == "manual", 5)
     page.keyboard.down("w")
     wait_for(lambda: (api(url)["a_human"] or [0, 0, 0])[1] > 0.3, 3)
+    ep = api(url)["episode_id"]
     page.close()
-    t0 = time.monotonic()
     wait_for(lambda: api(url)["a_exec"] == [0.0, 0.0, 1.0], 2)
-    assert time.monotonic() - t0 < 0.5
     assert api(url)["mode"] == "deadman"
+    # Measured server-side, in frames (a wall clock polled every 0.2 s cannot resolve 500 ms):
+    # the socket's close asks for the stop, not the heartbeat timeout, and the brake is on within
+    # 7 frames (500 ms at 15 Hz) of the last frame that carried the page's throttle.
+    wait_for(lambda: any(e["dst"] == "deadman" for e in api(url, f"/api/episodes/{ep}")["events"]),
+             10)  # fmt: skip
+    stop_ev = [e for e in api(url, f"/api/episodes/{ep}")["events"] if e["dst"] == "deadman"][-1]
+    assert "connection closed" in (stop_ev["detail"] or ""), stop_ev
+    wait_for(lambda: api(url, f"/api/episodes/{ep}?limit=1000")["frames_total"] > stop_ev["frame"]
+             + 2, 10)  # fmt: skip
+    frames = {f["index"]: f for f in api(url, f"/api/episodes/{ep}?limit=1000&offset="
+                                              f"{max(0, stop_ev['frame'] - 60)}")["frames"]}  # fmt: skip
+    held = [i for i, f in frames.items() if i <= stop_ev["frame"] and f["a_human"]
+            and f["a_human"][1] > 0.3]  # fmt: skip
+    braked = [i for i, f in frames.items() if i > max(held) and f["a_exec"] == [0.0, 0.0, 1.0]]
+    assert held and braked, (stop_ev, sorted(frames))
+    assert min(braked) - max(held) <= 7, (max(held), min(braked), stop_ev)
     hand_back(url)
 
 

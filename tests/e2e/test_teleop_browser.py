@@ -1,8 +1,6 @@
 """The hold-to-steer page in a real browser (Playwright on Debian's chromium) against a real
 `hilobc serve`: keys held steer and drive the car, release recentres, blur releases."""
 
-import time
-
 import httpx
 import pytest
 
@@ -44,6 +42,13 @@ def session(url: str) -> dict:
     return httpx.get(f"{url}/api/session", timeout=5).json()
 
 
+def frames_of(url: str, ep: int) -> list[dict]:
+    """The recorded frames of episode ``ep`` (the newest 1000)."""
+    n = httpx.get(f"{url}/api/episodes/{ep}?limit=1", timeout=5).json()["frames_total"]
+    off = max(0, n - 1000)
+    return httpx.get(f"{url}/api/episodes/{ep}?limit=1000&offset={off}", timeout=5).json()["frames"]
+
+
 def test_hold_to_steer(server, page):
     page.click("#pad")
     page.keyboard.press("t")
@@ -52,11 +57,18 @@ def test_hold_to_steer(server, page):
     wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[1] > 0.5, 3)
     page.keyboard.down("d")
     wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[0] >= 0.59, 3)  # full right
+    ep = session(server)["episode_id"]
     page.keyboard.up("d")
-    t0 = time.monotonic()
     wait_for(lambda: (session(server)["a_human"] or [1, 0, 0])[0] == 0.0, 3)
-    assert time.monotonic() - t0 < 0.3 + 0.25  # recentred within 300 ms (+ poll and a tick)
     assert session(server)["a_human"][1] > 0.5  # still holding W
+    # Recentred within 300 ms, measured server-side in recorded frames (15 Hz): from the last
+    # frame at full right to the first at centre, at most 5 frames.
+    wait_for(lambda: any(f["a_human"] and f["a_human"][0] == 0.0 and f["a_human"][1] > 0.5
+                         for f in frames_of(server, ep)), 10)  # fmt: skip
+    steer = [(f["index"], f["a_human"][0]) for f in frames_of(server, ep) if f["a_human"]]
+    full = max(i for i, s in steer if s >= 0.59)
+    centre = min(i for i, s in steer if i > full and s == 0.0)
+    assert centre - full <= 5, steer
     page.keyboard.up("w")
     wait_for(lambda: session(server)["a_human"][1] == 0.0, 3)
     page.keyboard.down("Space")
