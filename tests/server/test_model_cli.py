@@ -53,7 +53,9 @@ def test_drive_base_plus_mobc_reports_the_model_and_p_to(registered, capsys):
         "sha256": None,
         "arbitration": "eq4",
     }
-    assert 0.0 <= out["p_to_mean"] <= 1.0 and 0.0 <= out["p_to_high"] <= 1.0
+    # The shipped pi_0 never saw a takeover (D_Init only): its P_to stays near 0.006 and never
+    # passes 0.5. A broken P_to path (None, a constant 1, an uncalibrated head) fails here.
+    assert 0.0 < out["p_to_mean"] < 0.05 and out["p_to_high"] == 0.0, out
     by_id = json.loads(
         cli(
             capsys,
@@ -88,7 +90,8 @@ def test_eval_base_plus_active_model_names_it_per_group(registered, capsys):
     )  # fmt: skip
     assert out["model"]["version"] == vid and out["model"]["arbitration"] == "eq4"
     for g in ("tiny", "short"):
-        assert 0.0 <= out["groups"][g]["p_to_mean"] <= 1.0 and "p_to_high" in out["groups"][g]
+        grp = out["groups"][g]
+        assert 0.0 < grp["p_to_mean"] < 0.05 and grp["p_to_high"] == 0.0, grp  # pi_0: see above
 
 
 @pytest.mark.slow  # collect with a model: ~0.4 s a frame

@@ -170,4 +170,5 @@ def test_train_mode_bayes_gives_a_posterior_and_eval_reports_uncertainty(tmp_pat
     _run("collect", "--suite", "tiny-02,tiny-05", "--agent", "weak", "--supervisor",
          "experienced", "--db", empty)  # fmt: skip
     bad = _run("train", "--db", empty, "--mode", "bayes", "--epochs", "1", check=False)
-    assert bad.returncode in (1, 2) and "active model" in bad.stderr, bad.stderr
+    assert bad.returncode == 2, bad.stderr  # a usage error, not a crash
+    assert "mode 'bayes' updates an active model: pretrain pi_0 first" in bad.stderr, bad.stderr

@@ -113,7 +113,10 @@ def test_posterior_round_trip_and_uncertainty(tmp_path):
     views = tuple(rng.integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3))
     motion = np.zeros(12, np.float32)
     a, p_to, unc = MobcPolicy(m2).act_arrays(views, motion, np.zeros(8, np.float32))
-    assert unc is not None and unc > 0 and 0 <= p_to <= 1
+    assert unc is not None and unc > 0
+    # The posterior adds an uncertainty; P_to stays the mean model's (the same weights).
+    _, p_mean, _ = MobcPolicy(m).act_arrays(views, motion, np.zeros(8, np.float32))
+    assert p_to == pytest.approx(p_mean, abs=1e-5) and 0.0 < p_to < 1.0
     _, _, none = MobcPolicy(_tiny_model()).act_arrays(views, motion, np.zeros(8, np.float32))
     assert none is None  # no posterior, no uncertainty
     # A wider posterior gives a larger uncertainty, on the same tokens.

@@ -224,7 +224,21 @@ def test_policy_keeps_history_and_resets():
         np.random.default_rng(0).integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3)
     )
     a, p_to, unc = p.act_arrays(views, np.zeros(12), np.zeros(8))
-    assert 0.0 <= p_to <= 1.0 and unc is None and -1 <= a.steer <= 1
+    # The served P_to and steering are the model's on the padded window (the first frame
+    # repeated), not just numbers in range.
+    from storage.images import model_views
+
+    img = torch.from_numpy(np.ascontiguousarray(model_views(views, m.cfg.image_hw)
+                                                .transpose(0, 3, 1, 2)))  # fmt: skip
+    with torch.no_grad():
+        ref = m.predict(img[None, None].expand(1, m.cfg.window, *img.shape),
+                        torch.zeros(1, m.cfg.window, 12), torch.zeros(1, 8))  # fmt: skip
+    assert p_to == pytest.approx(float(torch.sigmoid(ref["to_logit"][0])), abs=1e-5)
+    assert a.steer == pytest.approx(float(ref["steer"][0]), abs=1e-5) and unc is None
+    # A calibration (a, b) is applied to the logit: sigmoid(a * logit + b).
+    _, p_cal, _ = MobcPolicy(m, calibration=(2.0, -1.0)).act_arrays(views, np.zeros(12),
+                                                                   np.zeros(8))  # fmt: skip
+    assert p_cal == pytest.approx(float(torch.sigmoid(2.0 * ref["to_logit"][0] - 1.0)), abs=1e-5)
     assert len(p._views) == m.cfg.window
     p.act_arrays(views, np.ones(12), np.zeros(8))
     assert np.array_equal(p._motion[-1], np.ones(12))
