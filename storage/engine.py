@@ -141,7 +141,7 @@ def make_engine(url: str = DEFAULT_URL, echo: bool = False, create: bool = True)
             cur = dbapi_conn.cursor()
             # busy_timeout first: switching a new file to WAL needs a lock another opener may hold.
             cur.execute("PRAGMA busy_timeout=5000")
-            cur.execute("PRAGMA journal_mode=WAL")
+            _set_wal(cur)
             cur.execute("PRAGMA synchronous=FULL")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.close()
@@ -159,6 +159,30 @@ def make_engine(url: str = DEFAULT_URL, echo: bool = False, create: bool = True)
             f"no driver for {redact(u)} ({e}); PostgreSQL URLs use psycopg 3: "
             "write postgresql://user@host:5432/dbname"
         ) from None
+
+
+WAL_RETRY_S = 5.0
+"""How long a connection retries switching a new SQLite file to WAL while other openers race."""
+
+
+def _set_wal(cur) -> None:  # noqa: ANN001
+    """``PRAGMA journal_mode=WAL``, retried: on a new file that other processes are opening at
+    the same moment, SQLite can answer "database is locked" at once instead of calling the busy
+    handler (it would deadlock waiting on a reader that waits on it; measured: 1 to 5 of 12
+    simultaneous openers failed). Once the file is in WAL (persistent) this is a no-op."""
+    import sqlite3
+
+    deadline = time.monotonic() + WAL_RETRY_S
+    delay = 0.005
+    while True:
+        try:
+            cur.execute("PRAGMA journal_mode=WAL")
+            return
+        except sqlite3.OperationalError as e:
+            if "locked" not in str(e) or time.monotonic() > deadline:
+                raise
+            time.sleep(delay)
+            delay = min(0.1, delay * 2)
 
 
 def is_sqlite(engine: Engine) -> bool:

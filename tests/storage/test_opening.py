@@ -31,18 +31,12 @@ existed = os.path.exists(url.removeprefix("sqlite:///"))
 open_database(url)
 print("existed" if existed else "created")
 """
-N_OPENERS = 6
+N_OPENERS = 12
 
 
 @pytest.mark.process
-@pytest.mark.xfail(
-    reason="a product bug this barrier found (issue 21 item 8): one of six processes opening a "
-    "new SQLite database at once sometimes fails with 'database is locked' (busy_timeout does "
-    "not cover it: likely a deferred transaction upgrading to a write lock in the migration)",
-    strict=False,
-)
 def test_processes_opening_a_new_database_at_once_all_succeed(tmp_path):
-    """Six processes that have all imported storage wait at a file barrier, then open a
+    """Twelve processes that have all imported storage wait at a file barrier, then open a
     database that does not exist yet; every one succeeds and the schema is at head. The race
     is real: more than one of them found no database file when it went to open it."""
     from storage.migrate import current_revision
@@ -71,12 +65,35 @@ def test_processes_opening_a_new_database_at_once_all_succeed(tmp_path):
         ]
         results = [p.communicate(timeout=120) for p in procs]
         failed = [err for (out, err), p in zip(results, procs, strict=True) if p.returncode]
-        assert not failed, f"attempt {attempt}: {len(failed)} of 6 failed: {failed[0][-500:]}"
+        assert not failed, f"attempt {attempt}: {len(failed)} of {N_OPENERS} failed: {failed[0][-500:]}"
         saw = [out.strip() for out, _ in results]
         assert saw.count("created") >= 2, f"attempt {attempt}: no race happened: {saw}"
         engine = make_engine(f"sqlite:///{db}", create=False)
         assert current_revision(engine) == head_revision()
         engine.dispose()
+
+
+def test_switching_a_new_file_to_wal_waits_for_a_writer_that_holds_it(tmp_path):
+    """The race the barrier test found (1 to 5 of 12 openers failed, "database is locked"): a
+    file still in rollback mode whose write lock another connection holds makes SQLite refuse
+    ``journal_mode=WAL`` at once, without the busy handler. The opener retries until it is
+    released, and the file ends in WAL."""
+    import sqlite3
+    import threading
+    import time
+
+    db = tmp_path / "new.db"
+    holder = sqlite3.connect(db, isolation_level=None, check_same_thread=False)
+    holder.execute("create table t (i integer)")
+    holder.execute("BEGIN IMMEDIATE")  # RESERVED, rollback journal
+    threading.Timer(0.3, lambda: holder.execute("COMMIT")).start()
+    t0 = time.monotonic()
+    engine = make_engine(f"sqlite:///{db}")
+    with engine.connect() as c:
+        assert c.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+    assert time.monotonic() - t0 >= 0.25  # it waited for the holder, it did not skip WAL
+    engine.dispose()
+    holder.close()
 
 
 def test_reading_never_creates_a_database(tmp_path):
