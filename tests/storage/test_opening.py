@@ -65,7 +65,9 @@ def test_processes_opening_a_new_database_at_once_all_succeed(tmp_path):
         ]
         results = [p.communicate(timeout=120) for p in procs]
         failed = [err for (out, err), p in zip(results, procs, strict=True) if p.returncode]
-        assert not failed, f"attempt {attempt}: {len(failed)} of {N_OPENERS} failed: {failed[0][-500:]}"
+        assert not failed, (
+            f"attempt {attempt}: {len(failed)} of {N_OPENERS} failed: {failed[0][-500:]}"
+        )
         saw = [out.strip() for out, _ in results]
         assert saw.count("created") >= 2, f"attempt {attempt}: no race happened: {saw}"
         engine = make_engine(f"sqlite:///{db}", create=False)
