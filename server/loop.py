@@ -366,10 +366,8 @@ class SupervisionLoop:
         s.supervisor = self.sup
         self.sup.reset(s.route, ctrl)
         s._need_priv = s.agent.privileged  # the live supervisor is a person: no look-ahead
-        s.policy = self.model.policy if self.model is not None else None
+        s.set_policy(self.model.policy if self.model is not None else None)  # and its fusion
         s.gate = self.cfg.gate
-        if s.policy is not None:
-            s.policy.reset()
         self.session = s
         self._episode += 1
         self._deadman_since = None
@@ -447,9 +445,7 @@ class SupervisionLoop:
         self.model = m
         self.stats.swaps += 1
         if self.session is not None:
-            self.session.policy = m.policy if m is not None else None
-            if m is not None:
-                m.policy.reset()
+            self.session.set_policy(m.policy if m is not None else None)
 
     def _apply_controls(self) -> None:
         pend = self.controls.consume()

@@ -174,6 +174,7 @@ class EpisodeSession:
         self.supervisor, self.policy, self.noise, self.gate = supervisor, policy, noise, gate
         self.seed, self.cameras, self.max_steps, self.observer = seed, cameras, max_steps, observer
         self.world = World(self.route, seed=seed, config=config)
+        self._fusion = fusion  # an explicit setting outlives a swap of the policy
         if fusion is None:
             fusion = getattr(policy, "fusion", None)  # the model's own setting, if it has one
         self.arbiter = Arbiter(fusion, self.world.dt)
@@ -203,6 +204,16 @@ class EpisodeSession:
     def done(self) -> bool:
         """The route ended (completed, failed or timed out) or ``max_steps`` was reached."""
         return self.world.done or (self.max_steps is not None and self.steps >= self.max_steps)
+
+    def set_policy(self, policy) -> None:  # noqa: ANN001
+        """Put ``policy`` in (None: the base alone), as the live loop does when an episode starts
+        and on a hot swap: the arbitration follows the new model's own fusion setting (its
+        manifest) unless the session was given one, so a model drives live as it was validated."""
+        self.policy = policy
+        fusion = self._fusion if self._fusion is not None else getattr(policy, "fusion", None)
+        self.arbiter = Arbiter(fusion, self.world.dt)
+        if policy is not None:
+            policy.reset()
 
     def step(self) -> FrameRecord | None:
         """One frame: base action, learned policy and eq. 4, supervisor, world step."""

@@ -92,6 +92,31 @@ def test_every_frame_is_the_version_it_names_and_swaps_change_it(loop_factory, t
     assert lp.latest.get().p_to is None
 
 
+def test_a_swapped_in_model_drives_under_its_own_fusion(  # noqa: F811
+    loop_factory,  # noqa: F811
+    two_models,
+    tmp_path,
+    probe,  # noqa: F811
+):
+    """A model whose manifest says "gate" is arbitrated by the gate once swapped in (the live
+    loop puts policies into sessions built without one): at its P_to of ~0 the base drives
+    alone (authority 0), where eq. 4 still gives it a sliver (authority = P_to > 0)."""
+    _constant_model(tmp_path / "g.safetensors", STEER[101])
+    net, _ = load_checkpoint(tmp_path / "g.safetensors")
+    save_checkpoint(net, tmp_path / "g.safetensors", settings={"fusion": {"mode": "gate"}})
+    gated = load_verified(ModelRef(str(tmp_path / "g.safetensors"), version=103), probe)
+    assert gated.policy.fusion is not None and gated.policy.fusion.mode == "gate"
+    lp, rec = loop_factory(model=two_models[101])
+    wait_for(lambda: len(rec.of(FrameMsg)) >= 3)
+    lp.mailbox.offer(gated)
+    wait_for(lambda: sum(m.model_version == 103 for m in rec.of(FrameMsg)) >= 5, 30)
+    frames = rec.of(FrameMsg)
+    blend = [m.record.authority for m in frames if m.model_version == 101]
+    gate = [m.record for m in frames if m.model_version == 103]
+    assert blend and all(a is not None and 0.0 < a < 0.01 for a in blend), blend
+    assert all(r.authority == 0.0 and r.a_exec == r.a_base for r in gate), gate[:3]
+
+
 @pytest.mark.timing
 def test_swaps_under_load_add_no_overruns(loop_factory, two_models):  # noqa: F811
     lp, _ = loop_factory(model=two_models[101])

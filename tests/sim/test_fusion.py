@@ -101,3 +101,24 @@ def test_the_session_uses_the_models_fusion_and_reports_who_drove():
     s3 = EpisodeSession("tiny-00", "expert", policy=_Const(0.9, gate), config=EMPTY, max_steps=10)
     recs = [s3.step() for _ in range(10)]
     assert all(r.a_exec.brake == 1.0 for r in recs) and s3.result().mobc_share == 1.0
+
+
+def test_a_policy_put_in_later_brings_its_fusion():
+    """The live loop builds its session without a policy and puts the served model in (and
+    swaps it): the model's own fusion must follow it, or the live car would arbitrate a gated
+    model through eq. 4."""
+    gate = FusionConfig("gate", tau_on=0.5, tau_off=0.3, ramp_s=0.0)
+    s = EpisodeSession("tiny-00", "expert", config=EMPTY, max_steps=20)
+    s.set_policy(_Const(0.4, gate))
+    r = s.step()
+    assert s.arbiter.config == gate and r.authority == 0.0 and r.a_exec == r.a_base
+    s.set_policy(_Const(0.4, None))  # a hot swap to a model without a setting: eq. 4
+    r = s.step()
+    assert r.authority == pytest.approx(0.4) and r.a_exec.brake == pytest.approx(0.4)
+    s.set_policy(None)
+    assert s.step().authority is None
+    # A session given a fusion keeps it across swaps.
+    s4 = EpisodeSession("tiny-00", "expert", config=EMPTY, max_steps=5,
+                        fusion=FusionConfig("blend"))  # fmt: skip
+    s4.set_policy(_Const(0.4, gate))
+    assert s4.step().authority == pytest.approx(0.4)
