@@ -195,8 +195,10 @@ class LiveServer:
     def live_spec(self) -> dict:
         s = self.settings
         return {"agent": self.loop.agent, "scale": s.round_scale, "margin": s.margin,
-                "mode": s.round_mode,
-                "models_dir": s.models_dir}  # fmt: skip
+                "mode": s.round_mode, "models_dir": s.models_dir,
+                "se_factor": s.round_se_factor, "is_tolerance": s.round_is_tolerance,
+                "train_options": s.round_train_options(),
+                "fusion": s.round_fusion_json()}  # fmt: skip
 
     def open_rounds(self) -> int:
         with self.engine.connect() as c:

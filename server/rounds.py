@@ -663,7 +663,8 @@ def run_rounds(
 
 def queue_round(engine: Engine, trigger: str, live: dict) -> int:
     """Queue a round of the live server (``POST /api/training/rounds`` or a trigger) for the
-    trainer worker; ``live`` holds what it trains for: agent, scale, margin, models_dir."""
+    trainer worker; ``live`` holds what it trains for (``LiveServer.live_spec``): agent, scale,
+    mode, margin, models_dir, se_factor, is_tolerance, train_options and fusion."""
     from storage.models import ROUND_TRIGGER
 
     if trigger not in ROUND_TRIGGER:
@@ -694,8 +695,9 @@ def round_progress(engine: Engine, round_id: int, progress: dict) -> None:
 def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | None:
     """The trainer worker's job (``trainer.worker``): one round of the live loop, claimed from
     the queue. The deployments are what the live server recorded (people supervising); then the
-    same steps as ``hilobc rounds``: D_EH, a candidate warm-started from pi_opt, validation
-    against pi_opt, promotion by the margin. Progress and the outcome go on the round's row."""
+    same steps as ``hilobc rounds``: D_EH, a candidate warm-started from pi_opt (with the
+    server's ``HILOBC_ROUND_*`` training options and fusion), validation against pi_opt,
+    promotion by the paired rule. Progress and the outcome go on the round's row."""
     from server.training import run_training
 
     engine = open_database(url)
@@ -710,6 +712,9 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             scale=live.get("scale", "smoke"), margin=float(live.get("margin", PROMOTION_MARGIN)),
             out_dir=live.get("models_dir", "data/models"), workers=1,
             mode=live.get("mode", "finetune"),
+            se_factor=float(live.get("se_factor", SE_FACTOR)),
+            is_tolerance=float(live.get("is_tolerance", IS_TOLERANCE)),
+            train_options=dict(live.get("train_options") or {}), fusion=live.get("fusion"),
         )  # fmt: skip
         opt = registry.active(engine)
         if opt is None:
@@ -728,6 +733,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             epochs=sc.epochs, max_samples=sc.max_samples, trigger=row.trigger,
             extra={"loop": cfg.key, "mode": cfg.mode}, finalize=False, stop=stop,
             round_id=round_id, on_epoch=on_epoch, progress=False, mode=cfg.mode,
+            options=cfg.train_options, fusion=cfg.fusion,
         )  # fmt: skip
         round_progress(engine, round_id, {"phase": "validating"})
         summary = conclude_round(

@@ -64,6 +64,24 @@ class Settings(BaseSettings):
     """Start rounds from the capacity and bottleneck triggers (requests always work)."""
     margin: float = Field(1.0, ge=0.0, le=100.0)
     """DS points by which a candidate must beat pi_opt on validation to be promoted."""
+    round_se_factor: float = Field(2.0, ge=0.0, le=10.0)
+    """Promotion: the mean paired validation dDS must exceed this many standard errors."""
+    round_is_tolerance: float = Field(0.01, ge=0.0, le=1.0)
+    """Promotion: the largest drop of validation IS allowed."""
+    round_freeze_trunk: bool = False
+    """Rounds train the last layer and the heads on cached tokens (``hilobc rounds
+    --freeze-trunk``)."""
+    round_lr: float | None = Field(None, gt=0.0, le=1.0)
+    """A round's learning rate (None: the fine-tuning default)."""
+    round_epochs: int | None = Field(None, ge=1, le=1000)
+    """A round's epochs (None: the scale's)."""
+    round_fusion: Literal["blend", "gate"] | None = None
+    """The arbitration a round's candidate is validated with and ships in its manifest (which
+    the live loop then drives it with); None: eq. 4 (``blend``)."""
+    round_tau_on: float = Field(0.5, gt=0.0, lt=1.0)
+    round_tau_off: float = Field(0.3, ge=0.0, lt=1.0)
+    round_steer_only: bool = False
+    round_brake_safe: bool = False
     models_dir: str = "data/models"
     jpeg_quality: int = Field(85, ge=10, le=100)
 
@@ -85,4 +103,28 @@ class Settings(BaseSettings):
     def _check(self) -> Settings:
         if self.port and self.port == self.viser_port:
             raise ValueError("the API and the dashboard need different ports")
+        self.round_fusion_json()  # a bad combination (tau_off > tau_on, ...) fails at start
         return self
+
+    def round_fusion_json(self) -> dict | None:
+        """The rounds' fusion (``sim.hil.fusion.FusionConfig`` as JSON), or None for eq. 4."""
+        if self.round_fusion is None:
+            if self.round_steer_only or self.round_brake_safe:
+                raise ValueError("round_steer_only and round_brake_safe need round_fusion")
+            return None
+        from sim.hil.fusion import FusionConfig
+
+        kw: dict = {"mode": self.round_fusion, "brake_safe": self.round_brake_safe,
+                    "steer_only": self.round_steer_only}  # fmt: skip
+        if self.round_fusion == "gate":
+            kw |= {"tau_on": self.round_tau_on, "tau_off": self.round_tau_off}
+        return FusionConfig(**kw).to_json()
+
+    def round_train_options(self) -> dict:
+        """``hilobc train`` options of the rounds (``server.training.run_training``)."""
+        opts: dict = {"freeze_trunk": self.round_freeze_trunk}
+        if self.round_lr is not None:
+            opts["lr"] = self.round_lr
+        if self.round_epochs is not None:
+            opts["epochs"] = self.round_epochs
+        return opts

@@ -2,6 +2,7 @@
 committed frame lost, the episode marked aborted), a trainer killed mid-round (the round is
 failed, the served model untouched), a round that trains, validates and is recorded."""
 
+import json
 import os
 import signal
 import socket
@@ -152,9 +153,13 @@ def test_sigkill_mid_episode_loses_no_committed_frame(tmp_path):
 @pytest.mark.slow
 def test_trainer_rounds_in_the_live_server(tmp_path):
     """A requested round trains and is recorded; a trainer killed mid-round fails its round,
-    the served model stays, and a new trainer takes the next one."""
+    the served model stays, and a new trainer takes the next one. The rounds take the
+    server's HILOBC_ROUND_* options: heads-only on cached tokens, validated and shipped with
+    the steer-only gate."""
     db = tmp_path / "live.db"
-    env = {"HILOBC_ROUND_SCALE": "ci", "HILOBC_EPISODE_FRAMES": "45", "HILOBC_AUTO_ROUNDS": "false"}
+    env = {"HILOBC_ROUND_SCALE": "ci", "HILOBC_EPISODE_FRAMES": "45", "HILOBC_AUTO_ROUNDS": "false",
+           "HILOBC_ROUND_FREEZE_TRUNK": "true", "HILOBC_ROUND_FUSION": "gate",
+           "HILOBC_ROUND_STEER_ONLY": "true"}  # fmt: skip
     p, url = serve(db, env=env)
     try:
         # Two short live episodes: D_EH needs two for its split by episode.
@@ -185,6 +190,10 @@ def test_trainer_rounds_in_the_live_server(tmp_path):
         models = httpx.get(f"{url}/api/models").json()
         cand = next(m for m in models["models"] if m["id"] == s["candidate"])
         assert cand["status"] == ("active" if s["promoted"] else "rejected")
+        path = q(db, f"select checkpoint_path from model_versions where id = {s['candidate']}")
+        man = json.loads(Path(path[0][0]).with_suffix(".json").read_text())
+        assert man["fusion"]["mode"] == "gate" and man["fusion"]["steer_only"] is True, man
+        assert man["metrics"]["freeze_trunk"] is True and "calibration" in man
         if s["promoted"]:  # the watcher swaps it in
             wait_for(
                 lambda: httpx.get(f"{url}/api/session").json()["model_version"] == s["candidate"]

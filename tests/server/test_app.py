@@ -395,6 +395,17 @@ def test_settings_refusals(tmp_path):
         with pytest.raises(ValidationError):
             settings(tmp_path, **kw)
     assert settings(tmp_path, model="none").model is None
+    # The rounds' fusion: checked at start, and what a queued round trains with.
+    for kw in ({"round_fusion": "gate", "round_tau_on": 0.3, "round_tau_off": 0.5},
+               {"round_steer_only": True}, {"round_lr": 0.0}, {"round_fusion": "fuse"}):  # fmt: skip
+        with pytest.raises(ValidationError):
+            settings(tmp_path, **kw)
+    st = settings(tmp_path, round_fusion="gate", round_steer_only=True, round_freeze_trunk=True,
+                  round_lr=1e-4)  # fmt: skip
+    fj = st.round_fusion_json()
+    assert fj["mode"] == "gate" and fj["steer_only"] and fj["tau_on"] == 0.5
+    assert st.round_train_options() == {"freeze_trunk": True, "lr": 1e-4}
+    assert settings(tmp_path).round_fusion_json() is None
 
 
 def test_teleop_page_is_served(client):
