@@ -114,6 +114,13 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
         if name == "pi_opt" and opt.id == pi0.id and not args.skip_pi0:
             rows["pi_opt"] = rows["pi0"]  # nothing was promoted: the same drive
             continue
+        if name == "pi_opt" and opt.id == pi0.id and fusion is not None and fusion.mode == "gate":
+            # Nothing was promoted, and under the gate pi_0 (P_to ~0.006, never above tau_on:
+            # measured, README) never takes control: the drive is the base's, frame for frame.
+            rows["pi_opt"] = {"groups": {g: v | {"mobc_share": 0.0} for g, v in
+                                         base["groups"].items()},
+                              "same_as": "base"}  # fmt: skip
+            continue
         print(f"[{agent}] base + {name} (v{rec.id}) on the evaluation routes", file=sys.stderr)
         pol = ("mobc", {"path": rec.checkpoint_path, "sha256": rec.sha256, "version": rec.id})
         rows[name] = _eval(agent, ids, args.workers, pol, fusion)
