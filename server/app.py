@@ -23,8 +23,15 @@ from pathlib import Path as FsPath
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request, WebSocket
-from fastapi.responses import FileResponse, HTMLResponse, PlainTextResponse, Response
-from pydantic import BaseModel, ConfigDict, Field
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import (
+    FileResponse,
+    HTMLResponse,
+    JSONResponse,
+    PlainTextResponse,
+    Response,
+)
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlalchemy import func, select
 from starlette.background import BackgroundTask
 from starlette.websockets import WebSocketDisconnect
@@ -40,14 +47,34 @@ from storage.models import VIEWS, Episode, Evaluation, Frame, SupervisionEvent, 
 
 
 class Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    """Request bodies: unknown fields refused, no NaN or infinity anywhere, and numbers are
+    numbers (``true`` or ``"0.5"`` is not coerced into one: ``Num`` / ``Int``)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    @model_validator(mode="after")
+    def _utf8(self) -> Strict:
+        # A lone surrogate ("\ud800") is valid JSON but no text: it could not be stored,
+        # logged or sent back.
+        for name, v in self:
+            if isinstance(v, str):
+                try:
+                    v.encode("utf-8")
+                except UnicodeEncodeError:
+                    raise ValueError(f"{name} is not valid UTF-8 text (a lone surrogate)") from None
+        return self
+
+
+Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+"""A finite JSON number (an integer is a number too; a bool or a string is not)."""
+Int = Annotated[int, Field(strict=True)]
 
 
 class ActionIn(Strict):
-    steer: float = Field(0.0, ge=-1.0, le=1.0, description="[-1, 1], positive turns right")
-    throttle: float = Field(0.0, ge=0.0, le=1.0)
-    brake: float = Field(0.0, ge=0.0, le=1.0)
-    seq: int | None = Field(None, ge=0, le=2**62, description="echoed as input_seq once applied")
+    steer: Num = Field(0.0, ge=-1.0, le=1.0, description="[-1, 1], positive turns right")
+    throttle: Num = Field(0.0, ge=0.0, le=1.0)
+    brake: Num = Field(0.0, ge=0.0, le=1.0)
+    seq: Int | None = Field(None, ge=0, le=2**62, description="echoed as input_seq once applied")
 
 
 class PromptIn(Strict):
@@ -70,14 +97,14 @@ class EvaluationIn(Strict):
     model: str | None = Field(
         "active", max_length=500, description="'active', a version id, a path, 'pi0' or null"
     )
-    seed: int = Field(0, ge=0, le=2**31 - 1)
+    seed: Int = Field(0, ge=0, le=2**31 - 1)
 
 
 class RelabelIn(Strict):
-    start: int = Field(..., ge=0, le=2**31 - 1, description="first frame index of the span")
-    end: int = Field(..., ge=1, le=2**31 - 1, description="one past the span's last frame")
+    start: Int = Field(..., ge=0, le=2**31 - 1, description="first frame index of the span")
+    end: Int = Field(..., ge=1, le=2**31 - 1, description="one past the span's last frame")
     reviewer: str = Field(..., min_length=1, max_length=64)
-    action: tuple[float, float, float] | None = Field(
+    action: tuple[Num, Num, Num] | None = Field(
         None, description="the corrective [steer, throttle, brake] for the span's frames"
     )
     command: str | None = Field(None, min_length=1, max_length=200,
@@ -436,7 +463,14 @@ async def control_ws(ws: WebSocket) -> None:
     pusher = asyncio.create_task(push())
     try:
         while True:
-            raw = await ws.receive_text()
+            got = await ws.receive()
+            if got["type"] == "websocket.disconnect":
+                raise WebSocketDisconnect(got.get("code", 1000))
+            raw = got.get("text")
+            if raw is None:  # a binary frame: the protocol is JSON text
+                await ws.send_json({"type": "error", "detail": "binary frames are not accepted: "
+                                    "send JSON text"})  # fmt: skip
+                continue
             if len(raw) > 4096:
                 await ws.send_json({"type": "error", "detail": "message too large"})
                 continue
@@ -475,8 +509,10 @@ async def control_ws(ws: WebSocket) -> None:
                     raise ValueError(f"unknown message type {kind!r}")
             except HTTPException as e:
                 await ws.send_json({"type": "error", "detail": e.detail})
+            except RecursionError:  # JSON nested too deep for the parser
+                await ws.send_json({"type": "error", "detail": "message nested too deeply"})
             except (ValueError, TypeError, AttributeError) as e:
-                await ws.send_json({"type": "error", "detail": str(e)[:300]})
+                await ws.send_json({"type": "error", "detail": _safe_text(e)})
     except WebSocketDisconnect:
         pass
     finally:
@@ -706,6 +742,19 @@ def rollback(request: Request) -> dict:
 # -- the app ------------------------------------------------------------------------------------
 
 
+def _safe_text(x: object) -> str:
+    return str(x).encode("utf-8", "backslashreplace").decode("utf-8")[:300]
+
+
+async def _invalid_request(_request: Request, exc: Exception) -> JSONResponse:
+    """422 with where and why for each error. Never the input echoed back: a NaN or a lone
+    surrogate in it cannot be serialised (that was a 500), and the client sent it anyway."""
+    errors = getattr(exc, "errors", lambda: [])()
+    detail = [{"loc": [_safe_text(x) for x in e.get("loc", ())], "msg": _safe_text(e.get("msg")),
+               "type": _safe_text(e.get("type"))} for e in errors]  # fmt: skip
+    return JSONResponse({"detail": detail}, status_code=422)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app; nothing starts until its lifespan runs (uvicorn, or a TestClient)."""
     settings = settings or Settings()
@@ -731,6 +780,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.add_exception_handler(RequestValidationError, _invalid_request)
     for r in (ops, session_r, control_r, data_r, train_r):
         app.include_router(r)
     if settings.cors_origins:

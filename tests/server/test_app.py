@@ -445,3 +445,43 @@ def test_one_wheel_between_websocket_clients(client):
         until(b, lambda m: m["type"] == "state" and m["mode"] == "manual" and m["wheel"] == "you")
         b.send_json({"type": "release"})
         wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
+
+
+def test_bad_numbers_and_text_are_a_422_never_a_500(client):
+    """Issue "guard" 6: a non-finite number or a lone surrogate was a 500 (the 422 echoed the
+    input and could not serialise it); a bool or a numeric string was coerced into a number."""
+    js = {"content-type": "application/json"}
+    for body, field in (('{"steer": NaN}', "steer"), ('{"steer": Infinity}', "steer"),
+                        ('{"throttle": 1e400}', "throttle"), ('{"steer": true}', "steer"),
+                        ('{"brake": "0.5"}', "brake"), ('{"seq": 1.5}', "seq")):  # fmt: skip
+        r = client.post("/api/control/action", content=body, headers=js)
+        assert r.status_code == 422, (body, r.status_code, r.text)
+        assert r.json()["detail"][0]["loc"][-1] == field, r.text
+    r = client.post("/api/control/prompt", content='{"text": "\\ud800 stop"}', headers=js)
+    assert r.status_code == 422 and "unicode" in r.text, r.text
+    r = client.post("/api/episodes/1/relabels", headers=js,
+                    content='{"start": 0, "end": 2, "reviewer": "a", "action": [0, NaN, 1]}')  # fmt: skip
+    assert r.status_code == 422, r.text
+    # An integer is a number: still accepted where a float is asked for.
+    ok = client.post("/api/control/action", json={"steer": 0, "throttle": 1, "brake": 0})
+    assert ok.status_code != 422, ok.text
+
+
+def test_the_control_socket_answers_binary_and_deep_frames(client):
+    """Issue "guard" 7: a binary frame (KeyError 'text') and deeply nested JSON (RecursionError)
+    dropped the driver's connection with a traceback; both get an error and the socket lives."""
+    with client.websocket_connect("/api/control/ws") as ws:
+
+        def error() -> str:
+            while (m := ws.receive_json())["type"] != "error":
+                pass
+            return m["detail"]
+
+        ws.send_bytes(b"\x00\x01")
+        assert "binary frames are not accepted" in error()
+        ws.send_text("[" * 2000 + "]" * 2000)
+        assert "nested too deeply" in error()
+        ws.send_text('{"type": "input", "steer": NaN}')
+        assert "finite" in error()
+        ws.send_json({"type": "heartbeat"})  # still served
+        assert ws.receive_json()["type"] in ("ping", "state")
