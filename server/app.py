@@ -422,15 +422,20 @@ async def control_ws(ws: WebSocket) -> None:
     it at once. The server also sends ``{"type": "ping", "ts"}`` every second: answer
     ``{"type": "pong", "ts"}`` (the latency estimate, ``server.control``)."""
     settings: Settings = ws.app.state.settings
+    refusal = None
     if not _origin_ok(settings, ws.headers.get("origin"), ws.headers.get("host")):
-        await ws.close(code=4403, reason="this origin may not control the server")
-        return
-    h = ws.headers.get("authorization", "")
-    given = h[7:] if h.lower().startswith("bearer ") else ws.query_params.get("token")
-    if not _token_ok(settings, given):
-        await ws.close(code=4401, reason="a bearer token is required")
-        return
+        refusal = (4403, "this origin may not control the server")
+    else:
+        h = ws.headers.get("authorization", "")
+        given = h[7:] if h.lower().startswith("bearer ") else ws.query_params.get("token")
+        if not _token_ok(settings, given):
+            refusal = (4401, "a bearer token is required")
+    # Accept, then close with the code: closed before the handshake, a browser sees only an
+    # HTTP 403 (close code 1006) and the page could not say why. Nothing is read or sent first.
     await ws.accept()
+    if refusal is not None:
+        await ws.close(code=refusal[0], reason=refusal[1])
+        return
     lv = ws.app.state.live
     ctl: ControlEvents = lv.controls
     wheel = lv.wheel

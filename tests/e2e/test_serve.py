@@ -242,3 +242,34 @@ def test_a_bayes_round_and_the_robot_gate_in_the_live_server(tmp_path):
         assert httpx.get(f"{url}/health").json()["warnings"] == []
     finally:
         stop(p)
+
+
+def test_a_refused_control_socket_gets_its_close_code_over_the_wire(tmp_path):
+    """A real client (not the TestClient, which reports any early close as its code) sees the
+    refusals the teleop page and the README name: 4403 for a foreign origin, 4401 without the
+    configured token; with the token it is served."""
+    import asyncio
+
+    import websockets
+
+    db = tmp_path / "live.db"
+    p, url = serve(db, "--trainer", "off", env={"HILOBC_API_TOKEN": "s3cret"})
+    ws_url = url.replace("http://", "ws://") + "/api/control/ws"
+
+    async def close_code(**kw) -> tuple[int | None, str]:
+        async with websockets.connect(ws_url, open_timeout=10, **kw) as ws:
+            try:
+                await asyncio.wait_for(ws.recv(), 10)
+            except websockets.ConnectionClosed as e:
+                return e.rcvd.code if e.rcvd else None, e.rcvd.reason if e.rcvd else ""
+            return None, "served"
+
+    try:
+        code, why = asyncio.run(close_code(origin="http://evil.example"))
+        assert code == 4403 and "origin" in why, (code, why)
+        code, why = asyncio.run(close_code())
+        assert code == 4401 and "token" in why, (code, why)
+        assert asyncio.run(close_code(additional_headers={"Authorization": "Bearer s3cret"})) == (
+            None, "served")  # fmt: skip
+    finally:
+        stop(p)
