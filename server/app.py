@@ -794,4 +794,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins,
                            allow_methods=["*"], allow_headers=["*"])  # fmt: skip
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    from starlette.middleware.trustedhost import TrustedHostMiddleware
+
+    # Outermost: DNS rebinding (a foreign name resolving to 127.0.0.1 makes its pages
+    # same-origin with it) ends here, before any route or socket (400, "Invalid host header").
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts(settings))
     return app
+
+
+def allowed_hosts(settings: Settings) -> list[str]:
+    """Loopback, the bound address (unless a wildcard) and ``HILOBC_ALLOWED_HOSTS``."""
+    hosts = ["127.0.0.1", "localhost", "::1", "[::1]", *settings.allowed_hosts]
+    if settings.host not in ("0.0.0.0", "::", ""):
+        hosts.append(settings.host)
+    return hosts

@@ -48,6 +48,10 @@ class Settings(BaseSettings):
     """When set, mutating routes and the control WebSocket need ``Authorization: Bearer``."""
     cors_origins: list[str] = []
     """CORS is off unless origins are listed."""
+    allowed_hosts: list[str] = []
+    """Host names the API answers besides loopback (127.0.0.1, localhost, ::1) and ``host``:
+    any other ``Host`` header gets 400, so a rebound DNS name cannot reach the car. List the
+    name or address remote supervisors use when binding beyond loopback."""
     max_body_bytes: int = Field(64 * 1024, ge=1024)
     trainer_mode: Literal["inprocess", "external", "off"] = "inprocess"
     """``inprocess``: a low-priority child process trains; ``external``: ``hilobc trainer``

@@ -30,7 +30,8 @@ def wait_for(cond, timeout: float = 20.0) -> None:
 
 def settings(tmp, **kw) -> Settings:
     base = dict(db_url=f"sqlite:///{tmp}/live.db", ui=False, trainer_mode="off",
-                routes=["tiny-00", "tiny-01"], models_dir=str(tmp / "models"), auto_rounds=False)  # fmt: skip
+                routes=["tiny-00", "tiny-01"], models_dir=str(tmp / "models"), auto_rounds=False,
+                allowed_hosts=["testserver"])  # fmt: skip
     return Settings(**{**base, **kw})
 
 
@@ -361,6 +362,23 @@ def test_other_origins_cannot_control(client):
     assert e.value.code == 4403
     own = {"Origin": "http://127.0.0.1:8000"}
     assert client.post("/api/session/resume", headers=own).status_code == 200
+
+
+def test_dns_rebinding_is_refused(client):
+    """Issue "guard" 3: a foreign name that resolves to 127.0.0.1 sent matching Origin and Host
+    and passed the origin check. Only loopback, the bound host and configured names answer."""
+    rebound = {"Origin": "http://x.example:8000", "Host": "x.example:8000"}
+    r = client.post("/api/control/takeover", headers=rebound)
+    assert r.status_code == 400 and "Invalid host header" in r.text, r.text
+    assert client.get("/api/session", headers={"Host": "x.example"}).status_code == 400
+    with (
+        pytest.raises(WebSocketDisconnect),
+        client.websocket_connect("/api/control/ws", headers=rebound) as ws,
+    ):
+        ws.receive_json()
+    assert client.get("/api/session", headers={"Host": "127.0.0.1:8000"}).status_code == 200
+    assert client.get("/api/session", headers={"Host": "localhost:8000"}).status_code == 200
+    assert client.get("/api/session").json()["mode"] != "manual"  # the takeover never landed
 
 
 def test_token_guards_every_mutating_route(tmp_path):

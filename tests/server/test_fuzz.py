@@ -17,7 +17,7 @@ def live_app(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fuzz")
     app = create_app(Settings(db_url=f"sqlite:///{tmp}/f.db", ui=False, trainer_mode="off",
                               routes=["tiny-00"], model=None, auto_rounds=False,
-                              models_dir=str(tmp / "m")))  # fmt: skip
+                              models_dir=str(tmp / "m"), allowed_hosts=["testserver"]))  # fmt: skip
     with TestClient(app):  # runs the lifespan: the loop, the recorder, the registry
         yield app
 

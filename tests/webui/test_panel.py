@@ -34,7 +34,8 @@ def served(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("panel")
     vport = free_port()
     st = Settings(db_url=f"sqlite:///{tmp}/p.db", ui=True, viser_port=vport, trainer_mode="off",
-                  routes=["tiny-00"], models_dir=str(tmp / "m"), auto_rounds=False)  # fmt: skip
+                  routes=["tiny-00"], models_dir=str(tmp / "m"), auto_rounds=False,
+                  allowed_hosts=["testserver"])  # fmt: skip
     with TestClient(create_app(st)) as c:
         lv = c.app.state.live
         wait_for(lambda: lv.loop.latest.get().state == "running")
