@@ -635,8 +635,13 @@ def dataset_export(
 
 @train_r.post("/training/rounds", status_code=202, dependencies=Auth)
 def start_round(request: Request, body: RoundIn | None = None) -> dict:
+    from server.rounds import RoundBusy
+
     lv = live(request)
-    rid = lv.request_round("request")
+    try:
+        rid = lv.request_round("request")
+    except RoundBusy as e:
+        raise HTTPException(409, str(e)) from None
     return {"id": rid, "status": "queued",
             "trainer": lv.settings.trainer_mode}  # fmt: skip
 

@@ -671,6 +671,12 @@ def queue_round(engine: Engine, trigger: str, live: dict) -> int:
         raise ValueError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
 
     def add(s):  # noqa: ANN001, ANN202
+        # One round at a time, checked in the transaction that queues it (REST, the dashboard
+        # and the triggers all come through here).
+        busy = s.scalar(select(TrainingRound.id).where(
+            TrainingRound.status.in_(("queued", "running"))).limit(1))  # fmt: skip
+        if busy is not None:
+            raise RoundBusy(f"round {busy} is already queued or running")
         r = TrainingRound(status="queued", trigger=trigger, metrics={"extra": {"live": live},
                           "progress": {"phase": "queued"}})  # fmt: skip
         s.add(r)
@@ -678,6 +684,10 @@ def queue_round(engine: Engine, trigger: str, live: dict) -> int:
         return r.id
 
     return write_transaction(engine, add)
+
+
+class RoundBusy(RuntimeError):
+    """A live round was asked for while another is queued or running."""
 
 
 def round_progress(engine: Engine, round_id: int, progress: dict) -> None:
@@ -765,6 +775,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
 
 __all__ = [
     "PROMOTION_MARGIN",
+    "RoundBusy",
     "SCALES",
     "RoundTrigger",
     "RoundsConfig",

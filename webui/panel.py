@@ -112,11 +112,12 @@ class Panel:
         return self.message
 
     def start_round(self) -> str:
-        if self.lv.open_rounds():
-            self.message = "a round is already queued or running"
-        else:
-            rid = self.lv.request_round("request")
-            self.message = f"round {rid} queued"
+        from server.rounds import RoundBusy
+
+        try:
+            self.message = f"round {self.lv.request_round('request')} queued"
+        except RoundBusy as e:
+            self.message = f"refused: {e}"
         return self.message
 
     def rollback(self) -> str:

@@ -219,6 +219,9 @@ def test_training_rounds_queue_and_cancel(client):
     got = client.get(f"/api/training/rounds/{rid}").json()
     assert got["status"] == "queued" and got["trigger"] == "request"
     assert client.get("/api/training/rounds").json()["rounds"][0]["id"] == rid
+    # One round at a time (issue "guard" 10; the dashboard already refused a second one).
+    again = client.post("/api/training/rounds")
+    assert again.status_code == 409 and f"round {rid} is already queued" in again.text
     assert client.post(f"/api/training/rounds/{rid}/cancel").json()["status"] == "cancelled"
     assert client.post(f"/api/training/rounds/{rid}/cancel").status_code == 409
     assert client.get("/api/training/rounds/424242").status_code == 404

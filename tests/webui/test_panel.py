@@ -80,8 +80,10 @@ def test_callbacks_use_the_services(served):
     wait_for(lambda: c.get("/api/session").json()["mode"] == "prompt")
     assert ui.request("takeover") == "requested: takeover"
     wait_for(lambda: c.get("/api/session").json()["mode"] in ("manual", "deadman"))
-    assert ui.start_round().endswith("queued")
-    assert ui.start_round() == "a round is already queued or running"
+    first = ui.start_round()
+    assert first.startswith("round ") and first.endswith("queued"), first
+    rid = first.split()[1]
+    assert ui.start_round() == f"refused: round {rid} is already queued or running"
     assert c.get("/api/training/rounds").json()["rounds"][0]["trigger"] == "request"
     assert ui.rollback().startswith("refused")
 
