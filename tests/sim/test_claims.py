@@ -49,8 +49,10 @@ def test_the_shipped_pi0_alone_beats_greedy_on_tiny_routes():
     """README "Learned pi_0": above greedy in every group of the suite. Checked on the first 8
     tiny routes of the suite (declared up front, not picked: on tiny-00..02 alone greedy is
     ahead, the mean over 8 is the claim's scale)."""
+    from trainer.agent import resolve_model
+
     ids = [f"tiny-{i:02d}" for i in range(8)]
     g = evaluate(ids, "greedy", seed=0, workers=2)["groups"]["tiny"]["ds"]
     p = evaluate(ids, "learned", seed=0, workers=2,
-                 agent_kwargs={"model": "pi0"})["groups"]["tiny"]["ds"]  # fmt: skip
+                 agent_kwargs={"model": resolve_model("pi0").path})["groups"]["tiny"]["ds"]  # fmt: skip
     assert p > g, (p, g)
