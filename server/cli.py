@@ -836,11 +836,17 @@ def cmd_serve(args: argparse.Namespace) -> int:
             if port and not _port_free(settings.host, port):
                 raise _CliError(f"the {what} port {port} on {settings.host} is taken; choose "
                                 f"another ({'--port' if what == 'API' else '--viser-port'})")  # fmt: skip
+    from storage.lifecycle import check_integrity
     from storage.migrate import SchemaError
 
     try:
-        # Also the recovery pass: episodes and rounds of a killed server are closed here.
-        open_database(settings.db_url).dispose()
+        # Reachable, at head and undamaged, before anything starts; the recovery pass is the
+        # server's own (it reports it in /health).
+        eng = open_database(settings.db_url, recover_stale=False)
+        try:
+            check_integrity(eng)
+        finally:
+            eng.dispose()
     except (DatabaseError, SchemaError) as e:
         raise _CliError(str(e)) from None
     import uvicorn

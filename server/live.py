@@ -22,7 +22,7 @@ from server.settings import Settings
 from sim.hil.gate import RobotGate
 from storage import registry
 from storage.engine import write_transaction
-from storage.lifecycle import recover
+from storage.lifecycle import check_integrity, recover
 from storage.models import Frame, TrainingRound
 from storage.schema import open_database
 
@@ -65,7 +65,9 @@ class LiveServer:
         self.settings = settings
         self.started = time.time()
         try:
-            self.engine = open_database(settings.db_url)
+            # The recovery pass here, not inside open_database: /health reports what it did.
+            self.engine = open_database(settings.db_url, recover_stale=False)
+            check_integrity(self.engine)
         except Exception as e:  # noqa: BLE001
             raise StartupError(str(e)) from None
         self.recovered = recover(self.engine)

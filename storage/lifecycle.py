@@ -104,3 +104,24 @@ def recover(engine: Engine) -> dict[str, int]:
         return write_transaction(engine, fix)
     except SQLAlchemyError:
         return {"episodes": 0, "rounds": 0}
+
+
+def check_integrity(engine: Engine) -> None:
+    """Refuse a damaged database with one clear line (:class:`storage.engine.DatabaseError`):
+    SQLite's ``PRAGMA quick_check`` (seconds on a large file, so the server runs it once at
+    start, not every command). PostgreSQL guards its own pages; nothing to do there."""
+    from storage.engine import DatabaseError, is_sqlite, redact
+
+    if not is_sqlite(engine):
+        return
+    try:
+        with engine.connect() as c:
+            rows = [r[0] for r in c.exec_driver_sql("PRAGMA quick_check").fetchall()]
+    except SQLAlchemyError as e:  # "database disk image is malformed" before any row
+        rows = [str(getattr(e, "orig", e))]
+    if rows != ["ok"]:
+        path = engine.url.database
+        raise DatabaseError(
+            f"database {redact(engine.url)} is damaged ({len(rows)} problem(s), first: "
+            f"{rows[0][:160]}); restore a backup, or salvage it with `sqlite3 {path} .recover`"
+        )

@@ -108,6 +108,41 @@ def test_startup_errors(tmp_path):
     assert p.returncode == 2 and "nowhere-00" in p.stderr
 
 
+def _damage(db: Path) -> None:
+    """A database with many pages, whose middle pages are then overwritten with garbage."""
+    import random
+
+    from storage.schema import open_database
+
+    open_database(f"sqlite:///{db}").dispose()
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA journal_mode=DELETE")  # one file, no WAL beside it
+    con.execute("create table filler (i integer primary key, t text)")
+    con.executemany("insert into filler (t) values (?)", [("x" * 500,) for _ in range(2000)])
+    con.commit()
+    con.close()
+    raw = bytearray(db.read_bytes())
+    page = 4096
+    rnd = random.Random(0)
+    for k in range(len(raw) // page // 3, len(raw) // page // 2):
+        raw[k * page + 100 : (k + 1) * page] = bytes(rnd.randrange(256) for _ in range(page - 100))
+    db.write_bytes(bytes(raw))
+
+
+def test_a_damaged_database_is_refused_at_start(tmp_path):
+    """Issue "guard" 9: with corrupt pages in the middle the server started "ok", then gave a
+    500 on an episode read. Now ``serve`` refuses in one line (exit 2), before anything runs."""
+    db = tmp_path / "bad.db"
+    _damage(db)
+    p = subprocess.run(
+        [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(free_port()),
+         "--no-ui", "--trainer", "off"],
+        cwd=ROOT, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 2, p.stderr[-1000:]
+    assert "is damaged" in p.stderr and ".recover" in p.stderr and "Traceback" not in p.stderr
+
+
 @pytest.mark.slow
 def test_sigkill_mid_episode_loses_no_committed_frame(tmp_path):
     db = tmp_path / "live.db"

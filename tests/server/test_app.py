@@ -506,3 +506,25 @@ def test_the_control_socket_answers_binary_and_deep_frames(client):
         assert "finite" in error()
         ws.send_json({"type": "heartbeat"})  # still served
         assert ws.receive_json()["type"] in ("ping", "state")
+
+
+def test_health_reports_what_the_start_recovered(tmp_path):
+    """Issue "guard" 9: ``/health`` said ``recovered: {episodes: 0}`` after a recovery, because
+    the database's opening had already recovered. An episode left running by a dead process
+    is closed once, and counted."""
+    import socket
+
+    from storage.engine import write_transaction
+    from storage.models import Episode
+    from storage.schema import open_database
+
+    url = f"sqlite:///{tmp_path}/live.db"
+    e = open_database(url)
+    dead = f"{socket.gethostname()}:4194303:1"  # a pid above the kernel's maximum
+    write_transaction(e, lambda s: s.add(Episode(route="tiny-00", agent="weak", mode="autonomous",
+                                                 status="running", owner=dead)))  # fmt: skip
+    e.dispose()
+    with TestClient(create_app(settings(tmp_path, model=None))) as c:
+        assert c.get("/health").json()["recovered"]["episodes"] == 1
+        ep = c.get("/api/episodes").json()["episodes"][-1]
+        assert ep["status"] == "aborted"
