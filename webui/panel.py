@@ -26,6 +26,8 @@ to open a public tunnel without any check; that request is refused here, server-
 from __future__ import annotations
 
 import contextlib
+import html
+import re
 import threading
 import time
 from collections import deque
@@ -33,6 +35,16 @@ from collections import deque
 import numpy as np
 
 from webui.tunnel import refuse_share_tunnel
+
+_MD_SYNTAX = re.compile(r"([\\`*_{}\[\]()#+!|~>-])")
+
+
+def md_text(x: object) -> str:
+    """User-supplied text (a prompt, a reviewer's name, an error echoing either) for viser's
+    markdown, which renders raw HTML: HTML-escaped, then markdown syntax neutralised, so it
+    shows as typed and can neither run a script nor restyle the panel."""
+    return _MD_SYNTAX.sub(r"\\\1", html.escape(str(x), quote=True))
+
 
 PUBLISH_HZ = 15.0
 CHART_S = 30.0
@@ -182,7 +194,7 @@ class Panel:
         try:
             f = replay_frame(self.lv.engine, ep, int(self.replay_slider.value))
         except ReviewError as e:
-            self.replay_md.content = f"**{e}**"
+            self.replay_md.content = f"**{md_text(e)}**"
             return self.replay_md.content
         srv = self.server
         with srv.atomic():
@@ -217,11 +229,11 @@ class Panel:
             out = relabel(self.lv.engine, ep, int(self.rl_start.value), int(self.rl_end.value),
                           self.rl_reviewer.value, action, self.rl_command.value.strip() or None)  # fmt: skip
         except (ReviewError, ValueError) as e:  # UnknownCommand is a ValueError
-            self.rl_feedback.content = f"refused: {e}"
+            self.rl_feedback.content = f"refused: {md_text(e)}"
             return self.rl_feedback.content
         self.rl_feedback.content = (
             f"relabel {out['id']}: frames {out['start']}..{out['end'] - 1} of episode {ep}; "
-            f"{out['frames']} enter D_IA as `relabel` (by {out['reviewer']})"
+            f"{out['frames']} enter D_IA as `relabel` (by {md_text(out['reviewer'])})"
         )
         return self.rl_feedback.content
 
@@ -407,10 +419,10 @@ class Panel:
                 f"DS **{s.ds:.1f}** · RC {s.rc:.1f} · IS {s.is_:.2f} · infractions {s.infractions}  \n"
                 f"T **{s.T:.2f}** / {thr:.2f} (obstacle {o:.2f}, path {pth:.2f}, state {st:.2f}) · "
                 f"P_to **{p_to}** · uncertainty {unc}  \n"
-                f"model {s.model or 'base agent alone'} · "
+                f"model {md_text(s.model or 'base agent alone')} · "
                 f"{self.lv.loop.stats.rate_hz:.1f} Hz · frame age {age_ms:.0f} ms{lat}"
             )
-            self.feedback.content = self.message
+            self.feedback.content = md_text(self.message)
             if now - self._last_chart >= 1.0 / CHART_HZ and len(self._hist) >= 2:
                 self._last_chart = now
                 a = np.asarray(self._hist, dtype=np.float64)

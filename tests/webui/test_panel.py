@@ -65,6 +65,23 @@ def test_birds_eye_scene_follows_the_world(served):
     assert ui.last_error is None
 
 
+def test_user_text_never_reaches_the_markdown_as_html(served):
+    """Issue "guard" 2: a prompt such as ``<iframe srcdoc="<script>..."> stop`` was rendered as
+    HTML by the panel's markdown (viser renders raw HTML). What the panel shows of it is the
+    escaped text; our own markdown around it still renders."""
+    from webui.panel import md_text
+
+    _, lv, _ = served
+    ui = lv.ui
+    evil = '<iframe srcdoc="<script>parent.hacked=1</script>"></iframe> **boom** barrel roll'
+    assert ui.send_prompt(evil).startswith("refused")  # not a command: echoed in the refusal
+    wait_for(lambda: "iframe" in ui.feedback.content, 5)
+    shown = ui.feedback.content
+    assert "<" not in shown and "&lt;iframe" in shown and "\\*\\*boom" in shown, shown
+    assert md_text("a_b <b>") == "a\\_b &lt;b&gt;"
+    assert "<" not in md_text("</div><script>x</script>")
+
+
 def test_a_taken_dashboard_port_is_an_error(served):
     _, lv, vport = served
     with pytest.raises(PanelError, match="taken"):
