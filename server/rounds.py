@@ -661,10 +661,12 @@ def run_rounds(
     return summaries
 
 
-def queue_round(engine: Engine, trigger: str, live: dict) -> int:
+def queue_round(engine: Engine, trigger: str, live: dict, only_one: bool = True) -> int:
     """Queue a round of the live server (``POST /api/training/rounds`` or a trigger) for the
     trainer worker; ``live`` holds what it trains for (``LiveServer.live_spec``): agent, scale,
-    mode, margin, models_dir, se_factor, is_tolerance, train_options and fusion."""
+    mode, margin, models_dir, se_factor, is_tolerance, train_options and fusion. With
+    ``only_one`` (the live server's rule) it raises :class:`RoundBusy` while another round is
+    queued or running; without, it only appends to the queue (several trainers drain it)."""
     from storage.models import ROUND_TRIGGER
 
     if trigger not in ROUND_TRIGGER:
@@ -675,7 +677,7 @@ def queue_round(engine: Engine, trigger: str, live: dict) -> int:
         # and the triggers all come through here).
         busy = s.scalar(select(TrainingRound.id).where(
             TrainingRound.status.in_(("queued", "running"))).limit(1))  # fmt: skip
-        if busy is not None:
+        if only_one and busy is not None:
             raise RoundBusy(f"round {busy} is already queued or running")
         r = TrainingRound(status="queued", trigger=trigger, metrics={"extra": {"live": live},
                           "progress": {"phase": "queued"}})  # fmt: skip

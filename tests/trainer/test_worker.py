@@ -5,7 +5,7 @@ import threading
 
 import pytest
 
-from server.rounds import queue_round
+from server.rounds import RoundBusy, queue_round
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from tests.storage.conftest import _fresh_pg, need_pg
@@ -26,7 +26,9 @@ def engine(request, tmp_path):
 
 
 def test_each_round_is_claimed_once(engine):
-    ids = [queue_round(engine, "request", {"agent": "weak"}) for _ in range(20)]
+    ids = [queue_round(engine, "request", {"agent": "weak"}, only_one=False) for _ in range(20)]
+    with pytest.raises(RoundBusy, match="already queued"):  # the live server's rule
+        queue_round(engine, "request", {"agent": "weak"})
     got: list[int] = []
     lock = threading.Lock()
 
