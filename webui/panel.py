@@ -41,9 +41,10 @@ _MD_SYNTAX = re.compile(r"([\\`*_{}\[\]()#+!|~>-])")
 
 def md_text(x: object) -> str:
     """User-supplied text (a prompt, a reviewer's name, an error echoing either) for viser's
-    markdown, which renders raw HTML: HTML-escaped, then markdown syntax neutralised, so it
-    shows as typed and can neither run a script nor restyle the panel."""
-    return _MD_SYNTAX.sub(r"\\\1", html.escape(str(x), quote=True))
+    markdown, which renders raw HTML: ``&``, ``<`` and ``>`` escaped (no tag can form; quotes
+    stay as typed: escaped, the panel showed "&#x27;" in a prompt's echo), then markdown syntax
+    neutralised, so it shows as typed and can neither run a script nor restyle the panel."""
+    return _MD_SYNTAX.sub(r"\\\1", html.escape(str(x), quote=False))
 
 
 PUBLISH_HZ = 15.0

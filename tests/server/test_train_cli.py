@@ -171,4 +171,4 @@ def test_train_mode_bayes_gives_a_posterior_and_eval_reports_uncertainty(tmp_pat
          "experienced", "--db", empty)  # fmt: skip
     bad = _run("train", "--db", empty, "--mode", "bayes", "--epochs", "1", check=False)
     assert bad.returncode == 2, bad.stderr  # a usage error, not a crash
-    assert "mode 'bayes' updates an active model: pretrain pi_0 first" in bad.stderr, bad.stderr
+    assert "--init active: the database has no active model (run hilobc pretrain)" in bad.stderr
