@@ -32,6 +32,7 @@ def _iv_frames(attention: str) -> tuple[int, float]:
     return sum(r["interventions"]["frames"] for r in rows), sum(r["ds"] for r in rows) / len(rows)
 
 
+@pytest.mark.slow  # four supervised drives, ~17 s: kept out of the 3-minute fast tier
 def test_a_supervisor_called_by_the_rule_needs_fewer_frames_than_one_watching():
     """README "robot gate": called in only by the trigger T (``attention="requests"``), the
     experienced supervisor takes over for fewer frames than when it watches every frame, on
