@@ -175,9 +175,7 @@ class EpisodeSession:
         self.seed, self.cameras, self.max_steps, self.observer = seed, cameras, max_steps, observer
         self.world = World(self.route, seed=seed, config=config)
         self._fusion = fusion  # an explicit setting outlives a swap of the policy
-        if fusion is None:
-            fusion = getattr(policy, "fusion", None)  # the model's own setting, if it has one
-        self.arbiter = Arbiter(fusion, self.world.dt)
+        self.arbiter = self._arbiter_for(policy)
         self._held = 0
         self.agent.reset(self.route)
         if supervisor is not None:
@@ -210,10 +208,14 @@ class EpisodeSession:
         and on a hot swap: the arbitration follows the new model's own fusion setting (its
         manifest) unless the session was given one, so a model drives live as it was validated."""
         self.policy = policy
-        fusion = self._fusion if self._fusion is not None else getattr(policy, "fusion", None)
-        self.arbiter = Arbiter(fusion, self.world.dt)
+        self.arbiter = self._arbiter_for(policy)
         if policy is not None:
             policy.reset()
+
+    def _arbiter_for(self, policy) -> Arbiter:  # noqa: ANN001
+        """The session's fusion if it was given one, else the model's own (its manifest)."""
+        fusion = self._fusion if self._fusion is not None else getattr(policy, "fusion", None)
+        return Arbiter(fusion, self.world.dt)
 
     def step(self) -> FrameRecord | None:
         """One frame: base action, learned policy and eq. 4, supervisor, world step."""
