@@ -4,15 +4,16 @@ dashboard) and stops and joins it. Routes are thin: they validate (pydantic), ca
 return. Input routes only *request* (``ControlEvents``, ``SessionCommands``); the loop thread
 consumes.
 
-Security: mutating routes and the control WebSocket need ``Authorization: Bearer <token>``
-(the WebSocket also takes ``?token=``) once ``HILOBC_API_TOKEN`` is set, compared in constant
-time; bodies over ``max_body_bytes`` get 413; CORS is off unless origins are configured.
+Security (``server.auth``): once ``HILOBC_API_TOKEN`` is set, mutating routes need
+``Authorization: Bearer <token>`` and the WebSockets the bearer header or the dashboard's
+session cookie; foreign origins and hosts are refused; bodies over ``max_body_bytes`` get 413;
+each WebSocket client has a message budget (``server.ratelimit``); CORS is off unless origins
+are configured. The dashboard is served here too (``server.dashboard``).
 """
 
 from __future__ import annotations
 
 import asyncio
-import hmac
 import json
 import tempfile
 import time
@@ -36,7 +37,12 @@ from sqlalchemy import func, select
 from starlette.background import BackgroundTask
 from starlette.websockets import WebSocketDisconnect
 
+from server.auth import Sessions, logged_in, require_token, ws_refusal
 from server.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
+from server.dashboard import NO_STORE, login_page
+from server.dashboard import router as dashboard_r
+from server.ratelimit import CLOSE_CODE as RATE_CLOSE
+from server.ratelimit import RateLimit
 from server.rounds import round_out
 from server.settings import Settings
 from storage import registry
@@ -160,25 +166,6 @@ class SessionOut(BaseModel):
 # -- auth and limits --------------------------------------------------------------------------
 
 
-def _token_ok(settings: Settings, given: str | None) -> bool:
-    want = settings.api_token
-    if want is None:
-        return True
-    return given is not None and hmac.compare_digest(
-        given.encode(), want.get_secret_value().encode()
-    )
-
-
-def require_token(request: Request) -> None:
-    settings: Settings = request.app.state.settings
-    if not _origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):
-        raise HTTPException(403, "requests from this origin may not control the server")
-    h = request.headers.get("authorization", "")
-    given = h[7:] if h.lower().startswith("bearer ") else None
-    if not _token_ok(settings, given):
-        raise HTTPException(401, "a bearer token is required", {"WWW-Authenticate": "Bearer"})
-
-
 Auth = [Depends(require_token)]
 
 
@@ -222,26 +209,11 @@ async def _413(send) -> None:  # noqa: ANN001
     await send({"type": "http.response.body", "body": body})
 
 
-def _origin_ok(settings: Settings, origin: str | None, host: str | None) -> bool:
-    """Requests from browsers carry Origin: only the server's own pages (the API's, the
-    dashboard's) and configured CORS origins may act; a page elsewhere in the supervisor's
-    browser may not drive the car. Clients without Origin (curl, scripts) are not browsers."""
-    if origin is None:
-        return True
-    if origin in settings.cors_origins:
-        return True
-    from urllib.parse import urlsplit
-
-    o = urlsplit(origin)
-    if o.hostname is None:
-        return False
-    own_host = (host or "").rsplit(":", 1)[0].strip("[]")
-    local = {"127.0.0.1", "localhost", "::1", settings.host, own_host}
-    return o.hostname in local and o.port in (settings.port, settings.viser_port, None)
-
-
 PING_S = 1.0
 """The control WebSocket pings its client this often [s] (round trip: ``server.control``)."""
+CONTROL_RATE = 120.0
+"""Messages/s a control WebSocket client may send (the teleop page sends <= 60 input changes,
+a heartbeat and a pong a second); beyond it they are dropped, and a flood is closed (1008)."""
 
 
 Id = Annotated[int, Path(ge=0, le=2**31 - 1, description="a database id")]
@@ -293,11 +265,14 @@ def health(request: Request) -> dict:
 
 
 @ops.get("/teleop", response_class=HTMLResponse, include_in_schema=False)
-def teleop() -> HTMLResponse:
-    """The hold-to-steer supervisor page (keydown and keyup over the control WebSocket)."""
+def teleop(request: Request) -> HTMLResponse:
+    """The hold-to-steer supervisor page (keydown and keyup over the control WebSocket; once a
+    token is set, the dashboard's login cookie authenticates it)."""
     from importlib.resources import files
 
-    return HTMLResponse(files("webui").joinpath("teleop.html").read_text())
+    if not logged_in(request):
+        return login_page()
+    return HTMLResponse(files("webui").joinpath("teleop.html").read_text(), headers=NO_STORE)
 
 
 @ops.get("/metrics", response_class=PlainTextResponse)
@@ -421,15 +396,7 @@ async def control_ws(ws: WebSocket) -> None:
     trips the deadman like any other; a holder whose connection closes in manual mode trips
     it at once. The server also sends ``{"type": "ping", "ts"}`` every second: answer
     ``{"type": "pong", "ts"}`` (the latency estimate, ``server.control``)."""
-    settings: Settings = ws.app.state.settings
-    refusal = None
-    if not _origin_ok(settings, ws.headers.get("origin"), ws.headers.get("host")):
-        refusal = (4403, "this origin may not control the server")
-    else:
-        h = ws.headers.get("authorization", "")
-        given = h[7:] if h.lower().startswith("bearer ") else ws.query_params.get("token")
-        if not _token_ok(settings, given):
-            refusal = (4401, "a bearer token is required")
+    refusal = ws_refusal(ws)
     # Accept, then close with the code: closed before the handshake, a browser sees only an
     # HTTP 403 (close code 1006) and the page could not say why. Nothing is read or sent first.
     await ws.accept()
@@ -466,11 +433,20 @@ async def control_ws(ws: WebSocket) -> None:
                                     "speed_capped": s.speed_capped})  # fmt: skip
 
     pusher = asyncio.create_task(push())
+    limit, told = RateLimit(CONTROL_RATE, CONTROL_RATE), -1.0
     try:
         while True:
             got = await ws.receive()
             if got["type"] == "websocket.disconnect":
                 raise WebSocketDisconnect(got.get("code", 1000))
+            if not limit.take():  # dropped unread: a flood costs a receive, nothing more
+                if limit.abusive:
+                    await ws.close(code=RATE_CLOSE, reason=limit.reason())
+                    break
+                if time.monotonic() - told >= 1.0:
+                    told = time.monotonic()
+                    await ws.send_json({"type": "error", "detail": f"dropped: {limit.reason()}"})
+                continue
             raw = got.get("text")
             if raw is None:  # a binary frame: the protocol is JSON text
                 await ws.send_json({"type": "error", "detail": "binary frames are not accepted: "
@@ -790,8 +766,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.sessions = Sessions()
     app.add_exception_handler(RequestValidationError, _invalid_request)
-    for r in (ops, session_r, control_r, data_r, train_r):
+    for r in (ops, session_r, control_r, data_r, train_r, dashboard_r):
         app.include_router(r)
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware

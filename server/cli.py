@@ -831,10 +831,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         LoopConfig(routes=tuple(settings.routes), agent=settings.agent)
     except ValueError as e:
         raise _CliError(str(e)) from None
-    for what, port in (("API", settings.port), ("dashboard", settings.viser_port)):
+    # viser binds loopback only, whatever --host says (the API proxies it: server.dashboard).
+    for what, host, port in (("API", settings.host, settings.port),
+                             ("dashboard", "127.0.0.1", settings.viser_port)):  # fmt: skip
         if settings.ui or what == "API":
-            if port and not _port_free(settings.host, port):
-                raise _CliError(f"the {what} port {port} on {settings.host} is taken; choose "
+            if port and not _port_free(host, port):
+                raise _CliError(f"the {what} port {port} on {host} is taken; choose "
                                 f"another ({'--port' if what == 'API' else '--viser-port'})")  # fmt: skip
     from storage.lifecycle import check_integrity
     from storage.migrate import SchemaError
@@ -857,7 +859,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
     print(f"HiL-OBC Lab live server: {settings.agent} on {', '.join(settings.routes)} at "
           f"{settings.rate_hz:g} Hz; database {redact(settings.db_url)}")  # fmt: skip
     if settings.ui:
-        print(f"  dashboard  http://{h}:{settings.viser_port}/")
+        login = "  (log in with the API token)" if settings.api_token else ""
+        print(f"  dashboard  http://{h}:{settings.port}/dashboard/{login}")
     print(f"  API        http://{h}:{settings.port}/docs   (session: /api/session)")
     print("  Ctrl-C stops it; the episode in progress is kept as aborted.", flush=True)
     uvicorn.run(create_app(settings), host=h, port=settings.port, log_level="warning",
@@ -1240,7 +1243,13 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     sv.add_argument("--host", default=None, help="bind address (default 127.0.0.1: loopback)")
     sv.add_argument("--port", type=int, default=None, help="API port (default 8000)")
-    sv.add_argument("--viser-port", type=int, default=None, help="dashboard port (default 8080)")
+    sv.add_argument(
+        "--viser-port",
+        type=int,
+        default=None,
+        help="viser's internal loopback port, never published (default: a free one; "
+        "the dashboard is served by the API at /dashboard/)",
+    )
     sv.add_argument("--db", default=None, help="database URL (default sqlite:///data/hilobc.db)")
     sv.add_argument("--agent", default=None, help="base agent (default weak)")
     sv.add_argument("--route", action="append", default=None,

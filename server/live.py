@@ -267,7 +267,7 @@ class LiveServer:
         if self.settings.ui:
             from webui.panel import Panel
 
-            self.ui = Panel(self, host=self.settings.host, port=self.settings.viser_port)
+            self.ui = Panel(self, port=self.settings.viser_port)
             self.ui.start()
 
     def stop(self) -> None:

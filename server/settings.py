@@ -15,11 +15,14 @@ class Settings(BaseSettings):
 
     db_url: str = "sqlite:///data/hilobc.db"
     host: str = "127.0.0.1"
-    """Bind address of the API and the dashboard (loopback unless configured)."""
+    """Bind address of the API, which also serves the dashboard at ``/dashboard/`` (loopback
+    unless configured)."""
     port: int = Field(8000, ge=0, le=65535)
     """REST API port (0: a free one, for tests)."""
-    viser_port: int = Field(8080, ge=0, le=65535)
-    """Dashboard port (0: a free one)."""
+    viser_port: int = Field(0, ge=0, le=65535)
+    """viser's own port, on loopback only and never to be published: browsers reach the
+    dashboard through the API (``/dashboard/``), and viser refuses any other connection
+    (``webui.gate``). 0: a free one."""
     ui: bool = True
     """Start the viser dashboard."""
     rate_hz: float = Field(15.0, ge=1.0, le=60.0)
@@ -45,7 +48,8 @@ class Settings(BaseSettings):
     supervisor_name: str = "supervisor"
     """Who supervises (stored on episodes as ``human:<name>``)."""
     api_token: SecretStr | None = None
-    """When set, mutating routes and the control WebSocket need ``Authorization: Bearer``."""
+    """When set, mutating routes need ``Authorization: Bearer``, and the dashboard and the
+    WebSockets need it or the session cookie of the dashboard's login form."""
     cors_origins: list[str] = []
     """CORS is off unless origins are listed."""
     allowed_hosts: list[str] = []

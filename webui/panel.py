@@ -78,8 +78,12 @@ class PanelError(RuntimeError):
 
 
 class Panel:
-    def __init__(self, lv, host: str = "127.0.0.1", port: int = 8080) -> None:  # noqa: ANN001
-        self.lv, self.host, self.want_port = lv, host, port
+    def __init__(self, lv, port: int = 0) -> None:  # noqa: ANN001
+        # Loopback only, whatever the API binds: browsers reach viser through the API's
+        # /dashboard/ (server.dashboard), and viser takes only that proxy (webui.gate).
+        self.lv, self.host, self.want_port = lv, "127.0.0.1", port
+        self.proxy_secret: str | None = None
+        """What the API's dashboard proxy sends to get in (:func:`webui.gate.require_proxy`)."""
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._publish, name="ui-publisher", daemon=True)
         self.server = None
@@ -245,7 +249,13 @@ class Panel:
         import viser.uplot
         from viser import _messages
 
+        from webui.gate import require_proxy
+
         srv = viser.ViserServer(host=self.host, port=self.want_port, verbose=False)
+        try:
+            self.proxy_secret = require_proxy(srv)
+        except RuntimeError as e:
+            raise PanelError(str(e)) from None
         self.port = srv.get_port()
         if self.want_port and self.port != self.want_port:
             srv.stop()
@@ -277,16 +287,12 @@ class Panel:
                       for v in ("left", "middle", "right")]  # fmt: skip
         self.hud = gui.add_markdown("")
         self.gauges = gui.add_html(_gauges(0.0, 0.6, None, None))
-        settings = getattr(self.lv, "settings", None)
-        if settings is not None:
+        if getattr(self.lv, "settings", None) is not None:
             # Hold-to-steer lives in its own page (keyup events; the 3D camera keys stay
-            # viser's): an iframe, so key events never reach the viser client. The browser
-            # reaches the API where it reaches the dashboard; a token (if any) goes along:
-            # whoever can open this dashboard on its loopback can supervise.
-            host = "127.0.0.1" if settings.host in ("0.0.0.0", "::", "") else settings.host
-            tok = settings.api_token.get_secret_value() if settings.api_token else None
-            src = f"http://{host}:{settings.port}/teleop" + (f"?token={tok}" if tok else "")
-            gui.add_html(f'<iframe src="{src}" style="width:100%;height:300px;border:0" '
+            # viser's): an iframe, so key events never reach the viser client. The dashboard
+            # is served by the API (server.dashboard), so the page is on the same origin and
+            # its WebSocket carries the same session cookie: no token in any URL.
+            gui.add_html('<iframe src="/teleop" style="width:100%;height:300px;border:0" '
                          'title="teleop" allow="gamepad; autoplay"></iframe>')  # fmt: skip
         with gui.add_folder("Take over"):
             for label, event in (("Take over (manual)", "takeover"),

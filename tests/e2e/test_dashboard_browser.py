@@ -1,6 +1,7 @@
 """The viser dashboard in a real browser (Playwright on Debian's chromium) against a real
-`hilobc serve`: the mode banner and the HUD render and update, the camera views arrive, and
-the embedded teleop page connects."""
+`hilobc serve` with a token: the login form, then the mode banner and the HUD render and
+update, the camera views arrive, and the embedded teleop page connects with the login cookie.
+viser's own port, opened directly, shows nothing (it takes only the API's proxy)."""
 
 import socket
 import time
@@ -28,12 +29,25 @@ def test_dashboard_shows_the_live_session(tmp_path):
     from playwright.sync_api import sync_playwright
 
     vport = free_port()
-    p, url = serve(tmp_path / "live.db", "--trainer", "off", "--viser-port", str(vport), ui=True)
+    token = "e2e-dashboard-token"
+    p, url = serve(tmp_path / "live.db", "--trainer", "off", "--viser-port", str(vport),
+                   ui=True, env={"HILOBC_API_TOKEN": token})  # fmt: skip
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+            # viser's port, as a page in this browser could open it: its socket is refused.
+            direct = browser.new_page()
+            direct.goto(f"http://127.0.0.1:{vport}/")
+            time.sleep(5.0)
+            assert direct.locator("[data-mode]").count() == 0
             page = browser.new_page()
-            page.goto(f"http://127.0.0.1:{vport}/")
+            page.goto(f"{url}/dashboard/")
+            page.fill("input[name=token]", "wrong")
+            page.click("button[type=submit]")
+            assert "not this server's token" in page.inner_text("body")
+            page.fill("input[name=token]", token)
+            page.click("button[type=submit]")
+            assert token not in page.content()
             page.wait_for_selector("[data-mode]", timeout=30000)
             assert page.locator("[data-mode]").first.get_attribute("data-mode") in (
                 "autonomous", "takeover_requested", "loading")  # fmt: skip

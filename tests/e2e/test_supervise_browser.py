@@ -77,9 +77,9 @@ def to_route(url: str, route: str) -> None:
              and api(url)["route"] == route, 60)  # fmt: skip
 
 
-def dashboard(browser, vport: int):
+def dashboard(browser, url: str):
     page = browser.new_page(viewport={"width": 1400, "height": 1000})
-    page.goto(f"http://127.0.0.1:{vport}/")
+    page.goto(f"{url}/dashboard/")  # served by the API; viser's own port takes only its proxy
     page.wait_for_selector("[data-mode]", timeout=30000)
     page.wait_for_function("document.querySelectorAll('img').length >= 3", timeout=20000)
     return page
@@ -119,7 +119,7 @@ def hue(img: np.ndarray, colour: str) -> int:
 
 def test_views_update_and_the_scene_shows_the_route(live, browser):
     url, vport, _ = live
-    page = dashboard(browser, vport)
+    page = dashboard(browser, url)
     imgs = page.locator("img:visible")
     views = [
         imgs.nth(i)
@@ -144,7 +144,7 @@ def test_views_update_and_the_scene_shows_the_route(live, browser):
 def test_hold_to_steer_turns_right_and_is_logged_as_manual(live, browser):
     url, vport, db = live
     to_route(url, "tiny-04")
-    dash = dashboard(browser, vport)
+    dash = dashboard(browser, url)
     page = teleop(browser, url)
     page.keyboard.press("t")
     wait_for(lambda: api(url)["mode"] == "manual", 5)
@@ -180,7 +180,7 @@ def test_hold_to_steer_turns_right_and_is_logged_as_manual(live, browser):
 
 def test_typed_prompt_changes_lane_and_is_logged_as_prompt(live, browser):
     url, vport, _ = live
-    page = dashboard(browser, vport)
+    page = dashboard(browser, url)
     to_route(url, "short-03")  # a 570 m highway, starting in the right lane of three
     wait_for(lambda: api(url)["frame"] > 15, 20)
     s0 = api(url)
@@ -254,7 +254,7 @@ def test_closing_the_page_in_manual_brakes_within_500_ms(live, browser):
 def test_start_training_round_from_the_training_tab(live, browser):
     url, vport, _ = live
     before = {r["id"] for r in api(url, "/api/training/rounds")["rounds"]}
-    page = dashboard(browser, vport)
+    page = dashboard(browser, url)
     page.get_by_role("tab", name="Training").click()
     page.get_by_role("button", name="Start training round").click()
     wait_for(lambda: {r["id"] for r in api(url, "/api/training/rounds")["rounds"]} - before, 10)

@@ -403,7 +403,15 @@ def test_token_guards_every_mutating_route(tmp_path):
         with pytest.raises(WebSocketDisconnect) as e, c.websocket_connect("/api/control/ws") as ws:
             ws.receive_json()
         assert e.value.code == 4401
-        with c.websocket_connect("/api/control/ws?token=s3cret") as ws:
+        # A token in the URL is not a credential (it would land in logs and history).
+        with (
+            pytest.raises(WebSocketDisconnect) as e,
+            c.websocket_connect("/api/control/ws?token=s3cret") as ws,
+        ):
+            ws.receive_json()
+        assert e.value.code == 4401
+        bearer = {"Authorization": "Bearer s3cret"}
+        with c.websocket_connect("/api/control/ws", headers=bearer) as ws:
             ws.send_json({"type": "heartbeat"})
             assert ws.receive_json()["type"] in ("ping", "state")
 

@@ -153,8 +153,10 @@ def test_replay_and_relabel_from_the_panel(served):
     assert f"intervention **{want}**" in md, (live_iv, md)
 
 
-def _send_share_requests(port: int) -> None:
-    """What a browser's Share button sends: ShareUrlRequest over viser's WebSocket (3 times)."""
+def _send_share_requests(port: int, headers: dict | None = None) -> None:
+    """What a browser's Share button sends: ShareUrlRequest over viser's WebSocket (3 times).
+    ``headers``: the panel's viser takes only its proxy (webui.gate), so the test sends what
+    the proxy sends, to reach the share refusal itself."""
     import asyncio
 
     import msgspec
@@ -163,7 +165,10 @@ def _send_share_requests(port: int) -> None:
 
     async def share() -> None:
         proto = f"viser-v{viser.__version__}"
-        async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[proto]) as ws:
+        uri = f"ws://127.0.0.1:{port}"
+        async with websockets.connect(
+            uri, subprotocols=[proto], additional_headers=headers or {}
+        ) as ws:
             for _ in range(3):
                 await ws.send(msgspec.msgpack.encode({"type": "ShareUrlRequest"}))
             await asyncio.sleep(1.5)
@@ -213,8 +218,10 @@ def test_a_share_request_sent_as_a_client_would_opens_no_tunnel(served, fake_tun
     a public tunnel for it (ViserTunnel) without any check. Sent here as a client sends it: no
     tunnel is built, and the dashboard keeps publishing."""
     _, lv, vport = served
+    from webui.gate import PROXY_HEADER
+
     n0 = lv.ui.frames_published
-    _send_share_requests(vport)
+    _send_share_requests(vport, {PROXY_HEADER: lv.ui.proxy_secret})
     assert fake_tunnel.built == [] and lv.ui.server._share_tunnel is None
     assert lv.ui.server.request_share_url() is None
     wait_for(lambda: lv.ui.frames_published > n0 + 5)
