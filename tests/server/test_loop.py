@@ -130,10 +130,13 @@ class TickClock:
         self.t += self.period
 
 
-def _ticking(loop_factory, script, ticks: int) -> tuple[SupervisionLoop, TickClock]:
+def _ticking(
+    loop_factory, script, ticks: int, tick_s: float = 1.0 / 15.0
+) -> tuple[SupervisionLoop, TickClock]:
+    """``tick_s``: how far the clock moves per tick (more than the 15 Hz period: late ticks)."""
     from server.control import ControlEvents
 
-    clock = TickClock(1.0 / 15.0, lambda k: None)
+    clock = TickClock(tick_s, lambda k: None)
     lp, _ = loop_factory(controls=ControlEvents(clock=clock), cfg={"rate_hz": 15.0})
     start = clock.tick
     clock.script = lambda k: script(lp, k - start)
@@ -160,6 +163,29 @@ def test_the_deadman_trips_on_the_tick_its_window_ends(loop_factory):
     assert set(modes[:first_dm]) == {"manual"}
     assert first_dm - last == 6, modes[: first_dm + 2]  # ticks 11..16 manual, 17 brakes
     assert set(modes[first_dm:]) == {"deadman"} and lp.stats.deadman_stops == 1
+
+
+@pytest.mark.parametrize(("tick_s", "silent_ticks"), [(0.3, 2), (0.2, 3)])
+def test_late_ticks_brake_on_the_first_tick_past_the_window(loop_factory, tick_s, silent_ticks):
+    """Issue "guard" 5: a loaded loop whose ticks come ``tick_s`` apart (not 1/15 s) measures
+    silence on the clock from the last input, not in ticks: it brakes on the first tick whose
+    silence plus one period passes 0.5 s (0.3 s ticks: the 2nd tick after the last input, at
+    0.6 s; 0.2 s ticks: the 3rd), however few ticks that is. Counting ticks would wait for the
+    7th (2.1 s at 0.3 s a tick)."""
+    last = 5
+
+    def script(lp, k):  # noqa: ANN001, ANN202
+        if k == 0:
+            lp.controls.request("takeover")
+        elif 0 < k <= last:
+            lp.controls.set_input(HumanInput(throttle=0.5))
+
+    lp, clock = _ticking(loop_factory, script, 20, tick_s=tick_s)
+    modes = clock.modes[clock.modes.index("manual") :]
+    first_dm = modes.index("deadman")
+    # modes[i] is script tick i + 1's: the brake is on tick last + silent_ticks.
+    assert first_dm + 1 - last == silent_ticks, modes[: first_dm + 2]
+    assert lp.stats.deadman_stops == 1
 
 
 def test_no_deadman_with_10hz_heartbeats_over_5s(loop_factory):
