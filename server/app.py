@@ -15,12 +15,10 @@ from __future__ import annotations
 
 import asyncio
 import json
-import tempfile
 import time
 import uuid
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from pathlib import Path as FsPath
 from typing import Annotated, Literal
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Path, Query, Request, WebSocket
@@ -34,7 +32,6 @@ from fastapi.responses import (
 )
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlalchemy import func, select
-from starlette.background import BackgroundTask
 from starlette.websockets import WebSocketDisconnect
 
 from server.auth import Sessions, logged_in, require_token, ws_refusal
@@ -591,22 +588,27 @@ def frame_view(request: Request, episode_id: Id, index: Id, view: Literal[VIEWS]
     return Response(bytes(row[0]), media_type="image/jpeg")
 
 
-@data_r.get("/dataset/export", response_class=FileResponse,
+@data_r.get("/dataset/export", response_class=FileResponse, dependencies=Auth,
             responses={200: {"content": {"application/vnd.apache.parquet": {}}}})  # fmt: skip
 def dataset_export(
-    request: Request, table: Literal["frames", "episodes"] = "frames"
+    request: Request,
+    table: Literal["frames", "episodes"] = "frames",
+    images: Annotated[bool, Query(description="include the three JPEG columns")] = True,
 ) -> FileResponse:
-    from storage.export import ExportError, export_parquet
+    """One table as Parquet (``storage.export``), written in a child process at a lower
+    priority, one export at a time, and served again while the database has not changed
+    (``server.exports``); 409 while another export is being written."""
+    from server.exports import ExportBusy
+    from storage.export import ExportError
 
-    tmp = tempfile.TemporaryDirectory(prefix="hilobc-export-")
     try:
-        export_parquet(live(request).engine, tmp.name)
+        path = request.app.state.exports.get(table, images)
+    except ExportBusy as e:
+        raise HTTPException(409, str(e), headers={"Retry-After": "10"}) from None
     except ExportError as e:
-        tmp.cleanup()
         raise HTTPException(503, str(e)) from None
-    return FileResponse(FsPath(tmp.name) / f"{table}.parquet", filename=f"{table}.parquet",
-                        media_type="application/vnd.apache.parquet",
-                        background=BackgroundTask(tmp.cleanup))  # fmt: skip
+    return FileResponse(path, filename=f"{table}.parquet",
+                        media_type="application/vnd.apache.parquet")  # fmt: skip
 
 
 @train_r.post("/training/rounds", status_code=202, dependencies=Auth)
@@ -747,11 +749,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        from server.exports import Exports
         from server.live import LiveServer
         from server.metrics import LiveMetrics
 
         lv = LiveServer(settings)
         app.state.live = lv
+        app.state.exports = Exports(settings.db_url, lv.engine)
         app.state.metrics = LiveMetrics(lv)
         lv.loop.on_tick = app.state.metrics.on_tick
         try:
@@ -759,6 +763,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             yield
         finally:
             await asyncio.to_thread(lv.stop)
+            app.state.exports.close()
 
     app = FastAPI(
         title="HiL-OBC Lab",

@@ -24,7 +24,11 @@ infractions as JSON text). Only ``finished`` episodes are scored drives; an abor
 frames are valid corrective pairs, and its ds/rc/is are null. Frames are streamed in chunks,
 never all in memory; each frame row carries its episode's ``episode_status``.
 
-**Atomic.** Both files are written to temporary files in the output directory, fsynced, and
+**Only what is asked for.** ``tables`` picks the files (``episodes`` alone reads no frame),
+and ``images=False`` leaves out the three JPEG columns (most of the bytes). :func:`fingerprint`
+says whether an earlier export is still current.
+
+**Atomic.** The files are written to temporary files in the output directory, fsynced, and
 renamed over the old ones only when the whole export succeeded: a kill or a database error
 mid-export leaves the previous export intact (and no partial file). Database errors become
 :class:`ExportError` with one clear line.
@@ -32,14 +36,16 @@ mid-export leaves the previous export intact (and no partial file). Database err
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
 import pyarrow as pa
 import pyarrow.parquet as pq
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
@@ -83,27 +89,60 @@ FRAME_SCHEMA = pa.schema(
     ]
 )
 _EPISODE_COLS = ("route", "agent", "supervisor", "episode_status")
-_FRAME_COLS = [f.name for f in FRAME_SCHEMA if f.name not in _EPISODE_COLS]
+IMAGE_COLS = ("img_left", "img_middle", "img_right")
+TABLES = ("frames", "episodes")
 
 
-def export_parquet(engine: Engine, out_dir: str | Path, chunk: int = 1000) -> dict:
-    """Write ``frames.parquet`` and ``episodes.parquet`` to ``out_dir`` atomically; returns
-    counts. Raises :class:`ExportError` (database) or ``OSError`` (output directory)."""
+def frame_schema(images: bool = True) -> pa.Schema:
+    """:data:`FRAME_SCHEMA`, without the JPEG columns unless ``images``."""
+    if images:
+        return FRAME_SCHEMA
+    return pa.schema([f for f in FRAME_SCHEMA if f.name not in IMAGE_COLS])
+
+
+def fingerprint(engine: Engine) -> str:
+    """A digest of what an export would contain: the frames' count and last id, and every
+    episode's status and scores. Equal digests, equal exports (frames are append-only)."""
+    with engine.connect() as c:
+        frames = tuple(c.execute(select(func.count(Frame.id), func.max(Frame.id))).one())
+        eps = [tuple(r) for r in c.execute(
+            select(Episode.id, Episode.status, Episode.ds, Episode.rc, Episode.is_,
+                   Episode.failure, Episode.ended_at).order_by(Episode.id)
+        )]  # fmt: skip
+    return hashlib.sha256(repr((frames, eps)).encode()).hexdigest()[:32]
+
+
+def export_parquet(
+    engine: Engine,
+    out_dir: str | Path,
+    chunk: int = 1000,
+    tables: Iterable[str] = TABLES,
+    images: bool = True,
+) -> dict:
+    """Write ``frames.parquet`` and/or ``episodes.parquet`` (``tables``) to ``out_dir``
+    atomically; returns counts. Raises :class:`ExportError` (database) or ``OSError``
+    (output directory)."""
     if not str(out_dir).strip():
         raise ExportError("the output directory is empty: give --out DIR")
+    tables = tuple(tables)
+    if not tables or set(tables) - set(TABLES):
+        raise ExportError(f"tables must be some of {', '.join(TABLES)}, got {tables}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     _remove_stale_tmps(out)
     tmps: list[Path] = []
     try:
-        ep_tmp = _tmp(out, "episodes.parquet", tmps)
-        fr_tmp = _tmp(out, "frames.parquet", tmps)
-        counts = _write(engine, ep_tmp, fr_tmp, chunk)
+        ep_tmp = _tmp(out, "episodes.parquet", tmps) if "episodes" in tables else None
+        fr_tmp = _tmp(out, "frames.parquet", tmps) if "frames" in tables else None
+        counts = _write(engine, ep_tmp, fr_tmp, chunk, images)
         for p in (ep_tmp, fr_tmp):
-            fsync_path(p)
+            if p is not None:
+                fsync_path(p)
         # frames first: a reader that sees the new episodes file also sees the new frames.
-        os.replace(fr_tmp, out / "frames.parquet")
-        os.replace(ep_tmp, out / "episodes.parquet")
+        if fr_tmp is not None:
+            os.replace(fr_tmp, out / "frames.parquet")
+        if ep_tmp is not None:
+            os.replace(ep_tmp, out / "episodes.parquet")
         fsync_path(out)
         return counts
     except SQLAlchemyError as e:
@@ -135,7 +174,9 @@ def _tmp(out: Path, name: str, tmps: list[Path]) -> Path:
     return Path(path)
 
 
-def _write(engine: Engine, ep_path: Path, fr_path: Path, chunk: int) -> dict:
+def _write(
+    engine: Engine, ep_path: Path | None, fr_path: Path | None, chunk: int, images: bool
+) -> dict:
     with Session(engine) as s:
         eps = list(s.scalars(select(Episode).order_by(Episode.id)))
         s.expunge_all()
@@ -159,10 +200,15 @@ def _write(engine: Engine, ep_path: Path, fr_path: Path, chunk: int) -> dict:
             "infractions": pa.array([json.dumps(e.infractions or []) for e in eps], pa.string()),
         }
     )
-    pq.write_table(ep_table, ep_path)
+    if ep_path is not None:
+        pq.write_table(ep_table, ep_path)
+    if fr_path is None:
+        return {"episodes": len(eps), "frames": 0}
     n = 0
-    cols = [getattr(Frame, k) for k in _FRAME_COLS]
-    with pq.ParquetWriter(fr_path, FRAME_SCHEMA) as writer, engine.connect() as c:
+    schema = frame_schema(images)
+    frame_cols = [k for k in schema.names if k not in _EPISODE_COLS]
+    cols = [getattr(Frame, k) for k in frame_cols]
+    with pq.ParquetWriter(fr_path, schema) as writer, engine.connect() as c:
         last_id = 0
         while True:
             rows = c.execute(
@@ -171,16 +217,16 @@ def _write(engine: Engine, ep_path: Path, fr_path: Path, chunk: int) -> dict:
             if not rows:
                 break
             last_id = rows[-1][0]
-            data: dict[str, list] = {k: [] for k in FRAME_SCHEMA.names}
+            data: dict[str, list] = {k: [] for k in schema.names}
             for r in rows:
-                rec = dict(zip(_FRAME_COLS, r[1:], strict=True))
+                rec = dict(zip(frame_cols, r[1:], strict=True))
                 e = meta.get(rec["episode_id"])
                 rec["route"] = e.route if e else None
                 rec["agent"] = e.agent if e else None
                 rec["supervisor"] = e.supervisor if e else None
                 rec["episode_status"] = e.status if e else None
-                for k in FRAME_SCHEMA.names:
+                for k in schema.names:
                     data[k].append(rec[k])
-            writer.write_table(pa.table(data, schema=FRAME_SCHEMA))
+            writer.write_table(pa.table(data, schema=schema))
             n += len(rows)
     return {"episodes": len(eps), "frames": n}

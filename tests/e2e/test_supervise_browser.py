@@ -143,9 +143,10 @@ def test_views_update_and_the_scene_shows_the_route(live, browser):
 
 def test_hold_to_steer_turns_right_and_is_logged_as_manual(live, browser):
     url, vport, db = live
-    to_route(url, "tiny-04")
     dash = dashboard(browser, url)
     page = teleop(browser, url)
+    # The route last: tiny-04 ends in ~10 s, which loading the pages must not spend.
+    to_route(url, "tiny-04")
     page.keyboard.press("t")
     wait_for(lambda: api(url)["mode"] == "manual", 5)
     # Slow down first (a full right turn at speed leaves the road and ends the episode).
