@@ -671,7 +671,7 @@ def cancel_round(request: Request, round_id: Id) -> dict:
 @train_r.post("/evaluations", status_code=202, dependencies=Auth)
 def start_evaluation(request: Request, body: EvaluationIn) -> dict:
     """Queue a suite for the trainer worker's process (never the loop's)."""
-    from server.evaluations import EvaluationError, queue_evaluation
+    from server.evaluations import EvaluationBusy, EvaluationError, queue_evaluation
 
     lv = live(request)
     try:
@@ -679,7 +679,26 @@ def start_evaluation(request: Request, body: EvaluationIn) -> dict:
                                body.model, body.seed)  # fmt: skip
     except EvaluationError as e:
         raise HTTPException(422, str(e)) from None
+    except EvaluationBusy as e:
+        raise HTTPException(409, str(e)) from None
     return {"id": eid, "status": "queued", "trainer": lv.settings.trainer_mode}
+
+
+@train_r.post("/evaluations/{eval_id}/cancel", dependencies=Auth)
+def cancel_evaluation(request: Request, eval_id: Id) -> dict:
+    """A queued evaluation is cancelled at once; a running one stops within an episode step
+    (its worker records ``cancelled``, with no scores)."""
+    from server.evaluations import NothingToCancel
+    from server.evaluations import cancel_evaluation as cancel
+
+    try:
+        status = cancel(live(request).engine, eval_id)
+    except LookupError as e:
+        raise HTTPException(404, str(e)) from None
+    except NothingToCancel as e:
+        raise HTTPException(409, str(e)) from None
+    return {"id": eval_id, "status": status,
+            "note": "stops within an episode step" if status == "running" else None}  # fmt: skip
 
 
 def _eval_out(ev: Evaluation) -> dict:

@@ -1,22 +1,40 @@
 """Evaluations of the live server (``POST /api/evaluations``): a suite driven by a base agent,
 optionally with MOBC through eq. 4, queued in the database and run by the trainer worker (a
 low-priority process, never the loop's), with ``sim.hil.evaluate.evaluate`` as ``hilobc eval``
-runs it."""
+runs it.
+
+At most :data:`MAX_OPEN` evaluations are queued or running at once (a request beyond that is
+refused, :class:`EvaluationBusy`); :func:`cancel_evaluation` drops a queued one at once and
+stops a running one within an episode step, as the worker's stop signal does (both through
+:func:`sim.jobs.stop_requested`, which every episode polls)."""
 
 from __future__ import annotations
 
 import threading
 from datetime import UTC, datetime
 
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, func, select
 
 from storage.engine import write_transaction
 from storage.models import Evaluation
 from storage.schema import open_database
 
+MAX_OPEN = 2
+"""Evaluations that may be queued or running at once."""
+CANCEL_POLL_S = 0.5
+"""How often a running evaluation looks for a cancel request [s]."""
+
 
 class EvaluationError(ValueError):
     """A request that cannot be evaluated (with the reason)."""
+
+
+class EvaluationBusy(RuntimeError):
+    """:data:`MAX_OPEN` evaluations are already queued or running."""
+
+
+class NothingToCancel(RuntimeError):
+    """The evaluation is finished, failed or cancelled already."""
 
 
 def queue_evaluation(
@@ -48,6 +66,11 @@ def queue_evaluation(
                                                     "version": ref.version}}  # fmt: skip
 
     def add(s):  # noqa: ANN001, ANN202
+        n = s.scalar(select(func.count(Evaluation.id)).where(
+            Evaluation.status.in_(("queued", "running"))))  # fmt: skip
+        if n >= MAX_OPEN:
+            raise EvaluationBusy(f"{n} evaluations are queued or running (at most {MAX_OPEN}): "
+                                 "wait for one, or cancel it (POST /api/evaluations/{id}/cancel)")  # fmt: skip
         ev = Evaluation(suite=suite[:32], seed=seed, agent=agent, status="queued", spec=spec,
                         model_version_id=ref.version if ref else None)  # fmt: skip
         s.add(ev)
@@ -57,11 +80,51 @@ def queue_evaluation(
     return write_transaction(engine, add)
 
 
+def cancel_evaluation(engine: Engine, eval_id: int) -> str:
+    """Cancel: a queued evaluation is ``cancelled`` now; a running one is asked to stop (its
+    worker records ``cancelled``). Returns the status it has now. Raises ``LookupError`` (no
+    such evaluation) or :class:`NothingToCancel`."""
+
+    def cancel(s):  # noqa: ANN001, ANN202
+        ev = s.get(Evaluation, eval_id)
+        if ev is None:
+            raise LookupError(f"no evaluation {eval_id}")
+        if ev.status == "queued":
+            ev.status, ev.error = "cancelled", "cancelled on request"
+            ev.finished_at = datetime.now(UTC)
+        elif ev.status == "running":
+            ev.spec = {**(ev.spec or {}), "cancel_requested": True}
+        else:
+            raise NothingToCancel(f"evaluation {eval_id} is {ev.status}: nothing to cancel")
+        return ev.status
+
+    return write_transaction(engine, cancel)
+
+
+def _cancel_requested(engine: Engine, eval_id: int) -> bool:
+    with engine.connect() as c:
+        spec = c.execute(select(Evaluation.spec).where(Evaluation.id == eval_id)).scalar()
+    return bool((spec or {}).get("cancel_requested"))
+
+
 def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict | None:
-    """The trainer worker's job for a claimed evaluation."""
+    """The trainer worker's job for a claimed evaluation. ``stop`` (the worker stopping) or a
+    cancel request stops it within an episode step: no scores are stored for a partial run."""
     from sim.hil.evaluate import evaluate
+    from sim.jobs import stop_requested
 
     engine = open_database(url)
+    halt, done, why = stop_requested(), threading.Event(), []
+
+    def watch() -> None:
+        while not done.wait(CANCEL_POLL_S):
+            if stop.is_set() or _cancel_requested(engine, eval_id):
+                why.append("stopped" if stop.is_set() else "cancelled")
+                halt.set()  # every episode polls it (sim.hil.episode)
+                return
+
+    watcher = threading.Thread(target=watch, name=f"evaluation-{eval_id}-watch", daemon=True)
+    watcher.start()
     try:
         status, err, out = "finished", None, None
         try:
@@ -81,9 +144,13 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
                 ("aborted" if not isinstance(e, Exception) else "failed"),
                 (f"{type(e).__name__}: {e}"[:2000]),
             )
-            if not isinstance(e, Exception):
+            if not why and not isinstance(e, Exception):
                 raise
         finally:
+            if why:  # stopped or cancelled: a partial run is no score
+                out = None
+                status = "cancelled" if why[0] == "cancelled" else "aborted"
+                err = "cancelled on request" if why[0] == "cancelled" else "the trainer stopped"
 
             def close(s):  # noqa: ANN001, ANN202
                 ev = s.get(Evaluation, eval_id)
@@ -94,4 +161,8 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
             write_transaction(engine, close)
         return out
     finally:
+        done.set()
+        watcher.join(2.0)
+        if why == ["cancelled"]:
+            halt.clear()  # this evaluation's stop, not the worker's: later jobs run
         engine.dispose()

@@ -1,0 +1,81 @@
+"""Evaluations of the live server (issue "guard" 10): a limit on open ones, a cancel route,
+and a running evaluation that stops on a cancel or on the worker's stop, within an episode
+step and with no scores stored."""
+
+import threading
+import time
+
+import pytest
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+from server.evaluations import MAX_OPEN
+from sim.jobs import stop_requested
+from tests.server.test_app import settings, wait_for
+
+pytestmark = pytest.mark.server
+LONG = {"suite": "s5/long-00,s5/long-01", "agent": "expert", "model": None}
+"""Two long routes: minutes of driving, so a stop that works ends it long before."""
+
+
+@pytest.fixture(scope="module")
+def client(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("evals")
+    with TestClient(create_app(settings(tmp, model=None))) as c:
+        yield c
+
+
+def status(c: TestClient, eid: int) -> dict:
+    return c.get(f"/api/evaluations/{eid}").json()
+
+
+def run_worker(c: TestClient, stop: threading.Event | None = None) -> threading.Thread:
+    from trainer.worker import worker_main
+
+    t = threading.Thread(target=worker_main, args=(c.app.state.settings.db_url, stop),
+                         kwargs={"once": True}, daemon=True)  # fmt: skip
+    t.start()
+    return t
+
+
+def test_open_evaluations_are_limited_and_a_queued_one_cancels_at_once(client):
+    c = client
+    ids = [c.post("/api/evaluations", json=LONG).json()["id"] for _ in range(MAX_OPEN)]
+    r = c.post("/api/evaluations", json=LONG)
+    assert r.status_code == 409 and "at most" in r.json()["detail"]
+    for eid in ids:
+        assert c.post(f"/api/evaluations/{eid}/cancel").json()["status"] == "cancelled"
+        assert status(c, eid)["status"] == "cancelled"
+    assert c.post(f"/api/evaluations/{ids[0]}/cancel").status_code == 409  # nothing to cancel
+    assert c.post("/api/evaluations/99999/cancel").status_code == 404
+    assert c.post("/api/evaluations", json=LONG).status_code == 202  # room again
+    # The worker skips cancelled ones and takes the queued one: cancel it while it runs.
+    eid = c.get("/api/evaluations").json()["evaluations"][0]["id"]
+    t = run_worker(c)
+    wait_for(lambda: status(c, eid)["status"] == "running", 30)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    r = c.post(f"/api/evaluations/{eid}/cancel").json()
+    assert r["status"] == "running" and "stops" in r["note"]
+    t.join(30)
+    assert not t.is_alive(), "the cancelled evaluation kept running"
+    ev = status(c, eid)
+    assert ev["status"] == "cancelled" and ev["routes"] == [] and not ev["groups"], ev
+    assert time.monotonic() - t0 < 5.0
+    assert not stop_requested().is_set()  # the cancel stopped this evaluation, not the worker
+
+
+def test_the_worker_stop_ends_a_running_evaluation(client):
+    c = client
+    eid = c.post("/api/evaluations", json=LONG).json()["id"]
+    stop = threading.Event()
+    t = run_worker(c, stop)
+    wait_for(lambda: status(c, eid)["status"] == "running", 30)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    stop.set()
+    t.join(30)
+    assert not t.is_alive() and time.monotonic() - t0 < 5.0
+    ev = status(c, eid)
+    assert ev["status"] == "aborted" and ev["error"] == "the trainer stopped", ev
+    stop_requested().clear()  # this process's flag (the worker is its own process in serve)
