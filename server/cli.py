@@ -466,6 +466,8 @@ def cmd_db(args: argparse.Namespace) -> int:
     where = redact(args.db)
     try:
         engine = make_engine(args.db, create=args.action == "upgrade")
+        if args.action == "prune-views":
+            return _prune_views(engine, args)
         if args.action == "upgrade":
             rev = upgrade(engine)
             print(f"{where}: at revision {rev} (head {head_revision()})")
@@ -475,6 +477,23 @@ def cmd_db(args: argparse.Namespace) -> int:
         return _fail(str(e))
     except SQLAlchemyError as e:
         return _fail(explain_db_error(e, args.db))
+    return 0
+
+
+def _prune_views(engine, args: argparse.Namespace) -> int:  # noqa: ANN001
+    from storage.retention import KEEP_CONTEXT, prune_views
+
+    if args.keep_hours is None or not args.keep_hours >= 0:
+        return _fail("prune-views needs --keep-hours H (>= 0): views of frames older than that")
+    r = prune_views(engine, args.keep_hours, dry_run=args.dry_run)
+    if r.skipped:
+        print(f"nothing pruned: {r.skipped}")
+        return 0
+    verb = "would clear" if args.dry_run else "cleared"
+    print(f"{verb} the views of {r.frames} frames in {r.episodes} episodes "
+          f"({r.bytes / 2**20:.1f} MiB); interventions, relabelled spans and {KEEP_CONTEXT} "
+          "frames around them, D_Init and the last "
+          f"{args.keep_hours:g} h keep theirs")  # fmt: skip
     return 0
 
 
@@ -1056,10 +1075,19 @@ def build_parser() -> argparse.ArgumentParser:
     rn.set_defaults(func=cmd_render)
 
     db = cmd(
-        "db", "database schema: upgrade (Alembic) or show the revision",
-        "hilobc db upgrade --db data/hilobc.db",
+        "db", "database schema: upgrade (Alembic) or show the revision; prune-views: clear "
+        "the camera views no training set needs (storage.retention)",
+        "hilobc db upgrade --db data/hilobc.db\n"
+        "  hilobc db prune-views --keep-hours 24 --dry-run --db data/hilobc.db",
     )  # fmt: skip
-    db.add_argument("action", choices=["upgrade", "revision"])
+    db.add_argument("action", choices=["upgrade", "revision", "prune-views"])
+    db.add_argument(
+        "--keep-hours",
+        type=float,
+        default=None,
+        help="prune-views: keep every view of episodes that ended this recently",
+    )
+    db.add_argument("--dry-run", action="store_true", help="prune-views: only report")
     db_arg(db)
     db.set_defaults(func=cmd_db)
 

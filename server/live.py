@@ -113,6 +113,11 @@ class LiveServer:
         )
         self._frame_mark = self._max_frame_id()
         self.last_auto_round: int | None = None
+        self._retention_thread = threading.Thread(
+            target=self._retention_loop, name="retention", daemon=True
+        )
+        self.retention: dict | None = None
+        """The last retention pass (``storage.retention``), for ``/health``."""
 
     # -- models -------------------------------------------------------------------------------
 
@@ -251,6 +256,20 @@ class LiveServer:
             except Exception:  # noqa: BLE001  (a busy database: look again next time)
                 continue
 
+    def _retention_loop(self) -> None:
+        """Clear the views no training set needs, every ``retention_interval_s`` (its own
+        thread: it only writes the database, in short batches; the loop never waits on it)."""
+        from storage.retention import prune_views
+
+        st = self.settings
+        while not self._tick_stop.wait(st.retention_interval_s):
+            try:
+                r = prune_views(self.engine, st.retention_hours)
+                self.retention = {"at": time.time(), "episodes": r.episodes, "frames": r.frames,
+                                  "bytes": r.bytes, "skipped": r.skipped, "error": None}  # fmt: skip
+            except Exception as e:  # noqa: BLE001  (a busy database: try again next time)
+                self.retention = {"at": time.time(), "error": f"{type(e).__name__}: {e}"[:300]}
+
     # -- lifecycle ------------------------------------------------------------------------------
 
     def start(self) -> None:
@@ -262,6 +281,8 @@ class LiveServer:
         self.loop.start()
         self.watcher.start()
         self._trigger_thread.start()
+        if self.settings.retention_hours is not None:
+            self._retention_thread.start()
         if self.worker is not None:
             self.worker.start()
         if self.settings.ui:
@@ -307,6 +328,8 @@ class LiveServer:
             "warnings": warnings,
             "uptime_s": round(time.time() - self.started, 1),
             "recovered": self.recovered,
+            "retention": None if self.settings.retention_hours is None else {
+                "keep_hours": self.settings.retention_hours, "last": self.retention},
             "trainer": {"mode": self.settings.trainer_mode,
                         "alive": self.worker.alive if self.worker else None,
                         "pid": self.worker.pid if self.worker else None,

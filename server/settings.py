@@ -56,6 +56,12 @@ class Settings(BaseSettings):
     """Host names the API answers besides loopback (127.0.0.1, localhost, ::1) and ``host``:
     any other ``Host`` header gets 400, so a rebound DNS name cannot reach the car. List the
     name or address remote supervisors use when binding beyond loopback."""
+    retention_hours: float | None = Field(None, ge=0.0, allow_inf_nan=False)
+    """Clear the camera views no training set needs from episodes that ended longer ago than
+    this [h] (``storage.retention``; interventions and their context are always kept). None:
+    keep every view."""
+    retention_interval_s: float = Field(3600.0, ge=1.0, allow_inf_nan=False)
+    """How often the server applies ``retention_hours`` [s]."""
     max_body_bytes: int = Field(64 * 1024, ge=1024)
     trainer_mode: Literal["inprocess", "external", "off"] = "inprocess"
     """``inprocess``: a low-priority child process trains; ``external``: ``hilobc trainer``

@@ -60,6 +60,7 @@ episodes of each status it used (``episode_status``).
 
 from __future__ import annotations
 
+import bisect
 import os
 import zlib
 from dataclasses import dataclass, replace
@@ -214,15 +215,43 @@ def d_dep(
     by_ep: dict[int, list[tuple[int, int, int, str, bool]]] = {}
     for r in rows:
         by_ep.setdefault(r[1], []).append(r)
+    cleared = _cleared_views(engine)
     neg, up = [], []
-    for ep_rows in by_ep.values():
+    for ep, ep_rows in by_ep.items():
         iv_idx = {r[2] for r in ep_rows if r[3] != "none"}
         starts = [i for i in iv_idx if i - 1 not in iv_idx]
         near = {k for st in starts for k in range(st - margin, st)}
         ups = {k for st in starts for k in range(st - lead_up, st)}
-        neg += [r for r in ep_rows if r[3] == "none" and r[2] not in near]
+        gone = cleared.get(ep, ())
+        neg += [r for r in ep_rows if r[3] == "none" and r[2] not in near
+                and not _window_cleared(gone, r[2])]  # fmt: skip
         up += [r for r in ep_rows if r[3] == "none" and r[2] in ups]
     return sorted(neg), sorted(up)
+
+
+def _cleared_views(engine: Engine) -> dict[int, list[int]]:
+    """Per supervised episode, the sorted indexes of frames whose views retention cleared
+    (:mod:`storage.retention`)."""
+    with engine.connect() as c:
+        rows = c.execute(
+            select(Frame.episode_id, Frame.index).join(Episode)
+            .where(Episode.supervisor.is_not(None), Frame.img_left.is_(None))
+            .order_by(Frame.episode_id, Frame.index)
+        ).all()  # fmt: skip
+    out: dict[int, list[int]] = {}
+    for ep, idx in rows:
+        out.setdefault(ep, []).append(idx)
+    return out
+
+
+def _window_cleared(gone: list[int], index: int) -> bool:
+    """A cleared frame among the :data:`storage.retention.MAX_WINDOW` frames up to ``index``."""
+    from storage.retention import MAX_WINDOW
+
+    if not gone:
+        return False
+    k = bisect.bisect_left(gone, index - MAX_WINDOW + 1)
+    return k < len(gone) and gone[k] <= index
 
 
 def crashed_segments(engine: Engine, after: int = 15) -> set[tuple[int, int]]:
