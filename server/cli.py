@@ -882,8 +882,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print(f"  dashboard  http://{h}:{settings.port}/dashboard/{login}")
     print(f"  API        http://{h}:{settings.port}/docs   (session: /api/session)")
     print("  Ctrl-C stops it; the episode in progress is kept as aborted.", flush=True)
+    from server.protocol import guarded_h11
+
+    # ws_per_message_deflate off: the dashboard's frames are JPEG and zstd already.
     uvicorn.run(create_app(settings), host=h, port=settings.port, log_level="warning",
-                workers=1)  # fmt: skip
+                workers=1, http=guarded_h11(settings.read_timeout_s),
+                ws_per_message_deflate=False)  # fmt: skip
     return 0
 
 

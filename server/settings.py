@@ -62,6 +62,9 @@ class Settings(BaseSettings):
     keep every view."""
     retention_interval_s: float = Field(3600.0, ge=1.0, allow_inf_nan=False)
     """How often the server applies ``retention_hours`` [s]."""
+    read_timeout_s: float = Field(10.0, gt=0.0, le=3600.0, allow_inf_nan=False)
+    """A request's headers and body must arrive within this [s] (``server.protocol``), or
+    the connection is closed."""
     max_body_bytes: int = Field(64 * 1024, ge=1024)
     trainer_mode: Literal["inprocess", "external", "off"] = "inprocess"
     """``inprocess``: a low-priority child process trains; ``external``: ``hilobc trainer``
