@@ -220,3 +220,45 @@ def test_a_flooding_control_client_is_cut_off(served):
     assert e.value.code == 1008
     assert any(m.get("type") == "error" and "dropped" in m.get("detail", "") for m in seen)
     assert mode(lv) == "autonomous"
+
+
+def test_a_driver_keeps_the_car_while_an_observer_floods(served):
+    """Issue "guard" 4's case: the driver holds the wheel with 20 Hz heartbeats while another
+    client floods the control socket. The flood is cut; the driver's input keeps arriving (no
+    deadman) and the loop keeps its rate."""
+    import threading
+
+    c, lv = served
+    auth = {"Authorization": f"Bearer {TOKEN}"}
+    hz = lv.settings.rate_hz
+    done, flood_code = threading.Event(), []
+
+    def flood() -> None:
+        with c.websocket_connect("/api/control/ws", headers=auth) as w:
+            try:
+                for _ in range(5000):
+                    w.send_json({"type": "input", "steer": 0.9, "throttle": 1.0, "brake": 0.0})
+                while not done.is_set():
+                    w.receive_json()
+            except WebSocketDisconnect as e:
+                flood_code.append(e.code)
+
+    with c.websocket_connect("/api/control/ws", headers=auth) as drv:
+        drv.send_json({"type": "takeover"})
+        wait_for(lambda: mode(lv) == "manual", 5)
+        t = threading.Thread(target=flood, daemon=True)
+        f0, t0 = lv.loop.latest.get().tick, time.monotonic()
+        t.start()
+        while time.monotonic() - t0 < 4.0:
+            drv.send_json({"type": "input", "steer": 0.0, "throttle": 0.0, "brake": 0.3})
+            drv.send_json({"type": "heartbeat"})
+            assert mode(lv) == "manual", f"the driver lost the car: {mode(lv)}"
+            time.sleep(0.05)
+        rate = (lv.loop.latest.get().tick - f0) / (time.monotonic() - t0)
+        done.set()
+        t.join(10)
+        assert lv.loop.latest.get().a_human == (0.0, 0.0, 0.3)  # the driver's, not the flood's
+        drv.send_json({"type": "release"})
+        wait_for(lambda: mode(lv) == "autonomous", 5)
+    assert flood_code == [1008]
+    assert rate > 0.8 * hz, f"the loop ran at {rate:.1f} of {hz:g} Hz during the flood"
