@@ -15,9 +15,11 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def start(db: Path, *args: str, env: dict | None = None, timeout: float = 180.0):  # noqa: ANN201
-    """``(process, url)`` of a server on ``db`` (no dashboard) once its session runs; exits
-    with the server's log if it does not come up."""
+def start(  # noqa: ANN201
+    db: Path, *args: str, env: dict | None = None, timeout: float = 180.0, ui: bool = False
+):
+    """``(process, url)`` of a server on ``db`` (no dashboard unless ``ui``) once its session
+    runs; exits with the server's log if it does not come up."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
@@ -27,7 +29,7 @@ def start(db: Path, *args: str, env: dict | None = None, timeout: float = 180.0)
     log = db.parent / "serve.log"
     p = subprocess.Popen(
         [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(port),
-         "--no-ui", *args],
+         *([] if ui else ["--no-ui"]), *args],
         cwd=ROOT, env=e, stdout=open(log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
     )  # fmt: skip
     t0 = time.monotonic()

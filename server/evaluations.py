@@ -21,7 +21,7 @@ from storage.schema import open_database
 
 MAX_OPEN = 2
 """Evaluations that may be queued or running at once."""
-CANCEL_POLL_S = 0.5
+CANCEL_POLL_S = 0.25
 """How often a running evaluation looks for a cancel request [s]."""
 
 

@@ -40,6 +40,9 @@ DEFAULT_JOB = "server.rounds:run_queued_round"
 EVALUATION_JOB = "server.evaluations:run_queued_evaluation"
 NICE = 10
 """How much lower the child's OS priority is than the server's."""
+STOP_GRACE_S = 2.0
+"""How long a stopping server waits for its trainer child before killing it [s] (a server's
+SIGTERM must end within 3 s, issue "guard" 10)."""
 
 
 def claim_next(engine: Engine, table: type = TrainingRound) -> int | None:
@@ -207,9 +210,10 @@ class TrainerWorker:
                 if not self._stop.is_set():
                     self._spawn()
 
-    def stop(self, timeout: float = 10.0) -> None:
+    def stop(self, timeout: float = STOP_GRACE_S) -> None:
         """Ask the child to stop (SIGTERM: a round in training stops at its next batch and is
-        marked aborted), then kill it if it does not."""
+        marked aborted, an evaluation within an episode step), then kill it if it has not
+        within ``timeout`` (what it was running is then marked failed)."""
         self._stop.set()
         self._watch_stop.set()
         if self.proc is not None and self.proc.is_alive():
