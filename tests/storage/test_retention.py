@@ -13,16 +13,21 @@ from storage.engine import make_engine, write_transaction
 from storage.migrate import upgrade
 from storage.models import Frame, TrainingRound
 from storage.retention import prune_views
+from tests.storage.conftest import _fresh_pg, need_pg
 
 LATER = datetime.now(UTC) + timedelta(hours=3)
 
 
-@pytest.fixture
-def db(tmp_path, monkeypatch):
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db(request, tmp_path, monkeypatch):
     # The smallest context allowed (the negative margin and a window), so that the short
     # supervised drive has frames far from any takeover.
     monkeypatch.setattr(retention, "KEEP_CONTEXT", 61)
-    url = f"sqlite:///{tmp_path / 'r.db'}"
+    if request.param == "postgresql":
+        need_pg()
+        url = _fresh_pg()
+    else:
+        url = f"sqlite:///{tmp_path / 'r.db'}"
     e = make_engine(url)
     upgrade(e)
     record_route(e, "tiny-01", "expert", cameras=True)  # D_Init
