@@ -47,6 +47,11 @@ STOP_MARGIN = 1.5
 """Bumper gap [m] the safety layer plans to stop at."""
 CREEP_GAP = 1.0
 """Bumper gap [m] to a vehicle ahead below which the safety layer allows no throttle."""
+CRAWL_SPEED = 2.0
+"""Below this speed [m/s] a vehicle anywhere just in front counts for :data:`CREEP_GAP`."""
+FRONT_HALF_WIDTH = 2.5
+"""Half width [m] of the region in front of the ego that :func:`front_gap` looks at (a car's
+width and the sideways sweep of the nose under full lock)."""
 
 
 def trajectory_leader(w: World) -> tuple[float | None, float]:
@@ -74,6 +79,24 @@ def trajectory_leader(w: World) -> tuple[float | None, float]:
     return max(float(dx[j]) - 5.0, 0.0), v - float(v_along[j])
 
 
+def front_gap(w: World) -> float | None:
+    """Bumper gap [m] to the nearest vehicle just in front of the ego, whatever its heading
+    or the ego's yaw rate (within :data:`FRONT_HALF_WIDTH` to either side), or None."""
+    ego = w.ego
+    obstacles, _ = w.obstacle_states(15.0)
+    if len(obstacles) == 0:
+        return None
+    h = float(ego.heading)
+    c, s_ = math.cos(h), math.sin(h)
+    rel = obstacles - np.asarray(ego.position, dtype=np.float64)
+    dx = rel[:, 0] * c + rel[:, 1] * s_
+    dy = -rel[:, 0] * s_ + rel[:, 1] * c
+    on = (dx > 0.0) & (np.abs(dy) < FRONT_HALF_WIDTH)
+    if not on.any():
+        return None
+    return max(float(dx[on].min()) - 5.0, 0.0)
+
+
 def stopping_need(gap: float | None, closing: float) -> tuple[float, float]:
     """(deceleration needed to stop ``STOP_MARGIN`` behind a leader [m/s^2], time to contact
     [s]) for a bumper ``gap`` and ``closing`` speed; (0, inf) when nothing closes in."""
@@ -91,7 +114,11 @@ def safety_brake(w: World, action: Action, plan_leader: tuple[float | None, floa
     g2, closing = trajectory_leader(w)
     need2, ttc2 = stopping_need(g2, closing)
     need, ttc = max(need, need2), min(ttc, ttc2)
-    touching = min(g for g in (g1, g2) if g is not None) < CREEP_GAP if (g1 or g2) else False
+    # (A gap of exactly 0 is touching too: `g1 or g2` read 0.0 as "no leader".) At a crawl the
+    # nose sweeps sideways under full lock, and the current trajectory's leader comes and goes
+    # with the heading: a vehicle anywhere just in front counts.
+    gaps = [g for g in (g1, g2, front_gap(w) if v < CRAWL_SPEED else None) if g is not None]
+    touching = bool(gaps) and min(gaps) < CREEP_GAP
     if ttc < TTC_FULL_BRAKE or need > HARD_DECEL or (touching and action.throttle > 0):
         # Within CREEP_GAP of a vehicle ahead no throttle at all: alternating throttle and
         # brake at a standstill creeps into it.

@@ -55,3 +55,22 @@ def test_it_leaves_the_action_alone_when_nothing_is_close():
     assert safety_brake(w, a, (None, 0.0)) == a
     # A leader on the plan that the ego is not closing on changes nothing either.
     assert safety_brake(w, a, (20.0, 10.0)) == a
+
+
+def test_no_throttle_at_a_standstill_touching_a_car_whatever_the_heading():
+    """Issue "learn": a supervisor stopped off the plan, steering at full lock toward it,
+    crept into the car in front: the current trajectory's leader came and went with the
+    heading, and a gap of exactly 0 read as "no leader". At a crawl, a car just in front, even
+    off the trajectory, allows no throttle."""
+    from sim.agents.expert import front_gap
+
+    w = _scene(gap=0.5, speed=0.0)
+    w.ego.heading += 0.45  # the nose turned away: the car is beside the trajectory now
+    assert trajectory_leader(w)[0] is None  # what the layer looked at before
+    assert front_gap(w) == pytest.approx(0.5, abs=1.0)
+    a = safety_brake(w, Action(1.0, 0.6, 0.0), (None, 0.0))
+    assert a.throttle == 0.0 and a.brake == 1.0
+    b = safety_brake(w, Action(1.0, 0.6, 0.0), (0.0, 0.0))  # touching the plan's leader
+    assert b.throttle == 0.0
+    far = _scene(gap=12.0, speed=0.0)
+    assert safety_brake(far, Action(0.0, 0.6, 0.0), (None, 0.0)).throttle == 0.6
