@@ -34,7 +34,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlalchemy import func, select
 from starlette.websockets import WebSocketDisconnect
 
-from server.auth import Sessions, logged_in, require_token, ws_refusal
+from server.auth import LoginAttempts, Sessions, logged_in, require_token, ws_refusal
 from server.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
 from server.dashboard import NO_STORE, login_page
 from server.dashboard import router as dashboard_r
@@ -791,6 +791,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings = settings
     app.state.sessions = Sessions()
+    app.state.login_attempts = LoginAttempts()
     app.add_exception_handler(RequestValidationError, _invalid_request)
     for r in (ops, session_r, control_r, data_r, train_r, dashboard_r):
         app.include_router(r)

@@ -23,6 +23,7 @@ from urllib.parse import urlsplit
 from fastapi import HTTPException, Request
 from starlette.requests import HTTPConnection
 
+from server.ratelimit import RateLimit
 from server.settings import Settings
 
 COOKIE = "hilobc_session"
@@ -85,6 +86,38 @@ class Sessions:
     def drop(self, sid: str | None) -> None:
         with self._lock:
             self._until.pop(sid or "", None)
+
+
+LOGIN_BURST = 10
+"""Failed logins a client may make at once ..."""
+LOGIN_RATE = 10 / 60.0
+"""... and then per second (10 a minute): guessing a long token stays hopeless, a typo does not
+lock anyone out for long."""
+
+
+class LoginAttempts:
+    """Failed logins per client address (a small locked object), each a token bucket
+    (:class:`server.ratelimit.RateLimit`); at most ``max_clients`` are remembered."""
+
+    def __init__(self, max_clients: int = 4096) -> None:
+        self._lock = threading.Lock()
+        self._buckets: dict[str, RateLimit] = {}
+        self.max_clients = max_clients
+
+    def allowed(self, client: str) -> bool:
+        """Whether ``client`` may try now (a refused login spends one try: :meth:`failed`)."""
+        with self._lock:
+            b = self._buckets.get(client)
+        return b is None or b.peek()
+
+    def failed(self, client: str) -> None:
+        with self._lock:
+            b = self._buckets.get(client)
+            if b is None:
+                if len(self._buckets) >= self.max_clients:
+                    self._buckets.pop(next(iter(self._buckets)))
+                b = self._buckets[client] = RateLimit(LOGIN_RATE, LOGIN_BURST)
+            b.take()
 
 
 def bearer(conn: HTTPConnection) -> str | None:

@@ -87,10 +87,19 @@ async def login(request: Request) -> Response:
         return login_page("This page may not log in from another site.", 403)
     if settings.api_token is None:
         return RedirectResponse("/dashboard/", status_code=303)
+    attempts, client = (
+        request.app.state.login_attempts,
+        request.client.host if request.client else "?",
+    )
+    if not attempts.allowed(client):
+        resp = login_page("Too many failed logins from here: wait a minute.", 429)
+        resp.headers["Retry-After"] = "60"
+        return resp
     # urlencoded by hand: a one-field form does not need python-multipart.
     form = parse_qs((await request.body()).decode("utf-8", "replace"), max_num_fields=4)
     given = (form.get("token") or [None])[0]
     if not token_ok(settings, given) or given is None:
+        attempts.failed(client)
         return login_page("That is not this server's token.", 401)
     resp = RedirectResponse("/dashboard/", status_code=303)
     resp.set_cookie(COOKIE, request.app.state.sessions.new(), max_age=int(SESSION_TTL_S),

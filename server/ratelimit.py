@@ -53,6 +53,10 @@ class RateLimit:
         self._strikes += 1.0
         return False
 
+    def peek(self) -> bool:
+        """Whether a message now would pass (spends nothing)."""
+        return min(self.burst, self._tokens + (self.clock() - self._t) * self.rate) >= 1.0
+
     @property
     def abusive(self) -> bool:
         """Drops beyond what the leak carries away reached ``burst``: close the connection."""

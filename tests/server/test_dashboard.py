@@ -262,3 +262,20 @@ def test_a_driver_keeps_the_car_while_an_observer_floods(served):
         wait_for(lambda: mode(lv) == "autonomous", 5)
     assert flood_code == [1008]
     assert rate > 0.8 * hz, f"the loop ran at {rate:.1f} of {hz:g} Hz during the flood"
+
+
+def test_failed_logins_are_limited_per_client(served):
+    """Guessing the token at the login form: 10 failed tries, then 429 for a while (the right
+    token too, until the bucket refills); another client is not affected."""
+    c, _ = served
+    form = {"content-type": "application/x-www-form-urlencoded"}
+    attempts = c.app.state.login_attempts
+    attempts._buckets.clear()  # earlier tests' failed logins
+    codes = [c.post("/dashboard/login", content="token=guess", headers=form,
+                    follow_redirects=False).status_code for _ in range(12)]  # fmt: skip
+    assert codes[:10] == [401] * 10 and codes[10:] == [429, 429], codes
+    r = c.post("/dashboard/login", content=f"token={TOKEN}", headers=form, follow_redirects=False)
+    assert r.status_code == 429 and r.headers["retry-after"] == "60"
+    assert attempts.allowed("10.0.0.9")  # another address
+    attempts._buckets.clear()  # the minute has passed
+    assert login(c)
