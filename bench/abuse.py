@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 import httpx
+import viser
 import websockets.sync.client as wsc
 from websockets.exceptions import ConnectionClosed
 
@@ -108,7 +109,7 @@ def probes(url: str, vport: int | None) -> None:  # noqa: C901, PLR0915
     row("dashboard page, not logged in", "login form, no token",
         "login form" if 'name="token"' in page else "viser", 'name="token"' in page
         and TOKEN not in page)  # fmt: skip
-    proto = ["viser-v" + __import__("viser").__version__]
+    proto = ["viser-v" + viser.__version__]
     code = ws_close_code(f"{ws}/dashboard/", proto=proto)
     row("dashboard WS, not logged in", "4401", str(code), code == 4401)
     code = ws_close_code(f"{ws}/dashboard/", {"Origin": "http://evil.example"}, proto)

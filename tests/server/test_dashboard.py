@@ -17,19 +17,12 @@ from starlette.websockets import WebSocketDisconnect
 from server.app import create_app
 from server.auth import COOKIE
 from server.settings import Settings
+from tests.server.test_app import wait_for
 from webui.gate import PROXY_HEADER
 
 pytestmark = pytest.mark.server
 TOKEN = "s3cret-token-xyz"
 PROTO = f"viser-v{viser.__version__}"
-
-
-def wait_for(cond, timeout: float = 20.0) -> None:
-    t0 = time.monotonic()
-    while not cond():
-        if time.monotonic() - t0 > timeout:
-            raise AssertionError("condition not met in time")
-        time.sleep(0.05)
 
 
 @pytest.fixture(scope="module")
