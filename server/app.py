@@ -512,8 +512,8 @@ def episodes(
         total = c.execute(select(func.count()).select_from(Episode)).scalar_one()
         rows = c.scalars(select(Episode).order_by(Episode.id.desc()).limit(limit)
                          .offset(offset)).all()  # fmt: skip
-    cols = ("id", "route", "agent", "supervisor", "mode", "status", "seed", "model_version_id",
-            "ds", "rc", "failure")  # fmt: skip
+    cols = ("id", "route", "agent", "supervisor", "station", "mode", "status", "seed",
+            "model_version_id", "ds", "rc", "failure")  # fmt: skip
     return {"total": total, "episodes": [
         {**{k: getattr(r, k) for k in cols}, "is": r.is_,
          "started_at": r.started_at.isoformat() if r.started_at else None} for r in rows]}  # fmt: skip
@@ -540,7 +540,7 @@ def episode(
                            .order_by(Frame.index).limit(limit).offset(offset)).all()  # fmt: skip
         events = c.scalars(select(SupervisionEvent).where(
             SupervisionEvent.episode_id == episode_id).order_by(SupervisionEvent.id)).all()  # fmt: skip
-    out = {k: getattr(ep, k) for k in ("id", "route", "agent", "supervisor", "mode", "status",
+    out = {k: getattr(ep, k) for k in ("id", "route", "agent", "supervisor", "station", "mode", "status",
                                         "seed", "model_version_id", "ds", "rc", "failure",
                                         "infractions")}  # fmt: skip
     out["is"] = ep.is_

@@ -1023,10 +1023,15 @@ def build_parser() -> argparse.ArgumentParser:
             help="worker processes (capped at the routes and the cores)",
         )  # fmt: skip
 
+    # The same database as `hilobc serve` (its Settings read HILOBC_DB_URL): a container or a
+    # station sets it once for every command.
+    default_db = os.environ.get("HILOBC_DB_URL") or "sqlite:///data/hilobc.db"
+
     def db_arg(q: argparse.ArgumentParser) -> None:
         q.add_argument(
-            "--db", default="sqlite:///data/hilobc.db",
-            help="a SQLite path (data/x.db) or URL (sqlite:///data/x.db, postgresql://user@host/db)",
+            "--db", default=default_db,
+            help="a SQLite path (data/x.db) or URL (sqlite:///data/x.db, postgresql://user@host/db;"
+                 " default: $HILOBC_DB_URL, else sqlite:///data/hilobc.db)",
         )  # fmt: skip
 
     r = cmd("routes", "list the route suite", "hilobc routes --seed 7 --json | head -c 300")
@@ -1295,7 +1300,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     tw = cmd("trainer", "claim and run the live server's queued training rounds (external mode)",
              "hilobc trainer --db postgresql://hilobc@db/hilobc")  # fmt: skip
-    tw.add_argument("--db", default="sqlite:///data/hilobc.db", help="database URL")
+    tw.add_argument("--db", default=default_db,
+                    help="database URL (default: $HILOBC_DB_URL, else sqlite:///data/hilobc.db)")  # fmt: skip
     tw.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
     tw.add_argument("--once", action="store_true", help="run at most one round, then exit")
     tw.set_defaults(func=cmd_trainer)

@@ -74,7 +74,7 @@ class LiveServer:
         self.controls = ControlEvents()
         self.wheel = Wheel()
         self.mailbox = ModelMailbox()
-        self.recorder = LiveRecorder(self.engine, settings.jpeg_quality)
+        self.recorder = LiveRecorder(self.engine, settings.jpeg_quality, station=settings.station)
         try:
             lcfg = LoopConfig(
                 routes=tuple(settings.routes), agent=settings.agent, rate_hz=settings.rate_hz,

@@ -62,9 +62,10 @@ class LiveRecorder:
     """See the module docstring. ``episode_id`` is the database id of the episode being
     recorded (None before its row exists)."""
 
-    def __init__(self, engine: Engine, quality: int = 85) -> None:
+    def __init__(self, engine: Engine, quality: int = 85, station: str | None = None) -> None:
         self.engine = engine
         self.quality = quality
+        self.station = station
         self._q: queue.Queue = queue.Queue()
         self._rec: EpisodeRecorder | None = None
         self._events: list[dict] = []
@@ -107,7 +108,7 @@ class LiveRecorder:
             delay = 0.1
             while True:  # no episode row, no frames: wait for the database, keep the queue
                 try:
-                    self.episode_id = rec.begin(**msg.episode)
+                    self.episode_id = rec.begin(**msg.episode, station=self.station)
                     break
                 except Exception as e:  # noqa: BLE001
                     self.errors += 1

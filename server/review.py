@@ -191,7 +191,8 @@ def recent_episodes(engine: Engine, limit: int = 20) -> list[dict]:
     with read_session(engine) as c:
         eps = c.scalars(select(Episode).order_by(Episode.id.desc()).limit(limit)).all()
         return [
-            {"id": e.id, "route": e.route, "agent": e.agent, "status": e.status, "mode": e.mode,
+            {"id": e.id, "route": e.route, "agent": e.agent, "station": e.station,
+             "status": e.status, "mode": e.mode,
              "ds": e.ds, "rc": e.rc, "is": e.is_, "model_version_id": e.model_version_id}
             for e in eps
         ]  # fmt: skip

@@ -47,6 +47,9 @@ class Settings(BaseSettings):
     deadman_s: float = Field(0.5, ge=0.05, le=10.0)
     supervisor_name: str = "supervisor"
     """Who supervises (stored on episodes as ``human:<name>``)."""
+    station: str = Field("station-1", pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
+    """This server's supervisor station, stored on every episode it records: several stations
+    share one database (README, "Lab deployment")."""
     api_token: SecretStr | None = None
     """When set, mutating routes need ``Authorization: Bearer``, and the dashboard and the
     WebSockets need it or the session cookie of the dashboard's login form."""

@@ -65,6 +65,7 @@ FRAME_SCHEMA = pa.schema(
         ("route", pa.string()),
         ("agent", pa.string()),
         ("supervisor", pa.string()),
+        ("station", pa.string()),
         ("episode_status", pa.string()),
         ("time", pa.float64()),
         ("motion", pa.list_(pa.float64())),
@@ -88,7 +89,7 @@ FRAME_SCHEMA = pa.schema(
         ("img_right", pa.binary()),
     ]
 )
-_EPISODE_COLS = ("route", "agent", "supervisor", "episode_status")
+_EPISODE_COLS = ("route", "agent", "supervisor", "station", "episode_status")
 IMAGE_COLS = ("img_left", "img_middle", "img_right")
 TABLES = ("frames", "episodes")
 
@@ -187,6 +188,7 @@ def _write(
             "route": pa.array([e.route for e in eps], pa.string()),
             "agent": pa.array([e.agent for e in eps], pa.string()),
             "supervisor": pa.array([e.supervisor for e in eps], pa.string()),
+            "station": pa.array([e.station for e in eps], pa.string()),
             "mode": pa.array([e.mode for e in eps], pa.string()),
             "seed": pa.array([e.seed for e in eps], pa.int64()),
             "status": pa.array([e.status for e in eps], pa.string()),
@@ -224,6 +226,7 @@ def _write(
                 rec["route"] = e.route if e else None
                 rec["agent"] = e.agent if e else None
                 rec["supervisor"] = e.supervisor if e else None
+                rec["station"] = e.station if e else None
                 rec["episode_status"] = e.status if e else None
                 for k in schema.names:
                     data[k].append(rec[k])

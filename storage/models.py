@@ -68,6 +68,8 @@ class Episode(Base):
     agent: Mapped[str] = mapped_column(String(64))
     supervisor: Mapped[str | None] = mapped_column(String(64))
     """Human user name, or a simulated profile (``sim:experienced``)."""
+    station: Mapped[str | None] = mapped_column(String(64), index=True)
+    """The supervisor station that recorded it (``HILOBC_STATION``); None for headless runs."""
     model_version_id: Mapped[int | None] = mapped_column(ForeignKey("model_versions.id"))
     mode: Mapped[str] = mapped_column(String(16))
     """'live' | 'headless' | 'dart'."""

@@ -9,7 +9,7 @@
 * **Services that CI provides are required there.** The PostgreSQL variants need
   ``HILOBC_TEST_PG_URL`` and the browser tests need chromium; locally they skip and say why
   (:func:`need_pg`, :func:`need_browser`). ``.ci/run`` sets ``HILOBC_REQUIRE_PG=1`` and
-  ``HILOBC_REQUIRE_BROWSER=1``, which turn those skips into failures, so no lost coverage hides
+  ``HILOBC_REQUIRE_BROWSER=1`` (and ``HILOBC_REQUIRE_COMPOSE=1`` for docker-compose), which turn those skips into failures, so no lost coverage hides
   in CI as a skip.
 * **No process outlives the session.** Servers and other long-lived processes start through
   :func:`tests.reaper.spawn` (their own process group); the reaper installed here stops what is
@@ -38,6 +38,8 @@ PG_URL = os.environ.get("HILOBC_TEST_PG_URL")
 NO_PG = "no PostgreSQL server available: set HILOBC_TEST_PG_URL (.ci/run starts one via .ci/pg.sh)"
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 NO_BROWSER = "chromium is not installed (.ci/run installs it)"
+COMPOSE = shutil.which("docker-compose")
+NO_COMPOSE = "docker-compose is not installed (.ci/run installs Debian's docker-compose)"
 
 
 def _missing(reason: str, required_by: str) -> None:
@@ -60,6 +62,14 @@ def need_browser() -> str:
     if CHROMIUM is None:
         _missing(NO_BROWSER, "HILOBC_REQUIRE_BROWSER")
     return CHROMIUM  # type: ignore[return-value]
+
+
+def need_compose() -> str:
+    """docker-compose's path (it validates and resolves docker-compose.yml with no engine);
+    skips without it, fails with ``HILOBC_REQUIRE_COMPOSE=1``."""
+    if COMPOSE is None:
+        _missing(NO_COMPOSE, "HILOBC_REQUIRE_COMPOSE")
+    return COMPOSE  # type: ignore[return-value]
 
 
 @pytest.fixture(scope="session")

@@ -610,13 +610,17 @@ class Panel:
         self.models_md.content = "models: " + ", ".join(
             f"**v{m.id}** {m.status}" for m in reversed(models[-8:])
         )
-        rows = ["| episode | route | status | DS | RC | IS |", "|---|---|---|---|---|---|"]
+        rows = [
+            "| episode | station | route | status | DS | RC | IS |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for e in eps[:8]:
             f = [
                 ("-" if e[k] is None else f"{e[k]:.{d}f}")
                 for k, d in (("ds", 1), ("rc", 1), ("is", 2))
             ]
-            rows.append(f"| {e['id']} | {e['route']} | {e['status']} | {' | '.join(f)} |")
+            st = md_text(e["station"] or "headless")
+            rows.append(f"| {e['id']} | {st} | {e['route']} | {e['status']} | {' | '.join(f)} |")
         self.episodes_md.content = "\n".join(rows)
         ep_labels = {f"#{e['id']} {e['route']} · {e['status']}"
                      + (f" · DS {e['ds']:.0f}" if e["ds"] is not None else ""): e["id"]

@@ -38,9 +38,15 @@ def settings(tmp, **kw) -> Settings:
 @pytest.fixture(scope="module")
 def client(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("live")
-    with TestClient(create_app(settings(tmp))) as c:
+    with TestClient(create_app(settings(tmp, station="bay-2"))) as c:
         wait_for(lambda: c.get("/api/session").json()["state"] == "running")
         yield c
+
+
+@pytest.mark.parametrize("bad", ["", "a b", "x" * 65, "<b>", "-lead"])
+def test_a_station_name_is_checked(tmp_path, bad):
+    with pytest.raises(ValueError, match="station"):
+        settings(tmp_path, station=bad)
 
 
 def test_session_reports_the_frame(client):
@@ -171,9 +177,10 @@ def test_episodes_frames_views_and_events(client):
     assert eps["total"] >= 1
     ep = eps["episodes"][-1]  # the first live episode
     assert ep["mode"] == "live" and ep["supervisor"] == "human:supervisor"
+    assert ep["station"] == "bay-2"  # HILOBC_STATION, on every episode the server records
     wait_for(lambda: client.get(f"/api/episodes/{ep['id']}").json()["frames_total"] > 20)
     d = client.get(f"/api/episodes/{ep['id']}", params={"limit": 5, "offset": 2}).json()
-    assert [f["index"] for f in d["frames"]] == [2, 3, 4, 5, 6]
+    assert [f["index"] for f in d["frames"]] == [2, 3, 4, 5, 6] and d["station"] == "bay-2"
     assert all(f["model_version_id"] == 1 for f in d["frames"])
     assert any(e["event"] == "takeover" for e in d["events"])
     img = client.get(f"/api/episodes/{ep['id']}/frames/3/views/middle.jpg")
