@@ -22,7 +22,7 @@ from server.settings import Settings
 from sim.hil.gate import RobotGate
 from storage import registry
 from storage.engine import write_transaction
-from storage.lifecycle import check_integrity, recover
+from storage.lifecycle import check_integrity, lease_s, recover
 from storage.models import Frame, TrainingRound
 from storage.schema import open_database
 
@@ -237,7 +237,14 @@ class LiveServer:
     def _trigger_loop(self) -> None:
         """Capacity and bottleneck triggers, off the loop thread: one look every 2 s."""
         busy = False
+        last_recover = time.monotonic()
         while not self._tick_stop.wait(2.0):
+            if time.monotonic() - last_recover > lease_s() / 2:
+                # A trainer on another host (external mode) that died leaves its round
+                # running: its lease runs out and it is failed here (storage.lifecycle).
+                with contextlib.suppress(Exception):
+                    recover(self.engine)
+                last_recover = time.monotonic()
             if not self.settings.auto_rounds:
                 continue
             try:

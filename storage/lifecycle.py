@@ -7,26 +7,67 @@ A process that dies without running its ``finally`` (SIGKILL, power loss) leaves
 (:func:`storage.schema.open_database`), marks such episodes ``aborted`` and such rounds ``failed`` when their owner is gone.
 
 The start time (clock ticks since boot, ``/proc/PID/stat`` field 22) makes the token immune to
-pid reuse. Rows owned by another host are left alone: their liveness cannot be seen from here.
+pid reuse. Another host's process cannot be seen from here, so a running round or evaluation
+also holds a **lease**: its owner writes ``heartbeat_at`` every :func:`beat_s`
+(:func:`heartbeat`), and one whose heartbeat is older than :func:`lease_s` is failed by any
+process's :func:`recover` (the trainer in another container or on another machine was killed).
 """
 
 from __future__ import annotations
 
 import os
 import socket
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, select, update
 from sqlalchemy.exc import SQLAlchemyError
 
 from storage.engine import write_transaction
 from storage.models import Episode, Evaluation, TrainingRound
 
 RECOVERED = "its process ended without finishing (marked aborted at the next start)"
+LEASE_LOST = (
+    "its trainer stopped beating (killed, crashed or cut off: no heartbeat for longer than the "
+    "lease); its candidate, if any, was never promoted"
+)
 RECOVERED_ROUND = (
     "its process ended mid-round (killed or crashed; marked failed at the next start); "
     "its candidate, if any, was never promoted"
 )
+
+
+LEASE_S = 30.0
+"""A running round or evaluation whose heartbeat is older than this [s] is failed by any
+process's :func:`recover` (``HILOBC_LEASE_S`` overrides it: :func:`lease_s`)."""
+
+
+def lease_s() -> float:
+    """The lease [s]: ``HILOBC_LEASE_S`` if set (tests shorten it), else :data:`LEASE_S`."""
+    return float(os.environ.get("HILOBC_LEASE_S") or LEASE_S)
+
+
+def beat_s() -> float:
+    """How often the owner of a running round or evaluation writes its heartbeat [s]."""
+    return lease_s() / 6
+
+
+def heartbeat(engine: Engine, table: type, row_id: int) -> None:
+    """The owner's heartbeat on its running row (one short write; see the module docstring)."""
+
+    def beat(s):  # noqa: ANN001, ANN202
+        s.execute(update(table).where(table.id == row_id, table.status == "running")
+                  .values(heartbeat_at=datetime.now(UTC)))  # fmt: skip
+
+    write_transaction(engine, beat)
+
+
+def lease_expired(heartbeat_at: datetime | None, now: datetime | None = None) -> bool:
+    """Whether a row's lease has run out (never for a row that never beat)."""
+    if heartbeat_at is None:
+        return False
+    if heartbeat_at.tzinfo is None:  # SQLite hands back naive UTC
+        heartbeat_at = heartbeat_at.replace(tzinfo=UTC)
+    return (now or datetime.now(UTC)) - heartbeat_at > timedelta(seconds=lease_s())
 
 
 def _start_ticks(pid: int) -> str | None:
@@ -78,27 +119,23 @@ def recover(engine: Engine) -> dict[str, int]:
             if not owner_alive(e.owner):
                 e.status, e.ended_at = "aborted", now
                 n_ep += 1
-        for r in s.scalars(select(TrainingRound).where(TrainingRound.status == "running")):
-            if not owner_alive(r.owner):
-                r.status, r.finished_at, r.error = "failed", now, RECOVERED_ROUND
-                n_rd += 1
-        for ev in s.scalars(select(Evaluation).where(Evaluation.status == "running")):
-            if not owner_alive(ev.owner):
-                ev.status, ev.finished_at, ev.error = "failed", now, RECOVERED_ROUND
-                n_rd += 1
+        for table in (TrainingRound, Evaluation):
+            for r in s.scalars(select(table).where(table.status == "running")):
+                if not owner_alive(r.owner):
+                    r.status, r.finished_at, r.error = "failed", now, RECOVERED_ROUND
+                    n_rd += 1
+                elif lease_expired(r.heartbeat_at, now):
+                    r.status, r.finished_at, r.error = "failed", now, LEASE_LOST
+                    n_rd += 1
         return {"episodes": n_ep, "rounds": n_rd}
 
     with engine.connect() as c:
-        stale = (
-            c.execute(select(Episode.owner).where(Episode.status == "running").limit(1000)).all()
-            + c.execute(
-                select(TrainingRound.owner).where(TrainingRound.status == "running").limit(1000)
-            ).all()
-            + c.execute(
-                select(Evaluation.owner).where(Evaluation.status == "running").limit(1000)
-            ).all()
-        )
-    if all(owner_alive(r[0]) for r in stale):
+        stale = [(r[0], None) for r in c.execute(
+            select(Episode.owner).where(Episode.status == "running").limit(1000)).all()]  # fmt: skip
+        for table in (TrainingRound, Evaluation):
+            stale += c.execute(select(table.owner, table.heartbeat_at)
+                               .where(table.status == "running").limit(1000)).all()  # fmt: skip
+    if all(owner_alive(o) and not lease_expired(h) for o, h in stale):
         return {"episodes": 0, "rounds": 0}  # nothing to write: no write lock taken
     try:
         return write_transaction(engine, fix)

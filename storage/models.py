@@ -225,6 +225,8 @@ class TrainingRound(Base):
     """One of ``ROUND_STATUS``."""
     owner: Mapped[str | None] = mapped_column(String(128))
     """The process running the round (``host:pid:start``)."""
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    """The owner's last heartbeat while running (its lease: ``storage.lifecycle.LEASE_S``)."""
     trigger: Mapped[str] = mapped_column(String(16))
     dataset_snapshot: Mapped[dict] = mapped_column(JSON, default=dict)
     """What the round trained on: episode ids, frame counts, max frame id."""
@@ -251,6 +253,8 @@ class Evaluation(Base):
     """One of ``EVALUATION_STATUS`` (queued by ``POST /api/evaluations``, run by the trainer
     worker)."""
     owner: Mapped[str | None] = mapped_column(String(128))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    """The owner's last heartbeat while running (its lease: ``storage.lifecycle.LEASE_S``)."""
     spec: Mapped[dict | None] = mapped_column(JSON, default=dict)
     """What was asked: the route ids, the model spec and its resolved checkpoint."""
     error: Mapped[str | None] = mapped_column(Text)

@@ -28,12 +28,13 @@ import os
 import signal
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from datetime import UTC, datetime
 
 from sqlalchemy import Engine, select
 
 from storage.engine import is_sqlite, write_transaction
-from storage.lifecycle import owner_token, recover
+from storage.lifecycle import beat_s, heartbeat, lease_s, owner_token, recover
 from storage.models import Evaluation, TrainingRound
 
 DEFAULT_JOB = "server.rounds:run_queued_round"
@@ -58,7 +59,7 @@ def claim_next(engine: Engine, table: type = TrainingRound) -> int | None:
         r = s.scalars(q).first()
         if r is None:
             return None
-        r.status, r.owner = "running", owner
+        r.status, r.owner, r.heartbeat_at = "running", owner, datetime.now(UTC)
         return r.id
 
     return write_transaction(engine, claim)
@@ -70,6 +71,26 @@ def cancel_requested(engine: Engine, round_id: int) -> bool:
             select(TrainingRound.metrics).where(TrainingRound.id == round_id)
         ).scalar_one_or_none()
     return bool((m or {}).get("cancel_requested"))
+
+
+@contextlib.contextmanager
+def holding_lease(engine: Engine, table: type, row_id: int) -> Iterator[None]:
+    """Beat the row's heartbeat (``storage.lifecycle``) from a thread while the body runs, so
+    a server or trainer on another host can tell that this one still works on it."""
+    done = threading.Event()
+
+    def beat() -> None:
+        while not done.wait(beat_s()):
+            with contextlib.suppress(Exception):  # a busy database: the next beat retries
+                heartbeat(engine, table, row_id)
+
+    t = threading.Thread(target=beat, name=f"lease-{table.__tablename__}-{row_id}", daemon=True)
+    t.start()
+    try:
+        yield
+    finally:
+        done.set()
+        t.join(5.0)
 
 
 def _job(path: str) -> Callable[[str, int, threading.Event], object]:
@@ -98,12 +119,20 @@ def worker_main(
     stop = stop or threading.Event()
     engine = open_database(url)
     run = _job(job)
+    last_recover = time.monotonic()
     while not stop.is_set():
+        if time.monotonic() - last_recover > lease_s() / 2:
+            # Fail what a trainer elsewhere left running (its lease ran out): the next queued
+            # round is then free to run.
+            with contextlib.suppress(Exception):
+                recover(engine)
+            last_recover = time.monotonic()
         rid = claim_next(engine)
         if rid is None:
             eid = claim_next(engine, Evaluation)
             if eid is not None:
-                with contextlib.suppress(Exception):  # the job records its failure on the row
+                # the job records its failure on the row
+                with contextlib.suppress(Exception), holding_lease(engine, Evaluation, eid):
                     _job(EVALUATION_JOB)(url, eid, stop)
                 if once:
                     return
@@ -124,7 +153,8 @@ def worker_main(
         w = threading.Thread(target=watch, name=f"round-{rid}-watch", daemon=True)
         w.start()
         try:
-            run(url, rid, round_stop)
+            with holding_lease(engine, TrainingRound, rid):
+                run(url, rid, round_stop)
         except Exception:  # noqa: BLE001  (the job records its own failure on the round)
             pass
         finally:

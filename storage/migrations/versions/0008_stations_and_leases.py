@@ -1,4 +1,5 @@
-"""station: the supervisor station (HILOBC_STATION) an episode was recorded at
+"""stations and leases: the supervisor station (HILOBC_STATION) an episode was recorded at, and
+the heartbeat of a running round or evaluation (its lease, seen from any host)
 
 Revision ID: 0008
 Revises: 0007
@@ -20,9 +21,15 @@ def upgrade() -> None:
     with op.batch_alter_table("episodes") as b:
         b.add_column(sa.Column("station", sa.String(64), nullable=True))
         b.create_index("ix_episodes_station", ["station"])
+    for table in ("training_rounds", "evaluations"):
+        with op.batch_alter_table(table) as b:
+            b.add_column(sa.Column("heartbeat_at", sa.DateTime(timezone=True), nullable=True))
 
 
 def downgrade() -> None:
+    for table in ("training_rounds", "evaluations"):
+        with op.batch_alter_table(table) as b:
+            b.drop_column("heartbeat_at")
     with op.batch_alter_table("episodes") as b:
         b.drop_index("ix_episodes_station")
         b.drop_column("station")
