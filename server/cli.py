@@ -12,6 +12,8 @@ SIGTERM (episodes in progress are marked aborted, committed frames kept; sim/job
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import os
 import sys
@@ -469,8 +471,10 @@ def cmd_db(args: argparse.Namespace) -> int:
         if args.action == "prune-views":
             return _prune_views(engine, args)
         if args.action == "upgrade":
+            before = current_revision(engine)
             rev = upgrade(engine)
-            print(f"{where}: at revision {rev} (head {head_revision()})")
+            done = "already" if before == rev else f"upgraded from {before or 'empty'};"
+            print(f"{where}: {done} at revision {rev} (head {head_revision()})")
         else:
             print(f"{where}: revision {current_revision(engine)} (head {head_revision()})")
     except DatabaseError as e:
@@ -577,7 +581,27 @@ def _bayes_overrides(args: argparse.Namespace) -> dict:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
+    if not args.distributed:
+        return _train(args)
+    from trainer import distributed
+
+    try:
+        ddp = distributed.init_from_env()
+    except RuntimeError as e:
+        return _fail(str(e))
+    try:
+        if ddp.main:
+            return _train(args)
+        # The other ranks print nothing: rank 0 reports the round.
+        with contextlib.redirect_stdout(io.StringIO()):
+            return _train(args)
+    finally:
+        distributed.shutdown()
+
+
+def _train(args: argparse.Namespace) -> int:
     from server.training import TrainingError, ensure_d_init, run_training
+    from trainer.distributed import context
 
     role = "pi0" if args.cmd == "pretrain" else "candidate"
     import torch
@@ -599,8 +623,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         engine = _open_db(args.db, create=role == "pi0")
     except (_CliError, ValueError) as e:
         return _fail(str(e))
-    if role == "pi0":
+    if role == "pi0" and context().main:
         ensure_d_init(engine, args.db, _workers(2, 6, "routes"))
+    context().barrier()  # with --distributed, every rank starts on the collected D_Init
     engine.dispose()
     try:
         out = run_training(
@@ -618,9 +643,12 @@ def cmd_train(args: argparse.Namespace) -> int:
             mode=getattr(args, "mode", "finetune"),
             bayes=bayes,
             options=opts,
+            progress=context().main,
         )
     except (TrainingError, ValueError) as e:
         return _fail(str(e))
+    if not context().main:
+        return 0
     if out.get("bayes"):
         b = out["bayes"]
         print(f"bayes: {b['adapted_params']:,} adapted weights, posterior sigma mean "
@@ -1206,7 +1234,13 @@ def build_parser() -> argparse.ArgumentParser:
         )
         tr.add_argument(
             "--threads", type=_positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
-            help="torch threads for training",
+            help="torch threads for training (per rank with --distributed)",
+        )  # fmt: skip
+        tr.add_argument(
+            "--distributed", action="store_true",
+            help="train with DDP under torchrun (torchrun --nproc-per-node N -m server.cli "
+            f"{name} --distributed ...): gloo on the CPU, NCCL on GPUs; rank 0 writes and "
+            "registers the checkpoint",
         )  # fmt: skip
         tr.set_defaults(func=cmd_train)
 

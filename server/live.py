@@ -50,6 +50,12 @@ def register_shipped_pi0(engine: Engine, name: str = "pi0") -> int:
     net, manifest = load_checkpoint(ref.path)
 
     def reg(s):  # noqa: ANN001, ANN202
+        # Stations starting together on one fresh database register pi_0 once: the first
+        # takes the lock and registers, the others then find it active.
+        registry.lock_registry(s)
+        active = registry.active_id_in(s)
+        if active is not None:
+            return active
         return registry.register_in(
             s, ref.path, manifest["sha256"], net.cfg.to_dict(), role="pi0",
             metrics={"imported": name},

@@ -333,7 +333,7 @@ def round_out(r: TrainingRound) -> dict:
         "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
                    for h in hist],
         "summary": m.get("summary"), "model_version": r.model_version_id,
-        "cancel_requested": bool(m.get("cancel_requested")),
+        "dataset": r.dataset_snapshot or {}, "cancel_requested": bool(m.get("cancel_requested")),
         "created_at": r.created_at.isoformat() if r.created_at else None,
         "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
     }  # fmt: skip

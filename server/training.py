@@ -97,6 +97,21 @@ def _oldest_episodes(engine: Engine, max_frames: int) -> set[int]:
     return out
 
 
+def _train_as_helper(
+    cfg, url: str, train: list, val: list, init_state: dict | None, stop: threading.Event | None
+) -> dict:  # noqa: ANN001
+    """A rank other than 0: train beside rank 0 (DDP), then wait until it has written and
+    registered the checkpoint; writes nothing itself."""
+    from trainer.distributed import context
+
+    w = cfg.model.window
+    train_round(cfg, (FrameWindowDataset(url, train, w, image_hw=cfg.model.image_hw),
+                      FrameWindowDataset(url, val, w, image_hw=cfg.model.image_hw)),
+                init=init_state, stop=stop)  # fmt: skip
+    context().barrier()
+    return {"rank": context().rank, "round": None, "model_version": None}
+
+
 def run_training(
     url: str,
     scale: str = "smoke",
@@ -153,10 +168,15 @@ def run_training(
     on the held-out validation episodes (``calibrate``; ``trainer.calibration``) and the
     calibration, with ``fusion`` (a ``sim.hil.fusion.FusionConfig`` as JSON), goes into its
     manifest."""
+    from trainer.distributed import context
     from trainer.train import MODES
 
     if mode not in MODES:
         raise TrainingError(f"mode must be one of {', '.join(MODES)}")
+    ddp = context()
+    if ddp.on and (mode == "bayes" or (options or {}).get("freeze_trunk")):
+        raise TrainingError("distributed training trains the whole network (finetune or full); "
+                            "heads-only and bayes rounds run in one process")  # fmt: skip
     if mode == "full":
         init = "none"
     elif mode == "bayes":
@@ -185,6 +205,9 @@ def run_training(
         raise TrainingError(
             f"{what} needs frames from at least two episodes for a train/validation split by episode"
         )
+    # Every rank trains on rank 0's sets (frames recorded meanwhile do not split the ranks).
+    train, val = ddp.broadcast((train, val))
+    refs = train + val
     parent = None
     init_state = None
     model_cfg = model or MobcConfig()
@@ -268,6 +291,8 @@ def run_training(
         s.flush()
         return r.id
 
+    if not ddp.main:
+        return _train_as_helper(cfg, url, train, val, init_state, stop)
     round_id = write_transaction(engine, add_round)
     try:
         w = cfg.model.window
@@ -338,6 +363,7 @@ def run_training(
             return mv_id
 
         mv_id = write_transaction(engine, register)
+        ddp.barrier()  # the other ranks wait for the checkpoint to be written and registered
     except BaseException as e:
         # BaseException: Ctrl-C (KeyboardInterrupt) and SIGTERM (sim.jobs.JobStopped) end a
         # round as much as an error does; no round stays 'running' behind its process.

@@ -22,7 +22,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import Engine, select
+from sqlalchemy import Engine, select, text
 from sqlalchemy.orm import Session
 
 from storage.engine import write_transaction
@@ -68,6 +68,22 @@ def _record(m: ModelVersion) -> ModelRecord:
         metrics=dict(m.metrics or {}),
         created_at=m.created_at,
     )
+
+
+REGISTRY_LOCK = 0x48494C52  # "HILR": PostgreSQL's advisory lock key of registry changes
+
+
+def lock_registry(s: Session) -> None:
+    """Serialise registry writes across processes inside this write transaction: SQLite's
+    ``BEGIN IMMEDIATE`` already holds the database's write lock; PostgreSQL takes a
+    transaction-scoped advisory lock (released at commit)."""
+    if s.get_bind().dialect.name == "postgresql":
+        s.execute(text(f"SELECT pg_advisory_xact_lock({REGISTRY_LOCK})"))
+
+
+def active_id_in(s: Session) -> int | None:
+    """The active version's id inside an open transaction (None: the registry is empty)."""
+    return s.scalars(select(ModelVersion.id).where(ModelVersion.status == "active")).first()
 
 
 def register_in(

@@ -22,6 +22,10 @@ Pure: no globals; everything it uses comes in through its arguments, and it is s
   fp32 master weights and fp32 losses) on CUDA, and on CPUs with native bf16 (AMX /
   AVX512-BF16, as on this machine): with channels-last convolutions it doubles training
   throughput here (bench/mobc_speed.py). ``amp="off"`` forces fp32.
+* Several processes (``torchrun``, ``trainer.distributed``): each epoch's samples are sharded
+  with ``DistributedSampler``, the model is wrapped in DistributedDataParallel, and each rank
+  takes ``batch_size / N`` of every batch, so the ranks together step on the single-process
+  run's batches; rank 0 alone validates. Heads-only and bayes rounds are single-process.
 * Warm start: ``init`` is a state dict (e.g. the active model's) loaded before training.
 * Hooks: ``on_epoch(row)`` after each epoch's validation (progress for a dashboard or a
   worker); ``stop`` (a ``threading.Event``) is checked before every batch and raises
@@ -38,8 +42,11 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 
 import torch
+from torch import nn
 from torch.utils.data import DataLoader, Subset
+from torch.utils.data.distributed import DistributedSampler
 
+from trainer.distributed import context
 from trainer.losses import mobc_loss
 from trainer.model import Mobc, MobcConfig
 
@@ -179,6 +186,18 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
     }
 
 
+class _Predict(nn.Module):
+    """``Mobc.predict`` as ``forward``: DistributedDataParallel syncs gradients of what its
+    ``forward`` ran."""
+
+    def __init__(self, model: Mobc) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, images, motion, targets=None):  # noqa: ANN001, ANN201
+        return self.model.predict(images, motion, targets)
+
+
 def train_round(
     config: TrainConfig,
     dataset,  # noqa: ANN001
@@ -196,6 +215,10 @@ def train_round(
 
         return heads_round(config, dataset, init, on_epoch, stop)
     train_ds, val_ds = dataset
+    ddp = context()  # rank 0 of 1 unless under torchrun (trainer.distributed)
+    if ddp.on and config.batch_size % ddp.world:
+        raise ValueError(f"the batch ({config.batch_size}) must split evenly over "
+                         f"{ddp.world} ranks")  # fmt: skip
     torch.manual_seed(config.seed)
     g = torch.Generator().manual_seed(config.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -208,6 +231,10 @@ def train_round(
     amp = amp_enabled(device, config.amp)
     model = model.to(memory_format=torch.channels_last)  # faster convolutions, same maths
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    net: nn.Module | None = None
+    if ddp.on:  # gradients averaged over the ranks; each rank takes its share of every batch
+        net = nn.parallel.DistributedDataParallel(_Predict(model))
+    per_rank = config.batch_size // ddp.world
     cap = config.max_samples if config.max_samples is not None else cap
     n_train = len(train_ds) if cap is None else min(len(train_ds), cap)
     steps_per_epoch = max(1, math.ceil(n_train / config.batch_size))
@@ -226,7 +253,7 @@ def train_round(
     history: list[dict] = []
     step = 0
     bar = None
-    if progress:
+    if progress and ddp.main:
         from tqdm import tqdm
 
         bar = tqdm(
@@ -237,10 +264,14 @@ def train_round(
         )
     for epoch in range(epochs):
         model.train()
-        idx = torch.randperm(len(train_ds), generator=g)[:n_train].tolist()
-        loader = DataLoader(
-            Subset(train_ds, idx), batch_size=config.batch_size, num_workers=config.workers
-        )
+        idx = torch.randperm(len(train_ds), generator=g)[:n_train].tolist()  # same on all ranks
+        part = Subset(train_ds, idx)
+        # Rank r takes positions r, r + N, ... of the epoch's order: its batch k and the other
+        # ranks' together are the single-process run's batch k.
+        sampler = (DistributedSampler(part, ddp.world, ddp.rank, shuffle=False)
+                   if ddp.on else None)  # fmt: skip
+        loader = DataLoader(part, batch_size=per_rank, sampler=sampler,
+                            num_workers=config.workers)  # fmt: skip
         sums = {"loss": 0.0, "l_act": 0.0, "l_brk": 0.0, "l_to": 0.0}
         nb = 0
         if bar is not None:
@@ -254,7 +285,10 @@ def train_round(
             for pg in opt.param_groups:
                 pg["lr"] = lr_at(step, total, warm_steps, config.lr)
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                out = model.predict(b["images"], b["motion"], b.get("targets"))
+                if net is not None:
+                    out = net(b["images"], b["motion"], b.get("targets"))
+                else:
+                    out = model.predict(b["images"], b["motion"], b.get("targets"))
             loss, parts = mobc_loss(out, b, config.gamma_to, config.iv_weight)
             info = {k: float(v) for k, v in parts.items()}
             opt.zero_grad(set_to_none=True)
@@ -270,19 +304,21 @@ def train_round(
                 bar.set_postfix(loss=f"{info['loss']:.3f}")
         row = {
             "epoch": epoch + 1,
-            **{k: v / max(nb, 1) for k, v in sums.items()},
+            **ddp.mean({k: v / max(nb, 1) for k, v in sums.items()}),
             "lr": opt.param_groups[0]["lr"],
         }
         if bar is not None:
             bar.set_description(f"validating epoch {epoch + 1}/{epochs} ({n_val} samples)")
-        row.update(evaluate_da(model, val_loader, device))
+        if ddp.main:  # one validation (the ranks hold the same weights); the others wait
+            row.update(evaluate_da(model, val_loader, device))
+        row = ddp.broadcast(row)
         history.append(row)
         if bar is not None:
             da = "n/a" if row["val_da"] is None else f"{row['val_da']:.1f}%"
             bar.write(
                 f"epoch {epoch + 1}/{epochs}: loss {row['loss']:.3f}  val DA {da}", file=sys.stderr
             )
-        if on_epoch is not None:
+        if on_epoch is not None and ddp.main:
             on_epoch(dict(row))
     if bar is not None:
         bar.close()
@@ -294,6 +330,7 @@ def train_round(
         "amp_bf16": amp,
         "train_samples": len(train_ds),
         "val_samples": len(val_ds),
+        "ranks": ddp.world,
         "final": last,
         "best_val_da": max((h["val_da"] for h in history if h["val_da"] is not None), default=None),
         "config": asdict(config) | {"model": config.model.to_dict()},
@@ -317,6 +354,10 @@ def bayes_round(
     if init is None:
         raise ValueError("mode 'bayes' updates a model: pass init (the active model's weights)")
     train_ds, val_ds = dataset
+    ddp = context()  # rank 0 of 1 unless under torchrun (trainer.distributed)
+    if ddp.on and config.batch_size % ddp.world:
+        raise ValueError(f"the batch ({config.batch_size}) must split evenly over "
+                         f"{ddp.world} ranks")  # fmt: skip
     torch.manual_seed(config.seed)
     model = Mobc(config.model)
     model.load_state_dict(init)
