@@ -619,6 +619,11 @@ def _train(args: argparse.Namespace) -> int:
             from trainer.train import TrainConfig
 
             TrainConfig(**opts)  # refused here, before the database is read
+        if args.micro_batches != 1:
+            from trainer.train import TrainConfig
+
+            opts["micro_batches"] = args.micro_batches
+            TrainConfig(**opts)
         # pretrain may start from an empty database (it collects D_Init); train needs data.
         engine = _open_db(args.db, create=role == "pi0")
     except (_CliError, ValueError) as e:
@@ -1235,6 +1240,11 @@ def build_parser() -> argparse.ArgumentParser:
         tr.add_argument(
             "--threads", type=_positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
             help="torch threads for training (per rank with --distributed)",
+        )  # fmt: skip
+        tr.add_argument(
+            "--micro-batches", type=_positive_int, default=1, metavar="M",
+            help="accumulate gradients over M micro-batches per step (less memory; with M = N "
+            "one process takes the steps of N --distributed ranks)",
         )  # fmt: skip
         tr.add_argument(
             "--distributed", action="store_true",

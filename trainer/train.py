@@ -34,6 +34,7 @@ Pure: no globals; everything it uses comes in through its arguments, and it is s
 
 from __future__ import annotations
 
+import contextlib
 import math
 import sys
 import threading
@@ -82,6 +83,10 @@ class TrainConfig:
     """Focal gamma of the takeover loss (``trainer.losses``; 0 = cross-entropy)."""
     iv_weight: float = 1.0
     """Weight of demonstrated intervention frames in the action losses."""
+    micro_batches: int = 1
+    """Split each batch into this many micro-batches and accumulate their gradients (less
+    memory per step; with N, one process takes the steps N DDP ranks take: BatchNorm sees the
+    same samples, and dropout draws the same masks)."""
     freeze_trunk: bool = False
     """Mode 'finetune': train only the last Transformer layer, the final norm and the heads
     (``trainer.bayes.adapted_names``) on cached trunk tokens: a round then costs one
@@ -89,6 +94,13 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         import math as _m
+
+        if not isinstance(self.micro_batches, int) or not 1 <= self.micro_batches <= 64:
+            raise ValueError(f"micro_batches must be an integer in [1, 64], got "
+                             f"{self.micro_batches!r}")  # fmt: skip
+        if self.batch_size % self.micro_batches:
+            raise ValueError(f"the batch ({self.batch_size}) must split evenly into "
+                             f"{self.micro_batches} micro-batches")  # fmt: skip
 
         for k in ("gamma_to", "iv_weight"):
             v = getattr(self, k)
@@ -186,6 +198,11 @@ def evaluate_da(model: Mobc, loader: DataLoader, device: torch.device) -> dict:
     }
 
 
+def _shard_seed(seed: int, step: int, shard: int) -> int:
+    """The RNG seed of one micro-batch (a fixed mix of its three coordinates)."""
+    return (seed * 1_000_003 + step * 7_919 + shard) % (2**63 - 1)
+
+
 class _Predict(nn.Module):
     """``Mobc.predict`` as ``forward``: DistributedDataParallel syncs gradients of what its
     ``forward`` ran."""
@@ -216,9 +233,10 @@ def train_round(
         return heads_round(config, dataset, init, on_epoch, stop)
     train_ds, val_ds = dataset
     ddp = context()  # rank 0 of 1 unless under torchrun (trainer.distributed)
-    if ddp.on and config.batch_size % ddp.world:
-        raise ValueError(f"the batch ({config.batch_size}) must split evenly over "
-                         f"{ddp.world} ranks")  # fmt: skip
+    micro = config.micro_batches
+    if config.batch_size % (ddp.world * micro):
+        raise ValueError(f"the batch ({config.batch_size}) must split evenly over {ddp.world} "
+                         f"rank(s) x {micro} micro-batch(es)")  # fmt: skip
     torch.manual_seed(config.seed)
     g = torch.Generator().manual_seed(config.seed)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -284,15 +302,25 @@ def train_round(
             b = {k: v.to(device) for k, v in b.items()}
             for pg in opt.param_groups:
                 pg["lr"] = lr_at(step, total, warm_steps, config.lr)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                if net is not None:
-                    out = net(b["images"], b["motion"], b.get("targets"))
-                else:
-                    out = model.predict(b["images"], b["motion"], b.get("targets"))
-            loss, parts = mobc_loss(out, b, config.gamma_to, config.iv_weight)
-            info = {k: float(v) for k, v in parts.items()}
             opt.zero_grad(set_to_none=True)
-            loss.backward()
+            info = dict.fromkeys(sums, 0.0)
+            for j in range(micro):
+                mb = {k: v[j::micro] for k, v in b.items()} if micro > 1 else b
+                # Dropout masks depend on (seed, step, shard) only, so N ranks and one process
+                # with N micro-batches take the same steps (shard = the sample positions
+                # taken: rank + N x micro-batch).
+                torch.manual_seed(_shard_seed(config.seed, step, ddp.rank + ddp.world * j))
+                sync = net is None or j == micro - 1  # DDP averages once, after the last
+                with contextlib.nullcontext() if sync else net.no_sync():
+                    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                        if net is not None:
+                            out = net(mb["images"], mb["motion"], mb.get("targets"))
+                        else:
+                            out = model.predict(mb["images"], mb["motion"], mb.get("targets"))
+                    loss, parts = mobc_loss(out, mb, config.gamma_to, config.iv_weight)
+                    (loss / micro).backward()
+                for k in info:
+                    info[k] += float(parts[k]) / micro
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
             opt.step()
             for k in sums:
@@ -354,10 +382,6 @@ def bayes_round(
     if init is None:
         raise ValueError("mode 'bayes' updates a model: pass init (the active model's weights)")
     train_ds, val_ds = dataset
-    ddp = context()  # rank 0 of 1 unless under torchrun (trainer.distributed)
-    if ddp.on and config.batch_size % ddp.world:
-        raise ValueError(f"the batch ({config.batch_size}) must split evenly over "
-                         f"{ddp.world} ranks")  # fmt: skip
     torch.manual_seed(config.seed)
     model = Mobc(config.model)
     model.load_state_dict(init)

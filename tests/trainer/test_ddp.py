@@ -1,0 +1,81 @@
+"""Distributed training (issue "deploy"): ``hilobc pretrain --distributed`` under torchrun with
+2 CPU processes (gloo) against the same command in one process with 2 micro-batches, on the
+same database and seed. The two take the same steps: the per-epoch training losses agree to
+1e-4 (DDP averages the ranks' gradients; each rank takes half of every batch, BatchNorm and
+dropout see the same samples and masks). Rank 0 alone writes and registers one checkpoint,
+which loads and verifies. The validation figures differ slightly: BatchNorm's running
+statistics follow rank 0's half of each batch (DDP broadcasts rank 0's buffers; gloo has no
+SyncBatchNorm)."""
+
+from __future__ import annotations
+
+import shutil
+import sqlite3
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from trainer.checkpoint import load_checkpoint
+
+pytestmark = [pytest.mark.process, pytest.mark.slow]
+ROOT = Path(__file__).resolve().parents[2]
+TRAIN = ["pretrain", "--epochs", "2", "--max-samples", "64", "--threads", "1"]
+
+
+def _run(argv: list[str], **kw) -> subprocess.CompletedProcess:
+    p = subprocess.run(argv, cwd=ROOT, capture_output=True, text=True, timeout=600, **kw)
+    assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-3000:]
+    return p
+
+
+@pytest.fixture(scope="module")
+def d_init(tmp_path_factory) -> Path:
+    db = tmp_path_factory.mktemp("ddp") / "d_init.db"
+    _run([sys.executable, "-m", "server.cli", "collect", "--suite", "tiny-01,tiny-03,tiny-04",
+          "--agent", "expert", "--db", f"sqlite:///{db}"])  # fmt: skip
+    return db
+
+
+def _history(db: Path) -> tuple[list[dict], dict, list]:
+    con = sqlite3.connect(db)
+    try:
+        rows = con.execute("select checkpoint_path, sha256 from model_versions").fetchall()
+        rounds = con.execute("select status from training_rounds").fetchall()
+    finally:
+        con.close()
+    assert len(rows) == 1 and rounds == [("finished",)], (rows, rounds)
+    model, manifest = load_checkpoint(rows[0][0], expected_sha256=rows[0][1])
+    assert model.cfg is not None
+    return manifest["metrics"]["history"], manifest["metrics"], rows
+
+
+def test_two_ranks_take_the_steps_of_one_process(d_init, tmp_path):
+    one, two = tmp_path / "one.db", tmp_path / "two.db"
+    shutil.copyfile(d_init, one)
+    shutil.copyfile(d_init, two)
+    _run([sys.executable, "-m", "server.cli", *TRAIN, "--micro-batches", "2",
+          "--db", f"sqlite:///{one}", "--out", str(tmp_path / "m1")])  # fmt: skip
+    p = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+              "2", "-m", "server.cli", *TRAIN, "--distributed", "--db", f"sqlite:///{two}",
+              "--out", str(tmp_path / "m2")])  # fmt: skip
+    assert p.stdout.count("round 1: model version 1") == 1  # rank 0 reports; rank 1 is silent
+    h1, m1, _ = _history(one)
+    h2, m2, _ = _history(two)
+    assert m1["ranks"] == 1 and m2["ranks"] == 2
+    assert len(list((tmp_path / "m2").glob("*.safetensors"))) == 1  # rank 0 alone wrote
+    assert len(h1) == len(h2) == 2
+    for a, b in zip(h1, h2, strict=True):
+        for k in ("loss", "l_act", "l_brk", "l_to"):
+            assert b[k] == pytest.approx(a[k], rel=1e-4, abs=1e-6), (k, a, b)
+        assert abs(a["val_action_error"] - b["val_action_error"]) < 0.02, (a, b)
+    # The run learned: the second epoch's loss is below the first's.
+    assert h2[1]["loss"] < h2[0]["loss"]
+
+
+def test_distributed_outside_torchrun_is_one_clear_error(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "server.cli", "train", "--distributed",
+                        "--db", f"sqlite:///{tmp_path / 'x.db'}"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert p.returncode == 2 and "torchrun" in p.stderr and "Traceback" not in p.stderr
