@@ -586,7 +586,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     from trainer import distributed
 
     try:
-        ddp = distributed.init_from_env()
+        ddp = distributed.init_from_env(args.cmd)
     except RuntimeError as e:
         return _fail(str(e))
     try:
@@ -925,9 +925,26 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_trainer(args: argparse.Namespace) -> int:
+    from storage.engine import redact
     from trainer.worker import worker_main
 
-    print(f"trainer: claiming queued rounds from {args.db} (Ctrl-C stops)", file=sys.stderr)
+    if args.distributed:
+        from trainer import distributed
+
+        try:
+            ddp = distributed.init_from_env("trainer")
+        except RuntimeError as e:
+            return _fail(str(e))
+        try:
+            if ddp.main:
+                print(f"trainer: claiming queued rounds from {redact(args.db)} with {ddp.world} "
+                      "ranks (Ctrl-C stops)", file=sys.stderr)  # fmt: skip
+            worker_main(args.db, threads=args.threads, once=args.once)
+        finally:
+            distributed.shutdown()
+        return 0
+    print(f"trainer: claiming queued rounds from {redact(args.db)} (Ctrl-C stops)",
+          file=sys.stderr)  # fmt: skip
     worker_main(args.db, threads=args.threads, once=args.once)
     return 0
 
@@ -1348,6 +1365,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="database URL (default: $HILOBC_DB_URL, else sqlite:///data/hilobc.db)")  # fmt: skip
     tw.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
     tw.add_argument("--once", action="store_true", help="run at most one round, then exit")
+    tw.add_argument("--distributed", action="store_true",
+                    help="train each round with DDP under torchrun (torchrun --nproc-per-node N "
+                    "-m server.cli trainer --distributed): rank 0 claims, validates, promotes")  # fmt: skip
     tw.set_defaults(func=cmd_trainer)
 
     dm = cmd(

@@ -36,6 +36,7 @@ shipped ``pi0``) as pi_0.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import threading
 from collections import deque
@@ -732,6 +733,19 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
         if opt is None:
             raise RuntimeError("no active model to warm-start from (the server registers pi_0)")
         sc = SCALES[cfg.scale]
+        from trainer.distributed import context
+
+        if not context().main:
+            # A helper rank of a distributed trainer: it trains beside rank 0 and writes
+            # nothing; rank 0 records, validates and decides.
+            with contextlib.suppress(Exception):  # rank 0 records how the round ended
+                run_training(
+                    url, scale=sc.train_scale, init="active", out_dir=cfg.out_dir,
+                    role="candidate", epochs=sc.epochs, max_samples=sc.max_samples,
+                    trigger=row.trigger, finalize=False, stop=stop, round_id=round_id,
+                    progress=False, mode=cfg.mode, options=cfg.train_options, fusion=cfg.fusion,
+                )  # fmt: skip
+            return None
         round_progress(engine, round_id, {"phase": "training", "epoch": 0})
 
         def on_epoch(h: dict) -> None:

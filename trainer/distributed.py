@@ -3,6 +3,10 @@ under ``torchrun --nproc-per-node N`` (issue "deploy").
 
 * :func:`init_from_env` joins the process group that torchrun describes in the environment
   (``RANK``, ``WORLD_SIZE``, ``MASTER_ADDR``...): NCCL on CUDA, gloo on the CPU.
+* ``hilobc trainer --distributed`` (the external trainer under torchrun): rank 0 claims a
+  round and broadcasts its id, every rank trains it, rank 0 alone validates and promotes;
+  evaluations run on rank 0. A round that fails mid-training ends the trainer (torchrun then
+  stops every rank, and compose restarts it) rather than leave a rank waiting.
 * :func:`context` says which rank this process is; a process outside torchrun is rank 0 of 1,
   so single-process code paths are the same code.
 * The training loop (``trainer.train.train_round``) shards each epoch's samples with
@@ -16,6 +20,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import Any
 
 import torch
@@ -52,6 +57,15 @@ class Dist:
         dist.broadcast_object_list(box, src=0)
         return box[0]
 
+    def any(self, flag: bool) -> bool:
+        """Whether any rank's ``flag`` is set (a stop seen by one rank stops them all at the
+        same batch)."""
+        if not self.on:
+            return flag
+        t = torch.tensor([1.0 if flag else 0.0])
+        dist.all_reduce(t)
+        return bool(t.item() > 0)
+
     def mean(self, values: dict[str, float]) -> dict[str, float]:
         """The mean of each value across ranks (for logged losses)."""
         if not self.on or not values:
@@ -72,19 +86,21 @@ def launched_by_torchrun() -> bool:
     return "RANK" in os.environ and "WORLD_SIZE" in os.environ and "MASTER_ADDR" in os.environ
 
 
-def init_from_env() -> Dist:
+def init_from_env(command: str = "train") -> Dist:
     """Join torchrun's process group (NCCL with CUDA, else gloo); raises RuntimeError when the
-    process was not started by torchrun."""
+    process was not started by torchrun (``command`` names the hilobc command in the hint)."""
     if not launched_by_torchrun():
         raise RuntimeError(
-            "--distributed runs under torchrun: torchrun --nproc-per-node N -m server.cli train "
-            "--distributed ... (RANK, WORLD_SIZE and MASTER_ADDR are not set)"
+            f"--distributed runs under torchrun: torchrun --nproc-per-node N -m server.cli "
+            f"{command} --distributed ... (RANK, WORLD_SIZE and MASTER_ADDR are not set)"
         )
     if not dist.is_initialized():
         backend = "nccl" if torch.cuda.is_available() else "gloo"
         if backend == "nccl":
             torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", "0")))
-        dist.init_process_group(backend)
+        # A distributed trainer's helper ranks wait at a broadcast while rank 0 validates or
+        # runs an evaluation alone (tens of minutes on a CPU): a long collective timeout.
+        dist.init_process_group(backend, timeout=timedelta(hours=6))
     return context()
 
 

@@ -295,7 +295,7 @@ def train_round(
         if bar is not None:
             bar.set_description(f"train ({config.scale}) epoch {epoch + 1}/{epochs}")
         for b in loader:
-            if stop is not None and stop.is_set():
+            if ddp.any(stop is not None and stop.is_set()):
                 if bar is not None:
                     bar.close()
                 raise RoundStopped(f"stopped in epoch {epoch + 1} of {epochs}")

@@ -117,10 +117,18 @@ def worker_main(
         os.nice(nice)
     torch.set_num_threads(threads)
     stop = stop or threading.Event()
+    from trainer.distributed import context
+
     engine = open_database(url)
     run = _job(job)
+    ddp = context()  # under torchrun (hilobc trainer --distributed): rank 0 claims
     last_recover = time.monotonic()
     while not stop.is_set():
+        if ddp.on:
+            _distributed_step(engine, url, run, ddp, stop, poll_s)
+            if once:
+                return
+            continue
         if time.monotonic() - last_recover > lease_s() / 2:
             # Fail what a trainer elsewhere left running (its lease ran out): the next queued
             # round is then free to run.
@@ -162,6 +170,51 @@ def worker_main(
             w.join(5.0)
         if once:
             return
+
+
+def _distributed_step(
+    engine: Engine, url: str, run: Callable, ddp, stop: threading.Event, poll_s: float
+) -> None:  # noqa: ANN001
+    """One turn of a distributed trainer: rank 0 recovers, claims and tells the others; every
+    rank trains the claimed round (rank 0 validates and records); rank 0 alone runs a queued
+    evaluation. An error mid-round ends the process: torchrun stops the other ranks, which
+    would otherwise wait in a collective."""
+    rid = None
+    if ddp.main:
+        with contextlib.suppress(Exception):
+            recover(engine)
+        rid = claim_next(engine)
+    rid = ddp.broadcast(rid)
+    if rid is None:
+        if ddp.main:
+            eid = claim_next(engine, Evaluation)
+            if eid is not None:
+                with contextlib.suppress(Exception), holding_lease(engine, Evaluation, eid):
+                    _job(EVALUATION_JOB)(url, eid, stop)
+                return
+        stop.wait(poll_s)
+        return
+    round_stop = threading.Event()
+
+    def watch() -> None:
+        while not round_stop.is_set():
+            if stop.is_set() or cancel_requested(engine, rid):
+                round_stop.set()
+                return
+            round_stop.wait(poll_s)
+
+    w = threading.Thread(target=watch, name=f"round-{rid}-watch", daemon=True)
+    w.start()
+    try:
+        lease = holding_lease(engine, TrainingRound, rid) if ddp.main else contextlib.nullcontext()
+        with lease:
+            out = run(url, rid, round_stop)
+        if ddp.main and out is None and not round_stop.is_set():
+            raise RuntimeError(f"round {rid} failed (recorded on the round); stopping the "
+                               "distributed trainer so that no rank waits in a collective")  # fmt: skip
+    finally:
+        round_stop.set()
+        w.join(5.0)
 
 
 def _child(url: str, job: str, threads: int, nice: int, poll_s: float, parent: int) -> None:

@@ -9,6 +9,7 @@ SyncBatchNorm)."""
 
 from __future__ import annotations
 
+import json
 import shutil
 import sqlite3
 import subprocess
@@ -79,3 +80,40 @@ def test_distributed_outside_torchrun_is_one_clear_error(tmp_path):
                         "--db", f"sqlite:///{tmp_path / 'x.db'}"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 2 and "torchrun" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_a_distributed_trainer_runs_a_queued_round(d_init, tmp_path):
+    """``hilobc trainer --distributed`` under torchrun with 2 ranks: rank 0 claims the round the
+    live server queued, both ranks train it, rank 0 validates, records and registers."""
+    from server.rounds import queue_round
+    from storage.schema import open_database
+
+    db = tmp_path / "live.db"
+    shutil.copyfile(d_init, db)
+    url = f"sqlite:///{db}"
+    cli = [sys.executable, "-m", "server.cli"]
+    _run([*cli, "pretrain", "--epochs", "1", "--max-samples", "32", "--threads", "1",
+          "--db", url, "--out", str(tmp_path / "pi0")])  # fmt: skip
+    _run([*cli, "collect", "--suite", "tiny-02,tiny-05", "--agent", "weak", "--supervisor",
+          "experienced", "--db", url])  # fmt: skip
+    engine = open_database(url)
+    rid = queue_round(engine, "request", {"agent": "weak", "scale": "ci",
+                                          "models_dir": str(tmp_path / "models")})  # fmt: skip
+    engine.dispose()
+    p = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
+              "2", "-m", "server.cli", "trainer", "--distributed", "--once", "--db", url])  # fmt: skip
+    assert "with 2 ranks" in p.stderr
+    con = sqlite3.connect(db)
+    try:
+        status, error, metrics = con.execute(
+            "select status, error, metrics from training_rounds where id = ?", (rid,)
+        ).fetchone()
+        versions = con.execute("select id, checkpoint_path from model_versions").fetchall()
+    finally:
+        con.close()
+    assert status == "finished", error
+    summary = json.loads(metrics)["summary"]
+    assert summary["parent"] == 1 and summary["candidate"] == 2 and len(versions) == 2
+    _, manifest = load_checkpoint(versions[1][1])
+    assert manifest["metrics"]["ranks"] == 2
+    assert len(list((tmp_path / "models").glob("*.safetensors"))) == 1
