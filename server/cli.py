@@ -385,6 +385,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
             gate=gate,
             attention=args.attention,
             fusion=fusion,
+            backend=args.backend,
         )
     finally:
         bar.close()
@@ -535,6 +536,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         args.noise,
         desc=f"collect {args.agent}",
         budget=args.budget,
+        backend=args.backend,
     )
     frames = sum(r["frames_written"] for r in results)
     iv = sum(r["interventions"]["frames"] for r in results)
@@ -1073,6 +1075,13 @@ def build_parser() -> argparse.ArgumentParser:
             help="worker processes (capped at the routes and the cores)",
         )  # fmt: skip
 
+    def backend_arg(q: argparse.ArgumentParser) -> None:
+        q.add_argument(
+            "--backend", choices=["local", "ray"], default="local",
+            help="local: worker processes here; ray: one Ray task per route, on the cluster at "
+            "$RAY_ADDRESS or a local Ray with --workers CPUs (pip install '.[ray]')",
+        )  # fmt: skip
+
     # The same database as `hilobc serve` (its Settings read HILOBC_DB_URL): a container or a
     # station sets it once for every command.
     default_db = os.environ.get("HILOBC_DB_URL") or "sqlite:///data/hilobc.db"
@@ -1118,6 +1127,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
     gate_args(ev)
     workers_arg(ev)
+    backend_arg(ev)
     ev.add_argument("--json", action="store_true", help="print the result as JSON")
     ev.set_defaults(func=cmd_eval)
 
@@ -1163,6 +1173,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     db_arg(co)
     workers_arg(co)
+    backend_arg(co)
     co.add_argument(
         "--quality", type=int, default=85, help="JPEG quality of the camera views (1..100)"
     )

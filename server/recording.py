@@ -253,6 +253,7 @@ def collect_routes(
     noise: float = 0.0,
     desc: str = "collect",
     budget: int | None = None,
+    backend: str = "local",
 ) -> list[dict]:
     """Record one episode per route into ``url`` with a pool of workers (sim/jobs.py: a signal
     stops them, in-progress episodes are marked aborted); the per-episode results.
@@ -280,5 +281,6 @@ def collect_routes(
             bar.set_postfix(frames=frames)
 
         return run_pool(
-            collect_one, jobs, workers, on_result=on_result, label=lambda j: j[1], counters=counters
-        )
+            collect_one, jobs, workers, on_result=on_result, label=lambda j: j[1],
+            counters=counters, backend=backend,
+        )  # fmt: skip

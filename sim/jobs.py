@@ -184,16 +184,24 @@ def run_pool(
     grace: float = 15.0,
     threads: int = 1,
     counters: dict[str, SharedCounter] | None = None,
+    backend: str = "local",
 ) -> list[Any]:
     """Run ``fn(job)`` for each job in ``workers`` processes (in this process when
     ``workers <= 1``) and return the results in completion order, calling ``on_result`` on each
     as it arrives. ``fn`` must be a module-level function; a result of ``None`` (a job skipped
     because of a stop) is left out.
 
+    ``backend="ray"`` runs each job as a Ray task instead (:func:`run_ray`): on the cluster at
+    ``RAY_ADDRESS``, or a local Ray with ``workers`` CPUs.
+
     ``counters`` are shared by every job (:func:`shared_counter` finds them by name).
 
     Raises :class:`JobStopped` after a signal and :class:`JobError` when a job fails, in both
     cases after the workers have stopped (see the module docstring)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend == "ray":
+        return run_ray(fn, jobs, workers, on_result, label, threads, counters)
     results: list[Any] = []
     counters = counters or {}
 
@@ -251,6 +259,80 @@ def run_pool(
         raise
     finally:
         ex.shutdown(wait=True, cancel_futures=True)
+    return results
+
+
+BACKENDS = ("local", "ray")
+RAY_MISSING = "the ray backend needs Ray: pip install '.[ray]' (or use --backend local)"
+
+
+def _ray_task(fn: Callable[[Any], Any], job: Any, threads: int) -> Any:
+    """A job inside a Ray worker, with torch and BLAS held to ``threads`` as in a local one."""
+    for k in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[k] = str(threads)
+    with contextlib.suppress(ImportError):
+        import torch
+
+        torch.set_num_threads(threads)
+    return fn(job)
+
+
+def run_ray(
+    fn: Callable[[Any], Any],
+    jobs: Sequence[Any],
+    workers: int,
+    on_result: Callable[[Any], None] | None = None,
+    label: Callable[[Any], str] = str,
+    threads: int = 1,
+    counters: dict[str, SharedCounter] | None = None,
+) -> list[Any]:
+    """:func:`run_pool` on Ray: one task (one CPU) per job, results in completion order.
+
+    Ray is joined as it is: an initialised Ray (``ray.init`` by the caller), else the cluster
+    at ``RAY_ADDRESS``, else a local Ray with ``workers`` CPUs, shut down afterwards. Shared
+    counters (a collection-wide ``--budget``) live in this machine's shared memory and are
+    refused here. A signal or a failed job cancels the tasks still queued or running; a
+    cancelled collection task's episode is then left ``running`` until a recovery pass."""
+    try:
+        import ray
+    except ImportError:
+        raise JobError(RAY_MISSING) from None
+    if counters:
+        raise JobError("a shared counter (a collection-wide --budget) works with the local "
+                       "backend only; use --backend local")  # fmt: skip
+    started = False
+    if not ray.is_initialized():
+        address = os.environ.get("RAY_ADDRESS")
+        ray.init(address=address, num_cpus=None if address else max(1, workers),
+                 include_dashboard=False, logging_level="WARNING", log_to_driver=False)  # fmt: skip
+        started = True
+    results: list[Any] = []
+    task = ray.remote(num_cpus=1, max_retries=0)(_ray_task)
+    refs = {task.remote(fn, j, threads): j for j in jobs}
+    pending = list(refs)
+    try:
+        while pending:
+            if _STOP.is_set():
+                raise JobStopped(signal.SIGTERM)
+            done, pending = ray.wait(pending, num_returns=1, timeout=0.5)
+            for r in done:
+                try:
+                    out = ray.get(r)
+                except ray.exceptions.RayTaskError as e:
+                    cause = e.cause if e.cause is not None else e
+                    raise JobError(f"{label(refs[r])}: {type(cause).__name__}: {cause}") from None
+                if out is not None:
+                    results.append(out)
+                    if on_result is not None:
+                        on_result(out)
+    except BaseException:
+        for r in pending:
+            with contextlib.suppress(Exception):
+                ray.cancel(r, force=True)
+        raise
+    finally:
+        if started:
+            ray.shutdown()
     return results
 
 

@@ -9,7 +9,9 @@
 * **Services that CI provides are required there.** The PostgreSQL variants need
   ``HILOBC_TEST_PG_URL`` and the browser tests need chromium; locally they skip and say why
   (:func:`need_pg`, :func:`need_browser`). ``.ci/run`` sets ``HILOBC_REQUIRE_PG=1`` and
-  ``HILOBC_REQUIRE_BROWSER=1`` (and ``HILOBC_REQUIRE_COMPOSE=1`` for docker-compose), which turn those skips into failures, so no lost coverage hides
+  ``HILOBC_REQUIRE_BROWSER=1`` (``HILOBC_REQUIRE_COMPOSE=1`` for docker-compose,
+  ``HILOBC_REQUIRE_RAY=1`` for the ray extra), which turn those skips into failures, so no
+  lost coverage hides
   in CI as a skip.
 * **No process outlives the session.** Servers and other long-lived processes start through
   :func:`tests.reaper.spawn` (their own process group); the reaper installed here stops what is
@@ -70,6 +72,17 @@ def need_compose() -> str:
     if COMPOSE is None:
         _missing(NO_COMPOSE, "HILOBC_REQUIRE_COMPOSE")
     return COMPOSE  # type: ignore[return-value]
+
+
+def need_ray():  # noqa: ANN201
+    """The ``ray`` module (the optional extra, ``pip install '.[ray]'``); skips without it,
+    fails with ``HILOBC_REQUIRE_RAY=1``."""
+    try:
+        import ray
+    except ImportError:
+        _missing("the ray extra is not installed (pip install '.[ray]'; .ci/run installs it)",
+                 "HILOBC_REQUIRE_RAY")  # fmt: skip
+    return ray
 
 
 @pytest.fixture(scope="session")

@@ -75,13 +75,15 @@ def evaluate(
     gate: RobotGate | None = None,
     attention: str = "watch",
     fusion: FusionConfig | None = None,
+    backend: str = "local",
 ) -> dict:
     """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``.
     ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent
     through eq. 4 (the groups then also report the mean P_to and the share of frames with
     P_to > 0.5). ``gate`` lets the policy request takeovers (``sim.hil.gate``) and
     ``attention`` says what the supervisor acts on (``sim.hil.supervisors.ATTENTION``);
-    ``fusion`` overrides the arbitration (``sim.hil.fusion``; default: the model's own)."""
+    ``fusion`` overrides the arbitration (``sim.hil.fusion``; default: the model's own);
+    ``backend`` is ``sim.jobs``' (``local`` processes or ``ray`` tasks)."""
     from sim.hil.supervisors import ATTENTION
 
     if attention not in ATTENTION:
@@ -101,6 +103,7 @@ def evaluate(
         effective_workers(workers, len(jobs)),
         on_result=progress,
         label=lambda j: j[0],
+        backend=backend,
     )
     order = {rid: i for i, rid in enumerate(ids)}
     rows.sort(key=lambda r: order[r["route"]])
