@@ -133,11 +133,18 @@ class Topology:
         return p
 
     def server(self, name: str, service: dict) -> tuple[subprocess.Popen, httpx.Client]:
+        p, c = self.start_server(name, service)
+        self.wait_up(name, p, c)
+        return p, c
+
+    def start_server(self, name: str, service: dict) -> tuple[subprocess.Popen, httpx.Client]:
         port = free_port()
         p = self.start(name, service, port)
         c = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10,
                          headers={"Authorization": f"Bearer {TOKEN}"})  # fmt: skip
+        return p, c
 
+    def wait_up(self, name: str, p: subprocess.Popen, c: httpx.Client) -> None:
         def up() -> bool:
             if p.poll() is not None:
                 raise AssertionError(f"{name} exited: {(self.tmp / f'{name}.log').read_text()}")
@@ -147,7 +154,6 @@ class Topology:
                 return False
 
         wait_for(up, 120)
-        return p, c
 
     def close(self) -> None:
         for p in self.procs:
@@ -260,8 +266,10 @@ def test_two_stations_share_one_round(tmp_path):
         assert topo.run(s1["migrate"]).returncode == 0
         topo.start("trainer", s1["trainer"])
         # Both stations start together on the fresh registry: pi_0 is registered once.
-        _, c1 = topo.server("server-bay-1", s1["server"])
-        _, c2 = topo.server("server-bay-2", s2["server"])
+        p1, c1 = topo.start_server("server-bay-1", s1["server"])
+        p2, c2 = topo.start_server("server-bay-2", s2["server"])
+        topo.wait_up("server-bay-1", p1, c1)
+        topo.wait_up("server-bay-2", p2, c2)
         assert [m["id"] for m in c1.get("/api/models").json()["models"]] == [1]
         supervise(c1)
         supervise(c2)
