@@ -76,6 +76,29 @@ _positive_int = _int_at_least(1, "a positive integer")
 _nonneg_int = _int_at_least(0, "a non-negative integer")
 
 
+def cmd_agents(args: argparse.Namespace) -> int:
+    from sim.agents.base import agent_entries, describe_agent
+
+    rows = []
+    for name, e in agent_entries().items():
+        try:
+            desc = describe_agent(name)
+        except Exception as ex:  # noqa: BLE001  (a broken plugin is listed, with why)
+            desc = f"(cannot be loaded: {type(ex).__name__}: {ex})"
+        rows.append({"name": name, "source": e.source, "target": e.target, "description": desc})
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table("agent", "from", "description")
+    for r in rows:
+        t.add_row(r["name"], r["source"], r["description"])
+    Console().print(t)
+    return 0
+
+
 def cmd_routes(args: argparse.Namespace) -> int:
     from sim.road.routes import get_route, suite_ids
 
@@ -1092,6 +1115,11 @@ def build_parser() -> argparse.ArgumentParser:
             help="a SQLite path (data/x.db) or URL (sqlite:///data/x.db, postgresql://user@host/db;"
                  " default: $HILOBC_DB_URL, else sqlite:///data/hilobc.db)",
         )  # fmt: skip
+
+    ag = cmd("agents", "list the agents: built-in and plugins (entry points of hilobc.agents)",
+             "hilobc agents --json")  # fmt: skip
+    ag.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    ag.set_defaults(func=cmd_agents)
 
     r = cmd("routes", "list the route suite", "hilobc routes --seed 7 --json | head -c 300")
     r.add_argument("--seed", type=_seed, default=0, help="suite seed (0 = the fixed suite)")

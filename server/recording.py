@@ -154,7 +154,7 @@ def record_route(
 
     ``noise`` > 0 injects steer perturbations of that peak (:mod:`sim.hil.noise`); such an episode
     is recorded with mode ``'dart'`` and its frames are labelled with the agent's own action.
-    ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent through
+    ``policy`` = (name, kwargs) of the ``hilobc.policies`` entry points (``sim.agents.base.make_policy``) drives beside the agent through
     eq. 4 (the deployment phase); its ``version`` kwarg is stored on the episode and on every
     frame, with the frame's P_to.
     ``budget`` caps the supervisor's intervention frames of this episode; ``pool`` is a cap

@@ -1,7 +1,7 @@
 """The learned base agent: MOBC driving on its own (``--agent learned``).
 
 Loaded by ``sim.agents.make_agent("learned", model=PATH)`` (``learned`` is in
-``sim.agents.base.PLUGINS``; the CLI does this for ``--agent learned --model PATH`` or
+the ``hilobc.agents`` entry points (``sim.agents.base``); the CLI does this for ``--agent learned --model PATH`` or
 ``--agent learned --db URL``, which uses that database's active model and checks the file
 against the sha256 the registry recorded). It sees only cameras and the motion state, like a deployed
 policy.
@@ -44,6 +44,7 @@ class LearnedAgent:
 def learned(
     seed: int = 0, model: str | None = None, sha256: str | None = None, version: int | None = None
 ) -> LearnedAgent:
+    """MOBC alone: a trained checkpoint drives (``--model PATH`` or the database's active)."""
     if not model:
         raise KeyError(
             "the learned agent needs a model: --model PATH, or --db URL with a pi_0 (hilobc pretrain)"
@@ -137,5 +138,5 @@ def load_policy(ref: ModelRef) -> MobcPolicy:
 
 
 def policy(path: str, sha256: str | None = None, version: int | None = None) -> MobcPolicy:
-    """``sim.agents.base.POLICIES["mobc"]``: a verified MOBC checkpoint as a policy."""
+    """The ``mobc`` entry point of ``hilobc.policies``: a verified MOBC checkpoint as a policy."""
     return load_policy(ModelRef(path, sha256, version))

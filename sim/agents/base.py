@@ -1,8 +1,16 @@
-"""The agent interface and registry."""
+"""The agent interface and the agent registry.
+
+One registry for every agent: the built-ins defined in ``sim`` (:func:`register`) and the
+entry points of the ``hilobc.agents`` group (``importlib.metadata``), where the learned MOBC
+agent of ``trainer`` and third-party plugins register. A name typed on the command line only
+selects an entry of the registry; no module is ever imported from it. Learned policies that
+drive beside a base agent (eq. 4) register the same way, in ``hilobc.policies``.
+"""
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Protocol
 
 from sim.road.routes import BuiltRoute
@@ -23,54 +31,120 @@ class Agent(Protocol):
     def act(self, observation: Observation) -> Action: ...
 
 
-_REGISTRY: dict[str, Callable[..., Agent]] = {}
+ENTRY_POINTS = "hilobc.agents"
+"""The entry-point group agents register in: built-in and third-party alike."""
+POLICY_ENTRY_POINTS = "hilobc.policies"
+"""The entry-point group of learned policies that drive beside a base agent (eq. 4)."""
+BUILTIN_DIST = "hilobc-lab"
+
+_BUILTIN: dict[str, Callable[..., Agent]] = {}
+"""The agents defined in ``sim`` (the :func:`register` decorator). The learned MOBC agent
+lives in ``trainer``, which ``sim`` never imports: it is an entry point of this package, found
+like any plugin."""
 
 
 def register(name: str) -> Callable[[Callable[..., Agent]], Callable[..., Agent]]:
     def deco(factory: Callable[..., Agent]) -> Callable[..., Agent]:
-        _REGISTRY[name] = factory
+        _BUILTIN[name] = factory
         return factory
 
     return deco
 
 
-PLUGINS: dict[str, tuple[str, str]] = {"learned": ("trainer.agent", "learned")}
-"""Agents that live outside ``sim`` (which imports nothing of ours): name -> (module, factory).
-A fixed table: a name typed on the command line can only select one of these, never import an
-arbitrary module."""
+@dataclass(frozen=True)
+class AgentEntry:
+    """One agent of the registry."""
+
+    name: str
+    """What ``--agent`` takes."""
+    source: str
+    """``builtin``, or the distribution that registered it (``hilobc-lab`` for the learned
+    agent, a plugin package's name otherwise)."""
+    target: str
+    """Where its factory lives (``module:attribute``), loaded only when the agent is used."""
 
 
-POLICIES: dict[str, tuple[str, str]] = {"mobc": ("trainer.agent", "policy")}
-"""Learned policies that drive beside a base agent (eq. 4), by name, like :data:`PLUGINS`."""
+def _entry_points(group: str) -> list:
+    from importlib.metadata import entry_points
+
+    return sorted(entry_points(group=group), key=lambda ep: ep.name)
 
 
-def make_policy(name: str, **kwargs: object):  # noqa: ANN201  (sim.hil.episode.LearnedPolicy)
-    """A learned policy from :data:`POLICIES` (e.g. ``make_policy("mobc", path=...)``)."""
-    if name not in POLICIES:
-        raise KeyError(f"unknown policy {name!r}; known: {', '.join(POLICIES)}")
-    import importlib
-
-    mod, attr = POLICIES[name]
-    return getattr(importlib.import_module(mod), attr)(**kwargs)
+def agent_entries() -> dict[str, AgentEntry]:
+    """Every agent: the built-ins, then the ``hilobc.agents`` entry points of installed
+    packages. A plugin cannot replace a built-in (its entry is skipped)."""
+    _load_builtin()
+    out = {n: AgentEntry(n, "builtin", f"{f.__module__}:{getattr(f, '__qualname__', n)}")
+           for n, f in _BUILTIN.items()}  # fmt: skip
+    for ep in _entry_points(ENTRY_POINTS):
+        if ep.name in out:
+            continue
+        dist = getattr(ep.dist, "name", None) or "?"
+        out[ep.name] = AgentEntry(ep.name, dist, ep.value)
+    return out
 
 
 def registered_agents() -> list[str]:
+    return sorted(agent_entries())
+
+
+def _factory(name: str) -> Callable[..., Agent]:
     _load_builtin()
-    return sorted([*_REGISTRY, *PLUGINS])
+    if name in _BUILTIN:
+        return _BUILTIN[name]
+    for ep in _entry_points(ENTRY_POINTS):
+        if ep.name == name:
+            return ep.load()  # a registered entry point, never a typed module name
+    raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(registered_agents())}")
+
+
+def describe_agent(name: str) -> str:
+    """The agent's one-line description: its factory's ``description`` or docstring."""
+    f = _factory(name)
+    text = getattr(f, "description", None) or (f.__doc__ or "").strip()
+    return text.splitlines()[0].strip() if text else ""
 
 
 def make_agent(name: str, seed: int = 0, **kwargs: object) -> Agent:
-    """Instantiate a registered agent by name (built-in, or one of :data:`PLUGINS`, such as the
-    learned MOBC agent). Unknown names raise ``KeyError`` listing the known ones."""
-    _load_builtin()
-    if name in PLUGINS:
-        import importlib
+    """Instantiate a registered agent by name (built-in, or an entry point of the
+    ``hilobc.agents`` group, such as the learned MOBC agent). Unknown names raise
+    ``KeyError`` listing the known ones."""
+    return _factory(name)(seed=seed, **kwargs)
 
-        mod, attr = PLUGINS[name]
-        return getattr(importlib.import_module(mod), attr)(seed=seed, **kwargs)
-    if name not in _REGISTRY:
-        raise KeyError(f"unknown agent {name!r}; known agents: {', '.join(registered_agents())}")
-    return _REGISTRY[name](seed=seed, **kwargs)
+
+def make_policy(name: str, **kwargs: object):  # noqa: ANN201  (sim.hil.episode.LearnedPolicy)
+    """A learned policy of the ``hilobc.policies`` entry points (``make_policy("mobc",
+    path=...)``)."""
+    for ep in _entry_points(POLICY_ENTRY_POINTS):
+        if ep.name == name:
+            return ep.load()(**kwargs)
+    known = ", ".join(ep.name for ep in _entry_points(POLICY_ENTRY_POINTS)) or "none installed"
+    raise KeyError(f"unknown policy {name!r}; known: {known}")
+
+
+class FunctionAgent:
+    """An agent around any ``act(observation) -> (steer, throttle, brake)`` callable (a plugin's
+    quickest form: README, "Agent plugins"). ``observation`` is
+    :class:`sim.world.core.Observation`; the result may be an :class:`Action` or a 3-sequence."""
+
+    privileged = False
+
+    def __init__(self, name: str, act: Callable[[Observation], object],
+                 needs_cameras: bool = False, reset: Callable[[BuiltRoute], None] | None = None,
+                 ) -> None:  # fmt: skip
+        self.name, self._act, self._reset = name, act, reset
+        self.needs_cameras = needs_cameras
+
+    def reset(self, route: BuiltRoute) -> None:
+        if self._reset is not None:
+            self._reset(route)
+
+    def act(self, observation: Observation) -> Action:
+        a = self._act(observation)
+        if isinstance(a, Action):
+            return a
+        steer, throttle, brake = (float(x) for x in a)  # type: ignore[union-attr]
+        return Action.clipped(steer, throttle, brake)
 
 
 def _load_builtin() -> None:

@@ -98,8 +98,26 @@ class BaseAgent:
         return self.ctrl.drive(m.x, m.y, m.heading, m.speed, per)
 
 
-for _name, _prof in PROFILES.items():
-    register(_name)(lambda seed=0, _n=_name, _p=_prof: BaseAgent(_n, _p, seed))
+DESCRIPTIONS = {
+    "weak": "Graded base agent that misses most instructions (95 % of manoeuvres) and runs reds.",
+    "medium": "Graded base agent that misjudges gaps: lane changes and merges without looking.",
+    "strong": "Graded base agent that reacts late (1 s) to braking traffic.",
+}
+
+
+class _Graded:
+    """The factory of one graded base agent (a named, described callable for the registry)."""
+
+    def __init__(self, name: str) -> None:
+        self.name, self.description = name, DESCRIPTIONS[name]
+        self.__qualname__ = f"PROFILES[{name!r}]"
+
+    def __call__(self, seed: int = 0) -> BaseAgent:
+        return BaseAgent(self.name, PROFILES[self.name], seed)
+
+
+for _name in PROFILES:
+    register(_name)(_Graded(_name))
 
 
 @register("random")

@@ -78,7 +78,7 @@ def evaluate(
     backend: str = "local",
 ) -> dict:
     """Run every route and return ``{"groups": {g: {ds, rc, is, n}}, "routes": [...]}``.
-    ``policy`` = (name, kwargs) of ``sim.agents.base.POLICIES`` drives beside the agent
+    ``policy`` = (name, kwargs) of the ``hilobc.policies`` entry points (``sim.agents.base.make_policy``) drives beside the agent
     through eq. 4 (the groups then also report the mean P_to and the share of frames with
     P_to > 0.5). ``gate`` lets the policy request takeovers (``sim.hil.gate``) and
     ``attention`` says what the supervisor acts on (``sim.hil.supervisors.ATTENTION``);
