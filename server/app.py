@@ -34,7 +34,14 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sqlalchemy import func, select
 from starlette.websockets import WebSocketDisconnect
 
-from server.auth import LoginAttempts, Sessions, logged_in, require_token, ws_refusal
+from server.auth import (
+    LoginAttempts,
+    Sessions,
+    logged_in,
+    require_login,
+    require_token,
+    ws_refusal,
+)
 from server.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
 from server.dashboard import NO_STORE, login_page
 from server.dashboard import router as dashboard_r
@@ -164,6 +171,7 @@ class SessionOut(BaseModel):
 
 
 Auth = [Depends(require_token)]
+Login = [Depends(require_login)]
 
 
 class BodyLimit:
@@ -586,6 +594,23 @@ def frame_view(request: Request, episode_id: Id, index: Id, view: Literal[VIEWS]
     if row[0] is None:
         raise HTTPException(404, f"frame {index} of episode {episode_id} has no {view} view")
     return Response(bytes(row[0]), media_type="image/jpeg")
+
+
+@data_r.get("/episodes/{episode_id}/video.mp4", response_class=FileResponse, dependencies=Login,
+            responses={200: {"content": {"video/mp4": {}}}})  # fmt: skip
+def episode_video_file(request: Request, episode_id: Id) -> FileResponse:
+    """The recorded episode as an H.264 video (``server.videos``): its views, the bird's-eye
+    view and the HUD. Rendered on request, one at a time (409 while another renders); with a
+    token configured it needs the token or a dashboard login (it takes the CPU for seconds)."""
+    from server.videos import VideoBusy, VideoError
+
+    try:
+        path = live(request).videos.render(live(request).engine, episode_id)
+    except VideoBusy as e:
+        raise HTTPException(409, str(e)) from None
+    except VideoError as e:
+        raise HTTPException(404, str(e)) from None
+    return FileResponse(path, media_type="video/mp4", filename=f"episode-{episode_id}.mp4")
 
 
 @data_r.get("/dataset/export", response_class=FileResponse, dependencies=Auth,

@@ -146,6 +146,14 @@ def ws_refusal(conn: HTTPConnection, extra_token: str | None = None) -> tuple[in
     return None
 
 
+def require_login(request: Request) -> None:
+    """For reads that cost the server (an episode video): the bearer token or a dashboard
+    session (the Replay tab's link sends the SameSite=Strict cookie)."""
+    if not logged_in(request):
+        raise HTTPException(401, "log in at /dashboard/ or send the bearer token",
+                            {"WWW-Authenticate": "Bearer"})  # fmt: skip
+
+
 def require_token(request: Request) -> None:
     settings: Settings = request.app.state.settings
     if not origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):

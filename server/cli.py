@@ -287,7 +287,20 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(1)  # one episode: a single-sample forward pass per frame
     pol = make_policy(policy[0], **policy[1]) if policy else None
-    res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate, fusion=fusion)
+    if args.video:
+        from sim.video import DriveRecorder
+
+        try:
+            with DriveRecorder(args.video) as vr:
+                res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate,
+                                fusion=fusion, cameras=True, observer=vr.observe,
+                                on_frame=vr.on_frame)  # fmt: skip
+        except OSError as e:
+            return _fail(f"cannot write the video {args.video}: {e}")
+        print(f"wrote {vr.writer.frames} frames to {args.video}", file=sys.stderr)
+    else:
+        res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate,
+                        fusion=fusion)  # fmt: skip
     model = _model_json(kw, policy, res.fusion)
     if args.json:
         print(json.dumps(res.to_json() | {"model": model}))
@@ -317,6 +330,25 @@ def cmd_drive(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_replay(args: argparse.Namespace) -> int:
+    from server.videos import VideoError, episode_video
+
+    try:
+        engine = _open_db(args.db, create=False)
+    except _CliError as e:
+        return _fail(str(e))
+    try:
+        n = episode_video(engine, args.episode, args.video)
+    except VideoError as e:
+        return _fail(str(e))
+    except OSError as e:
+        return _fail(f"cannot write the video {args.video}: {e}")
+    finally:
+        engine.dispose()
+    print(f"wrote episode {args.episode}: {n} frames to {args.video}")
+    return 0
+
+
 def cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
@@ -327,6 +359,19 @@ def cmd_render(args: argparse.Namespace) -> int:
         built, ag = _resolve(args.route, args.agent)
     except KeyError as e:
         return _fail(str(e.args[0]))
+    if (args.out is None) == (args.video is None):
+        return _fail("give --out DIR (PNGs) or --video MP4")
+    if args.video:
+        from sim.video import DriveRecorder
+
+        try:
+            with DriveRecorder(args.video) as vr:
+                run_route(built, ag, seed=args.seed, cameras=True, observer=vr.observe,
+                          on_frame=vr.on_frame, max_steps=args.frames * args.every)  # fmt: skip
+        except OSError as e:
+            return _fail(f"cannot write the video {args.video}: {e}")
+        print(f"wrote {vr.writer.frames} frames to {args.video} ({built.spec.id})")
+        return 0
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
@@ -1141,7 +1186,19 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
     gate_args(d)
     d.add_argument("--json", action="store_true", help="print the result as JSON")
+    d.add_argument("--video", default=None, type=_nonempty("--video"), metavar="MP4",
+                   help="also write the drive as an H.264 video: the three views, the "
+                   "bird's-eye view and a HUD (who drives, instruction, speed, T, P_to, "
+                   "infractions)")  # fmt: skip
     d.set_defaults(func=cmd_drive)
+
+    rp = cmd("replay", "render a recorded episode from its stored frames as a video",
+             "hilobc replay --db data/hilobc.db --episode 3 --video results/ep3.mp4")  # fmt: skip
+    db_arg(rp)
+    rp.add_argument("--episode", required=True, type=_positive_int, help="episode id")
+    rp.add_argument("--video", required=True, type=_nonempty("--video"), metavar="MP4",
+                    help="the MP4 to write")  # fmt: skip
+    rp.set_defaults(func=cmd_replay)
 
     ev = cmd(
         "eval", "evaluate an agent on a suite (parallel processes)",
@@ -1166,7 +1223,10 @@ def build_parser() -> argparse.ArgumentParser:
     rn.add_argument("--route", required=True, type=_nonempty("--route"))
     rn.add_argument("--frames", type=_positive_int, default=10, help="frames to save")
     rn.add_argument("--every", type=_positive_int, default=1, help="save every N-th step")
-    rn.add_argument("--out", required=True, type=_nonempty("--out"), help="output directory")
+    rn.add_argument("--out", default=None, type=_nonempty("--out"),
+                    help="output directory for the PNGs")  # fmt: skip
+    rn.add_argument("--video", default=None, type=_nonempty("--video"), metavar="MP4",
+                    help="write the frames as an H.264 video with the HUD instead")  # fmt: skip
     agent_arg(rn, required=False)
     rn.add_argument("--seed", type=_seed, default=0)
     rn.set_defaults(func=cmd_render)

@@ -7,9 +7,12 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import os
+import tempfile
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 
 from sqlalchemy import Engine, func, select
 
@@ -123,6 +126,10 @@ class LiveServer:
             target=self._retention_loop, name="retention", daemon=True
         )
         self.retention: dict | None = None
+        from server.videos import VideoJobs
+
+        self.videos = VideoJobs(Path(tempfile.gettempdir()) / f"hilobc-videos-{os.getpid()}")
+        """Episode videos for the API and the dashboard (``server.videos``)."""
         """The last retention pass (``storage.retention``), for ``/health``."""
 
     # -- models -------------------------------------------------------------------------------

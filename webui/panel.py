@@ -215,6 +215,8 @@ class Panel:
                 f"intervention **{who}** · T {f.t_value:.2f} · P_to {p_to} · "
                 f"a_exec {'/'.join(f'{v:.2f}' for v in f.a_exec)} · a_human {human}"
                 + ("" if f.views is not None else "  \n(recorded without camera views)")
+                + f"  \n[download episode {ep} as a video (MP4: views, bird's-eye view, HUD)]"
+                f"(/api/episodes/{int(ep)}/video.mp4)"
             )
             srv.scene.add_box("/replay/ego", color=(255, 0, 200), dimensions=(5.0, 2.0, 1.6),
                               position=(f.x, f.y, -0.8), opacity=0.6,

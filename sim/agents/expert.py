@@ -149,7 +149,9 @@ def accel_to_action(steer: float, accel: float) -> Action:
 class ExpertAgent:
     """Privileged rule-based driver (see module docstring)."""
 
-    description = "Privileged rule-based planner: the reference driver, and the simulated supervisors' hands."
+    description = (
+        "Privileged rule-based planner: the reference driver, and the simulated supervisors' hands."
+    )
 
     name = "expert"
     privileged = True

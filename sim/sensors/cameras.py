@@ -585,15 +585,27 @@ class CameraRenderer:
                         cv2.circle(img, ctr, int(rad * 1.8 * 4), halo, -1, cv2.LINE_AA, shift=2)
                     cv2.circle(img, ctr, int(rad * 4), col, -1, cv2.LINE_AA, shift=2)
 
-    def birdseye(self, world: World, size: int = 400, meters: float = 120.0) -> np.ndarray:
-        """Top-down view centred on the ego, its heading up, with vehicles, lights and the plan."""
+    def birdseye(
+        self,
+        world: World,
+        size: int = 400,
+        meters: float = 120.0,
+        pose: tuple[float, float, float] | None = None,
+        at_time: float | None = None,
+    ) -> np.ndarray:
+        """Top-down view centred on the ego, its heading up, with vehicles, lights and the plan.
+
+        ``pose`` (x, y [m], heading [rad]) and ``at_time`` [s] draw a *recorded* frame instead:
+        the ego at that pose, the lights as they were then (their cycle is a function of time),
+        and no other traffic (a recording does not hold it)."""
         ego = world.ego
         s = size / meters
-        eh = float(ego.heading)
+        epos = np.array(pose[:2], float) if pose is not None else np.asarray(ego.position, float)
+        eh = float(pose[2]) if pose is not None else float(ego.heading)
         # world -> view: rotate so that heading points up (-y in the image).
         c, sn = math.cos(-eh - math.pi / 2), math.sin(-eh - math.pi / 2)
         Rw = np.array([[c, -sn], [sn, c]]) * s
-        t = np.array([size / 2, size * 0.65]) - Rw @ ego.position
+        t = np.array([size / 2, size * 0.65]) - Rw @ epos
         Mw = np.hstack([Rw, t[:, None]])  # world -> view
         A2 = self.map.A[:2]
         Mm = Mw @ np.vstack([A2, [0, 0, 1]])  # map px -> view
@@ -614,10 +626,13 @@ class CameraRenderer:
             cv2.LINE_AA,
             shift=2,
         )
-        for v in world.road.vehicles:
-            corners = _box_corners(
-                float(v.position[0]), float(v.position[1]), float(v.heading), v.LENGTH, v.WIDTH, 0.0
-            )[:4, :2]
+        boxes = (
+            [(v, float(v.position[0]), float(v.position[1]), float(v.heading))
+             for v in world.road.vehicles]
+            if pose is None else [(ego, float(epos[0]), float(epos[1]), eh)]
+        )  # fmt: skip
+        for v, vx, vy, vh in boxes:
+            corners = _box_corners(vx, vy, vh, v.LENGTH, v.WIDTH, 0.0)[:4, :2]
             col = (
                 (0, 200, 255)
                 if v is world.ego
@@ -627,7 +642,7 @@ class CameraRenderer:
                 img, np.round(tv(corners) * 4).astype(np.int32), col, cv2.LINE_AA, shift=2
             )
         for pole, _, _, key, inter in self.lights:
-            st = inter.state(key, world.time)
+            st = inter.state(key, world.time if at_time is None else at_time)
             col = {"red": (0, 0, 255), "yellow": (0, 220, 255), "green": (0, 220, 0)}[st]
             p = tv(pole[0, :2][None])[0]
             cv2.circle(img, (int(p[0]), int(p[1])), 4, col, -1, cv2.LINE_AA)

@@ -461,12 +461,20 @@ class World:
             self._renderer = CameraRenderer(self.route)
         return self._renderer.render(self)
 
-    def render_birdseye(self, size: int = 400, meters: float = 120.0) -> np.ndarray:
+    def render_birdseye(
+        self,
+        size: int = 400,
+        meters: float = 120.0,
+        pose: tuple[float, float, float] | None = None,
+        at_time: float | None = None,
+    ) -> np.ndarray:
+        """The bird's-eye view (``CameraRenderer.birdseye``; ``pose``/``at_time``: a recorded
+        frame's ego pose and time, without traffic)."""
         if self._renderer is None:
             from sim.sensors.cameras import CameraRenderer
 
             self._renderer = CameraRenderer(self.route)
-        return self._renderer.birdseye(self, size=size, meters=meters)
+        return self._renderer.birdseye(self, size=size, meters=meters, pose=pose, at_time=at_time)
 
 
 @dataclass(frozen=True)
