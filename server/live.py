@@ -241,11 +241,15 @@ class LiveServer:
         return rid
 
     def new_intervention_frames(self) -> int:
+        """Corrections since the trigger's mark (deadman-braked frames are not corrections)."""
+        from storage.datasets import corrections_since
+
+        return corrections_since(self.engine, self._frame_mark)
+
+    def _last_round_status(self) -> str | None:
         with self.engine.connect() as c:
-            return int(c.execute(
-                select(func.count()).select_from(Frame)
-                .where(Frame.id > self._frame_mark, Frame.intervention != "none")
-            ).scalar_one())  # fmt: skip
+            return c.execute(select(TrainingRound.status).order_by(TrainingRound.id.desc())
+                             .limit(1)).scalar_one_or_none()  # fmt: skip
 
     def _trigger_loop(self) -> None:
         """Capacity and bottleneck triggers, off the loop thread: one look every 2 s."""
@@ -269,6 +273,10 @@ class LiveServer:
                     # promotion in `hilobc rounds`), so one bad stretch fires one round.
                     self.trigger.rebase()
                     busy = False
+                    if self._last_round_status() == "cancelled":
+                        # The user said no to a round on these frames: they do not fire the
+                        # next one either (issue "cockpit" 7).
+                        self._frame_mark = self._max_frame_id()
                 fired = self.trigger.fired(self.new_intervention_frames())
                 if fired in ("capacity", "bottleneck"):
                     self.last_auto_round = self.request_round(fired)

@@ -162,6 +162,22 @@ def deadman_spans(engine: Engine) -> dict[int, list[tuple[int, int]]]:
     return out
 
 
+def corrections_since(engine: Engine, after_frame_id: int) -> int:
+    """Intervention frames recorded after frame id ``after_frame_id``, less those a live
+    deadman braked (:func:`deadman_spans`): what the capacity trigger counts. A deadman stop is
+    no correction, and its frames are left out of D_IA, so it must not start a round."""
+    with engine.connect() as c:
+        rows = c.execute(
+            select(Frame.episode_id, Frame.index).where(
+                Frame.id > after_frame_id, Frame.intervention != "none"
+            )
+        ).all()
+    if not rows:
+        return 0
+    spans = deadman_spans(engine)
+    return sum(not any(a <= i < b for a, b in spans.get(ep, ())) for ep, i in rows)
+
+
 def relabel_labels(engine: Engine) -> dict[int, tuple[float, float, float] | None]:
     """Frame id -> the reviewer's corrective action (None: a command only) of every frame in a
     relabelled span that nobody corrected live (the newest relabel of a frame wins)."""

@@ -313,6 +313,34 @@ def test_capacity_trigger_queues_a_round(tmp_path):
         assert len(c.get("/api/training/rounds").json()["rounds"]) == 1
 
 
+def test_deadman_frames_and_a_cancel_do_not_fire_the_capacity_trigger(tmp_path):
+    """Issue "cockpit" 7: a deadman stop is no correction (it filled the buffer and started a
+    round nobody asked for), and a cancelled round is not followed by another on its frames."""
+    with TestClient(create_app(settings(tmp_path, capacity=10, auto_rounds=True, model=None,
+                                        deadman_s=0.2))) as c:  # fmt: skip
+        wait_for(lambda: c.get("/api/session").json()["state"] == "running")
+        with c.websocket_connect("/api/control/ws") as ws:
+            ws.send_json({"type": "takeover"})
+            wait_for(lambda: c.get("/api/session").json()["mode"] == "deadman", 5.0)
+            time.sleep(3.0)  # 45 deadman-braked frames, recorded as the supervisor's
+        frames = c.get("/api/session/stats").json()["intervention_frames"]
+        assert frames >= 20, frames
+        time.sleep(4.5)  # two looks of the trigger
+        assert c.get("/api/training/rounds").json()["rounds"] == []
+        c.post("/api/control/rearm")
+        with c.websocket_connect("/api/control/ws") as ws:
+            ws.send_json({"type": "takeover"})
+            for i in range(30):  # real corrections: the trigger fires
+                ws.send_json({"type": "input", "throttle": 0.2, "seq": i})
+                time.sleep(0.05)
+            ws.send_json({"type": "release"})
+        wait_for(lambda: c.get("/api/training/rounds").json()["rounds"], 15.0)
+        rid = c.get("/api/training/rounds").json()["rounds"][0]["id"]
+        assert c.post(f"/api/training/rounds/{rid}/cancel").json()["status"] == "cancelled"
+        time.sleep(5.0)
+        assert [r["id"] for r in c.get("/api/training/rounds").json()["rounds"]] == [rid]
+
+
 def test_put_session_checks_and_switches(client):
     assert client.put("/api/session", json={"route": "nope-99"}).status_code == 422
     assert client.put("/api/session", json={"agent": "expert"}).status_code == 422
