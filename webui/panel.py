@@ -318,11 +318,16 @@ class Panel:
         x = np.zeros(2)
         self.chart = gui.add_uplot(
             (x, x, x, x, x),
-            (viser.uplot.Series(label="t [s]"), viser.uplot.Series(label="T", stroke="red"),
+            (viser.uplot.Series(label="seconds ago [s]"),
+             viser.uplot.Series(label="T", stroke="red"),
              viser.uplot.Series(label="P_to", stroke="blue"),
              viser.uplot.Series(label="speed/10 [m/s]", stroke="green"),
-             viser.uplot.Series(label="steer", stroke="orange")),
+             viser.uplot.Series(label="steer [-1..1]", stroke="orange")),
             title=f"last {CHART_S:.0f} s", aspect=2.0,
+            # A plain number axis: uPlot's default x is a timestamp (it showed years).
+            scales={"x": viser.uplot.Scale(time=False)},
+            axes=(viser.uplot.Axis(label="seconds ago [s]"),
+                  viser.uplot.Axis(label="T, P_to, speed/10 [m/s], steer")),
         )  # fmt: skip
 
     def _training_tab(self, srv) -> None:  # noqa: ANN001
@@ -340,6 +345,9 @@ class Panel:
              viser.uplot.Series(label="val DA [%]", stroke="blue"),
              viser.uplot.Series(label="intervention rate [%]", stroke="red")),
             title="rounds", aspect=2.0,
+            scales={"x": viser.uplot.Scale(time=False)},  # round numbers, not timestamps
+            axes=(viser.uplot.Axis(label="round"),
+                  viser.uplot.Axis(label="val DS [0-100], val DA [%], interventions [%]")),
         )  # fmt: skip
         self.model_pick = gui.add_dropdown("Model", ("(none yet)",))
         gui.add_button("Activate the selected model").on_click(lambda _: self.activate_picked())
@@ -435,6 +443,7 @@ class Panel:
             if now - self._last_chart >= 1.0 / CHART_HZ and len(self._hist) >= 2:
                 self._last_chart = now
                 a = np.asarray(self._hist, dtype=np.float64)
+                a[:, 0] -= a[-1, 0]  # seconds ago: the newest sample at 0
                 self.chart.data = tuple(a[:, i] for i in range(a.shape[1]))
         if now - self._last_scene >= 1.0 / SCENE_HZ:
             self._last_scene = now

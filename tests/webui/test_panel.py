@@ -50,6 +50,11 @@ def test_panel_binds_publishes_and_refuses_the_share_tunnel(served):
     assert ui.server.request_share_url() is None
     wait_for(lambda: "km/h" in ui.hud.content and "T " in ui.hud.content)
     wait_for(lambda: len(ui.chart.data[0]) > 2, 5)
+    # Honest axes (issue "cockpit" 3): numbers, not uPlot's default timestamps (it showed
+    # years for round numbers); the live chart counts seconds ago, its newest sample at 0.
+    assert ui.history.scales["x"] == {"time": False} and ui.chart.scales["x"] == {"time": False}
+    assert ui.chart.data[0][-1] == 0.0 and ui.chart.data[0][0] < 0.0
+    assert ui.history.axes[0]["label"] == "round"
     assert 'data-mode="autonomous"' in ui.banner.content
 
 
