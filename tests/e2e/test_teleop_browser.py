@@ -1,6 +1,8 @@
 """The hold-to-steer page in a real browser (Playwright on Debian's chromium) against a real
 `hilobc serve`: keys held steer and drive the car, release recentres, blur releases."""
 
+import time
+
 import httpx
 import pytest
 
@@ -55,20 +57,26 @@ def test_hold_to_steer(server, page):
     wait_for(lambda: session(server)["mode"] == "manual", 5)
     page.keyboard.down("w")
     wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[1] > 0.5, 3)
+    # Speed-sensitive keys: full key asks for <= 3 m/s^2 sideways (full lock when slow).
+    assert page.evaluate("keySteerScale(3)") == 1.0
+    assert page.evaluate("keySteerScale(18.6)") == pytest.approx(0.072, abs=0.002)
     page.keyboard.down("d")
-    wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[0] >= 0.59, 3)  # full right
+    wait_for(lambda: (session(server)["a_human"] or [0, 0, 0])[0] > 0.02, 3)
+    time.sleep(0.5)  # past the 0.25 s ramp
+    want = page.evaluate("keySteerNow()")  # the sensitivity times the scale at this speed
+    assert session(server)["a_human"][0] == pytest.approx(want, abs=0.06), want
     ep = session(server)["episode_id"]
+    released = session(server)["frame"]  # the last frame the server ran with D held, at most
     page.keyboard.up("d")
     wait_for(lambda: (session(server)["a_human"] or [1, 0, 0])[0] == 0.0, 3)
-    assert session(server)["a_human"][1] > 0.5  # still holding W
-    # Recentred within 300 ms, measured server-side in recorded frames (15 Hz): from the last
-    # frame at full right to the first at centre, at most 5 frames.
-    wait_for(lambda: any(f["a_human"] and f["a_human"][0] == 0.0 and f["a_human"][1] > 0.5
+    assert session(server)["a_human"][1] > 0.1  # still holding W (the server governs speed)
+    # Recentred within 300 ms, measured server-side in recorded frames (15 Hz): from the frame
+    # the key was released at to the first at centre, at most 5 frames (+1 for the read).
+    wait_for(lambda: any(f["a_human"] and f["a_human"][0] == 0.0 and f["a_human"][1] > 0.1
                          for f in frames_of(server, ep)), 10)  # fmt: skip
     steer = [(f["index"], f["a_human"][0]) for f in frames_of(server, ep) if f["a_human"]]
-    full = max(i for i, s in steer if s >= 0.59)
-    centre = min(i for i, s in steer if i > full and s == 0.0)
-    assert centre - full <= 5, steer
+    centre = min(i for i, s in steer if i > released and s == 0.0)
+    assert centre - released <= 6, (released, steer)
     page.keyboard.up("w")
     wait_for(lambda: session(server)["a_human"][1] == 0.0, 3)
     page.keyboard.down("Space")
