@@ -3,6 +3,8 @@ a base agent from a fresh clone with `--model pi0` (no database, no training).""
 
 import json
 
+import pytest
+
 from tests.server.helpers import cli
 from trainer.agent import SHIPPED_DIR, resolve_model, shipped_models
 from trainer.checkpoint import load_checkpoint
@@ -26,13 +28,14 @@ def test_drive_with_the_shipped_pi0_beside_a_base_agent(capsys):
     assert out["p_to_mean"] is not None and out["steps"] > 0
 
 
-def test_weak_opt_is_shipped_with_its_calibration_and_fusion():
-    """weak-opt (issue "learn"): verified like pi_0, and its manifest chooses the steer-only
-    gate and carries P_to's calibration and the commands that made it."""
+@pytest.mark.parametrize("name", ["weak-opt", "medium-opt"])
+def test_opt_models_are_shipped_with_their_calibration_and_fusion(name):
+    """weak-opt and medium-opt (issue "learn"): verified like pi_0, and each manifest chooses
+    the steer-only gate and carries P_to's calibration and the commands that made it."""
     from trainer.agent import load_policy
 
-    assert "weak-opt" in shipped_models()
-    ref = resolve_model("weak-opt")
+    assert name in shipped_models()
+    ref = resolve_model(name)
     _, manifest = load_checkpoint(ref.path)
     pol = load_policy(ref)
     assert pol.fusion is not None and pol.fusion.mode == "gate" and pol.fusion.steer_only
