@@ -343,6 +343,11 @@ class LiveServer:
         if self.worker is not None and not self.worker.alive:
             problems.append("the trainer worker is not running")
         warnings = []
+        share = lp.stats.overrun_share()
+        if lp.stats.overloaded:
+            warnings.append(f"overloaded: {100 * share:.0f} % of the last minute's ticks overran "
+                            f"their {1e3 / self.settings.rate_hz:.0f} ms period (the machine is "
+                            "busy: a trainer at one thread, a browser, an export?)")  # fmt: skip
         m = lp.model
         if self.settings.gate_uncertainty is not None and (
             m is None or getattr(m.policy.model, "posterior_std", None) is None

@@ -204,6 +204,12 @@ class SessionCommands:
             return out
 
 
+OVERLOAD_SHARE = 0.05
+"""Above this share of overrun ticks over the last minute the loop counts as overloaded:
+/health warns and the HUD turns amber (issue "cockpit" 8)."""
+OVERLOAD_WINDOW_S = 60.0
+
+
 @dataclass
 class LoopStats:
     """Counters read by /metrics and the benchmark (written by the loop thread only)."""
@@ -223,6 +229,21 @@ class LoopStats:
     """Achieved tick rate over the last second."""
     slow: deque = field(default_factory=lambda: deque(maxlen=50))
     """The recent overruns: {tick, frame, ms, state, mode} (to find what made them slow)."""
+    recent: deque = field(default_factory=lambda: deque(maxlen=60 * 60))
+    """(monotonic time [s], overran) of the ticks of about the last minute (60 Hz at most)."""
+
+    def overrun_share(self, window_s: float = OVERLOAD_WINDOW_S) -> float:
+        """The share of ticks that overran their period over the last ``window_s``."""
+        if not self.recent:
+            return 0.0
+        t_end = self.recent[-1][0]
+        sel = [o for t, o in list(self.recent) if t >= t_end - window_s]
+        return sum(sel) / len(sel) if sel else 0.0
+
+    @property
+    def overloaded(self) -> bool:
+        """More than :data:`OVERLOAD_SHARE` of the last minute's ticks overran."""
+        return self.overrun_share() > OVERLOAD_SHARE
 
     def percentiles(self, last: int | None = None) -> dict:
         """p50 / p99 / max tick duration [ms] over the recent ticks (the ``last`` ones)."""
@@ -514,6 +535,7 @@ class SupervisionLoop:
                 self.on_tick(self.latest.get(), dt)
             nxt += self.period
             now = time.monotonic()
+            st.recent.append((now, now > nxt))
             if now > nxt:
                 st.overruns += 1
                 snap = self.latest.get()

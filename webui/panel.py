@@ -430,7 +430,13 @@ class Panel:
                 for h, img in zip(self.views, s.views, strict=True):
                     h.image = img
             self.gauges.content = _gauges(s.T, thr, s.p_to, s.uncertainty)
-            self.hud.content = (
+            stats = self.lv.loop.stats
+            amber = (
+                f'<span data-overload="1" style="background:#f0a020;color:#000;padding:2px 6px">'
+                f"overloaded: {100 * stats.overrun_share():.0f} % of ticks late</span>  \n"
+                if stats.overloaded else ""
+            )  # fmt: skip
+            self.hud.content = amber + (
                 f"**{s.speed * 3.6:.0f} km/h** · route **{s.route}** {progress:.0f} % "
                 f"({s.state}, frame {s.frame}) · {s.instruction}  \n"
                 f"DS **{s.ds:.1f}** · RC {s.rc:.1f} · IS {s.is_:.2f} · infractions {s.infractions}  \n"

@@ -341,6 +341,20 @@ def test_deadman_frames_and_a_cancel_do_not_fire_the_capacity_trigger(tmp_path):
         assert [r["id"] for r in c.get("/api/training/rounds").json()["rounds"]] == [rid]
 
 
+def test_health_warns_when_the_loop_is_overloaded(client):
+    st = client.app.state.live.loop.stats
+    st.recent.clear()
+    now = time.monotonic()
+    st.recent.extend((now + i * 1e-4, False) for i in range(900))
+    assert not any("overloaded" in w for w in client.get("/health").json()["warnings"])
+    for i in range(300):  # 20 s of late ticks, as a busy machine gives
+        st.recent.append((now + i * 1e-4, True))
+    warns = client.get("/health").json()["warnings"]
+    assert any(w.startswith("overloaded: ") and "% of the last minute's ticks" in w
+               for w in warns), warns  # fmt: skip
+    st.recent.clear()
+
+
 def test_put_session_checks_and_switches(client):
     assert client.put("/api/session", json={"route": "nope-99"}).status_code == 422
     assert client.put("/api/session", json={"agent": "expert"}).status_code == 422

@@ -268,3 +268,18 @@ def test_bad_models_are_refused(tmp_path, probe):
 def test_loaded_model_reports_its_version(pi0_models):
     a, _ = pi0_models
     assert isinstance(a, LoadedModel) and a.version == 101 and a.label == "v101"
+
+
+def test_overload_is_the_share_of_late_ticks_over_the_last_minute():
+    """Issue "cockpit" 8: more than 5 % of the last minute's ticks late = overloaded; older
+    ticks do not count."""
+    from server.loop import LoopStats
+
+    st = LoopStats()
+    assert st.overrun_share() == 0.0 and not st.overloaded
+    for i in range(900):  # a minute at 15 Hz, 4 % late
+        st.recent.append((i / 15, i % 25 == 0))
+    assert st.overrun_share() == pytest.approx(0.04, abs=0.002) and not st.overloaded
+    for i in range(900, 1800):  # the next minute, 10 % late: the first no longer counts
+        st.recent.append((i / 15, i % 10 == 0))
+    assert st.overrun_share() == pytest.approx(0.10, abs=0.01) and st.overloaded

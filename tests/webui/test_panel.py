@@ -56,6 +56,21 @@ def test_panel_binds_publishes_and_refuses_the_share_tunnel(served):
     assert ui.chart.data[0][-1] == 0.0 and ui.chart.data[0][0] < 0.0
     assert ui.history.axes[0]["label"] == "round"
     assert 'data-mode="autonomous"' in ui.banner.content
+    # Overload turns the HUD amber (issue "cockpit" 8), and it clears with the late ticks.
+    st = lv.loop.stats
+
+    def ticks(late: bool, n: int) -> None:  # a minute of this machine's ticks, as we say
+        now = time.monotonic()
+        st.recent.extend((now + i * 1e-4, late) for i in range(n))
+
+    st.recent.clear()
+    ticks(False, 900)  # on time (the real ticks beside them may be late on a busy machine)
+    wait_for(lambda: 'data-overload="1"' not in ui.hud.content, 5)
+    ticks(True, 300)
+    wait_for(lambda: 'data-overload="1"' in ui.hud.content, 5)
+    st.recent.clear()
+    ticks(False, 900)
+    wait_for(lambda: 'data-overload="1"' not in ui.hud.content, 5)
 
 
 def test_birds_eye_scene_follows_the_world(served):
