@@ -69,10 +69,10 @@ def test_hold_to_steer(server, page):
     released = session(server)["frame"]  # the last frame the server ran with D held, at most
     page.keyboard.up("d")
     wait_for(lambda: (session(server)["a_human"] or [1, 0, 0])[0] == 0.0, 3)
-    assert session(server)["a_human"][1] > 0.1  # still holding W (the server governs speed)
+    assert session(server)["a_human"][1] > 0.5  # still holding W: the pedals are not scaled
     # Recentred within 300 ms, measured server-side in recorded frames (15 Hz): from the frame
     # the key was released at to the first at centre, at most 5 frames (+1 for the read).
-    wait_for(lambda: any(f["a_human"] and f["a_human"][0] == 0.0 and f["a_human"][1] > 0.1
+    wait_for(lambda: any(f["a_human"] and f["a_human"][0] == 0.0 and f["a_human"][1] > 0.5
                          for f in frames_of(server, ep)), 10)  # fmt: skip
     steer = [(f["index"], f["a_human"][0]) for f in frames_of(server, ep) if f["a_human"]]
     centre = min(i for i, s in steer if i > released and s == 0.0)
