@@ -74,6 +74,30 @@ def cancel_requested(engine: Engine, round_id: int) -> bool:
 
 
 @contextlib.contextmanager
+def watching_round(
+    engine: Engine, rid: int, stop: threading.Event, poll_s: float
+) -> Iterator[threading.Event]:
+    """The round's own stop event, set from a thread when the worker stops or a cancel is
+    requested on the round (training then stops at its next batch)."""
+    round_stop = threading.Event()
+
+    def watch() -> None:
+        while not round_stop.is_set():
+            if stop.is_set() or cancel_requested(engine, rid):
+                round_stop.set()
+                return
+            round_stop.wait(poll_s)
+
+    w = threading.Thread(target=watch, name=f"round-{rid}-watch", daemon=True)
+    w.start()
+    try:
+        yield round_stop
+    finally:
+        round_stop.set()
+        w.join(5.0)
+
+
+@contextlib.contextmanager
 def holding_lease(engine: Engine, table: type, row_id: int) -> Iterator[None]:
     """Beat the row's heartbeat (``storage.lifecycle``) from a thread while the body runs, so
     a server or trainer on another host can tell that this one still works on it."""
@@ -149,25 +173,12 @@ def worker_main(
                 return
             stop.wait(poll_s)
             continue
-        round_stop = threading.Event()
-
-        def watch(rid: int = rid, round_stop: threading.Event = round_stop) -> None:
-            while not round_stop.is_set():
-                if stop.is_set() or cancel_requested(engine, rid):
-                    round_stop.set()
-                    return
-                round_stop.wait(poll_s)
-
-        w = threading.Thread(target=watch, name=f"round-{rid}-watch", daemon=True)
-        w.start()
         try:
-            with holding_lease(engine, TrainingRound, rid):
+            with watching_round(engine, rid, stop, poll_s) as round_stop, \
+                    holding_lease(engine, TrainingRound, rid):  # fmt: skip
                 run(url, rid, round_stop)
         except Exception:  # noqa: BLE001  (the job records its own failure on the round)
             pass
-        finally:
-            round_stop.set()
-            w.join(5.0)
         if once:
             return
 
@@ -194,27 +205,12 @@ def _distributed_step(
                 return
         stop.wait(poll_s)
         return
-    round_stop = threading.Event()
-
-    def watch() -> None:
-        while not round_stop.is_set():
-            if stop.is_set() or cancel_requested(engine, rid):
-                round_stop.set()
-                return
-            round_stop.wait(poll_s)
-
-    w = threading.Thread(target=watch, name=f"round-{rid}-watch", daemon=True)
-    w.start()
-    try:
-        lease = holding_lease(engine, TrainingRound, rid) if ddp.main else contextlib.nullcontext()
-        with lease:
-            out = run(url, rid, round_stop)
+    lease = holding_lease(engine, TrainingRound, rid) if ddp.main else contextlib.nullcontext()
+    with watching_round(engine, rid, stop, poll_s) as round_stop, lease:
+        out = run(url, rid, round_stop)
         if ddp.main and out is None and not round_stop.is_set():
             raise RuntimeError(f"round {rid} failed (recorded on the round); stopping the "
                                "distributed trainer so that no rank waits in a collective")  # fmt: skip
-    finally:
-        round_stop.set()
-        w.join(5.0)
 
 
 def _child(url: str, job: str, threads: int, nice: int, poll_s: float, parent: int) -> None:

@@ -31,12 +31,12 @@ from pathlib import Path
 import httpx
 import pytest
 import websockets.sync.client as ws_client
-import yaml
 from sqlalchemy.engine import make_url
 
-from tests.conftest import need_compose, need_pg
+from tests.conftest import need_pg
 from tests.e2e.test_serve import free_port, stop, wait_for
 from tests.reaper import spawn
+from tests.test_deploy import compose_config
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[2]
@@ -65,13 +65,7 @@ def compose_services(tmp: Path, station: str) -> dict:
         env = "\n".join([*lines, f"{k}={v}"]) + "\n"
     f = tmp / f"{station}.env"
     f.write_text(env)
-    out = subprocess.run(
-        [need_compose(), "--project-directory", str(ROOT), "-f", str(ROOT / "docker-compose.yml"),
-         "--env-file", str(f), "config"],
-        capture_output=True, text=True, timeout=60, cwd=tmp,
-    )  # fmt: skip
-    assert out.returncode == 0, out.stderr
-    return yaml.safe_load(out.stdout)["services"]
+    return compose_config(f, tmp)["services"]
 
 
 def fresh_database() -> str:
