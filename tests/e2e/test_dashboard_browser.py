@@ -67,7 +67,8 @@ def test_dashboard_shows_the_live_session(tmp_path):
             while frame.locator("#mode").inner_text() in ("connecting...", "disconnected"):
                 assert time.monotonic() - t0 < 20, "teleop never connected"
                 time.sleep(0.2)
-            assert "AUTONOMOUS" in frame.locator("#mode").inner_text()
+            # The base agent drives; T may already ask for a takeover on this route.
+            assert frame.locator("#mode").inner_text().split()[0] in ("AUTONOMOUS", "TAKEOVER")
             browser.close()
     finally:
         stop(p)

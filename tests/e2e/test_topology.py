@@ -155,18 +155,43 @@ class Topology:
                 stop(p, 30)
 
 
-def supervise(c: httpx.Client, seconds: float = 2.0) -> None:
-    """A supervisor's takeover and manual input over the control WebSocket, then release."""
+def supervise(c: httpx.Client, frames: int = 30, limit_s: float = 90.0) -> None:
+    """A supervisor's takeover and manual input over the control WebSocket, then release.
+
+    It waits for the station's loop to drive (a station that is still building its world
+    would consume the takeover and the release in one tick) and holds manual control for
+    ``frames`` frames as the server reports them, not for a wall-clock time: two stations
+    and a trainer on two cores tick slower than 15 Hz."""
     url = str(c.base_url).replace("http", "ws", 1) + "/api/control/ws"
+    t0, seq, sent = time.monotonic(), 0, 0.0
     with ws_client.connect(url, additional_headers={"Authorization": f"Bearer {TOKEN}"},
                            open_timeout=10) as w:  # fmt: skip
+
+        def state() -> dict | None:
+            try:
+                m = json.loads(w.recv(timeout=0.05))
+            except TimeoutError:
+                return None
+            return m if m.get("type") == "state" else None
+
+        while (s := state()) is None or s["mode"] not in ("autonomous", "takeover_requested"):
+            assert time.monotonic() - t0 < limit_s, "the station never started driving"
         w.send(json.dumps({"type": "takeover"}))
-        t0, seq = time.monotonic(), 0
-        while time.monotonic() - t0 < seconds:
-            seq += 1
-            w.send(json.dumps({"type": "input", "steer": 0.0, "throttle": 0.3, "brake": 0.0,
-                               "seq": seq}))  # fmt: skip
-            time.sleep(0.05)
+        asked, manual = time.monotonic(), set()
+        while len(manual) < frames:
+            assert time.monotonic() - t0 < limit_s, f"only {len(manual)} manual frames"
+            if time.monotonic() - sent >= 0.05:  # 20 Hz, as a pad sends
+                seq, sent = seq + 1, time.monotonic()
+                w.send(json.dumps({"type": "input", "steer": 0.0, "throttle": 0.3,
+                                   "brake": 0.0, "seq": seq}))  # fmt: skip
+            if (s := state()) is not None and s["mode"] == "manual":
+                manual.add(s["frame"])
+            elif s is not None and s["mode"] == "deadman":
+                w.send(json.dumps({"type": "rearm"}))
+            elif s is not None and s["mode"] == "autonomous" and time.monotonic() - asked > 2:
+                # The episode ended under the supervisor: the next one starts autonomous.
+                asked = time.monotonic()
+                w.send(json.dumps({"type": "takeover"}))
         w.send(json.dumps({"type": "release"}))
 
 
