@@ -756,9 +756,15 @@ def models(request: Request) -> dict:
 
 
 @train_r.post("/models/{version_id}/activate", dependencies=Auth)
-def activate(request: Request, version_id: Id) -> dict:
+def activate(
+    request: Request,
+    version_id: Id,
+    force: Annotated[bool, Query(description="serve a rejected version anyway")] = False,
+) -> dict:
     try:
-        return {"active": live(request).activate(version_id)}
+        return {"active": live(request).activate(version_id, force=force)}
+    except registry.RejectedModel as e:
+        raise HTTPException(409, str(e).strip("'\"")) from None
     except registry.RegistryError as e:
         raise HTTPException(404, str(e).strip("'\"")) from None
 

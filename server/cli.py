@@ -838,7 +838,7 @@ def cmd_models(args: argparse.Namespace) -> int:
         if args.action == "activate":
             if args.id is None:
                 return _fail("models activate needs a version id: hilobc models activate ID")
-            rec = registry.promote(engine, args.id, reason="activate")
+            rec = registry.promote(engine, args.id, reason="activate", force=args.force)
             print(f"model version {rec.id} is active ({rec.checkpoint_path})")
             return 0
         if args.action == "rollback":
@@ -1430,6 +1430,8 @@ def build_parser() -> argparse.ArgumentParser:
     )  # fmt: skip
     mo.add_argument("action", nargs="?", choices=["list", "activate", "rollback"], default="list")
     mo.add_argument("id", nargs="?", type=_positive_int, default=None, help="version id (activate)")
+    mo.add_argument("--force", action="store_true",
+                    help="activate a rejected version anyway (validation refused it)")  # fmt: skip
     db_arg(mo)
     mo.add_argument("--json", action="store_true", help="print JSON instead of a table")
     mo.set_defaults(func=cmd_models)

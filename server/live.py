@@ -178,10 +178,11 @@ class LiveServer:
         self.control("prompt", text)
         return cmd
 
-    def activate(self, version_id: int) -> int:
+    def activate(self, version_id: int, force: bool = False) -> int:
         """Make a registered version the active one and follow the registry (it serves once
-        loaded and tested); ``registry.RegistryError`` for an unknown version."""
-        rec = registry.promote(self.engine, version_id, reason="activate")
+        loaded and tested); ``registry.RegistryError`` for an unknown version,
+        ``registry.RejectedModel`` for a rejected one without ``force``."""
+        rec = registry.promote(self.engine, version_id, reason="activate", force=force)
         self._follow_registry()
         return rec.id
 

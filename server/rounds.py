@@ -39,11 +39,13 @@ from __future__ import annotations
 import contextlib
 import sys
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 
-from sqlalchemy import Engine, func, select
+from sqlalchemy import Engine, func, select, update
 
 from storage import registry
 from storage.engine import write_transaction
@@ -326,18 +328,66 @@ def finished_rounds(engine: Engine, key: dict) -> list[dict]:
 
 def round_out(r: TrainingRound) -> dict:
     """A round as the API and the dashboard show it."""
+    from sqlalchemy.orm import object_session
+
+    from storage.lifecycle import queue_position
+
     m = r.metrics or {}
     hist = m.get("history") or []
+    s = object_session(r)
+    elapsed, eta = _timing(s, r)
     return {
         "id": r.id, "status": r.status, "trigger": r.trigger,
+        "queue_position": queue_position(s, TrainingRound, r)
+        if r.status == "queued" and s is not None else None,
         "phase": (m.get("progress") or {}).get("phase"), "progress": m.get("progress") or {},
         "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
                    for h in hist],
         "summary": m.get("summary"), "model_version": r.model_version_id,
         "dataset": r.dataset_snapshot or {}, "cancel_requested": bool(m.get("cancel_requested")),
+        "elapsed_s": elapsed, "eta_s": eta,
         "created_at": r.created_at.isoformat() if r.created_at else None,
         "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
     }  # fmt: skip
+
+
+def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None]:
+    """A live round's elapsed time since its trainer started it, and the estimated time left
+    [s]: from the epochs' pace while training (plus the validation routes at the last finished
+    round's pace, when one is known), from the routes' pace while validating. None where
+    nothing is known yet."""
+    pr = (r.metrics or {}).get("progress") or {}
+    start = pr.get("started")
+    if not isinstance(start, (int, float)):
+        return None, None
+    end = pr.get("finished") if r.status != "running" else None
+    now = float(end) if isinstance(end, (int, float)) else time.time()
+    elapsed = round(max(0.0, now - start), 1)
+    if r.status != "running":
+        return elapsed, None
+    in_phase = max(0.0, now - float(pr.get("phase_started") or start))
+    if pr.get("phase") == "validating":
+        driven, done, total = (int(pr.get(k) or 0) for k in
+                               ("routes_driven", "routes_done", "routes_total"))  # fmt: skip
+        if not driven or not total:
+            return elapsed, None
+        return elapsed, round(in_phase / driven * max(0, total - done), 1)
+    ep, eps = pr.get("epoch"), pr.get("epochs")
+    if pr.get("phase") != "training" or not ep or not eps:
+        return elapsed, None
+    train_left = in_phase / ep * max(0, eps - ep)
+    route_s = None
+    if s is not None:
+        prev = s.scalars(select(TrainingRound.metrics).where(  # type: ignore[attr-defined]
+            TrainingRound.status == "finished", TrainingRound.id < r.id)
+            .order_by(TrainingRound.id.desc()).limit(5)).all()  # fmt: skip
+        route_s = next((p["progress"]["route_s"] for p in prev
+                        if (p or {}).get("progress", {}).get("route_s")), None)  # fmt: skip
+    if route_s is None:
+        return elapsed, None  # how long validation takes is not known yet
+    n_val = len(route_sets(((r.metrics or {}).get("extra") or {}).get("live", {})
+                           .get("scale", "smoke"))["validate"])  # fmt: skip
+    return elapsed, round(train_left + 2 * n_val * float(route_s), 1)
 
 
 def round_history(engine: Engine, limit: int = 30) -> list[dict]:
@@ -380,18 +430,33 @@ def _policy_of(rec: registry.ModelRecord) -> tuple[str, dict]:
     return ("mobc", {"path": rec.checkpoint_path, "sha256": rec.sha256, "version": rec.id})
 
 
-def validate(cfg: RoundsConfig, rec: registry.ModelRecord, ids: list[str], desc: str) -> dict:
+def validate(
+    cfg: RoundsConfig,
+    rec: registry.ModelRecord,
+    ids: list[str],
+    desc: str,
+    on_route: Callable[[int, int, str], None] | None = None,
+) -> dict:
     """Base agent + the model (eq. 4), no supervisor, on the validation routes; fixed traffic
-    seed, so two models are compared on the same traffic."""
+    seed, so two models are compared on the same traffic. ``on_route(done, total, route)``
+    after each route (a live round's per-route progress)."""
     from tqdm import tqdm
 
     from sim.hil.evaluate import evaluate
 
+    done = [0]
+
+    def each(r: dict) -> None:
+        bar.update(1)
+        bar.set_postfix(ds=f"{r['ds']:.0f}")
+        done[0] += 1
+        if on_route is not None:
+            on_route(done[0], len(ids), r["route"])
+
     with tqdm(total=len(ids), desc=desc, unit="route", file=sys.stderr) as bar:
         out = evaluate(
             ids, cfg.agent, seed=0, workers=cfg.workers, policy=_policy_of(rec),
-            progress=lambda r: (bar.update(1), bar.set_postfix(ds=f"{r['ds']:.0f}")),
-            fusion=_fusion_of(cfg),
+            progress=each, fusion=_fusion_of(cfg),
         )  # fmt: skip
     rows = out["routes"]
     return {
@@ -450,7 +515,12 @@ def _val_key(cfg: RoundsConfig) -> str:
     return f"val:{cfg.agent}:{cfg.scale}"
 
 
-def opt_validation(engine: Engine, cfg: RoundsConfig, ids: list[str]) -> dict:
+def opt_validation(
+    engine: Engine,
+    cfg: RoundsConfig,
+    ids: list[str],
+    on_route: Callable[[int, int, str], None] | None = None,
+) -> dict:
     """pi_opt's (the active model's) validation result with this base agent, measured once and
     kept in its registry metrics."""
     rec = registry.active(engine)
@@ -458,7 +528,7 @@ def opt_validation(engine: Engine, cfg: RoundsConfig, ids: list[str]) -> dict:
     got = (rec.metrics or {}).get(_val_key(cfg))
     if got is not None and sorted(got["routes"]) == sorted(ids):
         return got
-    got = validate(cfg, rec, ids, f"validate pi_opt (v{rec.id})")
+    got = validate(cfg, rec, ids, f"validate pi_opt (v{rec.id})", on_route)
     registry.update_metrics(engine, rec.id, {_val_key(cfg): got})
     return got
 
@@ -541,16 +611,22 @@ def conclude_round(
     k: int,
     why: str,
     stop: threading.Event | None = None,
+    on_route: Callable[[str, int, int, str], None] | None = None,
 ) -> dict:
     """Steps 3-4 of a round whose candidate ``out`` (:func:`server.training.run_training`) is
     trained: validate it against pi_opt ``opt`` on ``val_ids`` (same routes, same traffic),
     promote it when it wins by ``cfg.margin`` or mark it rejected; the round's summary. Shared
-    by ``hilobc rounds`` and the live server's trainer."""
+    by ``hilobc rounds`` and the live server's trainer. ``on_route(who, done, total, route)``
+    after each validation route, ``who`` being 'pi_opt' or 'candidate'."""
+
+    def report(who: str) -> Callable[[int, int, str], None] | None:
+        return None if on_route is None else lambda d, n, r: on_route(who, d, n, r)
+
     rid, cand_id = out["round"], out["model_version"]
     _say(f"round {k} · validate candidate v{cand_id} against pi_opt v{opt.id}")
-    opt_val = opt_validation(engine, cfg, val_ids)
+    opt_val = opt_validation(engine, cfg, val_ids, report("pi_opt"))
     cand = registry.get(engine, cand_id)
-    cand_val = validate(cfg, cand, val_ids, f"validate candidate (v{cand_id})")
+    cand_val = validate(cfg, cand, val_ids, f"validate candidate (v{cand_id})", report("candidate"))
     registry.update_metrics(engine, cand_id, {_val_key(cfg): cand_val})
     if stop is not None and stop.is_set():
         # Cancelled (or stopped) while validating: nothing is promoted.
@@ -676,10 +752,20 @@ def queue_round(engine: Engine, trigger: str, live: dict, only_one: bool = True)
     def add(s):  # noqa: ANN001, ANN202
         # One round at a time, checked in the transaction that queues it (REST, the dashboard
         # and the triggers all come through here).
-        busy = s.scalar(select(TrainingRound.id).where(
-            TrainingRound.status.in_(("queued", "running"))).limit(1))  # fmt: skip
+        busy = s.execute(select(TrainingRound.id, TrainingRound.status, TrainingRound.trigger)
+                         .where(TrainingRound.status.in_(("queued", "running"))).limit(1)
+                         ).first()  # fmt: skip
         if only_one and busy is not None:
-            raise RoundBusy(f"round {busy} is already queued or running")
+            # A user's request goes before an automatic round that no trainer has claimed yet:
+            # that one is cancelled (the request trains on the same frames and more). The
+            # status guard loses the race to a trainer's claim cleanly.
+            superseded = trigger == "request" and busy.trigger != "request" and s.execute(
+                update(TrainingRound)
+                .where(TrainingRound.id == busy.id, TrainingRound.status == "queued")
+                .values(status="cancelled", finished_at=datetime.now(UTC),
+                        error="superseded by a requested round")).rowcount == 1  # fmt: skip
+            if not superseded:
+                raise RoundBusy(f"round {busy.id} is already {busy.status}")
         r = TrainingRound(status="queued", trigger=trigger, metrics={"extra": {"live": live},
                           "progress": {"phase": "queued"}})  # fmt: skip
         s.add(r)
@@ -746,7 +832,9 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
                     progress=False, mode=cfg.mode, options=cfg.train_options, fusion=cfg.fusion,
                 )  # fmt: skip
             return None
-        round_progress(engine, round_id, {"phase": "training", "epoch": 0})
+        t0 = time.time()
+        round_progress(engine, round_id, {"phase": "training", "epoch": 0, "started": t0,
+                                          "phase_started": t0})  # fmt: skip
 
         def on_epoch(h: dict) -> None:
             round_progress(engine, round_id, {
@@ -761,13 +849,39 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             round_id=round_id, on_epoch=on_epoch, progress=False, mode=cfg.mode,
             options=cfg.train_options, fusion=cfg.fusion,
         )  # fmt: skip
-        round_progress(engine, round_id, {"phase": "validating"})
+        val_ids = route_sets(cfg.scale)["validate"]
+        round_progress(engine, round_id, {"phase": "validating", "phase_started": time.time(),
+                                          "routes_total": 2 * len(val_ids), "routes_done": 0,
+                                          "validation": {}})  # fmt: skip
+        per: dict[str, dict[str, int]] = {}
+
+        def on_route(who: str, done: int, total: int, route: str) -> None:
+            per[who] = {"done": done, "total": total}
+            round_progress(engine, round_id, {
+                # pi_opt's result may be kept from an earlier round: its routes count as done.
+                "routes_done": sum(v["done"] for v in per.values())
+                + (total if who == "candidate" and "pi_opt" not in per else 0),
+                "routes_driven": sum(v["done"] for v in per.values()),
+                "route": f"{who} {route}", "validation": dict(per)})  # fmt: skip
+
         summary = conclude_round(
-            engine, cfg, out, opt, route_sets(cfg.scale)["validate"], round_id, row.trigger, stop
+            engine, cfg, out, opt, val_ids, round_id, row.trigger, stop, on_route
         )
         from server.training import end_round
 
-        round_progress(engine, round_id, {"phase": "done"})
+        driven = sum(v["done"] for v in per.values())
+        round_progress(engine, round_id, {"phase": "done", "finished": time.time()})
+        if driven:
+            # What the next round's ETA expects of its validation [s per route].
+            with engine.connect() as c:
+                pr = (c.execute(select(TrainingRound.metrics).where(
+                    TrainingRound.id == round_id)).scalar_one() or {}).get("progress") or {}  # fmt: skip
+            if pr.get("phase_started"):
+                round_progress(
+                    engine,
+                    round_id,
+                    {"route_s": round((time.time() - float(pr["phase_started"])) / driven, 2)},
+                )
         end_round(engine, round_id, "finished", {"summary": summary})
         return summary
     except BaseException as e:

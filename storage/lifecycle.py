@@ -19,8 +19,9 @@ import os
 import socket
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import Engine, select, update
+from sqlalchemy import ColumnElement, Engine, and_, case, func, or_, select, update
 from sqlalchemy.exc import SQLAlchemyError
+from sqlalchemy.orm import Session
 
 from storage.engine import write_transaction
 from storage.models import Episode, Evaluation, TrainingRound
@@ -39,6 +40,30 @@ RECOVERED_ROUND = (
 LEASE_S = 30.0
 """A running round or evaluation whose heartbeat is older than this [s] is failed by any
 process's :func:`recover` (``HILOBC_LEASE_S`` overrides it: :func:`lease_s`)."""
+
+
+def _priority(table: type) -> ColumnElement:
+    """0 for a round a user requested, 1 for an automatic one (a trigger's): the queue's first
+    key. Evaluations have no trigger: all 1."""
+    if table is TrainingRound:
+        return case((TrainingRound.trigger == "request", 0), else_=1)
+    return func.abs(1)
+
+
+def queue_order(table: type) -> tuple[ColumnElement, ...]:
+    """The order queued rows of ``table`` are claimed in: requested rounds before automatic
+    ones, then the oldest first."""
+    return (_priority(table), table.id)
+
+
+def queue_position(s: Session, table: type, row: object) -> int:
+    """Where a queued row stands: 1 is claimed next."""
+    pri = 0 if getattr(row, "trigger", None) == "request" else 1
+    p = _priority(table)
+    ahead = s.scalar(select(func.count()).select_from(table).where(
+        table.status == "queued",
+        or_(p < pri, and_(p == pri, table.id < row.id))))  # fmt: skip
+    return int(ahead or 0) + 1
 
 
 def lease_s() -> float:

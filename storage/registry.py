@@ -36,6 +36,11 @@ class RegistryError(KeyError):
         return str(self.args[0]) if self.args else ""
 
 
+class RejectedModel(RegistryError):
+    """An activation of a ``rejected`` version without ``force``: validation refused it (or it
+    was rolled back from), so serving it must be asked for explicitly."""
+
+
 @dataclass(frozen=True)
 class ModelRecord:
     """One model version as registered."""
@@ -150,13 +155,21 @@ def list_versions(engine: Engine) -> list[ModelRecord]:
         return [_record(m) for m in s.scalars(select(ModelVersion).order_by(ModelVersion.id))]
 
 
-def promote(engine: Engine, version_id: int, reason: str = "promote") -> ModelRecord:
-    """Make ``version_id`` the active version (the previous one is retired)."""
+def promote(
+    engine: Engine, version_id: int, reason: str = "promote", force: bool = False
+) -> ModelRecord:
+    """Make ``version_id`` the active version (the previous one is retired). A ``rejected``
+    version raises :class:`RejectedModel` unless ``force``."""
 
     def run(s: Session) -> ModelRecord:
         mv = _get_in(s, version_id)
         if mv.status == "active":
             return _record(mv)
+        if mv.status == "rejected" and not force:
+            raise RejectedModel(
+                f"model version {version_id} was rejected (refused by validation or rolled "
+                "back from): activate it with force to serve it anyway"
+            )
         _activate_in(s, mv, reason)
         s.flush()
         return _record(mv)

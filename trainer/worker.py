@@ -34,7 +34,7 @@ from datetime import UTC, datetime
 from sqlalchemy import Engine, select
 
 from storage.engine import is_sqlite, write_transaction
-from storage.lifecycle import beat_s, heartbeat, lease_s, owner_token, recover
+from storage.lifecycle import beat_s, heartbeat, lease_s, owner_token, queue_order, recover
 from storage.models import Evaluation, TrainingRound
 
 DEFAULT_JOB = "server.rounds:run_queued_round"
@@ -47,13 +47,14 @@ SIGTERM must end within 3 s, issue "guard" 10)."""
 
 
 def claim_next(engine: Engine, table: type = TrainingRound) -> int | None:
-    """Claim the oldest queued row of ``table`` (rounds, or evaluations) for this process;
-    its id, or None."""
+    """Claim the next queued row of ``table`` (rounds, or evaluations) for this process, in
+    ``storage.lifecycle.queue_order`` (requested rounds first, then the oldest); its id, or
+    None."""
     owner = owner_token()
 
     def claim(s):  # noqa: ANN001, ANN202
         q = select(table).where(table.status == "queued")
-        q = q.order_by(table.id).limit(1)
+        q = q.order_by(*queue_order(table)).limit(1)
         if not is_sqlite(engine):
             q = q.with_for_update(skip_locked=True)
         r = s.scalars(q).first()

@@ -73,6 +73,28 @@ BUTTONS = (
 """Prompt shortcuts: (button, the command text the parser understands)."""
 
 
+def _mmss(seconds: float) -> str:
+    m, sec = divmod(int(round(seconds)), 60)
+    return f"{m // 60}:{m % 60:02d}:{sec:02d}" if m >= 60 else f"{m}:{sec:02d}"
+
+
+def round_clock(r: dict) -> str:
+    """A round's place in the queue, or its elapsed time, ETA and validation routes, as the
+    Training tab shows them (``server.rounds.round_out``'s fields)."""
+    if r.get("queue_position"):
+        return f" · position {r['queue_position']} in the queue"
+    pr = r.get("progress") or {}
+    bits = []
+    if r.get("elapsed_s") is not None:
+        bits.append(f"elapsed {_mmss(r['elapsed_s'])}")
+    if r.get("eta_s") is not None:
+        bits.append(f"ETA {_mmss(r['eta_s'])}")
+    if r.get("phase") == "validating" and pr.get("routes_total"):
+        bits.append(f"validation route {pr.get('routes_done', 0)}/{pr['routes_total']}"
+                    + (f" ({pr['route']})" if pr.get("route") else ""))  # fmt: skip
+    return "".join(f" · {b}" for b in bits)
+
+
 class PanelError(RuntimeError):
     """The dashboard cannot start (its port is taken, ...)."""
 
@@ -101,6 +123,8 @@ class Panel:
         self.message = ""
         """The last request's outcome, shown under the prompt box."""
         self._model_ids: dict[str, int] = {}
+        self._confirm_rejected: int | None = None
+        """A rejected version whose activation was asked once: the next press serves it."""
         self._episode_ids: dict[str, int] = {}
         self._alerting = False
         self.last_error: str | None = None
@@ -155,9 +179,16 @@ class Panel:
         if vid is None:
             self.message = "pick a model first"
             return self.message
+        force = self._confirm_rejected == vid
+        self._confirm_rejected = None
         try:
-            self.lv.activate(vid)
+            self.lv.activate(vid, force=force)
             self.message = f"activated v{vid}: it serves once loaded and tested"
+        except registry.RejectedModel:
+            # Ask once: the same button again serves it anyway.
+            self._confirm_rejected = vid
+            self.message = (f"v{vid} was rejected (refused by validation or rolled back from): "
+                            "press Activate again to serve it anyway")  # fmt: skip
         except registry.RegistryError as e:
             self.message = f"refused: {str(e).strip(chr(39))}"
         return self.message
@@ -601,7 +632,8 @@ class Panel:
                    f"{'promoted' if sm.get('promoted') else 'not promoted'}"
                    if sm.get("val_ds") is not None else "")  # fmt: skip
             lines.append(f"round **{r['id']}** {r['status']} ({r['trigger']})"
-                         f"{' · ' + r['phase'] if r.get('phase') else ''}{ep}{loss}{out}")  # fmt: skip
+                         f"{' · ' + r['phase'] if r.get('phase') else ''}{ep}{loss}"
+                         f"{round_clock(r)}{out}")  # fmt: skip
         served = lv.loop.served_version()
         lines.append(f"serving {'v' + str(served) if served else 'no registered model'}")
         self.training.content = "  \n".join(lines)

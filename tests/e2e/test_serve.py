@@ -215,10 +215,23 @@ def test_trainer_rounds_in_the_live_server(tmp_path):
         assert httpx.get(f"{url}/health").json()["trainer"]["restarts"] == 1
         # The next round runs to its end: trained, validated against pi_opt, recorded.
         rid2 = httpx.post(f"{url}/api/training/rounds").json()["id"]
-        wait_for(lambda: httpx.get(f"{url}/api/training/rounds/{rid2}").json()["status"]
-                 in ("finished", "failed"), 400)  # fmt: skip
-        got = httpx.get(f"{url}/api/training/rounds/{rid2}").json()
+        seen: list[dict] = []
+
+        def ended() -> bool:
+            seen.append(httpx.get(f"{url}/api/training/rounds/{rid2}").json())
+            return seen[-1]["status"] in ("finished", "failed")
+
+        wait_for(ended, 400)
+        got = seen[-1]
         assert got["status"] == "finished", got["error"]
+        # It could be followed: elapsed time while it ran, per-route validation progress.
+        running = [r for r in seen if r["status"] == "running" and r["elapsed_s"] is not None]
+        assert running and all(r["elapsed_s"] >= 0 for r in running)
+        val = [r["progress"] for r in running if r["phase"] == "validating"]
+        assert val and val[-1]["routes_total"] >= 2, val
+        pr = got["progress"]
+        assert pr["routes_done"] == pr["routes_total"] and pr["route_s"] > 0, pr
+        assert got["elapsed_s"] > 0 and got["eta_s"] is None
         s = got["summary"]
         assert s["candidate"] >= 2 and s["parent"] == 1 and isinstance(s["promoted"], bool)
         assert got["losses"] and got["phase"] == "done"

@@ -296,6 +296,23 @@ def test_activate_swaps_in_and_rollback_restores_from_memory(client):
     assert client.get("/api/models").json()["active"] == 1
 
 
+def test_a_rejected_model_needs_force(client):
+    from storage import registry
+    from storage.engine import write_transaction
+
+    lv = client.app.state.live
+    rec1 = registry.get(lv.engine, 1)
+    v2 = write_transaction(lv.engine, lambda s: registry.register_in(
+        s, rec1.checkpoint_path, rec1.sha256, rec1.config, role="candidate", parent_id=1))  # fmt: skip
+    registry.set_status(lv.engine, v2, "rejected")
+    r = client.post(f"/api/models/{v2}/activate")
+    assert r.status_code == 409 and "rejected" in r.json()["detail"] and "force" in r.text
+    assert client.get("/api/models").json()["active"] == 1
+    assert client.post(f"/api/models/{v2}/activate", params={"force": "maybe"}).status_code == 422
+    assert client.post(f"/api/models/{v2}/activate", params={"force": "true"}).json() == {
+        "active": v2}  # fmt: skip
+
+
 def test_capacity_trigger_queues_a_round(tmp_path):
     with TestClient(create_app(settings(tmp_path, capacity=10, auto_rounds=True,
                                         model=None))) as c:  # fmt: skip

@@ -246,3 +246,8 @@ def test_models_command_lists_activates_and_rolls_back(tmp_path, capsys):
     )
     table = cli(capsys, "models", "--db", url).stdout
     assert "rejected" in table and "pi0" in table
+    # The rolled-back version is rejected: serving it again must be asked for.
+    _one_error(cli(capsys, "models", "activate", str(ids[1]), "--db", url, check=False), 2, "force")
+    assert registry.active(e).id == ids[0]
+    cli(capsys, "models", "activate", str(ids[1]), "--force", "--db", url)
+    assert registry.active(e).id == ids[1]

@@ -77,3 +77,14 @@ def test_lineage_and_refusals(engine):
     assert registry.get(engine, c).status == "rejected"
     with pytest.raises(registry.RegistryError):
         registry.set_status(engine, c, "active")
+
+
+def test_a_rejected_version_is_activated_only_with_force(engine):
+    a = _reg(engine, role="pi0", name="a")
+    b = _reg(engine, parent=a, name="b")
+    registry.set_status(engine, b, "rejected")
+    with pytest.raises(registry.RejectedModel, match="force"):
+        registry.promote(engine, b, reason="activate")
+    assert registry.active(engine).id == a  # nothing changed
+    assert registry.promote(engine, b, reason="activate", force=True).id == b
+    assert registry.active(engine).id == b

@@ -4,6 +4,7 @@ SQLite and PostgreSQL."""
 import threading
 
 import pytest
+from sqlalchemy import select
 
 from server.rounds import RoundBusy, queue_round
 from storage.engine import make_engine
@@ -46,3 +47,40 @@ def test_each_round_is_claimed_once(engine):
     assert claim_next(engine) is None
     with pytest.raises(ValueError, match="trigger"):
         queue_round(engine, "whim", {})
+
+
+def _status(engine, rid: int) -> tuple[str, str | None]:
+    from storage.models import TrainingRound
+
+    with engine.connect() as c:
+        r = c.execute(
+            select(TrainingRound.status, TrainingRound.error).where(TrainingRound.id == rid)
+        ).one()
+    return r.status, r.error
+
+
+def test_requested_rounds_go_first_and_show_their_place(engine):
+    from sqlalchemy.orm import Session
+
+    from server.rounds import round_out
+    from storage.models import TrainingRound
+
+    auto = [queue_round(engine, "capacity", {}, only_one=False) for _ in range(2)]
+    asked = queue_round(engine, "request", {}, only_one=False)
+    with Session(engine) as s:
+        pos = {r.id: round_out(r)["queue_position"] for r in s.scalars(select(TrainingRound))}
+    assert pos == {asked: 1, auto[0]: 2, auto[1]: 3}
+    assert [claim_next(engine) for _ in range(3)] == [asked, *auto]
+    with Session(engine) as s:
+        assert {round_out(r)["queue_position"] for r in s.scalars(select(TrainingRound))} == {None}
+
+
+def test_a_request_supersedes_a_queued_automatic_round_not_a_running_one(engine):
+    auto = queue_round(engine, "capacity", {})
+    with pytest.raises(RoundBusy, match="already queued"):  # automatic after automatic
+        queue_round(engine, "bottleneck", {})
+    asked = queue_round(engine, "request", {})
+    assert _status(engine, auto) == ("cancelled", "superseded by a requested round")
+    assert claim_next(engine) == asked
+    with pytest.raises(RoundBusy, match=f"round {asked} is already running"):
+        queue_round(engine, "request", {})

@@ -120,7 +120,7 @@ def test_callbacks_use_the_services(served):
     first = ui.start_round()
     assert first.startswith("round ") and first.endswith("queued"), first
     rid = first.split()[1]
-    assert ui.start_round() == f"refused: round {rid} is already queued or running"
+    assert ui.start_round() == f"refused: round {rid} is already queued"
     assert c.get("/api/training/rounds").json()["rounds"][0]["trigger"] == "request"
     assert ui.rollback().startswith("refused")
 
@@ -139,6 +139,25 @@ def test_gauges_desired_path_and_training_tab(served):
     ui.model_pick.value = next(lbl for lbl in ui.model_pick.options if lbl.startswith("v1 "))
     assert ui.activate_picked().startswith("activated v1")
     assert ui.last_error is None
+
+
+def test_activating_a_rejected_model_asks_first(served):
+    from storage import registry
+    from storage.engine import write_transaction
+
+    _, lv, _ = served
+    ui = lv.ui
+    rec1 = registry.get(lv.engine, 1)
+    v2 = write_transaction(lv.engine, lambda s: registry.register_in(
+        s, rec1.checkpoint_path, rec1.sha256, rec1.config, role="candidate", parent_id=1))  # fmt: skip
+    registry.set_status(lv.engine, v2, "rejected")
+    wait_for(lambda: any(lbl.startswith(f"v{v2} ") for lbl in ui.model_pick.options), 10)
+    ui.model_pick.value = next(lbl for lbl in ui.model_pick.options if lbl.startswith(f"v{v2} "))
+    assert "press Activate again" in ui.activate_picked()
+    assert registry.active(lv.engine).id == 1
+    assert ui.activate_picked().startswith(f"activated v{v2}")
+    assert registry.active(lv.engine).id == v2
+    registry.promote(lv.engine, 1, reason="activate")  # the module's server serves v1 again
 
 
 def test_replay_and_relabel_from_the_panel(served):

@@ -1,0 +1,61 @@
+"""A live round's clock as the API and the Training tab show it: elapsed time, the ETA from
+the epochs' and the validation routes' pace, and the panel's line for it."""
+
+import re
+import time
+
+import pytest
+from sqlalchemy.orm import Session
+
+from server.rounds import round_out, route_sets
+from storage.engine import make_engine
+from storage.migrate import upgrade
+from storage.models import TrainingRound
+from webui.panel import round_clock
+
+
+@pytest.fixture
+def engine(tmp_path):
+    e = make_engine(f"sqlite:///{tmp_path / 'c.db'}")
+    upgrade(e)
+    yield e
+    e.dispose()
+
+
+def _add(s: Session, status: str, progress: dict) -> TrainingRound:
+    r = TrainingRound(status=status, trigger="request",
+                      metrics={"progress": progress, "extra": {"live": {"scale": "smoke"}}})  # fmt: skip
+    s.add(r)
+    s.flush()
+    return r
+
+
+def test_elapsed_and_eta_while_training_and_validating(engine):
+    now = time.time()
+    n_val = len(route_sets("smoke")["validate"])
+    with Session(engine) as s:
+        train = {"phase": "training", "started": now - 100, "phase_started": now - 100,
+                 "epoch": 2, "epochs": 4}  # fmt: skip
+        r = _add(s, "running", train)
+        out = round_out(r)
+        assert out["elapsed_s"] == pytest.approx(100, abs=2)
+        assert out["eta_s"] is None  # validation's pace is not known before a round has finished
+        _add(s, "finished", {"phase": "done", "started": now - 900, "finished": now - 500,
+                             "route_s": 10.0})  # fmt: skip
+        r2 = _add(s, "running", train)
+        # Two epochs left at 50 s each, then both models over the validation routes at 10 s.
+        assert round_out(r2)["eta_s"] == pytest.approx(100 + 2 * n_val * 10.0, abs=3)
+        now = time.time()
+        r3 = _add(s, "running", {"phase": "validating", "started": now - 300,
+                                 "phase_started": now - 60, "routes_driven": 3,
+                                 "routes_done": 3, "routes_total": 8,
+                                 "route": "pi_opt short-01"})  # fmt: skip
+        o3 = round_out(r3)
+        assert o3["eta_s"] == pytest.approx(60 / 3 * 5, abs=2)
+        line = round_clock(o3)
+        assert re.search(r"elapsed 5:0\d · ETA 1:(39|40|41|42) · ", line), line
+        assert "validation route 3/8 (pi_opt short-01)" in line
+        done = round_out(s.get(TrainingRound, 2))  # ended: its span, no ETA
+        assert done["elapsed_s"] == pytest.approx(400, abs=1) and done["eta_s"] is None
+        q = _add(s, "queued", {"phase": "queued"})
+        assert round_clock(round_out(q)) == " · position 1 in the queue"
