@@ -46,7 +46,7 @@ def _conclude(monkeypatch, world, cand_ds: list[float]) -> dict:
     figures = {pi0: _val(OPT), cand: _val(cand_ds)}
     seen: list[int] = []
 
-    def fake_validate(cfg_, rec, ids, desc):  # noqa: ANN001, ANN202
+    def fake_validate(cfg_, rec, ids, desc, on_route=None):  # noqa: ANN001, ANN202
         assert sorted(ids) == sorted(ROUTES)
         seen.append(rec.id)
         return figures[rec.id]
