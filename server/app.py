@@ -163,6 +163,7 @@ class SessionOut(BaseModel):
     lane: int | None
     latency_ms: float | None
     speed_capped: bool
+    mode_reason: str | None = None
     playlist: list[str]
     rate_hz: float
 
@@ -435,7 +436,8 @@ async def control_ws(ws: WebSocket) -> None:
                                     "control_requested": h == me
                                     and wheel.requested_by is not None,
                                     "latency_ms": s.latency_ms,
-                                    "speed_capped": s.speed_capped})  # fmt: skip
+                                    "speed_capped": s.speed_capped,
+                                    "reason": s.mode_reason})  # fmt: skip
 
     pusher = asyncio.create_task(push())
     limit, told = RateLimit(CONTROL_RATE, CONTROL_RATE), -1.0

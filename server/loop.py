@@ -153,6 +153,9 @@ class Snapshot:
     """Estimated input-to-actuation latency of the driving client [ms] (``server.control``)."""
     speed_capped: bool = False
     """Manual driving is capped for latency on this frame."""
+    mode_reason: str | None = None
+    """Why the phase is what it is: the detail of the transition into it (a deadman's
+    "no input for 540 ms", an alert's "T=0.71"), or None."""
     desired: tuple[tuple[float, float], ...] = field(default=(), repr=False)
     """The desired trajectory (eq. 3's: the plan's path and speed, stopping for traffic and
     lights) over the trigger's horizon, as (x [m], y [m]) points."""
@@ -292,6 +295,7 @@ class SupervisionLoop:
         self.session: EpisodeSession | None = None
         self.paused = False
         self._deadman_since: float | None = None
+        self._phase_reason: str | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="supervision-loop", daemon=True)
         self._builder: threading.Thread | None = None
@@ -435,6 +439,8 @@ class SupervisionLoop:
             self.stats.illegal_requests += 1
             return False
         self.sup.phase = dst
+        if dst != src:
+            self._phase_reason = detail
         if self.session is not None and (dst != src or event == "prompt"):
             t = self.session.world.time
             self.recorder.put(EventMsg(Transition(frame, t, event, src, dst, detail)))
@@ -599,7 +605,7 @@ class SupervisionLoop:
             model=self.model.label if self.model else None, input_seq=self._input_seq,
             infractions=len(sc.infractions), wall=time.monotonic(),
             latency_ms=None if self.sup.latency is None else round(self.sup.latency * 1e3, 1),
-            speed_capped=self.sup.speed_capped,
+            speed_capped=self.sup.speed_capped, mode_reason=self._phase_reason,
         )  # fmt: skip
         if rec is not None:
             o, tr = rec.observation, rec.trigger

@@ -179,6 +179,46 @@ def test_hold_to_steer_turns_right_and_is_logged_as_manual(live, browser):
     dash.close()
 
 
+def test_the_dashboards_own_pad_holds_a_key_for_5_s_without_a_deadman(live, browser):
+    """The pad embedded in the dashboard (not /teleop): take over, hold D for 5 s; the car stays
+    in manual and turns. The page has no emulated focus, as a dashboard in a busy desktop."""
+    url, _, _ = live
+    dash = dashboard(browser, url)
+    to_route(url, "short-00")  # long enough for 5 s of steering
+    frame = dash.frame_locator("iframe[title=teleop]")
+    frame.locator("#mode").wait_for(timeout=40000)
+    frame.locator("#pad").click()
+    dash.keyboard.press("t")
+    wait_for(lambda: api(url)["mode"] == "manual", 5)
+    dash.keyboard.down("s")
+    wait_for(lambda: api(url)["speed"] < 4.0, 10)
+    dash.keyboard.up("s")
+    s0 = api(url)
+    h0, ep = s0["heading"], s0["episode_id"]
+    dash.keyboard.down("d")
+    dash.keyboard.down("w")
+    time.sleep(1.0)
+    dash.keyboard.up("w")  # then coast, still steering: 5 s of D in all
+    time.sleep(4.0)
+    s = api(url)
+    dash.keyboard.up("d")
+    ev = [(e["frame"], e["event"], e["detail"]) for e in api(url, f"/api/episodes/{ep}")["events"]]
+    assert not [e for e in ev if e[1] == "deadman"], ev
+    assert s["episode_id"] == ep and s["mode"] == "manual", ev
+    turned = (s["heading"] - h0 + np.pi) % (2 * np.pi) - np.pi
+    assert turned > 0.05, turned
+    # Left alone, the deadman trips and the pad says why.
+    dash.evaluate("document.activeElement && document.activeElement.blur()")
+    frame.locator("#pad").evaluate("p => p.blur()")
+    wait_for(lambda: api(url)["mode"] == "deadman", 5)
+    why = frame.locator("#why")
+    why.wait_for(timeout=5000)
+    wait_for(lambda: "no input for" in why.inner_text() and "re-arm" in why.inner_text(), 5)
+    assert api(url)["mode_reason"].startswith("no input for")
+    dash.close()
+    hand_back(url)
+
+
 def test_typed_prompt_changes_lane_and_is_logged_as_prompt(live, browser):
     url, vport, _ = live
     page = dashboard(browser, url)
