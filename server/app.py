@@ -826,7 +826,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessions = Sessions()
     app.state.login_attempts = LoginAttempts()
     app.add_exception_handler(RequestValidationError, _invalid_request)
-    for r in (ops, session_r, control_r, data_r, train_r, dashboard_r):
+    from server.cockpit import ViewEncoder
+    from server.cockpit import router as cockpit_r
+
+    app.state.view_encoder = ViewEncoder()
+    for r in (ops, session_r, control_r, data_r, train_r, dashboard_r, cockpit_r):
         app.include_router(r)
     if settings.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware

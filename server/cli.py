@@ -983,6 +983,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     if settings.ui:
         login = "  (log in with the API token)" if settings.api_token else ""
         print(f"  dashboard  http://{h}:{settings.port}/dashboard/{login}")
+    print(f"  cockpit    http://{h}:{settings.port}/cockpit   (the supervision view on one screen)")
     print(f"  API        http://{h}:{settings.port}/docs   (session: /api/session)")
     print("  Ctrl-C stops it; the episode in progress is kept as aborted.", flush=True)
     from server.protocol import guarded_h11

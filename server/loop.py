@@ -625,7 +625,9 @@ class SupervisionLoop:
                 a_human=_a(rec.a_human), a_exec=_a(rec.a_exec),
                 desired=tuple((float(x), float(y)) for x, y in getattr(w, "desired_points", ())),
                 lane=int(w.ego.lane_index[2]) if w.ego.lane_index else None,
-                views=tuple(o.cameras.views()) if o.cameras is not None else None,
+                # The cameras render BGR (OpenCV); the dashboard and the cockpit take RGB.
+                views=tuple(np.ascontiguousarray(v[..., ::-1]) for v in o.cameras.views())
+                if o.cameras is not None else None,
             )  # fmt: skip
         else:
             prev = self.latest.get()
