@@ -143,8 +143,11 @@ class Snapshot:
     input_seq: int = 0
     """Sequence number of the supervisor input this frame applied."""
     infractions: int = 0
-    vehicles: tuple[tuple[float, float, float, float, float], ...] = field(default=(), repr=False)
-    """Other vehicles as (x [m], y [m], heading [rad], length [m], width [m]) (the scene)."""
+    vehicles: tuple[tuple[float, float, float, float, float, float], ...] = field(
+        default=(), repr=False
+    )
+    """Other vehicles as (x [m], y [m], heading [rad], length [m], width [m], speed [m/s])
+    (the scene)."""
     lights: tuple[tuple[float, float, str], ...] = field(default=(), repr=False)
     """Traffic lights as (x [m], y [m], 'red' | 'yellow' | 'green') at their stop lines."""
     lane: int | None = None
@@ -619,7 +622,7 @@ class SupervisionLoop:
                 instruction=rec.instruction, a_base=_a(rec.a_base), a_policy=_a(rec.a_policy),
                 vehicles=tuple(
                     (float(v.position[0]), float(v.position[1]), float(v.heading), v.LENGTH,
-                     v.WIDTH) for v in w.road.vehicles if v is not w.ego
+                     v.WIDTH, float(v.speed)) for v in w.road.vehicles if v is not w.ego
                 ),
                 lights=tuple((x, y, w.road.light_state(k) or "green") for k, x, y in self._lights),
                 a_human=_a(rec.a_human), a_exec=_a(rec.a_exec),

@@ -34,6 +34,7 @@ from collections import deque
 
 import numpy as np
 
+from webui.scene import DRIVER_COLOURS, Scene
 from webui.tunnel import refuse_share_tunnel
 
 _MD_SYNTAX = re.compile(r"([\\`*_{}\[\]()#+!|~>-])")
@@ -54,10 +55,6 @@ CHART_HZ = 3.0
 """Chart refreshes per second (each sends the whole window)."""
 SCENE_HZ = 5.0
 """Bird's-eye scene refreshes per second."""
-DRIVER_COLOURS = {"base": (120, 120, 120), "mobc": (30, 110, 255), "human": (255, 60, 60)}
-"""The driven trajectory's colour by who drove: the base agent (P_to <= 0.5), MOBC-gated
-(P_to > 0.5, MOBC's action weighs more in eq. 4), the supervisor."""
-LIGHT_COLOURS = {"red": (230, 30, 30), "yellow": (240, 200, 0), "green": (30, 200, 60)}
 GAUGE_MAX_UNCERTAINTY = 0.5
 """The uncertainty gauge's full scale (std of the action)."""
 BUTTONS = (
@@ -116,10 +113,7 @@ class Panel:
         self._last_chart = 0.0
         self._last_slow = 0.0
         self._last_scene = 0.0
-        self._scene_episode = -1
-        self._boxes: list = []
-        self._trail: list[tuple[float, float, str]] = []
-        self._ego_prev: np.ndarray | None = None
+        self.scene: Scene | None = None
         self.message = ""
         """The last request's outcome, shown under the prompt box."""
         self._model_ids: dict[str, int] = {}
@@ -212,7 +206,13 @@ class Panel:
                         for a, b in zip(track[:-1], track[1:], strict=True)], np.float32)  # fmt: skip
         if len(pts):
             cols = np.array([[DRIVER_COLOURS[b[3]]] * 2 for b in track[1:]], np.uint8)
-            self.server.scene.add_line_segments("/replay/trail", pts, cols, thickness=0.4)
+            self._replay_trail = self.server.scene.add_line_segments(
+                "/world/replay/trail",
+                pts,
+                cols,
+                thickness=0.4,
+                visible=bool(self.replay_ghost.value),
+            )
         self.show_replay()
 
     def _step_replay(self, d: int) -> None:
@@ -220,8 +220,6 @@ class Panel:
         self.replay_slider.value = min(max(v, 0), int(self.replay_slider.max))
 
     def show_replay(self) -> str:
-        import viser.transforms as tf
-
         from server.review import ReviewError, replay_frame
 
         ep = getattr(self, "replay_episode", None)
@@ -249,9 +247,8 @@ class Panel:
                 + f"  \n[download episode {ep} as a video (MP4: views, bird's-eye view, HUD)]"
                 f"(/api/episodes/{int(ep)}/video.mp4)"
             )
-            srv.scene.add_box("/replay/ego", color=(255, 0, 200), dimensions=(5.0, 2.0, 1.6),
-                              position=(f.x, f.y, -0.8), opacity=0.6,
-                              wxyz=tf.SO3.from_z_radians(f.heading).wxyz)  # fmt: skip
+            if self.scene is not None:
+                self.scene.show_ghost(f.x, f.y, f.heading, self.replay_ghost.value)
         return self.replay_md.content
 
     def relabel_span(self) -> str:
@@ -308,7 +305,9 @@ class Panel:
             self._training_tab(srv)
         with tabs.add_tab("Replay"):
             self._replay_tab(srv)
-        self._scene_setup(srv)
+        snap = self.lv.loop.latest.get()
+        self.scene = Scene(srv)
+        self.scene.setup(snap.x, snap.y, snap.heading)
         self._thread.start()
 
     def _live_tab(self, srv) -> None:  # noqa: ANN001
@@ -397,6 +396,9 @@ class Panel:
         self.replay_views = [gui.add_image(blank, label=f"replay {v}", format="jpeg")
                              for v in ("left", "middle", "right")]  # fmt: skip
         self.replay_md = gui.add_markdown("pick an episode")
+        # The replayed car and its trail stay out of the live scene unless asked for here.
+        self.replay_ghost = gui.add_checkbox("Show the replayed car in the 3D scene", False)
+        self.replay_ghost.on_update(lambda _: self._ghost_shown())
         self.replay_pick.on_update(lambda _: self.open_replay())
         self.replay_slider.on_update(lambda _: self.show_replay())
         with gui.add_folder("Relabel: should have intervened"):
@@ -482,6 +484,8 @@ class Panel:
                 a = np.asarray(self._hist, dtype=np.float64)
                 a[:, 0] -= a[-1, 0]  # seconds ago: the newest sample at 0
                 self.chart.data = tuple(a[:, i] for i in range(a.shape[1]))
+        if self.scene is not None and s.state == "running":
+            self.scene.follow_ego(s.x, s.y, s.heading)
         if now - self._last_scene >= 1.0 / SCENE_HZ:
             self._last_scene = now
             self._show_scene(s)
@@ -506,105 +510,28 @@ class Panel:
 
     # -- the bird's-eye scene -----------------------------------------------------------------
 
-    def _scene_setup(self, srv) -> None:  # noqa: ANN001
-        # The world's frame is highway-env's: x east, y *down* the map (heading grows
-        # clockwise, a right turn). Seen from +z that is mirrored (a right turn would look
-        # left), so the scene's up is -z and everything sits at z <= 0: the map reads as
-        # highway-env draws it.
-        srv.scene.set_up_direction("-z")
-        self.follow = srv.gui.add_checkbox("Camera follows the ego", True)
-
-        @srv.on_client_connect
-        def _(client) -> None:  # noqa: ANN001  (a new browser starts above and behind the ego)
-            s = self.lv.loop.latest.get()
-            # Position first: viser's position setter carries look_at along with it.
-            client.camera.position = (s.x - 30.0 * np.cos(s.heading),
-                                      s.y - 30.0 * np.sin(s.heading), -35.0)  # fmt: skip
-            client.camera.look_at = (s.x, s.y, 0.0)
-
-    def _draw_route(self, srv) -> None:  # noqa: ANN001
-        """The road (lane edges) and the planned route: static per episode."""
-        session = self.lv.loop.session  # read once: the loop may replace it
-        if session is None:
-            return
-        net = session.world.road.network
-        segs = []
-        for a in net.graph:
-            for b in net.graph[a]:
-                for lane in net.graph[a][b]:
-                    n = max(2, int(lane.length / 4.0) + 1)
-                    ss = np.linspace(0.0, lane.length, n)
-                    for side in (-0.5, 0.5):
-                        w = side * lane.width_at(0.0)
-                        pts = np.array([lane.position(x, w) for x in ss])
-                        segs += [(p, q) for p, q in zip(pts[:-1], pts[1:], strict=True)]
-        if segs:
-            arr = np.array([[[p[0], p[1], 0.0], [q[0], q[1], 0.0]] for p, q in segs], np.float32)
-            srv.scene.add_line_segments("/road", arr, (200, 200, 200), thickness=0.15)
-        path = np.asarray(session.route.plan.points, np.float32)
-        if len(path) >= 2:
-            p3 = np.concatenate([path[:, :2], np.full((len(path), 1), -0.05, np.float32)], 1)
-            srv.scene.add_line_segments("/plan", np.stack([p3[:-1], p3[1:]], 1), (255, 200, 0),
-                                        thickness=0.4)  # fmt: skip
-        self._trail = []
-
     def _show_scene(self, s) -> None:  # noqa: ANN001
-        import viser.transforms as tf
-
-        srv = self.server
-        if s.episode != self._scene_episode and s.state == "running":
-            self._scene_episode = s.episode
-            self._draw_route(srv)
+        if self.scene is None:
+            return
         who = (
             "human"
             if s.mode in ("manual", "prompt", "deadman")
             else ("mobc" if (s.p_to or 0.0) > 0.5 else "base")
         )
-        if s.state == "running" and (
-            not self._trail
-            or np.hypot(s.x - self._trail[-1][0], s.y - self._trail[-1][1]) > 1.0
-            or self._trail[-1][2] != who
-        ):
-            self._trail.append((s.x, s.y, who))  # a point per metre driven, or a new driver
-        with srv.atomic():
-            srv.scene.add_box("/ego", color=(0, 200, 255), dimensions=(5.0, 2.0, 1.6),
-                              position=(s.x, s.y, -0.8),
-                              wxyz=tf.SO3.from_z_radians(s.heading).wxyz)  # fmt: skip
-            for i, (x, y, h, ln, wd) in enumerate(s.vehicles):
-                if i >= len(self._boxes):
-                    self._boxes.append(srv.scene.add_box(
-                        f"/traffic/{i}", color=(170, 170, 170), dimensions=(ln, wd, 1.5)))  # fmt: skip
-                b = self._boxes[i]
-                b.position, b.wxyz, b.visible = (x, y, -0.75), tf.SO3.from_z_radians(h).wxyz, True
-            for b in self._boxes[len(s.vehicles) :]:
-                b.visible = False
-            for i, (x, y, st) in enumerate(s.lights):
-                srv.scene.add_icosphere(f"/lights/{i}", radius=0.8, color=LIGHT_COLOURS[st],
-                                        position=(x, y, -3.0))  # fmt: skip
-            if len(s.desired) >= 2:
-                d = np.array([[x, y, -0.2] for x, y in s.desired], np.float32)
-                srv.scene.add_line_segments("/desired", np.stack([d[:-1], d[1:]], 1),
-                                            (0, 230, 120), thickness=0.5)  # fmt: skip
-            if len(self._trail) >= 2:
-                t = self._trail
-                pts = np.array([[[a[0], a[1], -0.1], [b[0], b[1], -0.1]]
-                                for a, b in zip(t[:-1], t[1:], strict=True)], np.float32)  # fmt: skip
-                cols = np.array([[DRIVER_COLOURS[b[2]]] * 2 for b in t[1:]], np.uint8)
-                srv.scene.add_line_segments("/trail", pts, cols, thickness=0.6)
-        ego = np.array([s.x, s.y, 0.0])
-        if self.follow.value and self._ego_prev is not None:
-            # Follow: look at the ego and keep each user's orbit and zoom (the camera's offset
-            # from its look-at point, which a stale read of a moving camera still gets right;
-            # adding the ego's motion to a read-back position drifts behind).
-            for client in srv.get_clients().values():
-                cam = client.camera
-                off = np.asarray(cam.position) - np.asarray(cam.look_at)
-                # One batch: the client must never apply (and echo back) a new position with
-                # the old look-at, which would shorten the offset by the ego's motion.
-                with client.atomic():
-                    cam.position = tuple(ego + off)  # the setter carries look_at along
-                    cam.look_at = tuple(ego)
-        self._ego_prev = ego
+        session = self.lv.loop.session  # read once: the loop may replace it
+        s_now = None
+        if session is not None and s.state == "running":
+            with contextlib.suppress(Exception):  # a session being replaced: next frame
+                s_now = float(session.world.plan_q.s)
+        self.scene.update(s, session, who, s_now)
+
+    def _ghost_shown(self) -> None:
+        """The Replay tab's checkbox: the replayed car and its trail in the 3D scene or not."""
+        on = bool(self.replay_ghost.value)
+        if self.scene is not None:
+            self.scene.ghost_visible(on)
+        if getattr(self, "_replay_trail", None) is not None:
+            self._replay_trail.visible = on
 
     def _show_training(self) -> None:
         from server.review import recent_episodes

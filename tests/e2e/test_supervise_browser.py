@@ -112,7 +112,8 @@ def hue(img: np.ndarray, colour: str) -> int:
     mask = {
         "green": (g > r + 60) & (g > b + 30),  # the desired path (0, 230, 120)
         "yellow": (r > 180) & (g > 140) & (b < r - 90),  # the planned route (255, 200, 0)
-        "red": (r > g + 80) & (r > b + 80),  # the supervisor's trail (255, 60, 60)
+        # the supervisor's trail (255, 60, 60), not the amber of traffic the ego closes in on
+        "red": (r > g + 80) & (r > b + 80) & (g < 120),
     }[colour]
     return int(mask.sum())
 

@@ -76,12 +76,12 @@ def test_panel_binds_publishes_and_refuses_the_share_tunnel(served):
 def test_birds_eye_scene_follows_the_world(served):
     _, lv, _ = served
     ui = lv.ui
-    wait_for(lambda: len(ui._trail) >= 3, 20)
+    wait_for(lambda: len(ui.scene.trail) >= 3, 20)
     snap = lv.loop.latest.get()
-    visible = [b for b in ui._boxes if b.visible]
-    assert len(ui._boxes) >= len(snap.vehicles) > 0
+    visible = [b for b in ui.scene.boxes if b.visible]
+    assert len(ui.scene.boxes) >= len(snap.vehicles) > 0
     assert abs(len(visible) - len(snap.vehicles)) <= 3  # the scene lags the loop by <= 0.2 s
-    assert {w for _, _, w in ui._trail} <= {"base", "mobc", "human"}
+    assert {w for _, _, w in ui.scene.trail} <= {"base", "mobc", "human"}
     assert ui.last_error is None
 
 
