@@ -121,6 +121,9 @@ class Panel:
         """A rejected version whose activation was asked once: the next press serves it."""
         self._episode_ids: dict[str, int] = {}
         self._alerting = False
+        self._notes: dict[int, object] = {}
+        """The alert's notification in each browser (updated while the alert lasts)."""
+        self._noted = 0.0
         self.last_error: str | None = None
         """The publisher's last error (it keeps publishing)."""
 
@@ -326,6 +329,10 @@ class Panel:
             # its WebSocket carries the same session cookie: no token in any URL.
             gui.add_html('<iframe src="/teleop" style="width:100%;height:300px;border:0" '
                          'title="teleop" allow="gamepad; autoplay"></iframe>')  # fmt: skip
+            gui.add_html(
+                '<p style="margin:4px 0">Large views on one screen: '
+                '<a href="/cockpit" target="_blank" rel="noopener">the cockpit</a></p>'
+            )
         with gui.add_folder("Take over"):
             for label, event in (("Take over (manual)", "takeover"),
                                  ("Release to the policy", "release"),
@@ -446,8 +453,10 @@ class Panel:
         o, pth, st = s.t_terms
         p_to = f"{s.p_to:.2f}" if s.p_to is not None else "-"
         unc = f"{s.uncertainty:.3f}" if s.uncertainty is not None else "-"
-        if s.alert and not self._alerting:
-            self._notify(s)
+        if s.alert and (not self._alerting or now - self._noted >= 1.0):
+            self._notify(s)  # raised, or its figures refreshed once a second
+        elif not s.alert and self._alerting:
+            self._clear_notes()  # T fell back: the notification goes with the alert
         self._alerting = s.alert
         lat = "" if s.latency_ms is None else f" · input latency ~{s.latency_ms:.0f} ms"
         if s.speed_capped:
@@ -499,14 +508,22 @@ class Panel:
         why = {"p_to": f"MOBC asks: P_to {s.p_to or 0:.2f}",
                "uncertainty": f"MOBC asks: uncertainty {s.uncertainty or 0:.3f}"}.get(
             s.request or "", f"T = {s.T:.2f} (obstacle {o:.2f}, path {p:.2f}, state {st:.2f})")  # fmt: skip
-        for client in self.server.get_clients().values():
+        body = f"{why} at {s.speed * 3.6:.0f} km/h on {s.route}"
+        self._noted = time.monotonic()
+        for cid, client in self.server.get_clients().items():
             with contextlib.suppress(Exception):  # a browser that just left
-                client.add_notification(
-                    "TAKEOVER REQUESTED",
-                    f"{why} at {s.speed * 3.6:.0f} km/h on {s.route}",
-                    color="red",
-                    auto_close_seconds=4.0,
-                )
+                note = self._notes.get(cid)
+                if note is None:
+                    self._notes[cid] = client.add_notification(
+                        "TAKEOVER REQUESTED", body, color="red", auto_close_seconds=None)  # fmt: skip
+                else:
+                    note.body = body  # the figures now, not the ones that raised it
+
+    def _clear_notes(self) -> None:
+        for note in self._notes.values():
+            with contextlib.suppress(Exception):
+                note.remove()
+        self._notes.clear()
 
     # -- the bird's-eye scene -----------------------------------------------------------------
 
@@ -563,6 +580,11 @@ class Panel:
                          f"{round_clock(r)}{out}")  # fmt: skip
         served = lv.loop.served_version()
         lines.append(f"serving {'v' + str(served) if served else 'no registered model'}")
+        if served:
+            with contextlib.suppress(Exception):  # a busy database: next time
+                chain = registry.lineage(lv.engine, served)
+                lines.append("lineage: " + " ← ".join(
+                    f"v{m.id} ({m.role})" for m in chain))  # fmt: skip
         self.training.content = "  \n".join(lines)
         if hist:
 

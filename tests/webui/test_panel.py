@@ -135,6 +135,7 @@ def test_gauges_desired_path_and_training_tab(served):
     d0 = snap.desired[0]
     assert abs(d0[0] - snap.x) + abs(d0[1] - snap.y) < 10.0  # it starts at the car
     wait_for(lambda: "| episode | station | route |" in ui.episodes_md.content, 10)
+    wait_for(lambda: "lineage: v1 (pi0)" in ui.training.content, 10)  # the served model's
     wait_for(lambda: any(lbl.startswith("v1 ") for lbl in ui.model_pick.options), 10)
     ui.model_pick.value = next(lbl for lbl in ui.model_pick.options if lbl.startswith("v1 "))
     assert ui.activate_picked().startswith("activated v1")

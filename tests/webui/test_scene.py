@@ -49,3 +49,39 @@ def test_road_geometry_and_the_next_manoeuvre():
     assert ins is not None and ins.command != "keep_lane" and ins.manoeuvre_s > 0.0
     later = next_manoeuvre(route.instructions, ins.manoeuvre_s + 1.0)
     assert later is None or later.manoeuvre_s > ins.manoeuvre_s
+
+
+def test_the_alert_notification_updates_and_goes_with_the_alert():
+    from server.loop import Snapshot
+    from webui.panel import Panel
+
+    class Note:
+        def __init__(self, body: str) -> None:
+            self.body, self.removed = body, False
+
+        def remove(self) -> None:
+            self.removed = True
+
+    class Client:
+        def __init__(self) -> None:
+            self.notes: list[Note] = []
+
+        def add_notification(self, title, body, **kw) -> Note:  # noqa: ANN001
+            assert kw["auto_close_seconds"] is None  # it lasts as long as the alert
+            self.notes.append(Note(body))
+            return self.notes[-1]
+
+    client = Client()
+    ui = Panel.__new__(Panel)  # its alert methods only; no viser server
+    ui.server = type("S", (), {"get_clients": lambda self: {7: client}})()
+    ui._notes, ui._noted = {}, 0.0
+
+    def snap(speed: float) -> Snapshot:
+        return Snapshot(tick=1, state="running", episode=0, route="long-00", agent="weak",
+                        mode="takeover_requested", alert=True, T=0.9, speed=speed)  # fmt: skip
+
+    ui._notify(snap(20.0))
+    ui._notify(snap(11.0))
+    assert len(client.notes) == 1 and "40 km/h" in client.notes[0].body  # updated, not stale
+    ui._clear_notes()
+    assert client.notes[0].removed and ui._notes == {}
