@@ -3,7 +3,7 @@ real browser against a real server (issue "cockpit" 10), with the layout measure
 
 Starts ``hilobc serve`` (weak + the shipped pi_0 on ``long-00``, the dashboard on), opens
 ``/cockpit`` and ``/dashboard/`` in headless chromium (Playwright), and for each size writes
-``docs/img/cockpit-<w>x<h>.png`` and ``docs/img/dashboard-<tab>-<w>x<h>.png``. For the cockpit
+``docs/img/cockpit-<w>x<h>.jpg`` and ``docs/img/dashboard-<tab>-<w>x<h>.jpg``. For the cockpit
 it measures the views' rendered widths and whether the banner, the instruction and the pad
 are on screen; it prints a table and writes ``results/screenshots.json``.
 
@@ -71,8 +71,8 @@ def main() -> None:
                 widths = [page.locator(f"#v{i}").bounding_box()["width"] for i in range(3)]
                 inside = {s: _inside(page.locator(s).bounding_box(), w, h) for s in ON_SCREEN}
                 scroll = page.evaluate("document.scrollingElement.scrollHeight") > h
-                shot = out_dir / f"cockpit-{w}x{h}.png"
-                page.screenshot(path=str(shot))
+                shot = out_dir / f"cockpit-{w}x{h}.jpg"
+                page.screenshot(path=str(shot), quality=80)
                 rows.append({"page": "cockpit", "size": f"{w}x{h}", "file": shot.name,
                              "view_px": [round(x) for x in widths], "on_screen": inside,
                              "scrolls": scroll})  # fmt: skip
@@ -85,8 +85,8 @@ def main() -> None:
                 for tab in ("Live", "Training", "Replay"):
                     page.get_by_role("tab", name=tab).click()
                     time.sleep(2.0)
-                    shot = out_dir / f"dashboard-{tab.lower()}-{w}x{h}.png"
-                    page.screenshot(path=str(shot))
+                    shot = out_dir / f"dashboard-{tab.lower()}-{w}x{h}.jpg"
+                    page.screenshot(path=str(shot), quality=80)
                     rows.append({"page": f"dashboard {tab}", "size": f"{w}x{h}",
                                  "file": shot.name})  # fmt: skip
                 page.close()
