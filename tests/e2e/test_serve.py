@@ -280,7 +280,8 @@ def test_a_bayes_round_and_the_robot_gate_in_the_live_server(tmp_path):
         cand = got["summary"]["candidate"]
         ckpt = Path(q(db, f"select checkpoint_path from model_versions where id = {cand}")[0][0])
         assert ckpt.with_suffix(".posterior.safetensors").is_file()
-        r = httpx.post(f"{url}/api/models/{cand}/activate")
+        # Promoted or (on the CI scale's few routes, likely) rejected: served either way.
+        r = httpx.post(f"{url}/api/models/{cand}/activate", params={"force": "true"})
         assert r.status_code == 200, r.text
         wait_for(lambda: httpx.get(f"{url}/api/session").json()["model_version"] == cand)
         wait_for(lambda: (httpx.get(f"{url}/api/session").json()["uncertainty"] or 0) > 0)

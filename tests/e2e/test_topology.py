@@ -217,10 +217,13 @@ def finished_episodes(c: httpx.Client, station: str) -> int:
 def swap_to_candidate(c: httpx.Client, summary: dict) -> int:
     """The version the stations must serve next: the promoted candidate, or (when validation
     rejected it, which the CI scale's four tiny routes may well do) the candidate activated by
-    a researcher over REST, which the stations follow the same way."""
+    a researcher over REST, which the stations follow the same way). A rejected version needs
+    ``force``: without it the registry refuses (409)."""
     cand = summary["candidate"]
     if not summary["promoted"]:
-        assert c.post(f"/api/models/{cand}/activate").json() == {"active": cand}
+        assert c.post(f"/api/models/{cand}/activate").status_code == 409
+        r = c.post(f"/api/models/{cand}/activate", params={"force": "true"})
+        assert r.json() == {"active": cand}
     return cand
 
 

@@ -311,6 +311,9 @@ def test_a_rejected_model_needs_force(client):
     assert client.post(f"/api/models/{v2}/activate", params={"force": "maybe"}).status_code == 422
     assert client.post(f"/api/models/{v2}/activate", params={"force": "true"}).json() == {
         "active": v2}  # fmt: skip
+    # The module's server serves pi_0 again for the tests after this one.
+    assert client.post("/api/models/1/activate").json() == {"active": 1}
+    wait_for(lambda: client.get("/api/session").json()["model_version"] == 1)
 
 
 def test_capacity_trigger_queues_a_round(tmp_path):

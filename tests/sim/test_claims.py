@@ -16,6 +16,7 @@ def _mean_ds(agent: str) -> float:
     return sum(r["ds"] for r in rows) / len(rows)
 
 
+@pytest.mark.slow  # three agents on the routes, ~33 s: kept out of the 3-minute fast tier
 def test_the_base_agents_are_graded_random_greedy_weak():
     random, greedy, weak = (_mean_ds(a) for a in ("random", "greedy", "weak"))
     # Measured on these routes: about 10 / 63 / 90; the gaps are wide, the order is the claim.
