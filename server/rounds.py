@@ -850,7 +850,8 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             options=cfg.train_options, fusion=cfg.fusion,
         )  # fmt: skip
         val_ids = route_sets(cfg.scale)["validate"]
-        round_progress(engine, round_id, {"phase": "validating", "phase_started": time.time(),
+        t_val = time.time()
+        round_progress(engine, round_id, {"phase": "validating", "phase_started": t_val,
                                           "routes_total": 2 * len(val_ids), "routes_done": 0,
                                           "validation": {}})  # fmt: skip
         per: dict[str, dict[str, int]] = {}
@@ -871,17 +872,8 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
 
         driven = sum(v["done"] for v in per.values())
         round_progress(engine, round_id, {"phase": "done", "finished": time.time()})
-        if driven:
-            # What the next round's ETA expects of its validation [s per route].
-            with engine.connect() as c:
-                pr = (c.execute(select(TrainingRound.metrics).where(
-                    TrainingRound.id == round_id)).scalar_one() or {}).get("progress") or {}  # fmt: skip
-            if pr.get("phase_started"):
-                round_progress(
-                    engine,
-                    round_id,
-                    {"route_s": round((time.time() - float(pr["phase_started"])) / driven, 2)},
-                )
+        if driven:  # what the next round's ETA expects of its validation [s per route]
+            round_progress(engine, round_id, {"route_s": round((time.time() - t_val) / driven, 2)})
         end_round(engine, round_id, "finished", {"summary": summary})
         return summary
     except BaseException as e:

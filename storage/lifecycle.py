@@ -19,7 +19,7 @@ import os
 import socket
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import ColumnElement, Engine, and_, case, func, or_, select, update
+from sqlalchemy import ColumnElement, Engine, and_, case, func, literal, or_, select, update
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
@@ -47,7 +47,7 @@ def _priority(table: type) -> ColumnElement:
     key. Evaluations have no trigger: all 1."""
     if table is TrainingRound:
         return case((TrainingRound.trigger == "request", 0), else_=1)
-    return func.abs(1)
+    return literal(1)
 
 
 def queue_order(table: type) -> tuple[ColumnElement, ...]:

@@ -132,6 +132,8 @@ class Scene:
         self._ghost = None
         self._world = None
         self._ego_size = (5.0, 2.0, 1.6)
+        self._ego_box = None
+        self._ego_box_size: tuple[float, float, float] | None = None
         self.surface = False
         self._ego = (0.0, 0.0, 0.0)
 
@@ -270,11 +272,18 @@ class Scene:
         self._draw_ego()
 
     def _draw_ego(self) -> None:
+        """The ego box: made once (and again when its size changes), then only moved."""
         import viser.transforms as tf
 
         x, y, h = (0.0, 0.0, 0.0) if self.follow.value else self._ego
-        self.srv.scene.add_box("/ego", color=(0, 200, 255), dimensions=self._ego_size,
-                               position=(x, y, -0.8), wxyz=tf.SO3.from_z_radians(h).wxyz)  # fmt: skip
+        pose = ((x, y, -0.8), tf.SO3.from_z_radians(h).wxyz)
+        if self._ego_box is None or self._ego_box_size != self._ego_size:
+            self._ego_box = self.srv.scene.add_box(
+                "/ego", color=(0, 200, 255), dimensions=self._ego_size, position=pose[0],
+                wxyz=pose[1])  # fmt: skip
+            self._ego_box_size = self._ego_size
+        else:
+            self._ego_box.position, self._ego_box.wxyz = pose
 
     def show_ghost(self, x: float, y: float, heading: float, visible: bool) -> None:
         """The replayed frame's ego (magenta), shown only while the Replay tab asks."""
