@@ -300,8 +300,12 @@ def test_start_training_round_from_the_training_tab(live, browser):
     page.get_by_role("tab", name="Training").click()
     page.get_by_role("button", name="Start training round").click()
     wait_for(lambda: {r["id"] for r in api(url, "/api/training/rounds")["rounds"]} - before, 10)
-    new = [r for r in api(url, "/api/training/rounds")["rounds"] if r["id"] not in before]
-    assert len(new) == 1 and new[0]["trigger"] == "request" and new[0]["status"] == "queued"
+    rounds = [r for r in api(url, "/api/training/rounds")["rounds"] if r["id"] not in before]
+    # The earlier tests' manual frames can fill the buffer at any moment: an automatic round
+    # queued meanwhile is superseded by the request (cancelled), or queues behind it.
+    new = [r for r in rounds if r["trigger"] == "request"]
+    assert len(new) == 1 and new[0]["status"] == "queued" and new[0]["queue_position"] == 1, rounds
+    assert all(r["trigger"] == "capacity" for r in rounds if r not in new), rounds
     page.wait_for_function("document.body.innerText.includes('round " + str(new[0]["id"]) + "')",
                            timeout=10000)  # fmt: skip
     page.screenshot(path=str(SHOTS / "training.png"))
@@ -333,7 +337,9 @@ def test_a_second_browser_observes_until_given_the_wheel(live, browser):
     b.keyboard.press("t")  # now b drives
     wait_for(lambda: api(url)["mode"] == "manual", 5)
     b.keyboard.down("d")
-    wait_for(lambda: (api(url)["a_human"] or [0, 0, 0])[0] > 0.3, 3)
+    # Right, where a steered left: b's key now drives. Not a fixed size, since keyboard
+    # steering shrinks with speed (full lock below 5 m/s, 0.25 at 10 m/s).
+    wait_for(lambda: (api(url)["a_human"] or [0, 0, 0])[0] > 0.02, 3)
     b.keyboard.up("d")
     b.keyboard.press("r")
     wait_for(lambda: api(url)["mode"] in POLICY, 5)
