@@ -12,11 +12,11 @@ from pathlib import Path
 def bayes_candidate(db: str, work: Path, **bayes: object) -> tuple[tuple[str, dict], str]:
     """((policy name, kwargs) for ``sim.hil.evaluate``, a description). ``bayes`` overrides
     ``trainer.bayes.BayesConfig`` fields."""
-    from server.training import run_training
     from storage import registry
     from storage.engine import make_engine
     from storage.migrate import upgrade
     from storage.schema import open_database
+    from workflow.training import run_training
 
     copy = work / "candidate.db"
     print(f"copying {db} -> {copy}")

@@ -77,11 +77,11 @@ def main() -> None:
 
     import torch
 
-    from server.rounds import _policy_of
-    from server.training import run_training
     from sim.hil.evaluate import resolve_suite
     from storage import registry
     from storage.schema import open_database
+    from workflow.rounds import _policy_of
+    from workflow.training import run_training
 
     torch.set_num_threads(2)
     work = Path(tempfile.mkdtemp(prefix="hilobc-bvf-"))

@@ -1,7 +1,7 @@
 """Crash loop: SIGKILL a recording process at random points, many times, and count the damage.
 
 Each round starts a child that records one episode the way ``hilobc collect`` does
-(:class:`server.recording.EpisodeRecorder` over a :class:`storage.writer.FrameWriter`): it
+(:class:`workflow.recording.EpisodeRecorder` over a :class:`storage.writer.FrameWriter`): it
 submits frames (every 5th a corrective pair, all with three JPEG views) and, after each
 ``flush()``, prints how many frames are acknowledged, i.e. committed. The parent kills it with
 SIGKILL at a uniformly random moment, then checks, on the same ever-growing database:
@@ -40,7 +40,7 @@ import numpy as np
 from storage.images import encode_jpeg
 from storage.engine import make_engine
 from storage.writer import FrameRow
-from server.recording import EpisodeRecorder
+from workflow.recording import EpisodeRecorder
 
 engine = make_engine(sys.argv[1])
 rec = EpisodeRecorder(engine)

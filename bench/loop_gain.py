@@ -5,7 +5,7 @@ For each base agent (weak, medium, strong by default), in its own database:
 1. on the evaluation suite (the fixed seed-0 suite; nothing in the loop ever drives it): the
    base alone, and the base with the experienced simulated supervisor (the ceiling, measured
    on every run since it moves with the supervisor), DS / RC / IS and infractions by type;
-2. ``R`` online rounds (:func:`server.rounds.run_rounds`, the code behind ``hilobc rounds``)
+2. ``R`` online rounds (:func:`workflow.rounds.run_rounds`, the code behind ``hilobc rounds``)
    with the experienced supervisor, starting from pi_0: ``--seed-db`` copies a database holding
    D_Init and its active pi_0; otherwise ``--init-model`` (the shipped ``pi0`` by default) is
    registered in an empty database, and D_EH then holds deployment frames only. The rounds'
@@ -61,9 +61,9 @@ def _ceiling(agent: str, ids: list[str], workers: int, out_dir: Path) -> dict:
 
 
 def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
-    from server.rounds import RoundsConfig, finished_rounds, round_history, run_rounds
     from storage import registry
     from storage.schema import open_database
+    from workflow.rounds import RoundsConfig, finished_rounds, round_history, run_rounds
 
     db = Path(args.dir) / f"{agent}.db"
     if db.exists() and not args.resume:

@@ -137,7 +137,7 @@ def reader_throughput(url: str, n: int = 600) -> float:
 
 
 def round_time(url: str, frames: int) -> dict:
-    from server.training import run_training
+    from workflow.training import run_training
 
     # The round is registered in the database as a candidate like any other, so its
     # checkpoint is kept (results/bench-models), never left pointing at a deleted file.

@@ -42,16 +42,16 @@ from server.auth import (
     require_token,
     ws_refusal,
 )
-from server.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
 from server.dashboard import NO_STORE, login_page
 from server.dashboard import router as dashboard_r
 from server.ratelimit import CLOSE_CODE as RATE_CLOSE
 from server.ratelimit import RateLimit
-from server.rounds import round_out
 from server.settings import Settings
 from storage import registry
 from storage.engine import read_session
 from storage.models import VIEWS, Episode, Evaluation, Frame, SupervisionEvent, TrainingRound
+from workflow.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
+from workflow.rounds import round_out
 
 # -- pydantic models --------------------------------------------------------------------------
 
@@ -216,7 +216,7 @@ async def _413(send) -> None:  # noqa: ANN001
 
 
 PING_S = 1.0
-"""The control WebSocket pings its client this often [s] (round trip: ``server.control``)."""
+"""The control WebSocket pings its client this often [s] (round trip: ``workflow.control``)."""
 CONTROL_RATE = 120.0
 """Messages/s a control WebSocket client may send (the teleop page sends <= 60 input changes,
 a heartbeat and a pong a second); beyond it they are dropped, and a flood is closed (1008)."""
@@ -378,7 +378,7 @@ def action(request: Request, body: ActionIn) -> dict:
 
 @control_r.post("/prompt", dependencies=Auth)
 def prompt(request: Request, body: PromptIn) -> dict:
-    from server.control import UnknownCommand
+    from workflow.control import UnknownCommand
 
     lv = live(request)
     try:
@@ -397,11 +397,11 @@ async def control_ws(ws: WebSocket) -> None:
     ``{"type": "takeover" | "release" | "rearm"}``, ``{"type": "request_control"}``. The
     server sends ``{"type": "state", ...}`` (mode, frame, input_seq applied, speed, ``wheel``:
     'you' | 'other' | null, ``control_requested``) each frame and ``{"type": "error",
-    "detail"}``. One wheel (``server.control.Wheel``): the client that takes over holds
+    "detail"}``. One wheel (``workflow.control.Wheel``): the client that takes over holds
     control; others observe until it releases or goes away. A silent holder in manual mode
     trips the deadman like any other; a holder whose connection closes in manual mode trips
     it at once. The server also sends ``{"type": "ping", "ts"}`` every second: answer
-    ``{"type": "pong", "ts"}`` (the latency estimate, ``server.control``)."""
+    ``{"type": "pong", "ts"}`` (the latency estimate, ``workflow.control``)."""
     refusal = ws_refusal(ws)
     # Accept, then close with the code: closed before the handshake, a browser sees only an
     # HTTP 403 (close code 1006) and the page could not say why. Nothing is read or sent first.
@@ -565,7 +565,7 @@ def episode(
 def add_relabel(request: Request, episode_id: Id, body: RelabelIn) -> dict:
     """Mark a recorded span as "should have intervened"; its uncorrected frames enter D_IA as
     type ``relabel`` with the reviewer's name."""
-    from server.review import NotFound, relabel
+    from workflow.review import NotFound, relabel
 
     try:
         return relabel(live(request).engine, episode_id, body.start, body.end, body.reviewer,
@@ -578,7 +578,7 @@ def add_relabel(request: Request, episode_id: Id, body: RelabelIn) -> dict:
 
 @data_r.get("/episodes/{episode_id}/relabels")
 def list_relabels(request: Request, episode_id: Id) -> dict:
-    from server.review import relabels
+    from workflow.review import relabels
 
     return {"relabels": relabels(live(request).engine, episode_id)}
 
@@ -601,10 +601,10 @@ def frame_view(request: Request, episode_id: Id, index: Id, view: Literal[VIEWS]
 @data_r.get("/episodes/{episode_id}/video.mp4", response_class=FileResponse, dependencies=Login,
             responses={200: {"content": {"video/mp4": {}}}})  # fmt: skip
 def episode_video_file(request: Request, episode_id: Id) -> FileResponse:
-    """The recorded episode as an H.264 video (``server.videos``): its views, the bird's-eye
+    """The recorded episode as an H.264 video (``workflow.videos``): its views, the bird's-eye
     view and the HUD. Rendered on request, one at a time (409 while another renders); with a
     token configured it needs the token or a dashboard login (it takes the CPU for seconds)."""
-    from server.videos import VideoBusy, VideoError
+    from workflow.videos import VideoBusy, VideoError
 
     try:
         path = live(request).videos.render(live(request).engine, episode_id)
@@ -624,9 +624,9 @@ def dataset_export(
 ) -> FileResponse:
     """One table as Parquet (``storage.export``), written in a child process at a lower
     priority, one export at a time, and served again while the database has not changed
-    (``server.exports``); 409 while another export is being written."""
-    from server.exports import ExportBusy
+    (``workflow.exports``); 409 while another export is being written."""
     from storage.export import ExportError
+    from workflow.exports import ExportBusy
 
     try:
         path = request.app.state.exports.get(table, images)
@@ -640,7 +640,7 @@ def dataset_export(
 
 @train_r.post("/training/rounds", status_code=202, dependencies=Auth)
 def start_round(request: Request, body: RoundIn | None = None) -> dict:
-    from server.rounds import RoundBusy
+    from workflow.rounds import RoundBusy
 
     lv = live(request)
     try:
@@ -698,7 +698,7 @@ def cancel_round(request: Request, round_id: Id) -> dict:
 @train_r.post("/evaluations", status_code=202, dependencies=Auth)
 def start_evaluation(request: Request, body: EvaluationIn) -> dict:
     """Queue a suite for the trainer worker's process (never the loop's)."""
-    from server.evaluations import EvaluationBusy, EvaluationError, queue_evaluation
+    from workflow.evaluations import EvaluationBusy, EvaluationError, queue_evaluation
 
     lv = live(request)
     try:
@@ -715,8 +715,8 @@ def start_evaluation(request: Request, body: EvaluationIn) -> dict:
 def cancel_evaluation(request: Request, eval_id: Id) -> dict:
     """A queued evaluation is cancelled at once; a running one stops within an episode step
     (its worker records ``cancelled``, with no scores)."""
-    from server.evaluations import NothingToCancel
-    from server.evaluations import cancel_evaluation as cancel
+    from workflow.evaluations import NothingToCancel
+    from workflow.evaluations import cancel_evaluation as cancel
 
     try:
         status = cancel(live(request).engine, eval_id)
@@ -801,9 +801,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        from server.exports import Exports
         from server.live import LiveServer
         from server.metrics import LiveMetrics
+        from workflow.exports import Exports
 
         lv = LiveServer(settings)
         app.state.live = lv

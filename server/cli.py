@@ -331,7 +331,7 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    from server.videos import VideoError, episode_video
+    from workflow.videos import VideoError, episode_video
 
     try:
         engine = _open_db(args.db, create=False)
@@ -588,7 +588,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         _open_db(args.db).dispose()
     except _CliError as e:
         return _fail(str(e))
-    from server.recording import collect_routes
+    from workflow.recording import collect_routes
 
     results = collect_routes(
         args.db,
@@ -670,8 +670,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from server.training import TrainingError, ensure_d_init, run_training
     from trainer.distributed import context
+    from workflow.training import TrainingError, ensure_d_init, run_training
 
     role = "pi0" if args.cmd == "pretrain" else "candidate"
     import torch
@@ -787,8 +787,8 @@ def _rounds_fusion(args: argparse.Namespace) -> dict | None:
 def cmd_rounds(args: argparse.Namespace) -> int:
     import torch
 
-    from server.rounds import RoundsConfig, run_rounds
-    from server.training import TrainingError
+    from workflow.rounds import RoundsConfig, run_rounds
+    from workflow.training import TrainingError
 
     torch.set_num_threads(args.threads)  # the command's choice, not the library's
     try:
@@ -883,7 +883,7 @@ def cmd_models(args: argparse.Namespace) -> int:
     for r in rows:
         da = r.metrics.get("best_val_da")
         loss = (r.metrics.get("final") or {}).get("loss")
-        # Validation DS per loop (server/rounds.py keys them 'val:<agent>:<scale>').
+        # Validation DS per loop (workflow/rounds.py keys them 'val:<agent>:<scale>').
         vds = ", ".join(
             f"{k.split(':')[1]} {v['ds']:.1f}"
             for k, v in sorted(r.metrics.items())
@@ -998,6 +998,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def cmd_trainer(args: argparse.Namespace) -> int:
     from storage.engine import redact
     from trainer.worker import worker_main
+    from workflow.jobs import JOBS
 
     if args.distributed:
         from trainer import distributed
@@ -1010,13 +1011,13 @@ def cmd_trainer(args: argparse.Namespace) -> int:
             if ddp.main:
                 print(f"trainer: claiming queued rounds from {redact(args.db)} with {ddp.world} "
                       "ranks (Ctrl-C stops)", file=sys.stderr)  # fmt: skip
-            worker_main(args.db, threads=args.threads, once=args.once)
+            worker_main(args.db, JOBS, threads=args.threads, once=args.once)
         finally:
             distributed.shutdown()
         return 0
     print(f"trainer: claiming queued rounds from {redact(args.db)} (Ctrl-C stops)",
           file=sys.stderr)  # fmt: skip
-    worker_main(args.db, threads=args.threads, once=args.once)
+    worker_main(args.db, JOBS, threads=args.threads, once=args.once)
     return 0
 
 

@@ -33,7 +33,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from server.auth import logged_in, ws_refusal
 from server.dashboard import NO_STORE, login_page
-from server.loop import Snapshot
+from workflow.snapshot import Snapshot
 
 JPEG_QUALITY = 85
 WAIT_S = 0.5

@@ -16,11 +16,9 @@ from pathlib import Path
 
 from sqlalchemy import Engine, func, select
 
-from server.control import ControlEvents, Wheel
 from server.hotswap import LoadedModel, ModelMailbox, ModelWatcher, SwapRefused, load_verified
 from server.live_recorder import LiveRecorder
 from server.loop import LoopConfig, SupervisionLoop
-from server.rounds import LIVE_SUPERVISOR, SCALES, RoundTrigger, TriggerConfig, queue_round
 from server.settings import Settings
 from sim.hil.gate import RobotGate
 from storage import registry
@@ -28,6 +26,8 @@ from storage.engine import write_transaction
 from storage.lifecycle import check_integrity, lease_s, recover
 from storage.models import Frame, TrainingRound
 from storage.schema import open_database
+from workflow.control import ControlEvents, Wheel
+from workflow.rounds import LIVE_SUPERVISOR, SCALES, RoundTrigger, TriggerConfig, queue_round
 
 
 class StartupError(RuntimeError):
@@ -111,9 +111,10 @@ class LiveServer:
         self.worker = None
         if settings.trainer_mode == "inprocess":
             from trainer.worker import TrainerWorker
+            from workflow.jobs import JOBS
 
             self.worker = TrainerWorker(
-                settings.db_url, self.engine, threads=settings.trainer_threads
+                settings.db_url, self.engine, JOBS, threads=settings.trainer_threads
             )
         self.ui = None
         self._tick_stop = threading.Event()
@@ -126,10 +127,10 @@ class LiveServer:
             target=self._retention_loop, name="retention", daemon=True
         )
         self.retention: dict | None = None
-        from server.videos import VideoJobs
+        from workflow.videos import VideoJobs
 
         self.videos = VideoJobs(Path(tempfile.gettempdir()) / f"hilobc-videos-{os.getpid()}")
-        """Episode videos for the API and the dashboard (``server.videos``)."""
+        """Episode videos for the API and the dashboard (``workflow.videos``)."""
         """The last retention pass (``storage.retention``), for ``/health``."""
 
     # -- models -------------------------------------------------------------------------------
@@ -160,9 +161,9 @@ class LiveServer:
     # -- supervision requests (REST, WebSocket and the dashboard share these) ----------------
 
     def control(self, event: str, detail: str | None = None) -> str:
-        """Request a phase change; :class:`server.control.IllegalTransition` (naming what is
+        """Request a phase change; :class:`workflow.control.IllegalTransition` (naming what is
         allowed now) when the current phase does not allow it. Returns the current mode."""
-        from server.control import Phase, transition
+        from workflow.control import Phase, transition
 
         phase = Phase(self.loop.latest.get().mode)
         transition(phase, event)  # raises IllegalTransition
@@ -170,9 +171,9 @@ class LiveServer:
         return phase.value
 
     def prompt(self, text: str) -> str:
-        """Parse a prompt (:class:`server.control.UnknownCommand` lists what is understood)
+        """Parse a prompt (:class:`workflow.control.UnknownCommand` lists what is understood)
         and request it; the controller command."""
-        from server.control import parse_prompt
+        from workflow.control import parse_prompt
 
         cmd = parse_prompt(text)
         self.control("prompt", text)
@@ -230,8 +231,8 @@ class LiveServer:
 
     def recent_rounds(self, n: int = 3) -> list[dict]:
         """The latest ``n`` rounds (newest first), as the API shows them."""
-        from server.rounds import round_out
         from storage.engine import read_session
+        from workflow.rounds import round_out
 
         with read_session(self.engine) as s:
             q = select(TrainingRound).order_by(TrainingRound.id.desc()).limit(n)

@@ -2,7 +2,7 @@
 
 The loop thread only :meth:`LiveRecorder.put` s messages (never blocks: an unbounded queue whose
 depth is a metric); this thread turns them into rows with the same
-:class:`server.recording.EpisodeRecorder` and :func:`server.recording.frame_row` that ``collect``
+:class:`workflow.recording.EpisodeRecorder` and :func:`workflow.recording.frame_row` that ``collect``
 and ``rounds`` use (JPEG encoding happens here, not on the tick), and stores the supervision
 state machine's transitions with their episode. Messages of one episode arrive in order, so
 "the current episode" is the one of the latest ``begin``.
@@ -18,13 +18,13 @@ from typing import TYPE_CHECKING
 
 from sqlalchemy import Engine, insert
 
-from server.recording import EpisodeRecorder, frame_row
 from storage.engine import write_transaction
 from storage.models import SupervisionEvent
+from workflow.recording import EpisodeRecorder, frame_row
 
 if TYPE_CHECKING:
-    from server.control import Transition
     from sim.hil.episode import EpisodeResult, FrameRecord
+    from workflow.control import Transition
 
 
 @dataclass(frozen=True)

@@ -74,7 +74,7 @@ class Settings(BaseSettings):
     claims queued rounds; ``off``: rounds stay queued."""
     trainer_threads: int = Field(1, ge=1, le=64)
     round_scale: Literal["ci", "smoke", "full"] = "smoke"
-    """Training and validation sizes of a round (``server.rounds.SCALES``)."""
+    """Training and validation sizes of a round (``workflow.rounds.SCALES``)."""
     round_mode: Literal["finetune", "full", "bayes"] = "finetune"
     """How live rounds update the served model (``hilobc train --mode``); 'finetune' until
     bayes is measured to be no worse (README)."""
@@ -141,7 +141,7 @@ class Settings(BaseSettings):
         return FusionConfig(**kw).to_json()
 
     def round_train_options(self) -> dict:
-        """``hilobc train`` options of the rounds (``server.training.run_training``)."""
+        """``hilobc train`` options of the rounds (``workflow.training.run_training``)."""
         opts: dict = {"freeze_trunk": self.round_freeze_trunk}
         if self.round_lr is not None:
             opts["lr"] = self.round_lr

@@ -154,7 +154,7 @@ class ModelVersion(Base):
 
 
 class SupervisionEvent(Base):
-    """One transition of the live supervision state machine (``server.control``), stored with
+    """One transition of the live supervision state machine (``workflow.control``), stored with
     the frame it happened on: an alert, a takeover, a prompt, a release, a deadman stop, a
     re-arm."""
 

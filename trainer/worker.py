@@ -9,12 +9,11 @@ the live loop.
   then never starve the 15 Hz loop); the parent watches it, marks the rounds of a dead child
   failed (:func:`storage.lifecycle.recover`) and starts a new one. ``external``: ``hilobc
   trainer --db URL`` runs :func:`worker_main` itself (the docker-compose service).
-* **The job.** What a round does (D_EH, train, validate against pi_opt, promote) is the online
-  rounds' logic, which lives with the server; the worker gets it as an import path
-  (``module:function``, called as ``job(url, round_id, stop)``), so this module stays below
-  ``server`` in the import order.
+* **The jobs.** What a round does (D_EH, train, validate against pi_opt, promote) is the
+  online rounds' logic, which lives in the workflow layer above this one; the caller injects it
+  as :class:`Jobs` (``workflow.jobs.JOBS``), so this module imports nothing above ``trainer``.
 * **Evaluations** queued by ``POST /api/evaluations`` are claimed the same way, after the
-  rounds, and run by ``server.evaluations:run_queued_evaluation``.
+  rounds, and run by the injected evaluation job.
 * **Cancel.** A round whose metrics carry ``cancel_requested`` (``POST
   /api/training/rounds/{id}/cancel``) gets its stop event set; training stops at the next batch.
 """
@@ -22,13 +21,13 @@ the live loop.
 from __future__ import annotations
 
 import contextlib
-import importlib
 import multiprocessing as mp
 import os
 import signal
 import threading
 import time
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from datetime import UTC, datetime
 
 from sqlalchemy import Engine, select
@@ -37,8 +36,21 @@ from storage.engine import is_sqlite, write_transaction
 from storage.lifecycle import beat_s, heartbeat, lease_s, owner_token, queue_order, recover
 from storage.models import Evaluation, TrainingRound
 
-DEFAULT_JOB = "server.rounds:run_queued_round"
-EVALUATION_JOB = "server.evaluations:run_queued_evaluation"
+Job = Callable[[str, int, threading.Event], object]
+"""``job(url, row_id, stop)``: runs one claimed row and records its outcome on it."""
+
+
+@dataclass(frozen=True)
+class Jobs:
+    """What a worker runs, injected by its caller. Module-level functions, so that a spawned
+    child receives them by reference."""
+
+    round: Job
+    """Runs a claimed training round."""
+    evaluation: Job | None = None
+    """Runs a claimed evaluation; None leaves evaluations queued for another worker."""
+
+
 NICE = 10
 """How much lower the child's OS priority is than the server's."""
 STOP_GRACE_S = 2.0
@@ -118,15 +130,10 @@ def holding_lease(engine: Engine, table: type, row_id: int) -> Iterator[None]:
         t.join(5.0)
 
 
-def _job(path: str) -> Callable[[str, int, threading.Event], object]:
-    mod, _, fn = path.partition(":")
-    return getattr(importlib.import_module(mod), fn)
-
-
 def worker_main(
     url: str,
+    jobs: Jobs,
     stop: threading.Event | None = None,
-    job: str = DEFAULT_JOB,
     threads: int = 1,
     nice: int = 0,
     poll_s: float = 1.0,
@@ -145,12 +152,12 @@ def worker_main(
     from trainer.distributed import context
 
     engine = open_database(url)
-    run = _job(job)
+    run = jobs.round
     ddp = context()  # under torchrun (hilobc trainer --distributed): rank 0 claims
     last_recover = time.monotonic()
     while not stop.is_set():
         if ddp.on:
-            _distributed_step(engine, url, run, ddp, stop, poll_s)
+            _distributed_step(engine, url, jobs, ddp, stop, poll_s)
             if once:
                 return
             continue
@@ -162,11 +169,11 @@ def worker_main(
             last_recover = time.monotonic()
         rid = claim_next(engine)
         if rid is None:
-            eid = claim_next(engine, Evaluation)
+            eid = claim_next(engine, Evaluation) if jobs.evaluation else None
             if eid is not None:
                 # the job records its failure on the row
                 with contextlib.suppress(Exception), holding_lease(engine, Evaluation, eid):
-                    _job(EVALUATION_JOB)(url, eid, stop)
+                    jobs.evaluation(url, eid, stop)
                 if once:
                     return
                 continue
@@ -185,8 +192,8 @@ def worker_main(
 
 
 def _distributed_step(
-    engine: Engine, url: str, run: Callable, ddp, stop: threading.Event, poll_s: float
-) -> None:  # noqa: ANN001
+    engine: Engine, url: str, jobs: Jobs, ddp, stop: threading.Event, poll_s: float
+) -> None:
     """One turn of a distributed trainer: rank 0 recovers, claims and tells the others; every
     rank trains the claimed round (rank 0 validates and records); rank 0 alone runs a queued
     evaluation. An error mid-round ends the process: torchrun stops the other ranks, which
@@ -198,23 +205,23 @@ def _distributed_step(
         rid = claim_next(engine)
     rid = ddp.broadcast(rid)
     if rid is None:
-        if ddp.main:
+        if ddp.main and jobs.evaluation:
             eid = claim_next(engine, Evaluation)
             if eid is not None:
                 with contextlib.suppress(Exception), holding_lease(engine, Evaluation, eid):
-                    _job(EVALUATION_JOB)(url, eid, stop)
+                    jobs.evaluation(url, eid, stop)
                 return
         stop.wait(poll_s)
         return
     lease = holding_lease(engine, TrainingRound, rid) if ddp.main else contextlib.nullcontext()
     with watching_round(engine, rid, stop, poll_s) as round_stop, lease:
-        out = run(url, rid, round_stop)
+        out = jobs.round(url, rid, round_stop)
         if ddp.main and out is None and not round_stop.is_set():
             raise RuntimeError(f"round {rid} failed (recorded on the round); stopping the "
                                "distributed trainer so that no rank waits in a collective")  # fmt: skip
 
 
-def _child(url: str, job: str, threads: int, nice: int, poll_s: float, parent: int) -> None:
+def _child(url: str, jobs: Jobs, threads: int, nice: int, poll_s: float, parent: int) -> None:
     """The ``inprocess`` trainer's process. It is stopped by SIGTERM (no multiprocessing lock
     or event is shared with the parent: a child killed while holding one would deadlock the
     parent's next use of it), ignores the terminal's Ctrl-C (the parent stops it cleanly), and
@@ -232,7 +239,7 @@ def _child(url: str, job: str, threads: int, nice: int, poll_s: float, parent: i
                 ev.set()
 
     threading.Thread(target=orphaned, daemon=True).start()
-    worker_main(url, ev, job, threads, nice, poll_s)
+    worker_main(url, jobs, ev, threads, nice, poll_s)
 
 
 class TrainerWorker:
@@ -243,12 +250,12 @@ class TrainerWorker:
         self,
         url: str,
         engine: Engine,
-        job: str = DEFAULT_JOB,
+        jobs: Jobs,
         threads: int = 1,
         nice: int = NICE,
         poll_s: float = 1.0,
     ) -> None:
-        self.url, self.engine, self.job = url, engine, job
+        self.url, self.engine, self.jobs = url, engine, jobs
         self.threads, self.nice, self.poll_s = threads, nice, poll_s
         self._ctx = mp.get_context("spawn")
         self._stop = threading.Event()
@@ -260,7 +267,7 @@ class TrainerWorker:
     def _spawn(self) -> None:
         self.proc = self._ctx.Process(
             target=_child,
-            args=(self.url, self.job, self.threads, self.nice, self.poll_s, os.getpid()),
+            args=(self.url, self.jobs, self.threads, self.nice, self.poll_s, os.getpid()),
             name="hilobc-trainer",
             daemon=True,
         )

@@ -11,7 +11,7 @@
   model list with activate and roll back, the episode list with scores.
 * **Replay**: any recorded episode frame by frame (its views, HUD numbers, the ego's ghost and
   trail in the scene), and relabelling a span as "should have intervened" with a corrective
-  action or command (``server.review``: into D_IA as type ``relabel``, with the reviewer's name).
+  action or command (``workflow.review``: into D_IA as type ``relabel``, with the reviewer's name).
 
 It never steps the world: it gets the live server (``server.live.LiveServer``) and reads the
 latest snapshot from a publisher thread (latest wins: viser replaces a stale image in its send
@@ -77,7 +77,7 @@ def _mmss(seconds: float) -> str:
 
 def round_clock(r: dict) -> str:
     """A round's place in the queue, or its elapsed time, ETA and validation routes, as the
-    Training tab shows them (``server.rounds.round_out``'s fields)."""
+    Training tab shows them (``workflow.rounds.round_out``'s fields)."""
     if r.get("queue_position"):
         return f" · position {r['queue_position']} in the queue"
     pr = r.get("progress") or {}
@@ -130,7 +130,7 @@ class Panel:
     # -- callbacks (viser's thread pool): requests only --------------------------------------
 
     def request(self, event: str) -> str:
-        from server.control import IllegalTransition
+        from workflow.control import IllegalTransition
 
         try:
             self.lv.control(event)
@@ -140,7 +140,7 @@ class Panel:
         return self.message
 
     def send_prompt(self, text: str) -> str:
-        from server.control import IllegalTransition, UnknownCommand
+        from workflow.control import IllegalTransition, UnknownCommand
 
         try:
             cmd = self.lv.prompt(text)
@@ -150,7 +150,7 @@ class Panel:
         return self.message
 
     def start_round(self) -> str:
-        from server.rounds import RoundBusy
+        from workflow.rounds import RoundBusy
 
         try:
             self.message = f"round {self.lv.request_round('request')} queued"
@@ -193,7 +193,7 @@ class Panel:
     # -- replay and relabel (viser's thread pool; database reads only) -----------------------
 
     def open_replay(self, episode_id: int | None = None) -> None:
-        from server.review import episode_track
+        from workflow.review import episode_track
 
         ep = episode_id if episode_id is not None else self._episode_ids.get(self.replay_pick.value)
         if ep is None:
@@ -223,7 +223,7 @@ class Panel:
         self.replay_slider.value = min(max(v, 0), int(self.replay_slider.max))
 
     def show_replay(self) -> str:
-        from server.review import ReviewError, replay_frame
+        from workflow.review import ReviewError, replay_frame
 
         ep = getattr(self, "replay_episode", None)
         if ep is None:
@@ -255,7 +255,7 @@ class Panel:
         return self.replay_md.content
 
     def relabel_span(self) -> str:
-        from server.review import ReviewError, relabel
+        from workflow.review import ReviewError, relabel
 
         ep = getattr(self, "replay_episode", None)
         if ep is None:
@@ -442,7 +442,7 @@ class Panel:
             self.frames_published += 1
             self._stop.wait(period / 2)
 
-    def _show(self, s) -> None:  # noqa: ANN001  (server.loop.Snapshot)
+    def _show(self, s) -> None:  # noqa: ANN001  (workflow.snapshot.Snapshot)
         srv = self.server
         assert srv is not None
         now = time.monotonic()
@@ -551,9 +551,9 @@ class Panel:
             self._replay_trail.visible = on
 
     def _show_training(self) -> None:
-        from server.review import recent_episodes
-        from server.rounds import round_history
         from storage import registry
+        from workflow.review import recent_episodes
+        from workflow.rounds import round_history
 
         lv = self.lv
         cap = lv.trigger.cfg.capacity

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
-    from server.loop import Snapshot
+    from workflow.snapshot import Snapshot
 
 DRIVER_COLOURS = {"base": (120, 120, 120), "mobc": (30, 110, 255), "human": (255, 60, 60)}
 """Trail colour by who drove (RGB)."""
@@ -213,7 +213,7 @@ class Scene:
             srv.scene.add_label("/world/manoeuvre/label", ins.text, position=(mid[0], mid[1], -4.0))
 
     def update(self, s: Snapshot, session: Any, who: str, s_now: float | None) -> None:
-        """Draw one snapshot ``s`` (``server.loop.Snapshot``) of the episode ``session``."""
+        """Draw one snapshot ``s`` (``workflow.snapshot.Snapshot``) of the episode ``session``."""
         import viser.transforms as tf
 
         srv = self.srv

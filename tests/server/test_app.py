@@ -148,7 +148,7 @@ def test_injected_link_delay_caps_manual_speed(client):
     """A client that answers the server's pings 700 ms late (a slow link: the estimate is half
     the round trip plus half a tick) while its input keeps flowing: the latency estimate passes
     300 ms, and full throttle in manual mode no longer accelerates past the cap."""
-    from server.control import LATENCY_SPEED_CAP
+    from workflow.control import LATENCY_SPEED_CAP
 
     with client.websocket_connect("/api/control/ws") as ws:
         ws.send_json({"type": "takeover"})
@@ -236,6 +236,7 @@ def test_training_rounds_queue_and_cancel(client):
 
 def test_evaluations_queue_and_run_in_the_worker(client):
     from trainer.worker import worker_main
+    from workflow.jobs import JOBS
 
     for bad in ({"suite": "nowhere"}, {"suite": "tiny-00", "agent": "pilot"},
                 {"suite": "tiny-00", "model": "/no/model"}):  # fmt: skip
@@ -248,7 +249,7 @@ def test_evaluations_queue_and_run_in_the_worker(client):
     # The trainer worker's loop, once, in this process (the app here has trainer=off).
     import torch
 
-    worker_main(client.app.state.settings.db_url, once=True, threads=torch.get_num_threads())
+    worker_main(client.app.state.settings.db_url, JOBS, once=True, threads=torch.get_num_threads())
     ev = client.get(f"/api/evaluations/{eid}").json()
     assert ev["status"] == "finished", ev["error"]
     assert ev["model_version"] == 1 and [r["route"] for r in ev["routes"]] == ["tiny-00", "tiny-01"]

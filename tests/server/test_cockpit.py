@@ -70,7 +70,7 @@ def test_the_cockpit_needs_the_login_once_a_token_is_set(tmp_path):
 
 
 def test_views_are_encoded_once_per_frame():
-    from server.loop import Snapshot
+    from workflow.snapshot import Snapshot
 
     rng = np.random.default_rng(0)
     views = tuple(rng.integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3))

@@ -4,7 +4,10 @@ import threading
 
 import pytest
 
-from server.control import (
+from sim.hil.trigger import TriggerValue
+from sim.road.routes import get_route
+from sim.world.core import World, observe
+from workflow.control import (
     BRAKE,
     EVENTS,
     HUMAN_PHASES,
@@ -17,9 +20,6 @@ from server.control import (
     allowed,
     transition,
 )
-from sim.hil.trigger import TriggerValue
-from sim.road.routes import get_route
-from sim.world.core import World, observe
 
 
 def test_table_uses_known_events_and_every_phase_can_reset():
@@ -119,7 +119,7 @@ def test_a_slow_link_caps_manual_speed():
     brake pass); below it, or unmeasured, the supervisor's action is applied as given."""
     import dataclasses
 
-    from server.control import LATENCY_LIMIT_S, LATENCY_SPEED_CAP
+    from workflow.control import LATENCY_LIMIT_S, LATENCY_SPEED_CAP
 
     sup = LiveSupervisor()
     sup.reset(get_route("tiny-00"))

@@ -9,9 +9,9 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import create_app
-from server.evaluations import MAX_OPEN
 from sim.jobs import stop_requested
 from tests.server.test_app import settings, wait_for
+from workflow.evaluations import MAX_OPEN
 
 pytestmark = pytest.mark.server
 LONG = {"suite": "s5/long-00,s5/long-01", "agent": "expert", "model": None}
@@ -31,8 +31,9 @@ def status(c: TestClient, eid: int) -> dict:
 
 def run_worker(c: TestClient, stop: threading.Event | None = None) -> threading.Thread:
     from trainer.worker import worker_main
+    from workflow.jobs import JOBS
 
-    t = threading.Thread(target=worker_main, args=(c.app.state.settings.db_url, stop),
+    t = threading.Thread(target=worker_main, args=(c.app.state.settings.db_url, JOBS, stop),
                          kwargs={"once": True}, daemon=True)  # fmt: skip
     t.start()
     return t

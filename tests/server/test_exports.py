@@ -11,8 +11,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from server.app import create_app
-from server.exports import ExportBusy
 from tests.server.test_app import settings, wait_for
+from workflow.exports import ExportBusy
 
 pytestmark = pytest.mark.server
 TOKEN = "export-token"
@@ -94,7 +94,7 @@ def test_one_export_at_a_time(served):
     t.join(60)
     assert got["a"].status_code == same.status_code == 200
     assert same.content == got["a"].content and ex.runs == runs + 1
-    from server.exports import ExportKey
+    from workflow.exports import ExportKey
 
     ex._running = ExportKey("frames", True)  # the service itself, not only the route
     try:

@@ -7,13 +7,13 @@ import time
 import pytest
 import torch
 
-from server.control import BRAKE, HumanInput
 from server.hotswap import LoadedModel, SwapRefused, load_verified
 from server.live_recorder import Abort, Begin, EventMsg, Finish, FrameMsg
 from server.loop import LoopConfig, SupervisionLoop
 from sim.world.core import World, observe
 from trainer.agent import ModelRef, resolve_model
 from trainer.checkpoint import load_checkpoint, save_checkpoint
+from workflow.control import BRAKE, HumanInput
 
 
 class ListRecorder:
@@ -134,7 +134,7 @@ def _ticking(
     loop_factory, script, ticks: int, tick_s: float = 1.0 / 15.0
 ) -> tuple[SupervisionLoop, TickClock]:
     """``tick_s``: how far the clock moves per tick (more than the 15 Hz period: late ticks)."""
-    from server.control import ControlEvents
+    from workflow.control import ControlEvents
 
     clock = TickClock(tick_s, lambda k: None)
     lp, _ = loop_factory(controls=ControlEvents(clock=clock), cfg={"rate_hz": 15.0})

@@ -1,4 +1,4 @@
-"""The promotion guard: a round's conclusion (``server.rounds.conclude_round``) given validation
+"""The promotion guard: a round's conclusion (``workflow.rounds.conclude_round``) given validation
 figures on either side of the rule; what the registry then records and which model is active,
 so served (the live server's watcher serves the registry's active version)."""
 
@@ -8,11 +8,11 @@ import time
 
 import pytest
 
-from server import rounds
-from server.rounds import RoundsConfig, conclude_round
 from storage import registry
 from storage.engine import write_transaction
 from storage.schema import open_database
+from workflow import rounds
+from workflow.rounds import RoundsConfig, conclude_round
 
 ROUTES = ["s4/tiny-00", "s4/tiny-01", "s4/short-00", "s4/short-01"]
 OPT = [60.0, 62.0, 58.0, 61.0]  # pi_opt's validation DS per route
@@ -111,10 +111,11 @@ def test_a_worse_candidate_from_a_live_round_is_refused_and_never_served(tmp_pat
 
     from fastapi.testclient import TestClient
 
-    import server.training
+    import workflow.training
     from server.app import create_app
     from tests.server.test_app import settings, wait_for
     from trainer.worker import worker_main
+    from workflow.jobs import JOBS
 
     def worse_training(url, **kw):  # noqa: ANN001, ANN003, ANN202
         e = open_database(url)
@@ -126,7 +127,7 @@ def test_a_worse_candidate_from_a_live_round_is_refused_and_never_served(tmp_pat
         return {"round": kw["round_id"], "model_version": vid, "dataset": {"samples": 0},
                 "history": [{"loss": 1.0, "l_act": 1.0, "l_to": 0.0}]}  # fmt: skip
 
-    monkeypatch.setattr(server.training, "run_training", worse_training)
+    monkeypatch.setattr(workflow.training, "run_training", worse_training)
     with TestClient(create_app(settings(tmp_path, round_scale="ci"))) as c:
         wait_for(lambda: c.get("/api/session").json()["state"] == "running")
         assert c.get("/api/session").json()["model_version"] == 1
@@ -142,7 +143,7 @@ def test_a_worse_candidate_from_a_live_round_is_refused_and_never_served(tmp_pat
         w = threading.Thread(target=watch)
         w.start()
         try:
-            worker_main(c.app.state.settings.db_url, once=True, threads=1)
+            worker_main(c.app.state.settings.db_url, JOBS, once=True, threads=1)
             time.sleep(1.5)  # the registry watcher's poll: it would have swapped by now
         finally:
             done.set()

@@ -4,18 +4,18 @@ bad requests say why; replaying a recorded frame gives its views and numbers as 
 import pytest
 import torch
 
-from server.recording import record_route
 from storage.datasets import FrameWindowDataset, d_ia
 from storage.engine import make_engine
 from storage.migrate import upgrade
+from workflow.recording import record_route
 
 
 def test_relabelled_span_enters_d_ia_with_the_reviewers_label(tmp_path):
     """A reviewer marks frames nobody corrected as "should have intervened": they enter D_IA as
     type ``relabel`` (P_to positives) with the reviewer's action, leave D_Dep, and the recorded
     frames are untouched; a command-only relabel trains P_to, not the action heads."""
-    from server.review import NotFound, ReviewError, relabel, relabels
     from storage.datasets import RELABEL, _plain, d_dep
+    from workflow.review import NotFound, ReviewError, relabel, relabels
 
     e = make_engine(f"sqlite:///{tmp_path / 'rl.db'}")
     upgrade(e)
@@ -75,7 +75,7 @@ def test_replay_frame_is_the_recorded_frame(tmp_path):
     import numpy as np
     from sqlalchemy import text
 
-    from server.review import NotFound, replay_frame
+    from workflow.review import NotFound, replay_frame
 
     e = make_engine(f"sqlite:///{tmp_path / 'rp.db'}")
     upgrade(e)

@@ -7,11 +7,11 @@ import time
 import pytest
 from sqlalchemy.orm import Session
 
-from server.rounds import round_out, route_sets
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from storage.models import TrainingRound
 from webui.panel import round_clock
+from workflow.rounds import round_out, route_sets
 
 
 @pytest.fixture

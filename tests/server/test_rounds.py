@@ -8,8 +8,8 @@ import threading
 
 import pytest
 
-from server.rounds import SCALES, RoundsConfig, RoundTrigger, TriggerConfig, route_sets
 from tests.server.helpers import cli, run_cli
+from workflow.rounds import SCALES, RoundsConfig, RoundTrigger, TriggerConfig, route_sets
 
 
 def test_capacity_trigger_fires_at_n_new_intervention_frames():

@@ -47,8 +47,8 @@ def test_evaluate_on_ray_matches_local(ray_local, monkeypatch):
 
 
 def test_collect_on_ray_writes_what_local_writes(ray_local, tmp_path):
-    from server.recording import collect_routes
     from storage.schema import open_database
+    from workflow.recording import collect_routes
 
     counts = []
     for backend in ("local", "ray"):

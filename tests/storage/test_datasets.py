@@ -5,7 +5,6 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from server.recording import record_route
 from storage.datasets import (
     LATERAL_MOTION,
     FrameWindowDataset,
@@ -18,6 +17,7 @@ from storage.datasets import (
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from tests.storage.conftest import _fresh_pg, need_pg
+from workflow.recording import record_route
 
 
 @pytest.fixture(scope="module", params=["sqlite", "postgresql"])
@@ -191,8 +191,8 @@ def test_a_smoke_training_round_reads_this_database(db, tmp_path):
     round, on SQLite and on PostgreSQL; the round and its model are registered."""
     from sqlalchemy import select
 
-    from server.training import run_training
     from storage.models import ModelVersion, TrainingRound
+    from workflow.training import run_training
 
     url, e = db
     out = run_training(

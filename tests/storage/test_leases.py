@@ -75,7 +75,7 @@ def test_a_heartbeat_renews_the_lease(url, monkeypatch):
 def test_the_worker_beats_while_it_works(sqlite_url, monkeypatch):
     """The worker holds the lease over a job that runs three leases long: the round is never
     failed by a recovery pass running beside it, and it beat several times."""
-    from trainer.worker import worker_main
+    from trainer.worker import Jobs, worker_main
 
     monkeypatch.setenv("HILOBC_LEASE_S", "0.6")  # beats every 0.1 s
     e = _engine(sqlite_url)
@@ -96,7 +96,7 @@ def test_the_worker_beats_while_it_works(sqlite_url, monkeypatch):
     t = threading.Thread(target=watch)
     t.start()
     try:
-        worker_main(sqlite_url, job="tests.storage.test_leases:_slow_job", once=True)
+        worker_main(sqlite_url, Jobs(_slow_job), once=True)
     finally:
         stop.set()
         t.join()

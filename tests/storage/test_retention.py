@@ -6,7 +6,6 @@ from datetime import UTC, datetime, timedelta
 import pytest
 from sqlalchemy import func, select
 
-from server.recording import record_route
 from storage import retention
 from storage.datasets import FrameWindowDataset, d_dep, d_eh, d_ia, d_init
 from storage.engine import make_engine, write_transaction
@@ -14,6 +13,7 @@ from storage.migrate import upgrade
 from storage.models import Frame, TrainingRound
 from storage.retention import prune_views
 from tests.storage.conftest import _fresh_pg, need_pg
+from workflow.recording import record_route
 
 LATER = datetime.now(UTC) + timedelta(hours=3)
 

@@ -10,13 +10,13 @@ ROUTES = [f"s3/tiny-{i:02d}" for i in range(8)]
 
 
 def test_a_candidates_p_to_separates_held_out_takeovers_better_than_its_parent(tmp_path):
-    from server.recording import record_route
-    from server.training import run_training
     from storage import registry
     from storage.engine import write_transaction
     from storage.schema import open_database
     from trainer.agent import resolve_model
     from trainer.checkpoint import load_checkpoint
+    from workflow.recording import record_route
+    from workflow.training import run_training
 
     url = f"sqlite:///{tmp_path / 'fx.db'}"
     e = open_database(url)

@@ -6,11 +6,11 @@ import threading
 import pytest
 from sqlalchemy import select
 
-from server.rounds import RoundBusy, queue_round
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from tests.storage.conftest import _fresh_pg, need_pg
 from trainer.worker import claim_next
+from workflow.rounds import RoundBusy, queue_round
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -62,8 +62,8 @@ def _status(engine, rid: int) -> tuple[str, str | None]:
 def test_requested_rounds_go_first_and_show_their_place(engine):
     from sqlalchemy.orm import Session
 
-    from server.rounds import round_out
     from storage.models import TrainingRound
+    from workflow.rounds import round_out
 
     auto = [queue_round(engine, "capacity", {}, only_one=False) for _ in range(2)]
     asked = queue_round(engine, "request", {}, only_one=False)

@@ -52,8 +52,8 @@ def test_road_geometry_and_the_next_manoeuvre():
 
 
 def test_the_alert_notification_updates_and_goes_with_the_alert():
-    from server.loop import Snapshot
     from webui.panel import Panel
+    from workflow.snapshot import Snapshot
 
     class Note:
         def __init__(self, body: str) -> None:

@@ -38,8 +38,8 @@ def ensure_d_init(engine: Engine, url: str, workers: int = 2) -> None:
     recoveries (sim/hil/noise.py)."""
     if d_init(engine):
         return
-    from server.recording import collect_routes
     from sim.hil.evaluate import resolve_suite
+    from workflow.recording import collect_routes
 
     print(
         "no D_Init in the database yet: collecting expert drives (steering noise, smoke suite, "
@@ -154,7 +154,7 @@ def run_training(
     ``deployment=False`` leaves the supervised non-intervention frames (D_Dep) out of D_EH.
     ``trigger`` (capacity / bottleneck / request) and ``extra`` are recorded on the round.
     ``finalize=False`` leaves the round ``running`` after its candidate is registered, for a
-    caller that still validates it (:mod:`server.rounds`); it then calls :func:`end_round`.
+    caller that still validates it (:mod:`workflow.rounds`); it then calls :func:`end_round`.
     ``round_id`` fills a round row that already exists (one queued over REST and claimed by
     the trainer worker) instead of adding one; its ``extra`` metrics are kept.
 

@@ -106,7 +106,7 @@ def relabel(
     """Mark frames ``[start, end)`` of a recorded episode as "should have intervened", with the
     corrective ``action`` ([steer, throttle, brake]) and/or ``command`` (parser text). Returns
     the relabel's id and how many of its frames enter D_IA (those nobody corrected live)."""
-    from server.control import parse_prompt
+    from workflow.control import parse_prompt
 
     reviewer = (reviewer or "").strip()
     if not reviewer:

@@ -5,11 +5,11 @@ same functions):
 
 1. **deploy** the current policy, base agent A + the active MOBC through eq. 4, on the
    *deployment* routes with a simulated supervisor, recording every frame
-   (:func:`server.recording.collect_routes`); deployments repeat until a round trigger fires
+   (:func:`workflow.recording.collect_routes`); deployments repeat until a round trigger fires
    (:class:`RoundTrigger`; ``rounds`` uses the capacity trigger: N new intervention frames);
 2. build D_EH (:mod:`storage.datasets`: D_Init, the interventions and the supervised frames
    without intervention) and train a **candidate** warm-started from the active model
-   (:func:`server.training.run_training`);
+   (:func:`workflow.training.run_training`);
 3. **validate** the candidate, A + candidate with no supervisor, on the *validation* routes
    and compare its mean DS with pi_opt's (the active model; its validation DS is measured
    once, with the same routes and traffic seeds, and kept on its registry record);
@@ -238,7 +238,7 @@ class RoundsConfig:
     train_workers: int = 0
     extra: dict = field(default_factory=dict)
     mode: str = "finetune"
-    """How a round updates pi_opt: 'finetune', 'full' or 'bayes' (``server.training``)."""
+    """How a round updates pi_opt: 'finetune', 'full' or 'bayes' (``workflow.training``)."""
     se_factor: float = SE_FACTOR
     is_tolerance: float = IS_TOLERANCE
     train_options: dict = field(default_factory=dict)
@@ -554,9 +554,9 @@ def ensure_pi0(engine: Engine, cfg: RoundsConfig, sets: dict[str, list[str]]) ->
         vid = write_transaction(engine, reg)
         _say(f"registered {cfg.init_model} as pi_0 (model version {vid}, active)")
         return
-    from server.recording import collect_routes
-    from server.training import PRETRAIN_NOISE, run_training
     from storage.datasets import d_init
+    from workflow.recording import collect_routes
+    from workflow.training import PRETRAIN_NOISE, run_training
 
     if not d_init(engine):
         _say(f"no model and no D_Init: collecting expert drives on {len(sets['d_init'])} routes")
@@ -575,9 +575,9 @@ def ensure_pi0(engine: Engine, cfg: RoundsConfig, sets: dict[str, list[str]]) ->
 
 
 def _end_failed(engine: Engine, rid: int, e: BaseException) -> None:
-    from server.training import end_round
     from sim.jobs import JobStopped
     from trainer.train import RoundStopped
+    from workflow.training import end_round
 
     stopped = isinstance(e, KeyboardInterrupt | SystemExit | JobStopped | RoundStopped)
     end_round(
@@ -613,7 +613,7 @@ def conclude_round(
     stop: threading.Event | None = None,
     on_route: Callable[[str, int, int, str], None] | None = None,
 ) -> dict:
-    """Steps 3-4 of a round whose candidate ``out`` (:func:`server.training.run_training`) is
+    """Steps 3-4 of a round whose candidate ``out`` (:func:`workflow.training.run_training`) is
     trained: validate it against pi_opt ``opt`` on ``val_ids`` (same routes, same traffic),
     promote it when it wins by ``cfg.margin`` or mark it rejected; the round's summary. Shared
     by ``hilobc rounds`` and the live server's trainer. ``on_route(who, done, total, route)``
@@ -661,8 +661,8 @@ def run_rounds(
 ) -> list[dict]:
     """Run the loop until ``cfg.rounds`` rounds of it are finished in the database (see the
     module docstring); returns the summary of each round run now."""
-    from server.recording import collect_routes
-    from server.training import end_round, run_training
+    from workflow.recording import collect_routes
+    from workflow.training import end_round, run_training
 
     if cfg.supervisor == LIVE_SUPERVISOR:
         raise ValueError("hilobc rounds deploys with a simulated supervisor; the live server's "
@@ -797,7 +797,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
     same steps as ``hilobc rounds``: D_EH, a candidate warm-started from pi_opt (with the
     server's ``HILOBC_ROUND_*`` training options and fusion), validation against pi_opt,
     promotion by the paired rule. Progress and the outcome go on the round's row."""
-    from server.training import run_training
+    from workflow.training import run_training
 
     engine = open_database(url)
     with engine.connect() as c:
@@ -868,7 +868,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
         summary = conclude_round(
             engine, cfg, out, opt, val_ids, round_id, row.trigger, stop, on_route
         )
-        from server.training import end_round
+        from workflow.training import end_round
 
         driven = sum(v["done"] for v in per.values())
         round_progress(engine, round_id, {"phase": "done", "finished": time.time()})
@@ -882,7 +882,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
                 select(TrainingRound.metrics).where(TrainingRound.id == round_id)
             ).scalar_one()
         if (m or {}).get("cancel_requested"):
-            from server.training import end_round
+            from workflow.training import end_round
 
             end_round(engine, round_id, "cancelled", error="cancelled on request")
         else:
