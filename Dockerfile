@@ -28,7 +28,7 @@ COPY storage ./storage
 COPY trainer ./trainer
 COPY server ./server
 COPY webui ./webui
-RUN pip install --no-deps . && python -c "import server.cli, trainer.model, storage.schema"
+RUN pip install --no-deps . && python -c "import hilobc.cli, trainer.model, storage.schema"
 
 FROM ${BASE_IMAGE}
 ENV PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 PATH=/opt/venv/bin:$PATH \

@@ -28,7 +28,7 @@ def start(  # noqa: ANN201
          "HILOBC_AUTO_ROUNDS": "false", **(env or {})}  # fmt: skip
     log = db.parent / "serve.log"
     p = subprocess.Popen(
-        [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(port),
+        [sys.executable, "-m", "hilobc", "serve", "--db", str(db), "--port", str(port),
          *([] if ui else ["--no-ui"]), *args],
         cwd=ROOT, env=e, stdout=open(log, "w"), stderr=subprocess.STDOUT,  # noqa: SIM115
     )  # fmt: skip

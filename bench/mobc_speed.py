@@ -101,7 +101,7 @@ def _expert_frames(url: str) -> int:
 
 def ensure_round_db(url: str, frames: int) -> int:
     """Collect expert drives (seed-1 full suite, 4 routes at a time) until ``frames``."""
-    from server.cli import main as cli
+    from hilobc.cli import main as cli
     from sim.road.routes import suite_ids
 
     have = _expert_frames(url)

@@ -31,7 +31,7 @@ def main() -> None:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         db = str(Path(tmp) / "loop.db")
-        cmd = [sys.executable, "-m", "server.cli", "rounds", "--agent", args.agent,
+        cmd = [sys.executable, "-m", "hilobc", "rounds", "--agent", args.agent,
                "--supervisor", args.supervisor, "--rounds", str(args.rounds), "--scale", "smoke",
                "--db", db, "--out", str(Path(tmp) / "models"), "--threads", str(args.threads),
                "--json"]  # fmt: skip

@@ -40,7 +40,7 @@ def hilobc(*args: str, site: Path | None = None, timeout: int = 300) -> subproce
     env = {**os.environ}
     if site is not None:
         env["PYTHONPATH"] = os.pathsep.join([str(site), env.get("PYTHONPATH", "")])
-    return subprocess.run([sys.executable, "-m", "server.cli", *args], cwd=ROOT, env=env,
+    return subprocess.run([sys.executable, "-m", "hilobc", *args], cwd=ROOT, env=env,
                           capture_output=True, text=True, timeout=timeout)  # fmt: skip
 
 
@@ -80,7 +80,7 @@ def test_a_plugin_is_the_live_servers_base_agent(plugin_path, tmp_path):
     log = open(tmp_path / "serve.log", "w")  # noqa: SIM115
     from tests.reaper import spawn
 
-    proc = spawn([sys.executable, "-m", "server.cli", "serve", "--db", str(tmp_path / "l.db"),
+    proc = spawn([sys.executable, "-m", "hilobc", "serve", "--db", str(tmp_path / "l.db"),
                   "--port", str(port), "--no-ui", "--trainer", "off", "--agent", "wobbly",
                   "--route", "tiny-00"], cwd=ROOT, env=env, stdout=log,
                  stderr=subprocess.STDOUT)  # fmt: skip

@@ -21,7 +21,7 @@ BAND = (150, 450)  # a pixel of the HUD's "who drives" band (row, column)
 
 
 def _run(*args: str) -> subprocess.CompletedProcess:
-    p = subprocess.run([sys.executable, "-m", "server.cli", *args], cwd=ROOT,
+    p = subprocess.run([sys.executable, "-m", "hilobc", *args], cwd=ROOT,
                        capture_output=True, text=True, timeout=600)  # fmt: skip
     assert p.returncode == 0, p.stderr[-3000:]
     return p
@@ -95,7 +95,7 @@ def test_replay_renders_a_recorded_episode(tmp_path):
 def test_replay_errors_are_one_line(tmp_path):
     db = tmp_path / "empty.db"
     _run("db", "upgrade", "--db", f"sqlite:///{db}")
-    p = subprocess.run([sys.executable, "-m", "server.cli", "replay", "--db", f"sqlite:///{db}",
+    p = subprocess.run([sys.executable, "-m", "hilobc", "replay", "--db", f"sqlite:///{db}",
                         "--episode", "7", "--video", str(tmp_path / "x.mp4")], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 2 and "no episode 7" in p.stderr and "Traceback" not in p.stderr

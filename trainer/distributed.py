@@ -91,7 +91,7 @@ def init_from_env(command: str = "train") -> Dist:
     process was not started by torchrun (``command`` names the hilobc command in the hint)."""
     if not launched_by_torchrun():
         raise RuntimeError(
-            f"--distributed runs under torchrun: torchrun --nproc-per-node N -m server.cli "
+            f"--distributed runs under torchrun: torchrun --nproc-per-node N -m hilobc "
             f"{command} --distributed ... (RANK, WORLD_SIZE and MASTER_ADDR are not set)"
         )
     if not dist.is_initialized():

@@ -32,7 +32,7 @@ def serve(
     db: Path, *args: str, env: dict | None = None, ui: bool = False
 ) -> tuple[subprocess.Popen, str]:
     port = free_port()
-    cmd = [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(port),
+    cmd = [sys.executable, "-m", "hilobc", "serve", "--db", str(db), "--port", str(port),
            *([] if ui else ["--no-ui"]), "--route", "tiny-00", "--route", "tiny-01", *args]  # fmt: skip
     e = {**os.environ, "HILOBC_MODELS_DIR": str(db.parent / "models"), **(env or {})}
     # Output to a file, not a pipe: an unread pipe fills up and blocks the server.
@@ -90,19 +90,19 @@ def test_startup_errors(tmp_path):
         s.listen()
         taken = s.getsockname()[1]
         p = subprocess.run(
-            [sys.executable, "-m", "server.cli", "serve", "--db", str(tmp_path / "x.db"),
+            [sys.executable, "-m", "hilobc", "serve", "--db", str(tmp_path / "x.db"),
              "--port", str(taken), "--no-ui"],
             cwd=ROOT, capture_output=True, text=True, timeout=120,
         )  # fmt: skip
     assert p.returncode == 2 and f"port {taken}" in p.stderr and "taken" in p.stderr
     p = subprocess.run(
-        [sys.executable, "-m", "server.cli", "serve", "--db", "postgresql://nobody@127.0.0.1:1/x",
+        [sys.executable, "-m", "hilobc", "serve", "--db", "postgresql://nobody@127.0.0.1:1/x",
          "--port", str(free_port()), "--no-ui"],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert p.returncode == 2 and "Connection refused" in p.stderr and "Traceback" not in p.stderr
     p = subprocess.run(
-        [sys.executable, "-m", "server.cli", "serve", "--route", "nowhere-00", "--no-ui"],
+        [sys.executable, "-m", "hilobc", "serve", "--route", "nowhere-00", "--no-ui"],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
     assert p.returncode == 2 and "nowhere-00" in p.stderr
@@ -135,7 +135,7 @@ def test_a_damaged_database_is_refused_at_start(tmp_path):
     db = tmp_path / "bad.db"
     _damage(db)
     p = subprocess.run(
-        [sys.executable, "-m", "server.cli", "serve", "--db", str(db), "--port", str(free_port()),
+        [sys.executable, "-m", "hilobc", "serve", "--db", str(db), "--port", str(free_port()),
          "--no-ui", "--trainer", "off"],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )  # fmt: skip

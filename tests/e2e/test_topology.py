@@ -113,7 +113,7 @@ class Topology:
     def argv(service: dict) -> list[str]:
         cmd = list(service["command"])
         assert cmd[0] == "hilobc"
-        return [sys.executable, "-m", "server.cli", *cmd[1:]]
+        return [sys.executable, "-m", "hilobc", *cmd[1:]]
 
     def run(self, service: dict) -> subprocess.CompletedProcess:
         return subprocess.run(self.argv(service), cwd=ROOT, env=self.env(service),

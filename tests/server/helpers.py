@@ -1,5 +1,5 @@
-"""Run `hilobc` for the CLI tests: in this process (:func:`cli`, through ``server.cli.main``
-with capsys; the fast tier) or as a real process (:func:`run_cli`, python -m server.cli: exit
+"""Run `hilobc` for the CLI tests: in this process (:func:`cli`, through ``hilobc.cli.main``
+with capsys; the fast tier) or as a real process (:func:`run_cli`, python -m hilobc: exit
 codes, pipes, signals and worker processes)."""
 
 import os
@@ -15,7 +15,7 @@ from tests.reaper import spawn
 def run_cli(*args: str, check: bool = True, timeout: float = 900) -> subprocess.CompletedProcess:
     """Run the CLI with ``args``; with ``check``, assert exit 0 (showing stderr's tail). In its
     own process group, which the session's reaper stops if pytest is interrupted meanwhile."""
-    cmd = [sys.executable, "-m", "server.cli", *args]
+    cmd = [sys.executable, "-m", "hilobc", *args]
     proc = spawn(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         out, err = proc.communicate(timeout=timeout)
@@ -32,12 +32,12 @@ def run_cli(*args: str, check: bool = True, timeout: float = 900) -> subprocess.
 def cli(
     capsys: pytest.CaptureFixture, *args: str, check: bool = True
 ) -> subprocess.CompletedProcess:
-    """``hilobc args`` in this process: ``server.cli.main`` with stdout and stderr captured by
+    """``hilobc args`` in this process: ``hilobc.cli.main`` with stdout and stderr captured by
     ``capsys``; the exit code is the ``SystemExit`` it raises. What the command changes in the
     process (signal handlers, torch's thread count) is put back."""
     import torch
 
-    from server.cli import main
+    from hilobc.cli import main
 
     handlers = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
     threads = torch.get_num_threads()

@@ -1,5 +1,5 @@
 """The hilobc CLI: routes, drive, render, eval and its errors (in this process through
-server.cli.main; eval with worker processes as a real process)."""
+hilobc.cli.main; eval with worker processes as a real process)."""
 
 import json
 from pathlib import Path

@@ -1,6 +1,6 @@
 """The command line at its edges: what users type, and what they pipe the output into.
 
-The refusals run in this process (``server.cli.main`` through :func:`tests.server.helpers.cli`);
+The refusals run in this process (``hilobc.cli.main`` through :func:`tests.server.helpers.cli`);
 two real processes check what only a process shows: the exit code and output through a pipe,
 and a closed pipe."""
 
@@ -185,7 +185,7 @@ def test_the_plain_postgresql_url_runs_collect_and_export(tmp_path, capsys):
 @pytest.mark.process
 def test_piped_tables_are_not_cut_to_80_columns():
     p = subprocess.run(
-        f"set -o pipefail; {sys.executable} -m server.cli routes | cat", shell=True,
+        f"set -o pipefail; {sys.executable} -m hilobc routes | cat", shell=True,
         executable="/bin/bash", cwd=ROOT, capture_output=True, text=True,
     )  # fmt: skip
     assert p.returncode == 0, p.stderr[-1500:]
@@ -196,7 +196,7 @@ def test_piped_tables_are_not_cut_to_80_columns():
 @pytest.mark.process
 def test_a_closed_pipe_is_not_a_traceback():
     p = subprocess.run(
-        f"set -o pipefail; {sys.executable} -m server.cli routes --seed 3 --json | head -c 20",
+        f"set -o pipefail; {sys.executable} -m hilobc routes --seed 3 --json | head -c 20",
         shell=True, executable="/bin/bash", cwd=ROOT, capture_output=True, text=True,
     )  # fmt: skip
     assert len(p.stdout) == 20 and "Traceback" not in p.stderr and "BrokenPipe" not in p.stderr

@@ -1,4 +1,4 @@
-"""hilobc db / collect / export in this process (server.cli.main), against a real SQLite file."""
+"""hilobc db / collect / export in this process (hilobc.cli.main), against a real SQLite file."""
 
 import json
 import sqlite3

@@ -26,7 +26,7 @@ ROOT = Path(__file__).resolve().parents[2]
 def _start(*args: str) -> subprocess.Popen:
     """``hilobc args`` in its own process group (the session's reaper stops it if left)."""
     return spawn(
-        [sys.executable, "-m", "server.cli", *args],
+        [sys.executable, "-m", "hilobc", *args],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,

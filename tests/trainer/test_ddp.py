@@ -34,7 +34,7 @@ def _run(argv: list[str], **kw) -> subprocess.CompletedProcess:
 @pytest.fixture(scope="module")
 def d_init(tmp_path_factory) -> Path:
     db = tmp_path_factory.mktemp("ddp") / "d_init.db"
-    _run([sys.executable, "-m", "server.cli", "collect", "--suite", "tiny-01,tiny-03,tiny-04",
+    _run([sys.executable, "-m", "hilobc", "collect", "--suite", "tiny-01,tiny-03,tiny-04",
           "--agent", "expert", "--db", f"sqlite:///{db}"])  # fmt: skip
     return db
 
@@ -56,10 +56,10 @@ def test_two_ranks_take_the_steps_of_one_process(d_init, tmp_path):
     one, two = tmp_path / "one.db", tmp_path / "two.db"
     shutil.copyfile(d_init, one)
     shutil.copyfile(d_init, two)
-    _run([sys.executable, "-m", "server.cli", *TRAIN, "--micro-batches", "2",
+    _run([sys.executable, "-m", "hilobc", *TRAIN, "--micro-batches", "2",
           "--db", f"sqlite:///{one}", "--out", str(tmp_path / "m1")])  # fmt: skip
     p = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
-              "2", "-m", "server.cli", *TRAIN, "--distributed", "--db", f"sqlite:///{two}",
+              "2", "-m", "hilobc", *TRAIN, "--distributed", "--db", f"sqlite:///{two}",
               "--out", str(tmp_path / "m2")])  # fmt: skip
     assert p.stdout.count("round 1: model version 1") == 1  # rank 0 reports; rank 1 is silent
     h1, m1, _ = _history(one)
@@ -76,7 +76,7 @@ def test_two_ranks_take_the_steps_of_one_process(d_init, tmp_path):
 
 
 def test_distributed_outside_torchrun_is_one_clear_error(tmp_path):
-    p = subprocess.run([sys.executable, "-m", "server.cli", "train", "--distributed",
+    p = subprocess.run([sys.executable, "-m", "hilobc", "train", "--distributed",
                         "--db", f"sqlite:///{tmp_path / 'x.db'}"],
                        cwd=ROOT, capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 2 and "torchrun" in p.stderr and "Traceback" not in p.stderr
@@ -91,7 +91,7 @@ def test_a_distributed_trainer_runs_a_queued_round(d_init, tmp_path):
     db = tmp_path / "live.db"
     shutil.copyfile(d_init, db)
     url = f"sqlite:///{db}"
-    cli = [sys.executable, "-m", "server.cli"]
+    cli = [sys.executable, "-m", "hilobc"]
     _run([*cli, "pretrain", "--epochs", "1", "--max-samples", "32", "--threads", "1",
           "--db", url, "--out", str(tmp_path / "pi0")])  # fmt: skip
     _run([*cli, "collect", "--suite", "tiny-02,tiny-05", "--agent", "weak", "--supervisor",
@@ -101,7 +101,7 @@ def test_a_distributed_trainer_runs_a_queued_round(d_init, tmp_path):
                                           "models_dir": str(tmp_path / "models")})  # fmt: skip
     engine.dispose()
     p = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
-              "2", "-m", "server.cli", "trainer", "--distributed", "--once", "--db", url])  # fmt: skip
+              "2", "-m", "hilobc", "trainer", "--distributed", "--once", "--db", url])  # fmt: skip
     assert "with 2 ranks" in p.stderr
     con = sqlite3.connect(db)
     try:

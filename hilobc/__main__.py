@@ -1,0 +1,5 @@
+"""``python -m hilobc``: the command line."""
+
+from hilobc.cli import main
+
+main()
