@@ -80,8 +80,8 @@ def main() -> None:
     from sim.hil.evaluate import resolve_suite
     from storage import registry
     from storage.schema import open_database
-    from workflow.rounds import _policy_of
     from workflow.training import run_training
+    from workflow.validation import _policy_of
 
     torch.set_num_threads(2)
     work = Path(tempfile.mkdtemp(prefix="hilobc-bvf-"))

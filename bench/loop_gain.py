@@ -63,7 +63,8 @@ def _ceiling(agent: str, ids: list[str], workers: int, out_dir: Path) -> dict:
 def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
     from storage import registry
     from storage.schema import open_database
-    from workflow.rounds import RoundsConfig, finished_rounds, round_history, run_rounds
+    from workflow.round_queue import round_history
+    from workflow.rounds import RoundsConfig, finished_rounds, run_rounds
 
     db = Path(args.dir) / f"{agent}.db"
     if db.exists() and not args.resume:

@@ -6,14 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hilobc.common import (
-    Command,
-    _CliError,
-    _fail,
-    _nonempty,
-    _positive_int,
-    default_db,
-)
+from hilobc.common import Command, _CliError, _fail, _nonempty, _positive_int, default_db
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

@@ -27,7 +27,9 @@ from storage.lifecycle import check_integrity, lease_s, recover
 from storage.models import Frame, TrainingRound
 from storage.schema import open_database
 from workflow.control import ControlEvents, Wheel
-from workflow.rounds import LIVE_SUPERVISOR, SCALES, RoundTrigger, TriggerConfig, queue_round
+from workflow.round_queue import RoundTrigger, TriggerConfig, queue_round
+from workflow.rounds import LIVE_SUPERVISOR
+from workflow.scales import SCALES
 
 
 class StartupError(RuntimeError):
@@ -232,7 +234,7 @@ class LiveServer:
     def recent_rounds(self, n: int = 3) -> list[dict]:
         """The latest ``n`` rounds (newest first), as the API shows them."""
         from storage.engine import read_session
-        from workflow.rounds import round_out
+        from workflow.round_queue import round_out
 
         with read_session(self.engine) as s:
             q = select(TrainingRound).order_by(TrainingRound.id.desc()).limit(n)

@@ -74,7 +74,7 @@ class Settings(BaseSettings):
     claims queued rounds; ``off``: rounds stay queued."""
     trainer_threads: int = Field(1, ge=1, le=64)
     round_scale: Literal["ci", "smoke", "full"] = "smoke"
-    """Training and validation sizes of a round (``workflow.rounds.SCALES``)."""
+    """Training and validation sizes of a round (``workflow.scales.SCALES``)."""
     round_mode: Literal["finetune", "full", "bayes"] = "finetune"
     """How live rounds update the served model (``hilobc train --mode``); 'finetune' until
     bayes is measured to be no worse (README)."""

@@ -77,7 +77,7 @@ def _mmss(seconds: float) -> str:
 
 def round_clock(r: dict) -> str:
     """A round's place in the queue, or its elapsed time, ETA and validation routes, as the
-    Training tab shows them (``workflow.rounds.round_out``'s fields)."""
+    Training tab shows them (``workflow.round_queue.round_out``'s fields)."""
     if r.get("queue_position"):
         return f" · position {r['queue_position']} in the queue"
     pr = r.get("progress") or {}
@@ -150,7 +150,7 @@ class Panel:
         return self.message
 
     def start_round(self) -> str:
-        from workflow.rounds import RoundBusy
+        from workflow.round_queue import RoundBusy
 
         try:
             self.message = f"round {self.lv.request_round('request')} queued"
@@ -553,7 +553,7 @@ class Panel:
     def _show_training(self) -> None:
         from storage import registry
         from workflow.review import recent_episodes
-        from workflow.rounds import round_history
+        from workflow.round_queue import round_history
 
         lv = self.lv
         cap = lv.trigger.cfg.capacity

@@ -18,6 +18,7 @@ from sqlalchemy import Engine, func, select
 from storage.engine import write_transaction
 from storage.models import Evaluation
 from storage.schema import open_database
+from workflow.records import NothingToCancel
 
 MAX_OPEN = 2
 """Evaluations that may be queued or running at once."""
@@ -31,10 +32,6 @@ class EvaluationError(ValueError):
 
 class EvaluationBusy(RuntimeError):
     """:data:`MAX_OPEN` evaluations are already queued or running."""
-
-
-class NothingToCancel(RuntimeError):
-    """The evaluation is finished, failed or cancelled already."""
 
 
 def queue_evaluation(

@@ -40,179 +40,36 @@ import contextlib
 import sys
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
 
-from sqlalchemy import Engine, func, select, update
+from sqlalchemy import Engine, select
 
 from storage import registry
 from storage.engine import write_transaction
-from storage.models import Episode, Frame, TrainingRound
+from storage.models import TrainingRound
 from storage.schema import open_database
 from trainer.model import MobcConfig
+from workflow.round_queue import (
+    RoundBusy,
+    RoundTrigger,
+    TriggerConfig,
+    _iv_frames_after,
+    _max_frame_id,
+    round_progress,
+)
+from workflow.scales import SCALES, route_sets
+from workflow.validation import (
+    IS_TOLERANCE,
+    PROMOTION_MARGIN,
+    SE_FACTOR,
+    _policy_of,
+    promotion_decision,
+    validate,
+)
 
 LIVE_SUPERVISOR = "human"
 """The supervisor of the live server's rounds: people at the dashboard deploy, not ``rounds``."""
-PROMOTION_MARGIN = 1.0
-"""DS points (on the 0-100 scale) by which a candidate's mean paired gain must beat pi_opt."""
-SE_FACTOR = 2.0
-"""... and the mean paired gain must exceed this many of its standard errors."""
-IS_TOLERANCE = 0.01
-"""The candidate's mean validation IS may fall at most this much below pi_opt's."""
-VALIDATION_S4 = ",".join(
-    [f"s4/long-{i:02d}" for i in range(4)]
-    + [f"s4/short-{i:02d}" for i in range(6)]
-    + [f"s4/tiny-{i:02d}" for i in range(6)]
-)
-"""16 validation routes of the seed-4 suite, 4 of them long (disjoint from deployment, D_Init and
-evaluation): one collision moves a 4-route mean by 10 points; 16 paired routes can see a gain."""
-
-
-@dataclass(frozen=True)
-class RoundScale:
-    """Sizes of one scale of the loop."""
-
-    deploy: tuple[str, int]
-    """(suite, seed) of the deployment routes."""
-    validate: tuple[str, int]
-    """(suite, seed) of the validation routes."""
-    d_init: tuple[str, int]
-    """(suite, seed) of the D_Init collected for pi_0 when the database is empty."""
-    capacity: int
-    """Default capacity trigger: new intervention frames that start a round."""
-    max_deploys: int
-    """Deployments per round at most; a round then trains on what it has (trigger 'request')."""
-    train_scale: str
-    epochs: int | None = None
-    max_samples: int | None = None
-
-
-SCALES = {
-    # The CI variant: a few tiny routes and one short epoch; exercises every step, learns little.
-    "ci": RoundScale(
-        deploy=("s3/tiny-00,s3/tiny-01", 3),
-        validate=("s4/tiny-00,s4/tiny-01", 4),
-        d_init=("s1/tiny-00,s1/tiny-01,s1/tiny-02", 1),
-        capacity=1,
-        max_deploys=1,
-        train_scale="smoke",
-        epochs=1,
-        max_samples=64,
-    ),
-    # Two rounds for one base agent in about 15 minutes on a 2-core CPU (README).
-    "smoke": RoundScale(
-        deploy=("smoke", 3),
-        validate=(VALIDATION_S4, 4),
-        d_init=("smoke", 1),
-        capacity=300,
-        max_deploys=2,
-        train_scale="smoke",
-    ),
-    "full": RoundScale(
-        deploy=("full", 3),
-        validate=(VALIDATION_S4, 4),
-        d_init=("full", 1),
-        capacity=3000,
-        max_deploys=2,
-        train_scale="smoke",
-        epochs=6,
-        max_samples=16000,
-    ),
-}
-
-
-def route_sets(scale: str) -> dict[str, list[str]]:
-    """The deployment, validation and D_Init route ids of a scale (disjoint by seed from each
-    other and from the seed-0 evaluation suite)."""
-    from sim.hil.evaluate import resolve_suite
-
-    sc = SCALES[scale]
-    return {k: resolve_suite(*getattr(sc, k)) for k in ("deploy", "validate", "d_init")}
-
-
-# -- triggers ------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class TriggerConfig:
-    """When a round starts (spec section 1, step 5). Validated on construction."""
-
-    capacity: int = 300
-    """Capacity: this many intervention frames recorded since the last round."""
-    window: int = 8
-    """Bottleneck: episodes in the rolling window."""
-    rate_rise: float = 0.05
-    """Bottleneck: the rolling intervention rate (share of frames) exceeds the rate right
-    after the last promotion by this much."""
-    ds_drop: float = 10.0
-    """Bottleneck: the rolling DS falls this many points below its value after the last
-    promotion."""
-
-    def __post_init__(self) -> None:
-        if self.capacity < 1 or self.window < 1:
-            raise ValueError("capacity and window must be >= 1")
-        if not (0.0 < self.rate_rise <= 1.0) or not (0.0 < self.ds_drop <= 100.0):
-            raise ValueError("rate_rise must be in (0, 1] and ds_drop in (0, 100]")
-
-
-class RoundTrigger:
-    """Decides when to train: capacity, bottleneck, or on request.
-
-    ``observe(episode)`` feeds each deployment episode's result; ``request()`` asks for a
-    round (thread-safe: the REST route and the dashboard only request, the loop consumes);
-    ``fired(new_intervention_frames)`` returns the trigger that fires now, if any
-    (request > capacity > bottleneck); ``rebase()`` after a promotion makes the next rolling
-    window the new reference for the bottleneck."""
-
-    def __init__(self, cfg: TriggerConfig | None = None) -> None:
-        self.cfg = cfg or TriggerConfig()
-        self._lock = threading.Lock()
-        self._requested = False
-        self._recent: deque[tuple[float, float]] = deque(maxlen=self.cfg.window)
-        self._base: tuple[float, float] | None = None
-
-    def request(self) -> None:
-        with self._lock:
-            self._requested = True
-
-    def observe(self, ds: float, intervention_frames: int, frames: int) -> None:
-        with self._lock:
-            self._recent.append((ds, intervention_frames / max(frames, 1)))
-            if self._base is None and len(self._recent) == self.cfg.window:
-                self._base = self.rolling()
-
-    def rolling(self) -> tuple[float, float]:
-        """(mean DS, mean intervention rate) over the window."""
-        if not self._recent:
-            return (0.0, 0.0)
-        n = len(self._recent)
-        return (sum(r[0] for r in self._recent) / n, sum(r[1] for r in self._recent) / n)
-
-    def rebase(self) -> None:
-        with self._lock:
-            self._recent.clear()
-            self._base = None
-
-    def fired(self, new_intervention_frames: int) -> str | None:
-        with self._lock:
-            if self._requested:
-                self._requested = False
-                return "request"
-            if new_intervention_frames >= self.cfg.capacity:
-                return "capacity"
-            if self._base is not None and len(self._recent) == self.cfg.window:
-                ds, rate = self.rolling()
-                if (
-                    rate > self._base[1] + self.cfg.rate_rise
-                    or ds < self._base[0] - self.cfg.ds_drop
-                ):
-                    return "bottleneck"
-            return None
-
-
-# -- the loop ------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -293,22 +150,6 @@ def _say(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
 
 
-def _iv_frames_after(engine: Engine, frame_id: int) -> int:
-    with engine.connect() as c:
-        return int(
-            c.execute(
-                select(func.count())
-                .select_from(Frame)
-                .where(Frame.id > frame_id, Frame.intervention != "none")
-            ).scalar_one()
-        )
-
-
-def _max_frame_id(engine: Engine) -> int:
-    with engine.connect() as c:
-        return int(c.execute(select(func.max(Frame.id))).scalar_one() or 0)
-
-
 def finished_rounds(engine: Engine, key: dict) -> list[dict]:
     """The finished online rounds of the loop ``key`` (agent, supervisor, scale), oldest
     first: each round's id and summary."""
@@ -324,191 +165,6 @@ def finished_rounds(engine: Engine, key: dict) -> list[dict]:
         if all(loop.get(k) == v for k, v in key.items()):
             out.append({"id": rid, **(metrics or {}).get("summary", {})})
     return out
-
-
-def round_out(r: TrainingRound) -> dict:
-    """A round as the API and the dashboard show it."""
-    from sqlalchemy.orm import object_session
-
-    from storage.lifecycle import queue_position
-
-    m = r.metrics or {}
-    hist = m.get("history") or []
-    s = object_session(r)
-    elapsed, eta = _timing(s, r)
-    return {
-        "id": r.id, "status": r.status, "trigger": r.trigger,
-        "queue_position": queue_position(s, TrainingRound, r)
-        if r.status == "queued" and s is not None else None,
-        "phase": (m.get("progress") or {}).get("phase"), "progress": m.get("progress") or {},
-        "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
-                   for h in hist],
-        "summary": m.get("summary"), "model_version": r.model_version_id,
-        "dataset": r.dataset_snapshot or {}, "cancel_requested": bool(m.get("cancel_requested")),
-        "elapsed_s": elapsed, "eta_s": eta,
-        "created_at": r.created_at.isoformat() if r.created_at else None,
-        "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
-    }  # fmt: skip
-
-
-def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None]:
-    """A live round's elapsed time since its trainer started it, and the estimated time left
-    [s]: from the epochs' pace while training (plus the validation routes at the last finished
-    round's pace, when one is known), from the routes' pace while validating. None where
-    nothing is known yet."""
-    pr = (r.metrics or {}).get("progress") or {}
-    start = pr.get("started")
-    if not isinstance(start, (int, float)):
-        return None, None
-    end = pr.get("finished") if r.status != "running" else None
-    now = float(end) if isinstance(end, (int, float)) else time.time()
-    elapsed = round(max(0.0, now - start), 1)
-    if r.status != "running":
-        return elapsed, None
-    in_phase = max(0.0, now - float(pr.get("phase_started") or start))
-    if pr.get("phase") == "validating":
-        driven, done, total = (int(pr.get(k) or 0) for k in
-                               ("routes_driven", "routes_done", "routes_total"))  # fmt: skip
-        if not driven or not total:
-            return elapsed, None
-        return elapsed, round(in_phase / driven * max(0, total - done), 1)
-    ep, eps = pr.get("epoch"), pr.get("epochs")
-    if pr.get("phase") != "training" or not ep or not eps:
-        return elapsed, None
-    train_left = in_phase / ep * max(0, eps - ep)
-    route_s = None
-    if s is not None:
-        prev = s.scalars(select(TrainingRound.metrics).where(  # type: ignore[attr-defined]
-            TrainingRound.status == "finished", TrainingRound.id < r.id)
-            .order_by(TrainingRound.id.desc()).limit(5)).all()  # fmt: skip
-        route_s = next((p["progress"]["route_s"] for p in prev
-                        if (p or {}).get("progress", {}).get("route_s")), None)  # fmt: skip
-    if route_s is None:
-        return elapsed, None  # how long validation takes is not known yet
-    n_val = len(route_sets(((r.metrics or {}).get("extra") or {}).get("live", {})
-                           .get("scale", "smoke"))["validate"])  # fmt: skip
-    return elapsed, round(train_left + 2 * n_val * float(route_s), 1)
-
-
-def round_history(engine: Engine, limit: int = 30) -> list[dict]:
-    """The latest finished rounds, oldest first, for charts: id, validation DS (candidate and
-    the model it had to beat), validation DA, promoted, and the intervention rate of the
-    supervised frames recorded since the round before (the share of frames a supervisor
-    drove: it should fall as the model learns)."""
-    from sqlalchemy import case
-
-    with engine.connect() as c:
-        rows = c.execute(
-            select(TrainingRound.id, TrainingRound.metrics, TrainingRound.dataset_snapshot)
-            .where(TrainingRound.status == "finished")
-            .order_by(TrainingRound.id.desc())
-            .limit(limit)
-        ).all()[::-1]
-        out, prev = [], 0
-        for rid, metrics, snap in rows:
-            upto = int((snap or {}).get("max_frame_id") or 0)
-            n, iv = c.execute(
-                select(
-                    func.count(),
-                    func.sum(case((Frame.intervention != "none", 1), else_=0)),
-                )
-                .select_from(Frame)
-                .join(Episode)
-                .where(Frame.id > prev, Frame.id <= upto, Episode.supervisor.is_not(None))
-            ).one()
-            sm = (metrics or {}).get("summary") or {}
-            out.append({
-                "id": rid, "val_ds": sm.get("val_ds"), "val_ds_opt": sm.get("val_ds_opt"),
-                "val_da": sm.get("val_da"), "promoted": sm.get("promoted"),
-                "intervention_rate": (int(iv or 0) / n) if n else None,
-            })  # fmt: skip
-            prev = max(prev, upto)
-    return out
-
-
-def _policy_of(rec: registry.ModelRecord) -> tuple[str, dict]:
-    return ("mobc", {"path": rec.checkpoint_path, "sha256": rec.sha256, "version": rec.id})
-
-
-def validate(
-    cfg: RoundsConfig,
-    rec: registry.ModelRecord,
-    ids: list[str],
-    desc: str,
-    on_route: Callable[[int, int, str], None] | None = None,
-) -> dict:
-    """Base agent + the model (eq. 4), no supervisor, on the validation routes; fixed traffic
-    seed, so two models are compared on the same traffic. ``on_route(done, total, route)``
-    after each route (a live round's per-route progress)."""
-    from tqdm import tqdm
-
-    from sim.hil.evaluate import evaluate
-
-    done = [0]
-
-    def each(r: dict) -> None:
-        bar.update(1)
-        bar.set_postfix(ds=f"{r['ds']:.0f}")
-        done[0] += 1
-        if on_route is not None:
-            on_route(done[0], len(ids), r["route"])
-
-    with tqdm(total=len(ids), desc=desc, unit="route", file=sys.stderr) as bar:
-        out = evaluate(
-            ids, cfg.agent, seed=0, workers=cfg.workers, policy=_policy_of(rec),
-            progress=each, fusion=_fusion_of(cfg),
-        )  # fmt: skip
-    rows = out["routes"]
-    return {
-        "ds": round(sum(r["ds"] for r in rows) / len(rows), 2),
-        "rc": round(sum(r["rc"] for r in rows) / len(rows), 2),
-        "is": round(sum(r["is"] for r in rows) / len(rows), 4),
-        "routes": {r["route"]: r["ds"] for r in rows},
-        "routes_is": {r["route"]: r["is"] for r in rows},
-        "mobc_share": round(sum(r.get("mobc_share") or 0.0 for r in rows) / len(rows), 4),
-        "groups": out["groups"],
-    }
-
-
-def _fusion_of(cfg: RoundsConfig):  # noqa: ANN202
-    from sim.hil.fusion import FusionConfig
-
-    return FusionConfig.from_json(cfg.fusion) if cfg.fusion else None
-
-
-def promotion_decision(
-    cand_val: dict, opt_val: dict, margin: float = PROMOTION_MARGIN,
-    se_factor: float = SE_FACTOR, is_tolerance: float = IS_TOLERANCE,
-) -> dict:  # fmt: skip
-    """The paired rule (module docstring, step 4) on two :func:`validate` results: per route
-    the candidate's DS minus pi_opt's, on routes both drove. Returns the decision with its
-    figures: ``promoted``, ``delta_ds`` (mean), ``se`` (its standard error), ``delta_is``,
-    ``routes`` and ``why``."""
-    import math
-
-    common = sorted(set(cand_val["routes"]) & set(opt_val["routes"]))
-    if not common:
-        return {"promoted": False, "delta_ds": None, "se": None, "delta_is": None, "routes": 0,
-                "why": "no validation route in common"}  # fmt: skip
-    d = [float(cand_val["routes"][r]) - float(opt_val["routes"][r]) for r in common]
-    n = len(d)
-    mean = sum(d) / n
-    sd = math.sqrt(sum((x - mean) ** 2 for x in d) / (n - 1)) if n > 1 else 0.0
-    se = sd / math.sqrt(n)
-    ci, oi = cand_val.get("routes_is"), opt_val.get("routes_is")
-    if ci and oi and all(r in ci and r in oi for r in common):
-        d_is = sum(float(ci[r]) - float(oi[r]) for r in common) / n
-    else:
-        d_is = float(cand_val.get("is", 0.0)) - float(opt_val.get("is", 0.0))
-    wins = mean > se_factor * se and mean >= margin
-    safe = d_is >= -is_tolerance
-    why = (
-        f"mean paired dDS {mean:+.2f} {'>' if mean > se_factor * se else '<='} {se_factor:g} x SE "
-        f"{se:.2f}; {'>=' if mean >= margin else '<'} margin {margin:g}; dIS {d_is:+.3f} "
-        f"{'>=' if safe else '<'} -{is_tolerance:g} over {n} routes"
-    )
-    return {"promoted": bool(wins and safe), "delta_ds": round(mean, 3), "se": round(se, 3),
-            "delta_is": round(d_is, 4), "routes": n, "why": why}  # fmt: skip
 
 
 def _val_key(cfg: RoundsConfig) -> str:
@@ -736,59 +392,6 @@ def run_rounds(
         if on_round is not None:
             on_round(dict(summary))
     return summaries
-
-
-def queue_round(engine: Engine, trigger: str, live: dict, only_one: bool = True) -> int:
-    """Queue a round of the live server (``POST /api/training/rounds`` or a trigger) for the
-    trainer worker; ``live`` holds what it trains for (``LiveServer.live_spec``): agent, scale,
-    mode, margin, models_dir, se_factor, is_tolerance, train_options and fusion. With
-    ``only_one`` (the live server's rule) it raises :class:`RoundBusy` while another round is
-    queued or running; without, it only appends to the queue (several trainers drain it)."""
-    from storage.models import ROUND_TRIGGER
-
-    if trigger not in ROUND_TRIGGER:
-        raise ValueError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
-
-    def add(s):  # noqa: ANN001, ANN202
-        # One round at a time, checked in the transaction that queues it (REST, the dashboard
-        # and the triggers all come through here).
-        busy = s.execute(select(TrainingRound.id, TrainingRound.status, TrainingRound.trigger)
-                         .where(TrainingRound.status.in_(("queued", "running"))).limit(1)
-                         ).first()  # fmt: skip
-        if only_one and busy is not None:
-            # A user's request goes before an automatic round that no trainer has claimed yet:
-            # that one is cancelled (the request trains on the same frames and more). The
-            # status guard loses the race to a trainer's claim cleanly.
-            superseded = trigger == "request" and busy.trigger != "request" and s.execute(
-                update(TrainingRound)
-                .where(TrainingRound.id == busy.id, TrainingRound.status == "queued")
-                .values(status="cancelled", finished_at=datetime.now(UTC),
-                        error="superseded by a requested round")).rowcount == 1  # fmt: skip
-            if not superseded:
-                raise RoundBusy(f"round {busy.id} is already {busy.status}")
-        r = TrainingRound(status="queued", trigger=trigger, metrics={"extra": {"live": live},
-                          "progress": {"phase": "queued"}})  # fmt: skip
-        s.add(r)
-        s.flush()
-        return r.id
-
-    return write_transaction(engine, add)
-
-
-class RoundBusy(RuntimeError):
-    """A live round was asked for while another is queued or running."""
-
-
-def round_progress(engine: Engine, round_id: int, progress: dict) -> None:
-    """Merge ``progress`` (phase, epoch, epochs, loss) into a round's metrics."""
-
-    def upd(s):  # noqa: ANN001, ANN202
-        r = s.get(TrainingRound, round_id)
-        m = dict(r.metrics or {})
-        m["progress"] = {**m.get("progress", {}), **progress}
-        r.metrics = m
-
-    write_transaction(engine, upd)
 
 
 def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | None:

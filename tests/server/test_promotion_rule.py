@@ -1,8 +1,8 @@
-"""The paired promotion rule (workflow.rounds.promotion_decision) on both sides of it."""
+"""The paired promotion rule (workflow.validation.promotion_decision) on both sides of it."""
 
 import pytest
 
-from workflow.rounds import promotion_decision
+from workflow.validation import promotion_decision
 
 R = [f"s4/r{i}" for i in range(16)]
 

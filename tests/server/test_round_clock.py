@@ -11,7 +11,8 @@ from storage.engine import make_engine
 from storage.migrate import upgrade
 from storage.models import TrainingRound
 from webui.panel import round_clock
-from workflow.rounds import round_out, route_sets
+from workflow.round_queue import round_out
+from workflow.scales import route_sets
 
 
 @pytest.fixture

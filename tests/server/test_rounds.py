@@ -9,7 +9,9 @@ import threading
 import pytest
 
 from tests.server.helpers import cli, run_cli
-from workflow.rounds import SCALES, RoundsConfig, RoundTrigger, TriggerConfig, route_sets
+from workflow.round_queue import RoundTrigger, TriggerConfig
+from workflow.rounds import RoundsConfig
+from workflow.scales import SCALES, route_sets
 
 
 def test_capacity_trigger_fires_at_n_new_intervention_frames():

@@ -86,7 +86,7 @@ def test_a_distributed_trainer_runs_a_queued_round(d_init, tmp_path):
     """``hilobc trainer --distributed`` under torchrun with 2 ranks: rank 0 claims the round the
     live server queued, both ranks train it, rank 0 validates, records and registers."""
     from storage.schema import open_database
-    from workflow.rounds import queue_round
+    from workflow.round_queue import queue_round
 
     db = tmp_path / "live.db"
     shutil.copyfile(d_init, db)

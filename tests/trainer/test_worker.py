@@ -10,7 +10,7 @@ from storage.engine import make_engine
 from storage.migrate import upgrade
 from tests.storage.conftest import _fresh_pg, need_pg
 from trainer.worker import claim_next
-from workflow.rounds import RoundBusy, queue_round
+from workflow.round_queue import RoundBusy, queue_round
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -63,7 +63,7 @@ def test_requested_rounds_go_first_and_show_their_place(engine):
     from sqlalchemy.orm import Session
 
     from storage.models import TrainingRound
-    from workflow.rounds import round_out
+    from workflow.round_queue import round_out
 
     auto = [queue_round(engine, "capacity", {}, only_one=False) for _ in range(2)]
     asked = queue_round(engine, "request", {}, only_one=False)

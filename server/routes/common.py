@@ -1,0 +1,47 @@
+"""What every router of the live API shares: the auth dependencies, path and query types, the
+live server of the request, the session as returned, control requests and safe error text."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Path, Query, Request
+
+from server.auth import require_login, require_token
+from server.schemas import SessionOut
+from workflow.control import IllegalTransition
+
+Auth = [Depends(require_token)]
+
+
+Login = [Depends(require_login)]
+
+
+Id = Annotated[int, Path(ge=0, le=2**31 - 1, description="a database id")]
+
+
+Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
+
+
+def live(request: Request):  # noqa: ANN201  (server.live.LiveServer)
+    return request.app.state.live
+
+
+def session_out(lv) -> SessionOut:  # noqa: ANN001
+    s = lv.loop.latest.get()
+    d = {k: getattr(s, k) for k in SessionOut.model_fields if hasattr(s, k)}
+    d.update(episode_id=lv.recorder.episode_id, threshold=lv.settings.threshold,
+             playlist=list(lv.loop.playlist), rate_hz=lv.loop.stats.rate_hz)  # fmt: skip
+    return SessionOut(**d)
+
+
+def request_control(lv, event: str, detail: str | None = None) -> dict:  # noqa: ANN001
+    try:
+        mode = lv.control(event, detail)
+    except IllegalTransition as e:
+        raise HTTPException(409, str(e)) from None
+    return {"requested": event, "mode": mode}
+
+
+def safe_text(x: object) -> str:
+    return str(x).encode("utf-8", "backslashreplace").decode("utf-8")[:300]
