@@ -124,8 +124,9 @@ def ensure_round_db(url: str, frames: int) -> int:
 
 def reader_throughput(url: str, n: int = 600) -> float:
     """Samples/s of FrameWindowDataset at the model's input size, random batches of 16."""
-    from storage.datasets import FrameWindowDataset, d_init, refs_of
+    from storage.datasets import d_init, refs_of
     from storage.schema import open_database
+    from trainer.dataset import FrameWindowDataset
 
     refs = refs_of(d_init(open_database(url)))
     ds = FrameWindowDataset(url, refs, window=4, image_hw=MobcConfig().image_hw)

@@ -21,12 +21,13 @@ from torch.utils.data import DataLoader
 
 from sim.agents import make_agent
 from sim.world.core import World, observe
-from storage.datasets import FrameWindowDataset, SampleRef
+from storage.datasets import SampleRef
 from storage.engine import make_engine, write_transaction
 from storage.images import encode_jpeg
 from storage.migrate import upgrade
 from storage.models import Episode, Frame
 from storage.writer import FrameRow, FrameWriter
+from trainer.dataset import FrameWindowDataset
 
 
 def _views(n: int) -> list[tuple[bytes, bytes, bytes]]:

@@ -120,7 +120,7 @@ __all__ = ["MANIFEST_KEY", "apply", "auroc", "calibration_of", "ece", "fit_platt
 
 def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: int = 32) -> dict:  # noqa: ANN001
     """The takeover head's logits on the P_to frames (``to_mask``) of ``dataset``
-    (``storage.datasets.FrameWindowDataset``), with their labels and episodes, as numpy."""
+    (``trainer.dataset.FrameWindowDataset``), with their labels and episodes, as numpy."""
     import torch
     from torch.utils.data import DataLoader, Subset
 

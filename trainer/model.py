@@ -38,7 +38,7 @@ Structure (and the choices we made where the paper is vague):
   ``no_transformer``: the tokens are concatenated and go through a 3-layer MLP instead.
 
 ``forward(batch) -> (loss, info)`` computes the loss of :mod:`trainer.losses` on a batch from
-:class:`storage.datasets.FrameWindowDataset`; ``predict(images, motion)`` gives the raw heads.
+:class:`trainer.dataset.FrameWindowDataset`; ``predict(images, motion)`` gives the raw heads.
 """
 
 from __future__ import annotations

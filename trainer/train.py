@@ -224,7 +224,7 @@ def train_round(
     stop: threading.Event | None = None,
 ) -> RoundResult:
     """Train MOBC on ``dataset = (train_ds, val_ds)`` (torch Datasets yielding
-    :class:`storage.datasets.FrameWindowDataset` items)."""
+    :class:`trainer.dataset.FrameWindowDataset` items)."""
     if config.mode == "bayes":
         return bayes_round(config, dataset, init, on_epoch, stop)
     if config.freeze_trunk:

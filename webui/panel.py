@@ -26,27 +26,17 @@ to open a public tunnel without any check; that request is refused here, server-
 from __future__ import annotations
 
 import contextlib
-import html
-import re
 import threading
 import time
 from collections import deque
 
 import numpy as np
 
-from webui.scene import DRIVER_COLOURS, Scene
+from webui.markup import md_text
+from webui.replay_tab import ReplayTab
+from webui.scene import Scene
+from webui.training_tab import TrainingTab
 from webui.tunnel import refuse_share_tunnel
-
-_MD_SYNTAX = re.compile(r"([\\`*_{}\[\]()#+!|~>-])")
-
-
-def md_text(x: object) -> str:
-    """User-supplied text (a prompt, a reviewer's name, an error echoing either) for viser's
-    markdown, which renders raw HTML: ``&``, ``<`` and ``>`` escaped (no tag can form; quotes
-    stay as typed: escaped, the panel showed "&#x27;" in a prompt's echo), then markdown syntax
-    neutralised, so it shows as typed and can neither run a script nor restyle the panel."""
-    return _MD_SYNTAX.sub(r"\\\1", html.escape(str(x), quote=False))
-
 
 PUBLISH_HZ = 15.0
 CHART_S = 30.0
@@ -70,33 +60,14 @@ BUTTONS = (
 """Prompt shortcuts: (button, the command text the parser understands)."""
 
 
-def _mmss(seconds: float) -> str:
-    m, sec = divmod(int(round(seconds)), 60)
-    return f"{m // 60}:{m % 60:02d}:{sec:02d}" if m >= 60 else f"{m}:{sec:02d}"
-
-
-def round_clock(r: dict) -> str:
-    """A round's place in the queue, or its elapsed time, ETA and validation routes, as the
-    Training tab shows them (``workflow.round_queue.round_out``'s fields)."""
-    if r.get("queue_position"):
-        return f" · position {r['queue_position']} in the queue"
-    pr = r.get("progress") or {}
-    bits = []
-    if r.get("elapsed_s") is not None:
-        bits.append(f"elapsed {_mmss(r['elapsed_s'])}")
-    if r.get("eta_s") is not None:
-        bits.append(f"ETA {_mmss(r['eta_s'])}")
-    if r.get("phase") == "validating" and pr.get("routes_total"):
-        bits.append(f"validation route {pr.get('routes_done', 0)}/{pr['routes_total']}"
-                    + (f" ({pr['route']})" if pr.get("route") else ""))  # fmt: skip
-    return "".join(f" · {b}" for b in bits)
-
-
 class PanelError(RuntimeError):
     """The dashboard cannot start (its port is taken, ...)."""
 
 
-class Panel:
+class Panel(TrainingTab, ReplayTab):
+    """The dashboard: its server, the Live tab and the publisher thread; the Training and Replay
+    tabs are their own modules."""
+
     def __init__(self, lv, port: int = 0) -> None:  # noqa: ANN001
         # Loopback only, whatever the API binds: browsers reach viser through the API's
         # /dashboard/ (server.dashboard), and viser takes only that proxy (webui.gate).
@@ -149,131 +120,7 @@ class Panel:
             self.message = f"refused: {e}"
         return self.message
 
-    def start_round(self) -> str:
-        from workflow.round_queue import RoundBusy
-
-        try:
-            self.message = f"round {self.lv.request_round('request')} queued"
-        except RoundBusy as e:
-            self.message = f"refused: {e}"
-        return self.message
-
-    def rollback(self) -> str:
-        from storage import registry
-
-        try:
-            vid = self.lv.rollback()
-        except registry.RegistryError as e:
-            self.message = f"refused: {str(e).strip(chr(39))}"
-            return self.message
-        self.message = f"rolled back: v{vid} is active"
-        return self.message
-
-    def activate_picked(self) -> str:
-        from storage import registry
-
-        vid = self._model_ids.get(self.model_pick.value)
-        if vid is None:
-            self.message = "pick a model first"
-            return self.message
-        force = self._confirm_rejected == vid
-        self._confirm_rejected = None
-        try:
-            self.lv.activate(vid, force=force)
-            self.message = f"activated v{vid}: it serves once loaded and tested"
-        except registry.RejectedModel:
-            # Ask once: the same button again serves it anyway.
-            self._confirm_rejected = vid
-            self.message = (f"v{vid} was rejected (refused by validation or rolled back from): "
-                            "press Activate again to serve it anyway")  # fmt: skip
-        except registry.RegistryError as e:
-            self.message = f"refused: {str(e).strip(chr(39))}"
-        return self.message
-
     # -- replay and relabel (viser's thread pool; database reads only) -----------------------
-
-    def open_replay(self, episode_id: int | None = None) -> None:
-        from workflow.review import episode_track
-
-        ep = episode_id if episode_id is not None else self._episode_ids.get(self.replay_pick.value)
-        if ep is None:
-            return
-        track = episode_track(self.lv.engine, ep)
-        self.replay_episode, self.replay_track = ep, track
-        if not track:
-            self.replay_md.content = f"episode {ep} has no recorded frames yet"
-            return
-        self.replay_slider.max = max(1, len(track) - 1)
-        self.replay_slider.value = 0
-        pts = np.array([[[a[1], a[2], -0.15], [b[1], b[2], -0.15]]
-                        for a, b in zip(track[:-1], track[1:], strict=True)], np.float32)  # fmt: skip
-        if len(pts):
-            cols = np.array([[DRIVER_COLOURS[b[3]]] * 2 for b in track[1:]], np.uint8)
-            self._replay_trail = self.server.scene.add_line_segments(
-                "/world/replay/trail",
-                pts,
-                cols,
-                thickness=0.4,
-                visible=bool(self.replay_ghost.value),
-            )
-        self.show_replay()
-
-    def _step_replay(self, d: int) -> None:
-        v = int(self.replay_slider.value) + d
-        self.replay_slider.value = min(max(v, 0), int(self.replay_slider.max))
-
-    def show_replay(self) -> str:
-        from workflow.review import ReviewError, replay_frame
-
-        ep = getattr(self, "replay_episode", None)
-        if ep is None:
-            return ""
-        try:
-            f = replay_frame(self.lv.engine, ep, int(self.replay_slider.value))
-        except ReviewError as e:
-            self.replay_md.content = f"**{md_text(e)}**"
-            return self.replay_md.content
-        srv = self.server
-        with srv.atomic():
-            if f.views is not None:
-                for h, img in zip(self.replay_views, f.views, strict=True):
-                    h.image = img
-            who = f.intervention + (" · relabelled" if f.relabelled else "")
-            p_to = f"{f.p_to:.2f}" if f.p_to is not None else "-"
-            human = "-" if f.a_human is None else "/".join(f"{v:.2f}" for v in f.a_human)
-            self.replay_md.content = (
-                f"episode **{ep}** frame **{f.index}** / {f.frames - 1} · t {f.time:.1f} s · "
-                f"**{f.speed * 3.6:.0f} km/h** · {f.instruction}  \n"
-                f"intervention **{who}** · T {f.t_value:.2f} · P_to {p_to} · "
-                f"a_exec {'/'.join(f'{v:.2f}' for v in f.a_exec)} · a_human {human}"
-                + ("" if f.views is not None else "  \n(recorded without camera views)")
-                + f"  \n[download episode {ep} as a video (MP4: views, bird's-eye view, HUD)]"
-                f"(/api/episodes/{int(ep)}/video.mp4)"
-            )
-            if self.scene is not None:
-                self.scene.show_ghost(f.x, f.y, f.heading, self.replay_ghost.value)
-        return self.replay_md.content
-
-    def relabel_span(self) -> str:
-        from workflow.review import ReviewError, relabel
-
-        ep = getattr(self, "replay_episode", None)
-        if ep is None:
-            self.rl_feedback.content = "pick an episode first"
-            return self.rl_feedback.content
-        action = ((float(self.rl_steer.value), float(self.rl_throttle.value),
-                   float(self.rl_brake.value)) if self.rl_use_action.value else None)  # fmt: skip
-        try:
-            out = relabel(self.lv.engine, ep, int(self.rl_start.value), int(self.rl_end.value),
-                          self.rl_reviewer.value, action, self.rl_command.value.strip() or None)  # fmt: skip
-        except (ReviewError, ValueError) as e:  # UnknownCommand is a ValueError
-            self.rl_feedback.content = f"refused: {md_text(e)}"
-            return self.rl_feedback.content
-        self.rl_feedback.content = (
-            f"relabel {out['id']}: frames {out['start']}..{out['end'] - 1} of episode {ep}; "
-            f"{out['frames']} enter D_IA as `relabel` (by {md_text(out['reviewer'])})"
-        )
-        return self.rl_feedback.content
 
     # -- building and publishing --------------------------------------------------------------
 
@@ -366,66 +213,6 @@ class Panel:
             axes=(viser.uplot.Axis(label="seconds ago [s]"),
                   viser.uplot.Axis(label="T, P_to, speed/10 [m/s], steer")),
         )  # fmt: skip
-
-    def _training_tab(self, srv) -> None:  # noqa: ANN001
-        import viser.uplot
-
-        gui = srv.gui
-        self.buffer = gui.add_progress_bar(0.0)
-        self.training = gui.add_markdown("")
-        gui.add_button("Start training round").on_click(lambda _: self.start_round())
-        z = np.zeros(1)
-        self.history = gui.add_uplot(
-            (z, z, z, z),
-            (viser.uplot.Series(label="round"),
-             viser.uplot.Series(label="val DS", stroke="green"),
-             viser.uplot.Series(label="val DA [%]", stroke="blue"),
-             viser.uplot.Series(label="intervention rate [%]", stroke="red")),
-            title="rounds", aspect=2.0,
-            scales={"x": viser.uplot.Scale(time=False)},  # round numbers, not timestamps
-            axes=(viser.uplot.Axis(label="round"),
-                  viser.uplot.Axis(label="val DS [0-100], val DA [%], interventions [%]")),
-        )  # fmt: skip
-        self.model_pick = gui.add_dropdown("Model", ("(none yet)",))
-        gui.add_button("Activate the selected model").on_click(lambda _: self.activate_picked())
-        gui.add_button("Roll back the model").on_click(lambda _: self.rollback())
-        self.models_md = gui.add_markdown("")
-        self.episodes_md = gui.add_markdown("")
-
-    def _replay_tab(self, srv) -> None:  # noqa: ANN001
-        gui = srv.gui
-        blank = np.zeros((144, 256, 3), np.uint8)
-        self.replay_pick = gui.add_dropdown("Episode", ("(none yet)",))
-        self.replay_slider = gui.add_slider("Frame", 0, 1, 1, 0)
-        with gui.add_folder("Step", expand_by_default=False):
-            gui.add_button("Previous frame").on_click(lambda _: self._step_replay(-1))
-            gui.add_button("Next frame").on_click(lambda _: self._step_replay(1))
-        self.replay_views = [gui.add_image(blank, label=f"replay {v}", format="jpeg")
-                             for v in ("left", "middle", "right")]  # fmt: skip
-        self.replay_md = gui.add_markdown("pick an episode")
-        # The replayed car and its trail stay out of the live scene unless asked for here.
-        self.replay_ghost = gui.add_checkbox("Show the replayed car in the 3D scene", False)
-        self.replay_ghost.on_update(lambda _: self._ghost_shown())
-        self.replay_pick.on_update(lambda _: self.open_replay())
-        self.replay_slider.on_update(lambda _: self.show_replay())
-        with gui.add_folder("Relabel: should have intervened"):
-            self.rl_start = gui.add_number("Span start", 0, min=0, step=1)
-            self.rl_end = gui.add_number("Span end (excl.)", 1, min=1, step=1)
-            gui.add_button("Span starts here").on_click(
-                lambda _: setattr(self.rl_start, "value", int(self.replay_slider.value))
-            )
-            gui.add_button("Span ends here").on_click(
-                lambda _: setattr(self.rl_end, "value", int(self.replay_slider.value) + 1)
-            )
-            name = getattr(getattr(self.lv, "settings", None), "supervisor_name", "reviewer")
-            self.rl_reviewer = gui.add_text("Reviewer", name)
-            self.rl_command = gui.add_text("Command (optional)", "", hint="e.g. slow down")
-            self.rl_use_action = gui.add_checkbox("Give an action", True)
-            self.rl_steer = gui.add_slider("Steer", -1.0, 1.0, 0.05, 0.0)
-            self.rl_throttle = gui.add_slider("Throttle", 0.0, 1.0, 0.05, 0.0)
-            self.rl_brake = gui.add_slider("Brake", 0.0, 1.0, 0.05, 0.5)
-            gui.add_button("Relabel the span").on_click(lambda _: self.relabel_span())
-            self.rl_feedback = gui.add_markdown("")
 
     def _publish(self) -> None:
         tick = -1
@@ -541,94 +328,6 @@ class Panel:
             with contextlib.suppress(Exception):  # a session being replaced: next frame
                 s_now = float(session.world.plan_q.s)
         self.scene.update(s, session, who, s_now)
-
-    def _ghost_shown(self) -> None:
-        """The Replay tab's checkbox: the replayed car and its trail in the 3D scene or not."""
-        on = bool(self.replay_ghost.value)
-        if self.scene is not None:
-            self.scene.ghost_visible(on)
-        if getattr(self, "_replay_trail", None) is not None:
-            self._replay_trail.visible = on
-
-    def _show_training(self) -> None:
-        from storage import registry
-        from workflow.review import recent_episodes
-        from workflow.round_queue import round_history
-
-        lv = self.lv
-        cap = lv.trigger.cfg.capacity
-        try:
-            n = lv.new_intervention_frames()
-            rounds = lv.recent_rounds(3)
-            hist = round_history(lv.engine)
-            models = registry.list_versions(lv.engine)
-            eps = recent_episodes(lv.engine, 20)
-        except Exception:  # noqa: BLE001  (a busy database: next time)
-            return
-        self.buffer.value = min(100.0, 100.0 * n / max(cap, 1))
-        lines = [f"intervention frames since the last round: **{n}** / {cap}"]
-        for r in rounds:
-            pr = r["progress"]
-            loss = f" · loss {pr['loss']:.3f}" if isinstance(pr.get("loss"), float) else ""
-            ep = f" · epoch {pr.get('epoch')}/{pr.get('epochs')}" if pr.get("epochs") else ""
-            sm = r.get("summary") or {}
-            out = (f" · val DS {sm['val_ds']:.1f} vs {sm['val_ds_opt']:.1f}: "
-                   f"{'promoted' if sm.get('promoted') else 'not promoted'}"
-                   if sm.get("val_ds") is not None else "")  # fmt: skip
-            lines.append(f"round **{r['id']}** {r['status']} ({r['trigger']})"
-                         f"{' · ' + r['phase'] if r.get('phase') else ''}{ep}{loss}"
-                         f"{round_clock(r)}{out}")  # fmt: skip
-        served = lv.loop.served_version()
-        lines.append(f"serving {'v' + str(served) if served else 'no registered model'}")
-        if served:
-            with contextlib.suppress(Exception):  # a busy database: next time
-                chain = registry.lineage(lv.engine, served)
-                lines.append("lineage: " + " ← ".join(
-                    f"v{m.id} ({m.role})" for m in chain))  # fmt: skip
-        self.training.content = "  \n".join(lines)
-        if hist:
-
-            def col(k: str, scale: float = 1.0) -> np.ndarray:
-                return np.array([np.nan if h[k] is None else h[k] * scale for h in hist])
-
-            self.history.data = (np.array([h["id"] for h in hist], np.float64), col("val_ds"),
-                                 col("val_da"), col("intervention_rate", 100.0))  # fmt: skip
-        labels = {}
-        for m in reversed(models):
-            da = m.metrics.get("best_val_da") if isinstance(m.metrics, dict) else None
-            label = f"v{m.id} · {m.status} · {m.role}" + (
-                f" · val DA {da:.0f} %" if isinstance(da, float) else "")  # fmt: skip
-            labels[label] = m.id
-        if labels and labels != self._model_ids:
-            keep = self.model_pick.value
-            self._model_ids = labels
-            self.model_pick.options = tuple(labels)
-            if keep in labels:
-                self.model_pick.value = keep
-        self.models_md.content = "models: " + ", ".join(
-            f"**v{m.id}** {m.status}" for m in reversed(models[-8:])
-        )
-        rows = [
-            "| episode | station | route | status | DS | RC | IS |",
-            "|---|---|---|---|---|---|---|",
-        ]
-        for e in eps[:8]:
-            f = [
-                ("-" if e[k] is None else f"{e[k]:.{d}f}")
-                for k, d in (("ds", 1), ("rc", 1), ("is", 2))
-            ]
-            st = md_text(e["station"] or "headless")
-            rows.append(f"| {e['id']} | {st} | {e['route']} | {e['status']} | {' | '.join(f)} |")
-        self.episodes_md.content = "\n".join(rows)
-        ep_labels = {f"#{e['id']} {e['route']} · {e['status']}"
-                     + (f" · DS {e['ds']:.0f}" if e["ds"] is not None else ""): e["id"]
-                     for e in eps}  # fmt: skip
-        if ep_labels and set(ep_labels.values()) != set(self._episode_ids.values()):
-            keep = self.replay_pick.value
-            self._episode_ids = ep_labels
-            self.replay_pick.options = tuple(ep_labels)
-            if keep in ep_labels:
-                self.replay_pick.value = keep
 
     def stop(self) -> None:
         self._stop.set()

@@ -13,18 +13,13 @@ from sqlalchemy import Engine, func, select
 
 from sim.jobs import JobStopped
 from storage import registry
-from storage.datasets import (
-    FrameWindowDataset,
-    d_eh_split,
-    d_init,
-    refs_of,
-    split_by_episode,
-)
+from storage.datasets import d_eh_split, d_init, refs_of, split_by_episode
 from storage.engine import write_transaction
 from storage.lifecycle import owner_token
 from storage.models import ROUND_TRIGGER, Episode, Frame, TrainingRound
 from storage.schema import open_database
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from trainer.dataset import FrameWindowDataset
 from trainer.model import Mobc, MobcConfig
 from trainer.train import RoundStopped, TrainConfig, train_round
 

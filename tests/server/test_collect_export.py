@@ -74,8 +74,9 @@ def test_collect_bad_input(tmp_path, capsys):
 def test_noisy_expert_drives_are_labelled_with_the_experts_action(tmp_path, capsys):
     import numpy as np
 
-    from storage.datasets import FrameWindowDataset, d_init, refs_of
+    from storage.datasets import d_init, refs_of
     from storage.schema import open_database
+    from trainer.dataset import FrameWindowDataset
 
     url = f"sqlite:///{tmp_path / 'n.db'}"
     cli(capsys, "collect", "--suite", "tiny-01", "--agent", "expert", "--noise", "0.2", "--db", url)

@@ -4,9 +4,10 @@ bad requests say why; replaying a recorded frame gives its views and numbers as 
 import pytest
 import torch
 
-from storage.datasets import FrameWindowDataset, d_ia
+from storage.datasets import d_ia
 from storage.engine import make_engine
 from storage.migrate import upgrade
+from trainer.dataset import FrameWindowDataset
 from workflow.recording import record_route
 
 

@@ -10,7 +10,7 @@ from sqlalchemy.orm import Session
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from storage.models import TrainingRound
-from webui.panel import round_clock
+from webui.training_tab import round_clock
 from workflow.round_queue import round_out
 from workflow.scales import route_sets
 

@@ -151,7 +151,7 @@ def test_daylight_and_weather_change_the_look(bright, dark):
 
 
 def test_fog_fades_distant_ground_toward_the_fog_colour():
-    from sim.sensors.cameras import look_for
+    from sim.sensors.ground import look_for
     from sim.world.conditions import condition_by_name
 
     foggy = "HardRainNoon"

@@ -7,12 +7,13 @@ import pytest
 from sqlalchemy import func, select
 
 from storage import retention
-from storage.datasets import FrameWindowDataset, d_dep, d_eh, d_ia, d_init
+from storage.datasets import d_dep, d_eh, d_ia, d_init
 from storage.engine import make_engine, write_transaction
 from storage.migrate import upgrade
 from storage.models import Frame, TrainingRound
 from storage.retention import prune_views
 from tests.storage.conftest import _fresh_pg, need_pg
+from trainer.dataset import FrameWindowDataset
 from workflow.recording import record_route
 
 LATER = datetime.now(UTC) + timedelta(hours=3)

@@ -89,7 +89,7 @@ def test_user_text_never_reaches_the_markdown_as_html(served):
     """Issue "guard" 2: a prompt such as ``<iframe srcdoc="<script>..."> stop`` was rendered as
     HTML by the panel's markdown (viser renders raw HTML). What the panel shows of it is the
     escaped text; our own markdown around it still renders."""
-    from webui.panel import md_text
+    from webui.markup import md_text
 
     _, lv, _ = served
     ui = lv.ui
