@@ -15,9 +15,7 @@ import httpx
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def start(  # noqa: ANN201
-    db: Path, *args: str, env: dict | None = None, timeout: float = 180.0, ui: bool = False
-):
+def start(db: Path, *args: str, env: dict | None = None, timeout: float = 180.0, ui: bool = False):
     """``(process, url)`` of a server on ``db`` (no dashboard unless ``ui``) once its session
     runs; exits with the server's log if it does not come up."""
     with socket.socket() as s:

@@ -71,7 +71,7 @@ def ticks(url: str) -> float:
     raise SystemExit("no hilobc_ticks_total in /metrics")
 
 
-def loop_rate(url: str, during, seconds: float) -> float:  # noqa: ANN001
+def loop_rate(url: str, during, seconds: float) -> float:
     n0, t0 = ticks(url), time.monotonic()
     during(seconds)
     return (ticks(url) - n0) / (time.monotonic() - t0)

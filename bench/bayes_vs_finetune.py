@@ -32,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _eval(ids: list[str], agent: str, policy, workers: int) -> dict:  # noqa: ANN001
+def _eval(ids: list[str], agent: str, policy, workers: int) -> dict:
     from sim.hil.evaluate import evaluate
 
     out = evaluate(ids, agent, seed=0, workers=workers, policy=policy)
@@ -48,7 +48,7 @@ def _eval(ids: list[str], agent: str, policy, workers: int) -> dict:  # noqa: AN
     }
 
 
-def _init_only_routes(engine, k: int) -> list[str]:  # noqa: ANN001
+def _init_only_routes(engine, k: int) -> list[str]:
     from sqlalchemy import select
 
     from storage.models import Episode
@@ -136,7 +136,7 @@ def main() -> None:
               "uncertainty"):  # fmt: skip
         t.add_column(c)
 
-    def f(v, d=1):  # noqa: ANN001, ANN202
+    def f(v, d=1):
         return "-" if v is None else f"{v:.{d}f}"
 
     t.add_row("pi_opt (before)", "-", "-", f(before["eval"]["ds"]), f(before["eval"]["rc"]),

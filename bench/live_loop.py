@@ -132,7 +132,7 @@ def main() -> None:
         phases: dict[str, dict] = {}
         seq = 0
 
-        def phase(name: str, during=None) -> None:  # noqa: ANN001
+        def phase(name: str, during=None) -> None:
             nonlocal seq
             lat = Latency()
             before = stats(url, 1)

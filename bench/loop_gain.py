@@ -41,7 +41,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _eval(agent: str, ids: list[str], workers: int, policy=None, fusion=None) -> dict:  # noqa: ANN001
+def _eval(agent: str, ids: list[str], workers: int, policy=None, fusion=None) -> dict:
     from sim.hil.evaluate import evaluate
 
     out = evaluate(ids, agent, seed=0, workers=workers, policy=policy, fusion=fusion)
@@ -158,7 +158,7 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
     }
 
 
-def _summaries(engine, ids: list[int]) -> dict[int, dict]:  # noqa: ANN001
+def _summaries(engine, ids: list[int]) -> dict[int, dict]:
     from sqlalchemy import select
 
     from storage.models import TrainingRound
@@ -170,7 +170,7 @@ def _summaries(engine, ids: list[int]) -> dict[int, dict]:  # noqa: ANN001
     return {i: (m or {}).get("summary") or {} for i, m in got}
 
 
-def _fusion(args: argparse.Namespace):  # noqa: ANN202
+def _fusion(args: argparse.Namespace):
     from sim.hil.fusion import FusionConfig
 
     if args.fusion is None:
@@ -181,7 +181,7 @@ def _fusion(args: argparse.Namespace):  # noqa: ANN202
     return FusionConfig(**kw)
 
 
-def _frame_counts(engine) -> tuple[int, int, int]:  # noqa: ANN001
+def _frame_counts(engine) -> tuple[int, int, int]:
     from sqlalchemy import func, select
 
     from storage.models import Episode, Frame

@@ -35,7 +35,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # bench._candidate, when run as a script
 
 
-def _arm(ids, agent, policy, supervisor, attention, gate, workers, seed=0) -> dict:  # noqa: ANN001
+def _arm(ids, agent, policy, supervisor, attention, gate, workers, seed=0) -> dict:
     from sim.hil.evaluate import evaluate
 
     t = time.monotonic()
@@ -134,7 +134,7 @@ def main() -> None:
               "infractions", "infr. / 100 iv frames", "robot requests", "attended"):  # fmt: skip
         t.add_column(c)
 
-    def f(v, d=1):  # noqa: ANN001, ANN202
+    def f(v, d=1):
         return "-" if v is None else f"{v:.{d}f}"
 
     for name, r in results.items():

@@ -57,7 +57,7 @@ def main() -> None:
     upgrade(engine)
     views = _views(args.frames)
 
-    def add(s):  # noqa: ANN001, ANN202
+    def add(s):
         e = Episode(route="short-02", agent="expert", mode="headless")
         s.add(e)
         s.flush()

@@ -38,7 +38,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # bench._candidate, when run as a script
 
 
-def _frames(rid: str, n: int, cond=None) -> list:  # noqa: ANN001
+def _frames(rid: str, n: int, cond=None) -> list:
     from sim.hil.episode import EpisodeSession
     from sim.hil.supervisors import make_supervisor
     from sim.road.routes import get_route
@@ -52,7 +52,7 @@ def _frames(rid: str, n: int, cond=None) -> list:  # noqa: ANN001
              np.asarray(rec.observation.plan.targets, np.float32)) for rec in iter(s.step, None)]  # fmt: skip
 
 
-def _uncertainty(policy, episodes: list[list]) -> tuple[float, float]:  # noqa: ANN001
+def _uncertainty(policy, episodes: list[list]) -> tuple[float, float]:
     """Mean uncertainty over the frames: (head covariance, mean-field spreads alone)."""
     out = []
     cov = policy.model.head_covariance

@@ -29,7 +29,7 @@ def _fail(msg: str, code: int = EXIT_USAGE) -> int:
     return code
 
 
-def _console():  # noqa: ANN202
+def _console():
     """A rich console; into a pipe or file it does not cut lines to 80 columns."""
     from rich.console import Console
 
@@ -47,7 +47,7 @@ def _seed(v: str) -> int:
     return n
 
 
-def _nonempty(what: str):  # noqa: ANN202
+def _nonempty(what: str):
     def parse(v: str) -> str:
         if not v.strip():
             raise argparse.ArgumentTypeError(f"{what} must not be empty")
@@ -56,7 +56,7 @@ def _nonempty(what: str):  # noqa: ANN202
     return parse
 
 
-def _int_at_least(minimum: int, what: str):  # noqa: ANN202
+def _int_at_least(minimum: int, what: str):
     """An argparse type: an integer >= ``minimum``."""
 
     def parse(v: str) -> int:
@@ -135,14 +135,14 @@ def _model_json(
     }
 
 
-def _resolve(route: str, agent: str):  # noqa: ANN202
+def _resolve(route: str, agent: str):
     from sim.agents import make_agent
     from sim.road.routes import get_route
 
     return get_route(route), make_agent(agent)
 
 
-def _supervisor(args: argparse.Namespace):  # noqa: ANN202
+def _supervisor(args: argparse.Namespace):
     from sim.hil.supervisors import make_supervisor
 
     if getattr(args, "supervisor", None) is None:
@@ -157,7 +157,7 @@ def _supervisor(args: argparse.Namespace):  # noqa: ANN202
     )
 
 
-def _gate(args: argparse.Namespace, policy: tuple | None):  # noqa: ANN202
+def _gate(args: argparse.Namespace, policy: tuple | None):
     """The robot gate of --gate-p-to / --gate-uncertainty (None without), or a _CliError."""
     from sim.hil.gate import RobotGate
 
@@ -186,7 +186,7 @@ def _gate(args: argparse.Namespace, policy: tuple | None):  # noqa: ANN202
     return gate
 
 
-def _fusion(args: argparse.Namespace, policy: tuple | None):  # noqa: ANN202
+def _fusion(args: argparse.Namespace, policy: tuple | None):
     """The arbitration of --fusion and its options (None: the model's own, else eq. 4)."""
     from sim.hil.fusion import FusionConfig
 
@@ -223,7 +223,7 @@ def _suite_agent_supervisor(args: argparse.Namespace) -> list[str]:
     return ids
 
 
-def _open_db(url: str, create: bool = True):  # noqa: ANN202
+def _open_db(url: str, create: bool = True):
     """``open_database`` with its errors as one line (``create=False`` for reading commands)."""
     from storage.engine import DatabaseError, redact_text
     from storage.migrate import SchemaError

@@ -52,7 +52,7 @@ def cmd_db(args: argparse.Namespace) -> int:
     return 0
 
 
-def _prune_views(engine, args: argparse.Namespace) -> int:  # noqa: ANN001
+def _prune_views(engine, args: argparse.Namespace) -> int:
     from storage.retention import KEEP_CONTEXT, prune_views
 
     if args.keep_hours is None or not args.keep_hours >= 0:

@@ -187,7 +187,7 @@ def cmd_render(args: argparse.Namespace) -> int:
     import cv2
 
     from sim.hil.episode import run_route
-    from sim.sensors.cameras import CAMERA_NAMES
+    from sim.vocab import VIEWS
 
     try:
         built, ag = _resolve(args.route, args.agent)
@@ -213,12 +213,12 @@ def cmd_render(args: argparse.Namespace) -> int:
         return _fail(f"cannot create output directory {out}: {e}")
     written = 0
 
-    def save(world) -> None:  # noqa: ANN001
+    def save(world) -> None:
         nonlocal written
         if world.frame % args.every:
             return
         cams = world.render()
-        for name, img in zip(CAMERA_NAMES, cams.views(), strict=True):
+        for name, img in zip(VIEWS, cams.views(), strict=True):
             if not cv2.imwrite(str(out / f"{world.frame:05d}_{name}.png"), img):
                 raise OSError(f"could not write {out}")
         cv2.imwrite(str(out / f"{world.frame:05d}_bev.png"), world.render_birdseye())

@@ -152,7 +152,7 @@ ARCH_OPTIONS = ("backbone", "motion_inputs", "view_pool", "window", "route_targe
                 "no_state_encoder", "no_transformer")  # fmt: skip
 
 
-def _model_config(args: argparse.Namespace):  # noqa: ANN202
+def _model_config(args: argparse.Namespace):
     """The MOBC architecture the options ask for, or None when none was given (the default,
     or the warm-start parent's)."""
     from trainer.model import MobcConfig

@@ -34,10 +34,10 @@ class BodyLimit:
     """ASGI middleware: 413 for a body over ``limit`` bytes, declared (Content-Length) or
     streamed (chunked: read here up to the limit, then replayed to the app)."""
 
-    def __init__(self, app, limit: int) -> None:  # noqa: ANN001
+    def __init__(self, app, limit: int) -> None:
         self.app, self.limit = app, limit
 
-    async def __call__(self, scope, receive, send) -> None:  # noqa: ANN001
+    async def __call__(self, scope, receive, send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         for k, v in scope.get("headers", []):
@@ -57,13 +57,13 @@ class BodyLimit:
         body = b"".join(m.get("body", b"") for m in chunks if m["type"] == "http.request")
         replay = [{"type": "http.request", "body": body, "more_body": False}]
 
-        async def receive_again():  # noqa: ANN202
+        async def receive_again():
             return replay.pop() if replay else await receive()
 
         await self.app(scope, receive_again, send)
 
 
-async def _413(send) -> None:  # noqa: ANN001
+async def _413(send) -> None:
     body = b'{"detail":"request body too large"}'
     await send({"type": "http.response.start", "status": 413,
                 "headers": [(b"content-type", b"application/json")]})  # fmt: skip

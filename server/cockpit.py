@@ -8,7 +8,7 @@ viser dashboard stays for the 3D scene, the Training and the Replay tabs.
 
 * ``GET /cockpit``: the page (the login form first, once a token is set).
 * ``WS /api/live/ws``: per frame, one JSON text message (:func:`hud`) and the three views as
-  binary JPEG messages, each prefixed by one byte: its index in ``storage.models.VIEWS``
+  binary JPEG messages, each prefixed by one byte: its index in ``sim.vocab.VIEWS``
   order. The pusher waits for each send to be taken by the transport, then sends the newest
   frame: a client that reads slowly skips frames rather than queueing them.
   The socket is checked like the control WebSocket (origin, then token or login cookie); the

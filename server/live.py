@@ -54,7 +54,7 @@ def register_shipped_pi0(engine: Engine, name: str = "pi0") -> int:
     ref = resolve_model(name)
     net, manifest = load_checkpoint(ref.path)
 
-    def reg(s):  # noqa: ANN001, ANN202
+    def reg(s):
         # Stations starting together on one fresh database register pi_0 once: the first
         # takes the lock and registers, the others then find it active.
         registry.lock_registry(s)

@@ -199,7 +199,7 @@ class SupervisionLoop:
     def __init__(
         self,
         cfg: LoopConfig,
-        recorder,  # noqa: ANN001  (server.live_recorder.LiveRecorder, or anything with put())
+        recorder,  # (server.live_recorder.LiveRecorder, or anything with put())
         controls: ControlEvents | None = None,
         mailbox: ModelMailbox | None = None,
         model: LoadedModel | None = None,
@@ -568,7 +568,7 @@ class SupervisionLoop:
         return Snapshot(**base)
 
 
-def _light_posts(world) -> list[tuple[tuple[str, str], float, float]]:  # noqa: ANN001
+def _light_posts(world) -> list[tuple[tuple[str, str], float, float]]:
     """(road key, x, y) of each signalised approach's stop line (static per route)."""
     out = []
     for key in getattr(world.road, "light_of", {}):
@@ -578,7 +578,7 @@ def _light_posts(world) -> list[tuple[tuple[str, str], float, float]]:  # noqa: 
     return out
 
 
-def _a(a) -> tuple[float, float, float] | None:  # noqa: ANN001
+def _a(a) -> tuple[float, float, float] | None:
     if a is None:
         return None
     return (round(a.steer, 4), round(a.throttle, 4), round(a.brake, 4))

@@ -10,14 +10,14 @@ TICK_BUCKETS = (0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.04, 0.05, 0.0667, 0.1, 
 
 
 class LiveMetrics:
-    def __init__(self, lv) -> None:  # noqa: ANN001  (server.live.LiveServer)
+    def __init__(self, lv) -> None:  # (server.live.LiveServer)
         self.registry = r = CollectorRegistry()
         st = lv.loop.stats
         self.tick = Histogram("hilobc_tick_seconds", "Duration of one loop tick", registry=r,
                               buckets=TICK_BUCKETS)  # fmt: skip
         self.ticks = Counter("hilobc_ticks", "Loop ticks", registry=r)
 
-        def gauge(name: str, doc: str, fn) -> None:  # noqa: ANN001
+        def gauge(name: str, doc: str, fn) -> None:
             Gauge(name, doc, registry=r).set_function(fn)
 
         gauge("hilobc_tick_rate_hz", "Achieved tick rate over the last second", lambda: st.rate_hz)
@@ -33,6 +33,6 @@ class LiveMetrics:
               lambda: v if (v := lv.loop.served_version()) is not None else -1)  # fmt: skip
         gauge("hilobc_episodes_finished", "Episodes finished", lambda: st.episodes_finished)
 
-    def on_tick(self, snap, dt: float) -> None:  # noqa: ANN001
+    def on_tick(self, snap, dt: float) -> None:
         self.tick.observe(dt)
         self.ticks.inc()

@@ -10,7 +10,7 @@ Importing this module registers it; nothing else does::
 * **Observation** (a ``Dict``):
   - ``left``, ``middle``, ``right``: the three camera views, ``Box(0, 255, (144, 256, 3),
     uint8)``, RGB (only with ``cameras=True``);
-  - ``motion``: the motion state, ``(12,)`` float32 in ``sim.world.core.MOTION_FIELDS`` order
+  - ``motion``: the motion state, ``(12,)`` float32 in ``sim.vocab.MOTION_FIELDS`` order
     (speed m/s, accel m/s², s m, lateral m, x, y m, heading rad, heading error rad, yaw rate
     rad/s, steer, throttle, brake);
   - ``motion_history``: the last 10 motion states, oldest first, ``(10, 12)`` float32;
@@ -47,11 +47,10 @@ import numpy as np
 from gymnasium import spaces
 
 from sim.agents.controller import COMMANDS
-from sim.road.plan import TARGET_DISTANCES
 from sim.road.routes import get_route
-from sim.sensors.cameras import CAMERA_NAMES
+from sim.vocab import MOTION_FIELDS, TARGET_DISTANCES, VIEWS
 from sim.world.control import Action
-from sim.world.core import MOTION_FIELDS, World, observe
+from sim.world.core import World, observe
 from sim.world.scoring import PENALTY
 
 ENV_ID = "hilobc/Drive-v0"
@@ -97,7 +96,7 @@ class DriveEnv(gym.Env):
         n = len(MOTION_FIELDS)
         obs: dict[str, spaces.Space] = {}
         if self.cameras:
-            for name in CAMERA_NAMES:
+            for name in VIEWS:
                 obs[name] = spaces.Box(0, 255, VIEW_SHAPE, np.uint8)
         obs["motion"] = spaces.Box(-np.inf, np.inf, (n,), np.float32)
         obs["motion_history"] = spaces.Box(-np.inf, np.inf, (HISTORY, n), np.float32)
@@ -175,7 +174,7 @@ class DriveEnv(gym.Env):
         self._last_views = None
         if self.cameras and o.cameras is not None:
             self._last_views = o.cameras.views()
-            for name, img in zip(CAMERA_NAMES, self._last_views, strict=True):
+            for name, img in zip(VIEWS, self._last_views, strict=True):
                 out[name] = np.ascontiguousarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB))
         out["motion"] = o.motion.as_vector().astype(np.float32)
         hist = np.asarray(o.motion_history, np.float32)[-HISTORY:]

@@ -180,11 +180,11 @@ class DriveRecorder:
         self._bev: np.ndarray | None = None
         self._infractions: tuple[tuple[float, str], ...] = ()
 
-    def observe(self, world) -> None:  # noqa: ANN001  (sim.world.core.World)
+    def observe(self, world) -> None:  # (sim.world.core.World)
         self._bev = world.render_birdseye()
         self._infractions = tuple((i.time, i.type) for i in world.score.infractions)
 
-    def on_frame(self, rec) -> None:  # noqa: ANN001  (sim.hil.episode.FrameRecord)
+    def on_frame(self, rec) -> None:  # (sim.hil.episode.FrameRecord)
         cams = rec.observation.cameras
         if cams is None or self._bev is None:
             raise ValueError("a video needs the camera views: run the route with cameras=True")

@@ -59,21 +59,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from sqlalchemy import Engine, select
 
+from sim.vocab import MOTION_FIELDS
 from storage.models import RELABEL, Episode, Frame, Relabel, SupervisionEvent
-
-MOTION_FIELDS = (
-    "speed", "accel", "s", "lateral", "x", "y", "heading", "heading_error", "yaw_rate", "steer", "throttle", "brake",
-)  # fmt: skip
-"""Mirror of ``sim.world.core.MOTION_FIELDS`` (storage imports nothing of ours)."""
-
 
 LATERAL_MOTION = tuple(
     MOTION_FIELDS.index(f) for f in ("lateral", "heading_error", "yaw_rate", "steer")
 )
-
-
-BRAKE_ON = 0.05
-"""A label brakes (``y_brk`` = 1) when its brake exceeds this (0.4 m/s^2; trainer/losses.py)."""
 
 
 TARGET_RATIO = 4.0
@@ -122,7 +113,7 @@ class SampleRef:
     """Whether the frame trains the takeover head (False for D_Init)."""
 
 
-def _frames_index(engine: Engine, where) -> list[tuple[int, int, int, str, bool]]:  # noqa: ANN001
+def _frames_index(engine: Engine, where) -> list[tuple[int, int, int, str, bool]]:
     with engine.connect() as c:
         q = (
             select(

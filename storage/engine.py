@@ -135,7 +135,7 @@ def make_engine(url: str = DEFAULT_URL, echo: bool = False, create: bool = True)
         )
 
         @event.listens_for(engine, "connect")
-        def _pragmas(dbapi_conn, _record) -> None:  # noqa: ANN001
+        def _pragmas(dbapi_conn, _record) -> None:
             # pysqlite's own transaction handling would defer BEGIN; we issue BEGIN ourselves.
             dbapi_conn.isolation_level = None
             cur = dbapi_conn.cursor()
@@ -147,7 +147,7 @@ def make_engine(url: str = DEFAULT_URL, echo: bool = False, create: bool = True)
             cur.close()
 
         @event.listens_for(engine, "begin")
-        def _begin(conn) -> None:  # noqa: ANN001
+        def _begin(conn) -> None:
             mode = conn.info.pop("begin_mode", "DEFERRED")
             conn.exec_driver_sql(f"BEGIN {mode}")
 
@@ -165,7 +165,7 @@ WAL_RETRY_S = 5.0
 """How long a connection retries switching a new SQLite file to WAL while other openers race."""
 
 
-def _set_wal(cur) -> None:  # noqa: ANN001
+def _set_wal(cur) -> None:
     """``PRAGMA journal_mode=WAL``, retried: on a new file that other processes are opening at
     the same moment, SQLite can answer "database is locked" at once instead of calling the busy
     handler (it would deadlock waiting on a reader that waits on it; measured: 1 to 5 of 12

@@ -7,7 +7,7 @@
 | episode_id, index | int64 | episode and control step (15 Hz) |
 | route, agent, supervisor | string | from the episode |
 | time | float64 | simulation time [s] |
-| motion | list<float64> | motion state, ``sim.world.core.MOTION_FIELDS`` order |
+| motion | list<float64> | motion state, ``sim.vocab.MOTION_FIELDS`` order |
 | a_base, a_human, a_exec | list<float64> | [steer, throttle, brake]; a_human null without intervention |
 | intervention | string | none / prompt / manual |
 | prompt, instruction | string | prompt text (or null) and the current instruction |

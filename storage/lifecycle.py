@@ -79,7 +79,7 @@ def beat_s() -> float:
 def heartbeat(engine: Engine, table: type, row_id: int) -> None:
     """The owner's heartbeat on its running row (one short write; see the module docstring)."""
 
-    def beat(s):  # noqa: ANN001, ANN202
+    def beat(s):
         s.execute(update(table).where(table.id == row_id, table.status == "running")
                   .values(heartbeat_at=datetime.now(UTC)))  # fmt: skip
 
@@ -137,7 +137,7 @@ def recover(engine: Engine) -> dict[str, int]:
     was served); returns the counts. A database that cannot be written (read-only) is left as
     it is."""
 
-    def fix(s):  # noqa: ANN001, ANN202
+    def fix(s):
         now = datetime.now(UTC)
         n_ep = n_rd = 0
         for e in s.scalars(select(Episode).where(Episode.status == "running")):

@@ -30,17 +30,9 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-INTERVENTIONS = ("none", "prompt", "manual")
-"""Intervention kinds of a frame (mirror of ``sim.hil.episode.INTERVENTIONS``; pinned by
-tests/test_contract.py, since storage imports nothing of ours)."""
 RELABEL = "relabel"
 """The D_IA type of a frame a reviewer marked afterwards as "should have intervened"
 (:class:`Relabel`); the frame's own ``intervention`` (what happened live) stays as recorded."""
-VIEWS = ("left", "middle", "right")
-"""Camera view order, stored as ``img_<view>`` (mirror of ``sim.sensors.cameras.CAMERA_NAMES``)."""
-N_TARGETS = 4
-"""Route target points per frame (mirror of ``len(sim.road.plan.TARGET_DISTANCES)``), stored as
-``2 * N_TARGETS`` numbers."""
 EPISODE_STATUS = ("running", "finished", "aborted", "failed")
 """``running`` while recorded; ``finished`` when scored; ``aborted`` when stopped early (a
 signal, a dead owner found by :func:`storage.lifecycle.recover`); ``failed`` on an error. Only
@@ -111,7 +103,7 @@ class Frame(Base):
     time: Mapped[float] = mapped_column(Float)
     """Simulation time [s]."""
     motion: Mapped[list] = mapped_column(JSON)
-    """The motion state vector, in ``sim.world.core.MOTION_FIELDS`` order."""
+    """The motion state vector, in ``sim.vocab.MOTION_FIELDS`` order."""
     a_base: Mapped[list] = mapped_column(JSON)
     """[steer, throttle, brake]."""
     a_human: Mapped[list | None] = mapped_column(JSON)
@@ -128,7 +120,7 @@ class Frame(Base):
     model_version_id: Mapped[int | None] = mapped_column(Integer)
     targets: Mapped[list | None] = mapped_column(JSON(none_as_null=True))
     """Route target points in the ego frame, ``(forward, right)`` pairs [m]
-    (``sim.road.plan.TARGET_DISTANCES``); None on frames recorded before they were stored."""
+    (``sim.vocab.TARGET_DISTANCES``); None on frames recorded before they were stored."""
     a_mobc: Mapped[list | None] = mapped_column(JSON(none_as_null=True))
     """MOBC's own proposal [steer, throttle, brake] before eq. 4 (None without MOBC)."""
     img_left: Mapped[bytes | None] = mapped_column(LargeBinary)

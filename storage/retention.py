@@ -122,7 +122,7 @@ def prune_views(
         for k in range(0, len(ids), BATCH):
             part = ids[k : k + BATCH]
 
-            def clear(s, part: list[int] = part) -> None:  # noqa: ANN001
+            def clear(s, part: list[int] = part) -> None:
                 s.execute(update(Frame).where(Frame.id.in_(part)).values(
                     dict.fromkeys(_VIEWS)))  # fmt: skip
 

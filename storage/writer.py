@@ -28,8 +28,9 @@ from dataclasses import dataclass, field
 from sqlalchemy import Engine, insert
 from sqlalchemy.exc import SQLAlchemyError
 
+from sim.vocab import INTERVENTIONS, N_TARGETS
 from storage.engine import explain_db_error
-from storage.models import INTERVENTIONS, N_TARGETS, Frame
+from storage.models import Frame
 
 
 class MalformedRecord(ValueError):
@@ -60,7 +61,7 @@ class FrameRow:
     time: float
     """Simulation time [s]."""
     motion: tuple[float, ...]
-    """Motion state vector (``sim.world.core.MOTION_FIELDS`` order, 12 values)."""
+    """Motion state vector (``sim.vocab.MOTION_FIELDS`` order, 12 values)."""
     a_base: tuple[float, float, float]
     """[steer in -1..1, throttle 0..1, brake 0..1] proposed by the running policy."""
     a_human: tuple[float, float, float] | None

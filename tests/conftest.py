@@ -74,7 +74,7 @@ def need_compose() -> str:
     return COMPOSE  # type: ignore[return-value]
 
 
-def need_ray():  # noqa: ANN201
+def need_ray():
     """The ``ray`` module (the optional extra, ``pip install '.[ray]'``); skips without it,
     fails with ``HILOBC_REQUIRE_RAY=1``."""
     try:

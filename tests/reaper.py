@@ -20,7 +20,7 @@ _GROUPS: dict[int, subprocess.Popen] = {}
 _GRACE_S = 5.0
 
 
-def spawn(cmd: list[str], **kw) -> subprocess.Popen:  # noqa: ANN003
+def spawn(cmd: list[str], **kw) -> subprocess.Popen:
     """``subprocess.Popen(cmd, **kw)`` in a new process group that the reaper stops."""
     p = subprocess.Popen(cmd, start_new_session=True, **kw)
     _GROUPS[p.pid] = p
@@ -60,7 +60,7 @@ def reap(grace_s: float = _GRACE_S) -> list[int]:
     return left
 
 
-def _on_signal(signum: int, frame) -> None:  # noqa: ANN001
+def _on_signal(signum: int, frame) -> None:
     reap()
     previous = _PREVIOUS.get(signum)
     if callable(previous):

@@ -10,9 +10,10 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-LAYERS = {"sim": 0, "storage": 0, "trainer": 1, "workflow": 2, "webui": 3, "server": 4, "hilobc": 5}
+LAYERS = {"sim": 0, "storage": 1, "trainer": 2, "workflow": 3, "webui": 4, "server": 5, "hilobc": 6}
 """A package may import packages of a lower rank, never one of its own rank or higher: sim
-and storage import nothing of ours; the faces (webui, server, the CLI) sit on the workflow."""
+imports nothing of ours, storage only sim's vocabulary (``sim.vocab``); the faces (webui, server,
+the CLI) sit on the workflow."""
 MODULE = re.compile("^(" + "|".join(LAYERS) + r")(\.\w+)*(:[\w.]+)?$")
 MAX_LINES = 600
 ROUTES = ("server/routes",)
@@ -50,6 +51,9 @@ def upward(root: Path = ROOT) -> list[str]:
                 top = mod.split(".")[0]
                 if top in LAYERS and top != pkg and LAYERS[top] >= rank:
                     bad.append(f"{path.relative_to(root)}:{line}: {pkg} imports {mod}")
+                elif pkg == "storage" and top == "sim" and mod != "sim.vocab":
+                    bad.append(f"{path.relative_to(root)}:{line}: storage imports {mod} (only "
+                               "sim.vocab: the database needs no simulator)")  # fmt: skip
     return bad
 
 
@@ -92,7 +96,8 @@ def test_no_source_file_is_over_600_lines():
         ("trainer/x.py", "import importlib\nimportlib.import_module('workflow.rounds')\n", upward),
         ("trainer/x.py", "JOB = 'workflow.rounds:run_queued_round'\n", upward),
         ("webui/x.py", "from server import app\n", upward),
-        ("storage/x.py", "import sim.world\n", upward),
+        ("storage/x.py", "import trainer.model\n", upward),
+        ("storage/x.py", "from sim.world.core import World\n", upward),
         ("server/routes/x.py", "from sqlalchemy import select\n", sql_in_routes),
         ("server/routes/x.py", "from storage.engine import read_session\n", sql_in_routes),
         ("hilobc/x.py", "x = 1\n" * 601, too_long),

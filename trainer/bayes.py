@@ -222,7 +222,7 @@ def _action(out: dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 @torch.no_grad()
-def cache_tokens(model: nn.Module, dataset, max_samples: int | None, batch_size: int = 32) -> dict:  # noqa: ANN001
+def cache_tokens(model: nn.Module, dataset, max_samples: int | None, batch_size: int = 32) -> dict:
     """Run the fixed part of MOBC once over ``dataset`` (FrameWindowDataset items): the tokens
     the tail reads, the current policy's state feature (the VAE's condition) and the labels."""
     from torch.utils.data import DataLoader, Subset
@@ -248,7 +248,7 @@ def cache_tokens(model: nn.Module, dataset, max_samples: int | None, batch_size:
 
 def bayes_update(
     model: nn.Module,
-    train_ds,  # noqa: ANN001
+    train_ds,
     cfg: BayesConfig | None = None,
     stop: threading.Event | None = None,
     on_epoch: Callable[[dict], None] | None = None,
@@ -276,7 +276,7 @@ def bayes_update(
     n = len(cache["tokens"])
     g = torch.Generator().manual_seed(cfg.seed + 1)
 
-    def batches():  # noqa: ANN202
+    def batches():
         perm = torch.randperm(n, generator=g)
         return [perm[i : i + cfg.batch_size] for i in range(0, n, cfg.batch_size)]
 

@@ -118,7 +118,7 @@ def calibration_of(manifest: dict) -> tuple[float, float]:
 __all__ = ["MANIFEST_KEY", "apply", "auroc", "calibration_of", "ece", "fit_platt", "report"]
 
 
-def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: int = 32) -> dict:  # noqa: ANN001
+def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: int = 32) -> dict:
     """The takeover head's logits on the P_to frames (``to_mask``) of ``dataset``
     (``trainer.dataset.FrameWindowDataset``), with their labels and episodes, as numpy."""
     import torch

@@ -24,10 +24,11 @@ import torch
 from sqlalchemy import Engine, and_, or_, select
 from torch.utils.data import Dataset
 
-from storage.datasets import BRAKE_ON, LATERAL_MOTION, SampleRef
+from sim.vocab import BRAKE_ON, N_TARGETS
+from storage.datasets import LATERAL_MOTION, SampleRef
 from storage.engine import make_engine
 from storage.images import decode_jpeg, model_views
-from storage.models import N_TARGETS, Frame
+from storage.models import Frame
 
 
 def mirror_views(

@@ -49,7 +49,7 @@ class Dist:
         if self.on:
             dist.barrier()
 
-    def broadcast(self, obj: Any) -> Any:  # noqa: ANN401  (any picklable value)
+    def broadcast(self, obj: Any) -> Any:  # (any picklable value)
         """Rank 0's ``obj`` on every rank (a no-op alone)."""
         if not self.on:
             return obj

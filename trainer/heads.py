@@ -36,12 +36,12 @@ backbone passes, which this round makes once)."""
 
 
 def heads_round(
-    config,  # noqa: ANN001  (trainer.train.TrainConfig)
-    dataset,  # noqa: ANN001
+    config,  # (trainer.train.TrainConfig)
+    dataset,
     init: dict | None,
     on_epoch: Callable[[dict], None] | None = None,
     stop: threading.Event | None = None,
-):  # noqa: ANN201  (trainer.train.RoundResult)
+):  # (trainer.train.RoundResult)
     from trainer.train import RoundResult, RoundStopped, evaluate_da, lr_at
 
     if init is None:

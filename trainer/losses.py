@@ -7,7 +7,7 @@
   executed (accepted) action, and ``I_human = 0``; in noise-injected expert drives
   (``hilobc collect --noise``) the perturbation is not accepted, and the expert's own action
   ``a_base`` is the label. ``y_brk`` is 1 when the label brakes at all
-  (brake > ``storage.datasets.BRAKE_ON`` = 0.05, i.e. more than 0.4 m/s^2): the expert's IDM
+  (brake > ``sim.vocab.BRAKE_ON`` = 0.05, i.e. more than 0.4 m/s^2): the expert's IDM
   brakes gently (about 3 m/s^2, brake ~0.4) far more often than hard, so a "> 0.5" label would
   teach coasting where it should brake.
 * **Masks**: ``L_act`` and ``L_brk`` average over the samples with ``act_mask`` = 1 only; the

@@ -9,7 +9,7 @@ Structure (and the choices we made where the paper is vague):
     uses any timm model (optional extra ``[timm]``; pretrained weights when the user has them).
     Images are resized to ``image_hw`` inside the model.
   - *Motion branch*: a 1-D CNN over the window's motion-state history. The stored state has
-    12 fields (``sim.world.core.MOTION_FIELDS``); the model reads a route-relative subset chosen by
+    12 fields (``sim.vocab.MOTION_FIELDS``); the model reads a route-relative subset chosen by
     ``motion_inputs``. World ``x``, ``y``, ``heading`` and the arc length ``s`` are never read,
     so the model cannot memorise routes by position and a horizontal flip (which leaves those
     unchanged) stays a consistent mirror of the scene.
@@ -49,12 +49,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-N_VIEWS = 3
-MOTION_DIM = 12
-"""Fields per stored motion state (``sim.world.core.MOTION_FIELDS``)."""
+from sim.vocab import MOTION_FIELDS, N_TARGETS, VIEWS
+
+N_VIEWS = len(VIEWS)
+MOTION_DIM = len(MOTION_FIELDS)
+"""Fields per stored motion state (``sim.vocab.MOTION_FIELDS``)."""
 MOTION_INPUTS = {"pose": (0, 7), "full": (0, 1, 3, 7, 8, 9, 10, 11)}
-N_TARGETS = 4
-"""Route target points per sample (``sim.road.plan.TARGET_DISTANCES``; pinned by tests/test_contract.py)."""
 TARGET_SCALE = 20.0
 """Target points are divided by this [m] so they are O(1)."""
 VIEW_POOLS = ("grid", "mean")

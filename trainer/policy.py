@@ -24,7 +24,7 @@ import numpy as np
 import torch
 
 from sim.hil.fusion import FusionConfig
-from storage.datasets import BRAKE_ON
+from sim.vocab import BRAKE_ON
 from storage.images import model_views
 from trainer.model import N_VIEWS, Mobc
 
@@ -60,7 +60,7 @@ class MobcPolicy:
         views: tuple[np.ndarray, np.ndarray, np.ndarray],
         motion: np.ndarray,
         targets: np.ndarray | tuple[float, ...] | None = None,
-    ):  # noqa: ANN201
+    ):
         """One step from three (H, W, 3) uint8 BGR views, a 12-d motion state and the route
         target points (``2 * N_TARGETS`` numbers [m], the plan's)."""
         from sim.world.control import Action
@@ -107,7 +107,7 @@ class MobcPolicy:
         p_to = float(torch.sigmoid(ca * out["to_logit"][0].float() + cb))
         return a, p_to, unc
 
-    def act(self, observation):  # noqa: ANN001, ANN201
+    def act(self, observation):
         if observation.cameras is None:
             raise ValueError("MobcPolicy needs camera views: observe(world, cameras=True)")
         return self.act_arrays(

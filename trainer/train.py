@@ -211,13 +211,13 @@ class _Predict(nn.Module):
         super().__init__()
         self.model = model
 
-    def forward(self, images, motion, targets=None):  # noqa: ANN001, ANN201
+    def forward(self, images, motion, targets=None):
         return self.model.predict(images, motion, targets)
 
 
 def train_round(
     config: TrainConfig,
-    dataset,  # noqa: ANN001
+    dataset,
     init: dict | None = None,
     progress: bool = False,
     on_epoch: Callable[[dict], None] | None = None,
@@ -368,7 +368,7 @@ def train_round(
 
 def bayes_round(
     config: TrainConfig,
-    dataset,  # noqa: ANN001
+    dataset,
     init: dict | None,
     on_epoch: Callable[[dict], None] | None = None,
     stop: threading.Event | None = None,

@@ -64,7 +64,7 @@ def claim_next(engine: Engine, table: type = TrainingRound) -> int | None:
     None."""
     owner = owner_token()
 
-    def claim(s):  # noqa: ANN001, ANN202
+    def claim(s):
         q = select(table).where(table.status == "queued")
         q = q.order_by(*queue_order(table)).limit(1)
         if not is_sqlite(engine):

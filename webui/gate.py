@@ -33,7 +33,7 @@ class _QuietRefusals(logging.Filter):
         return not isinstance(exc, ProxyRefused)
 
 
-def require_proxy(srv) -> str:  # noqa: ANN001  (viser.ViserServer)
+def require_proxy(srv) -> str:  # (viser.ViserServer)
     """Install the check on a started ``ViserServer`` and return the secret the proxy must send.
     Connections made before it was installed are closed (viser's clients reconnect, and the
     reconnection is checked); the panel adds its controls only afterwards, so nothing could be
@@ -50,7 +50,7 @@ def require_proxy(srv) -> str:  # noqa: ANN001  (viser.ViserServer)
     secret = secrets.token_urlsafe(32)
     logging.getLogger("websockets.server").addFilter(_QuietRefusals())
 
-    async def check(conn) -> None:  # noqa: ANN001  (viser.infra.WebsockClientConnection)
+    async def check(conn) -> None:  # (viser.infra.WebsockClientConnection)
         raw = live.get(conn.client_id)
         given = raw.request.headers.get(PROXY_HEADER, "") if raw is not None else ""
         if hmac.compare_digest(given.encode(), secret.encode()):

@@ -68,7 +68,7 @@ class Panel(TrainingTab, ReplayTab):
     """The dashboard: its server, the Live tab and the publisher thread; the Training and Replay
     tabs are their own modules."""
 
-    def __init__(self, lv, port: int = 0) -> None:  # noqa: ANN001
+    def __init__(self, lv, port: int = 0) -> None:
         # Loopback only, whatever the API binds: browsers reach viser through the API's
         # /dashboard/ (server.dashboard), and viser takes only that proxy (webui.gate).
         self.lv, self.host, self.want_port = lv, "127.0.0.1", port
@@ -160,7 +160,7 @@ class Panel(TrainingTab, ReplayTab):
         self.scene.setup(snap.x, snap.y, snap.heading)
         self._thread.start()
 
-    def _live_tab(self, srv) -> None:  # noqa: ANN001
+    def _live_tab(self, srv) -> None:
         import viser.uplot
 
         gui = srv.gui
@@ -229,7 +229,7 @@ class Panel(TrainingTab, ReplayTab):
             self.frames_published += 1
             self._stop.wait(period / 2)
 
-    def _show(self, s) -> None:  # noqa: ANN001  (workflow.snapshot.Snapshot)
+    def _show(self, s) -> None:  # (workflow.snapshot.Snapshot)
         srv = self.server
         assert srv is not None
         now = time.monotonic()
@@ -289,7 +289,7 @@ class Panel(TrainingTab, ReplayTab):
             self._last_slow = now
             self._show_training()
 
-    def _notify(self, s) -> None:  # noqa: ANN001
+    def _notify(self, s) -> None:
         """The takeover alert as a notification in every connected browser."""
         o, p, st = s.t_terms
         why = {"p_to": f"MOBC asks: P_to {s.p_to or 0:.2f}",
@@ -314,7 +314,7 @@ class Panel(TrainingTab, ReplayTab):
 
     # -- the bird's-eye scene -----------------------------------------------------------------
 
-    def _show_scene(self, s) -> None:  # noqa: ANN001
+    def _show_scene(self, s) -> None:
         if self.scene is None:
             return
         who = (

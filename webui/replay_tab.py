@@ -97,7 +97,7 @@ class ReplayTab:
         )
         return self.rl_feedback.content
 
-    def _replay_tab(self, srv) -> None:  # noqa: ANN001
+    def _replay_tab(self, srv) -> None:
         gui = srv.gui
         blank = np.zeros((144, 256, 3), np.uint8)
         self.replay_pick = gui.add_dropdown("Episode", ("(none yet)",))

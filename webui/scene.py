@@ -149,7 +149,7 @@ class Scene:
         recentre = srv.gui.add_button("Recentre the camera")
 
         @recentre.on_click
-        def _(event) -> None:  # noqa: ANN001
+        def _(event) -> None:
             self.recentre(event.client)
 
         self.follow.on_update(lambda _: self.follow_ego(*self._ego))
@@ -158,7 +158,7 @@ class Scene:
         road = srv.gui.add_checkbox("Draw the road surface (needs a GPU)", False)
 
         @road.on_update
-        def _(_) -> None:  # noqa: ANN001
+        def _(_) -> None:
             self.surface = bool(road.value)
             self.episode = -1  # redrawn with the next frame
             if not self.surface:

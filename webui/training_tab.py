@@ -78,7 +78,7 @@ class TrainingTab:
             self.message = f"refused: {str(e).strip(chr(39))}"
         return self.message
 
-    def _training_tab(self, srv) -> None:  # noqa: ANN001
+    def _training_tab(self, srv) -> None:
         import viser.uplot
 
         gui = srv.gui

@@ -5,7 +5,7 @@ viser whose hook moved stops the dashboard from starting instead of leaving the 
 from __future__ import annotations
 
 
-def refuse_share_tunnel(srv, messages, error: type[Exception]) -> None:  # noqa: ANN001
+def refuse_share_tunnel(srv, messages, error: type[Exception]) -> None:
     """Unregister viser's ShareUrlRequest handler (it opens a public tunnel for any client) and
     disable ``request_share_url``. When viser no longer has that hook where we look for it (a
     rename in a new release), the refusal cannot be installed: the dashboard does not start,

@@ -62,7 +62,7 @@ def queue_evaluation(
             "checkpoint": None if ref is None else {"path": ref.path, "sha256": ref.sha256,
                                                     "version": ref.version}}  # fmt: skip
 
-    def add(s):  # noqa: ANN001, ANN202
+    def add(s):
         n = s.scalar(select(func.count(Evaluation.id)).where(
             Evaluation.status.in_(("queued", "running"))))  # fmt: skip
         if n >= MAX_OPEN:
@@ -82,7 +82,7 @@ def cancel_evaluation(engine: Engine, eval_id: int) -> str:
     worker records ``cancelled``). Returns the status it has now. Raises ``LookupError`` (no
     such evaluation) or :class:`NothingToCancel`."""
 
-    def cancel(s):  # noqa: ANN001, ANN202
+    def cancel(s):
         ev = s.get(Evaluation, eval_id)
         if ev is None:
             raise LookupError(f"no evaluation {eval_id}")
@@ -149,7 +149,7 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
                 status = "cancelled" if why[0] == "cancelled" else "aborted"
                 err = "cancelled on request" if why[0] == "cancelled" else "the trainer stopped"
 
-            def close(s):  # noqa: ANN001, ANN202
+            def close(s):
                 ev = s.get(Evaluation, eval_id)
                 ev.status, ev.error, ev.finished_at = status, err, datetime.now(UTC)
                 if out is not None:

@@ -82,7 +82,7 @@ class EpisodeRecorder:
     def begin(self, **episode: object) -> int:
         owner = owner_token()
 
-        def add(s):  # noqa: ANN001, ANN202
+        def add(s):
             e = Episode(status="running", owner=owner, **episode)
             s.add(e)
             s.flush()
@@ -110,7 +110,7 @@ class EpisodeRecorder:
     def finish(self, result: EpisodeResult) -> None:
         self._close_writer(self.flush_timeout)
 
-        def done(s):  # noqa: ANN001, ANN202
+        def done(s):
             e = s.get(Episode, self.episode_id)
             e.status, e.ended_at = "finished", datetime.now(UTC)
             e.ds, e.rc, e.is_, e.failure = result.ds, result.rc, result.is_, result.failure
@@ -126,7 +126,7 @@ class EpisodeRecorder:
             self._close_writer(min(self.flush_timeout, 10.0))
         finally:
 
-            def mark(s):  # noqa: ANN001, ANN202
+            def mark(s):
                 e = s.get(Episode, self.episode_id)
                 e.status, e.ended_at, e.failure = status, datetime.now(UTC), reason
 
@@ -147,7 +147,7 @@ def record_route(
     agent_kwargs: dict | None = None,
     policy: tuple[str, dict] | None = None,
     budget: int | None = None,
-    pool=None,  # noqa: ANN001  (sim.hil.supervisors.FramePool)
+    pool=None,  # (sim.hil.supervisors.FramePool)
 ) -> dict:
     """Drive one route headless and record every frame; returns the episode's result JSON
     (``status`` 'finished', or 'aborted' when ``stop`` was set before the route ended).

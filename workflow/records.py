@@ -62,7 +62,7 @@ def episode_detail(engine: Engine, episode_id: int, limit: int, offset: int) -> 
 
 
 def frame_jpeg(engine: Engine, episode_id: int, index: int, view: str) -> bytes:
-    """One stored camera view (``storage.models.VIEWS``) of one frame, as JPEG bytes."""
+    """One stored camera view (``sim.vocab.VIEWS``) of one frame, as JPEG bytes."""
     col = getattr(Frame, f"img_{view}")
     with engine.connect() as c:
         row = c.execute(

@@ -10,9 +10,10 @@ from dataclasses import dataclass
 import numpy as np
 from sqlalchemy import Engine, func, select
 
+from sim.vocab import VIEWS
 from storage.engine import read_session, write_transaction
 from storage.images import decode_jpeg
-from storage.models import VIEWS, Episode, Frame, Relabel
+from storage.models import Episode, Frame, Relabel
 
 MAX_SPAN = 15 * 60
 """Longest relabelled span [frames] (a minute at 15 Hz): a review marks moments, not drives."""
@@ -59,7 +60,7 @@ class ReplayFrame:
 
 
 def replay_frame(engine: Engine, episode_id: int, index: int) -> ReplayFrame:
-    from storage.datasets import MOTION_FIELDS
+    from sim.vocab import MOTION_FIELDS
 
     cols = (Frame.index, Frame.time, Frame.motion, Frame.intervention, Frame.instruction,
             Frame.t_value, Frame.p_to, Frame.a_exec, Frame.a_human,
@@ -125,7 +126,7 @@ def relabel(
     if end - start > MAX_SPAN:
         raise ReviewError(f"a span may hold at most {MAX_SPAN} frames, got {end - start}")
 
-    def write(s):  # noqa: ANN001, ANN202
+    def write(s):
         ep = s.get(Episode, episode_id)
         if ep is None:
             raise NotFound(f"no episode {episode_id}")
@@ -170,7 +171,7 @@ def relabels(engine: Engine, episode_id: int | None = None) -> list[dict]:
 def episode_track(engine: Engine, episode_id: int) -> list[tuple[int, float, float, str]]:
     """The ego's recorded path: (frame index, x [m], y [m], who drove: 'base' | 'mobc' |
     'human'), in frame order (the dashboard draws it coloured by driver)."""
-    from storage.datasets import MOTION_FIELDS
+    from sim.vocab import MOTION_FIELDS
 
     ix, iy = MOTION_FIELDS.index("x"), MOTION_FIELDS.index("y")
     with read_session(engine) as c:

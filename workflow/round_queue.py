@@ -222,7 +222,7 @@ def queue_round(engine: Engine, trigger: str, live: dict, only_one: bool = True)
     if trigger not in ROUND_TRIGGER:
         raise ValueError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
 
-    def add(s):  # noqa: ANN001, ANN202
+    def add(s):
         # One round at a time, checked in the transaction that queues it (REST, the dashboard
         # and the triggers all come through here).
         busy = s.execute(select(TrainingRound.id, TrainingRound.status, TrainingRound.trigger)
@@ -276,7 +276,7 @@ class RoundBusy(RuntimeError):
 def round_progress(engine: Engine, round_id: int, progress: dict) -> None:
     """Merge ``progress`` (phase, epoch, epochs, loss) into a round's metrics."""
 
-    def upd(s):  # noqa: ANN001, ANN202
+    def upd(s):
         r = s.get(TrainingRound, round_id)
         m = dict(r.metrics or {})
         m["progress"] = {**m.get("progress", {}), **progress}

@@ -201,7 +201,7 @@ def ensure_pi0(engine: Engine, cfg: RoundsConfig, sets: dict[str, list[str]]) ->
         ref = resolve_model(cfg.init_model)
         net, manifest = load_checkpoint(ref.path, expected_sha256=ref.sha256)
 
-        def reg(s):  # noqa: ANN001, ANN202
+        def reg(s):
             return registry.register_in(
                 s, ref.path, manifest["sha256"], net.cfg.to_dict(), role="pi0",
                 metrics={"imported": cfg.init_model},

@@ -61,7 +61,7 @@ def end_round(
     """Close a round left running by ``run_training(finalize=False)``: its status, extra
     metrics merged into the round's, and the error of a failed or aborted one."""
 
-    def close(s):  # noqa: ANN001, ANN202
+    def close(s):
         r = s.get(TrainingRound, round_id)
         r.status, r.finished_at = status, datetime.now(UTC)
         if metrics:
@@ -94,7 +94,7 @@ def _oldest_episodes(engine: Engine, max_frames: int) -> set[int]:
 
 def _train_as_helper(
     cfg, url: str, train: list, val: list, init_state: dict | None, stop: threading.Event | None
-) -> dict:  # noqa: ANN001
+) -> dict:
     """A rank other than 0: train beside rank 0 (DDP), then wait until it has written and
     registered the checkpoint; writes nothing itself."""
     from trainer.distributed import context
@@ -268,7 +268,7 @@ def run_training(
 
     owner = owner_token()
 
-    def add_round(s):  # noqa: ANN001, ANN202
+    def add_round(s):
         if round_id is not None:
             r = s.get(TrainingRound, round_id)
             r.status, r.owner, r.dataset_snapshot = "running", owner, snapshot
@@ -340,7 +340,7 @@ def run_training(
             settings=settings,
         )
 
-        def register(s):  # noqa: ANN001, ANN202
+        def register(s):
             mv_id = registry.register_in(
                 s,
                 str(path.resolve()),
@@ -366,7 +366,7 @@ def run_training(
         status = "aborted" if stopped else "failed"
         msg = str(e) if stopped else f"{type(e).__name__}: {e}"
 
-        def fail(s):  # noqa: ANN001, ANN202
+        def fail(s):
             r = s.get(TrainingRound, round_id)
             r.status, r.error, r.finished_at = status, msg[:2000], datetime.now(UTC)
 

@@ -66,7 +66,7 @@ def validate(
     }
 
 
-def _fusion_of(cfg: RoundsConfig):  # noqa: ANN202
+def _fusion_of(cfg: RoundsConfig):
     from sim.hil.fusion import FusionConfig
 
     return FusionConfig.from_json(cfg.fusion) if cfg.fusion else None

@@ -20,9 +20,10 @@ from sqlalchemy import Engine, func, select
 
 from sim.hil.trigger import DEFAULT_THRESHOLD
 from sim.video import VIEW_H, VIEW_W, VideoFrame, VideoWriter, driver_of
+from sim.vocab import VIEWS
 from storage.engine import read_session
 from storage.images import decode_jpeg
-from storage.models import VIEWS, Episode, Frame
+from storage.models import Episode, Frame
 
 CHUNK = 300
 """Frames read from the database at a time."""
@@ -32,7 +33,7 @@ class VideoError(ValueError):
     """The episode cannot be rendered (the reason is for the user)."""
 
 
-def _authority(a_exec, a_base, a_mobc) -> float | None:  # noqa: ANN001
+def _authority(a_exec, a_base, a_mobc) -> float | None:
     if a_mobc is None or a_base is None:
         return None
     e, b, m = (np.asarray(x[:3], float) for x in (a_exec, a_base, a_mobc))
@@ -61,8 +62,8 @@ def episode_video(
 ) -> int:
     """Render episode ``episode_id`` into the MP4 at ``path``; the number of frames."""
     from sim.road.routes import get_route
+    from sim.vocab import MOTION_FIELDS
     from sim.world.core import World
-    from storage.datasets import MOTION_FIELDS
 
     with read_session(engine) as c:
         ep = c.get(Episode, episode_id)

@@ -23,11 +23,11 @@ Id = Annotated[int, Path(ge=0, le=2**31 - 1, description="a database id")]
 Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
 
 
-def live(request: Request):  # noqa: ANN201  (server.live.LiveServer)
+def live(request: Request):  # (server.live.LiveServer)
     return request.app.state.live
 
 
-def session_out(lv) -> SessionOut:  # noqa: ANN001
+def session_out(lv) -> SessionOut:
     s = lv.loop.latest.get()
     d = {k: getattr(s, k) for k in SessionOut.model_fields if hasattr(s, k)}
     d.update(episode_id=lv.recorder.episode_id, threshold=lv.settings.threshold,
@@ -35,7 +35,7 @@ def session_out(lv) -> SessionOut:  # noqa: ANN001
     return SessionOut(**d)
 
 
-def request_control(lv, event: str, detail: str | None = None) -> dict:  # noqa: ANN001
+def request_control(lv, event: str, detail: str | None = None) -> dict:
     try:
         mode = lv.control(event, detail)
     except IllegalTransition as e:

@@ -10,7 +10,7 @@ from fastapi.responses import FileResponse, Response
 
 from server.routes.common import Auth, Id, Login, Offset, live
 from server.schemas import RelabelIn
-from storage.models import VIEWS
+from sim.vocab import VIEWS
 from workflow.records import NotFound, episode_detail, frame_jpeg, list_episodes
 
 data_r = APIRouter(prefix="/api", tags=["data"])

@@ -112,7 +112,7 @@ def make_agent(name: str, seed: int = 0, **kwargs: object) -> Agent:
     return _factory(name)(seed=seed, **kwargs)
 
 
-def make_policy(name: str, **kwargs: object):  # noqa: ANN201  (sim.hil.episode.LearnedPolicy)
+def make_policy(name: str, **kwargs: object):  # (sim.hil.episode.LearnedPolicy)
     """A learned policy of the ``hilobc.policies`` entry points (``make_policy("mobc",
     path=...)``)."""
     for ep in _entry_points(POLICY_ENTRY_POINTS):

@@ -237,7 +237,7 @@ class CommandController:
             cur_lon = 0.0
         return out
 
-    def _point_on(self, pieces, dist: float) -> np.ndarray:  # noqa: ANN001
+    def _point_on(self, pieces, dist: float) -> np.ndarray:
         for idx, lo, hi in pieces:
             if dist <= hi - lo:
                 return self.net.get_lane(idx).position(lo + dist, 0.0)
@@ -357,7 +357,7 @@ class CommandController:
                 return False
         return True
 
-    def _v_profile(self, pieces, speed: float) -> float:  # noqa: ANN001
+    def _v_profile(self, pieces, speed: float) -> float:
         v = math.inf
         dist = 0.0
         for idx, lo, hi in pieces:
@@ -373,7 +373,7 @@ class CommandController:
 
     def _leader(
         self, pieces, x: float, y: float, perception: Perception
-    ) -> tuple[float | None, float]:  # noqa: ANN001
+    ) -> tuple[float | None, float]:
         P = perception.positions()
         if len(P) == 0:
             return None, 0.0
@@ -404,7 +404,7 @@ class CommandController:
             best = max(best, 0.05)
         return best, best_v
 
-    def _next_yield(self, pieces):  # noqa: ANN001, ANN202
+    def _next_yield(self, pieces):
         dist = 0.0
         for idx, lo, hi in pieces:
             yp = self.yields.get(idx[:2])
@@ -417,7 +417,7 @@ class CommandController:
 
 def ring_busy_detected(
     ctrl: CommandController, yp, point: np.ndarray, perception: Perception
-) -> bool:  # noqa: ANN001
+) -> bool:
     """The yield rule from detections: an object on the ring upstream of the entry within 2.5 s,
     or one just downstream of the merge point."""
     for o in perception.objects:

@@ -259,7 +259,7 @@ class ExpertAgent:
             best = max(best, 0.05)
         return best, best_v
 
-    def _unsafe_lane_change(self, w: World, s: float, v: float):  # noqa: ANN202
+    def _unsafe_lane_change(self, w: World, s: float, v: float):
         """The lane to hold if a planned lane change is near and unsafe, else None."""
         for s_lc, a, b in self._changes:
             if not (s_lc - 45.0 <= s <= s_lc + 30.0):

@@ -28,10 +28,6 @@ from sim.road.routes import BuiltRoute, get_route
 from sim.world.control import Action
 from sim.world.core import Observation, World, WorldConfig, observe
 
-INTERVENTIONS = ("none", "prompt", "manual")
-"""What drove a frame: no one but the policy, a supervisor's prompt (a high-level command the
-controller executes), or a supervisor's manual control. The one definition; storage mirrors it."""
-
 
 class LearnedPolicy(Protocol):
     """A learned policy (MOBC): ``act`` returns its action, P_to, and its uncertainty."""
@@ -158,7 +154,7 @@ class EpisodeSession:
         self,
         route: BuiltRoute | str,
         agent: Agent | str,
-        supervisor=None,  # noqa: ANN001  (sim.hil.supervisors.SimulatedSupervisor)
+        supervisor=None,  # (sim.hil.supervisors.SimulatedSupervisor)
         policy: LearnedPolicy | None = None,
         seed: int = 0,
         config: WorldConfig | None = None,
@@ -203,7 +199,7 @@ class EpisodeSession:
         """The route ended (completed, failed or timed out) or ``max_steps`` was reached."""
         return self.world.done or (self.max_steps is not None and self.steps >= self.max_steps)
 
-    def set_policy(self, policy) -> None:  # noqa: ANN001
+    def set_policy(self, policy) -> None:
         """Put ``policy`` in (None: the base alone), as the live loop does when an episode starts
         and on a hot swap: the arbitration follows the new model's own fusion setting (its
         manifest) unless the session was given one, so a model drives live as it was validated."""
@@ -212,7 +208,7 @@ class EpisodeSession:
         if policy is not None:
             policy.reset()
 
-    def _arbiter_for(self, policy) -> Arbiter:  # noqa: ANN001
+    def _arbiter_for(self, policy) -> Arbiter:
         """The session's fusion if it was given one, else the model's own (its manifest)."""
         fusion = self._fusion if self._fusion is not None else getattr(policy, "fusion", None)
         return Arbiter(fusion, self.world.dt)
@@ -312,7 +308,7 @@ class EpisodeSession:
 def run_episode(
     route: BuiltRoute | str,
     agent: Agent | str,
-    supervisor=None,  # noqa: ANN001  (sim.hil.supervisors.SimulatedSupervisor)
+    supervisor=None,  # (sim.hil.supervisors.SimulatedSupervisor)
     policy: LearnedPolicy | None = None,
     seed: int = 0,
     config: WorldConfig | None = None,
@@ -384,7 +380,7 @@ def run_route(
     agent: Agent | str,
     seed: int = 0,
     config: WorldConfig | None = None,
-    supervisor=None,  # noqa: ANN001
+    supervisor=None,
     on_frame: Callable[[FrameRecord], None] | None = None,
     max_steps: int | None = None,
     cameras: bool = False,

@@ -28,7 +28,7 @@ from sim.world.control import Action
 FUSIONS = ("blend", "gate")
 BRAKING = 0.05
 """A proposal brakes when its brake exceeds this (the training label's threshold,
-``storage.datasets.BRAKE_ON``): then no throttle under ``brake_safe``."""
+``sim.vocab.BRAKE_ON``): then no throttle under ``brake_safe``."""
 SAYS = 0.05
 """Authority above which MOBC's proposal counts as one 'that has a say' for ``brake_safe``."""
 

@@ -44,10 +44,10 @@ from sim.agents.expert import (
     stopping_need,
     trajectory_leader,
 )
-from sim.hil.episode import INTERVENTIONS
 from sim.hil.trigger import TriggerValue
 from sim.road.plan import CLEARANCE_CAP
 from sim.road.routes import BuiltRoute
+from sim.vocab import INTERVENTIONS
 from sim.world.control import BRAKE_DECEL, THROTTLE_ACCEL, Action
 from sim.world.core import Observation
 
@@ -218,7 +218,7 @@ class SimulatedSupervisor:
         obs: Observation,
         a_base: Action,
         min_need: float,
-        ttc_max: float,  # noqa: ANN001
+        ttc_max: float,
     ) -> bool:
         """The policy's action does not brake as hard as stopping behind the nearer of the
         plan's leader and the current trajectory's needs, with contact within ``ttc_max`` s

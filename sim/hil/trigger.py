@@ -82,7 +82,7 @@ def compute(
     return TriggerValue(obstacle + path + state, obstacle, path, state)
 
 
-def from_plan(plan, speed: float) -> TriggerValue:  # noqa: ANN001
+def from_plan(plan, speed: float) -> TriggerValue:
     """Eq. 3 from a :class:`sim.world.core.PlanQuantities` and the ego speed."""
     return compute(plan.d_min, plan.d, plan.e_path, speed, plan.heading_error, plan.desired_speed)
 

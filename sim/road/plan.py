@@ -36,13 +36,12 @@ import numpy as np
 from highway_env.road.road import RoadNetwork
 
 from sim.road.network import LaneIndex, Leg
+from sim.vocab import TARGET_DISTANCES
 
 A_LAT_MAX = 2.5
 """Comfortable lateral acceleration for the speed profile [m/s^2]."""
 B_PLAN = 2.0
 """Deceleration the profile plans with before curves [m/s^2]."""
-TARGET_DISTANCES = (5.0, 10.0, 20.0, 40.0)
-"""Arc lengths ahead of the ego [m] of the route target points (:meth:`RoutePlan.targets`)."""
 VEHICLE_LENGTH = 5.0
 VEHICLE_WIDTH = 2.0
 

@@ -44,9 +44,6 @@ if TYPE_CHECKING:
     from sim.world.core import World
 
 
-CAMERA_NAMES = ("left", "middle", "right")
-
-
 @dataclass(frozen=True)
 class CameraConfig:
     """Ego camera rig parameters."""
@@ -262,7 +259,7 @@ class CameraRenderer:
 
     def _render_one(
         self, cam: _Camera, ex: float, ey: float, eh: float, boxes, world: World
-    ) -> np.ndarray:  # noqa: ANN001
+    ) -> np.ndarray:
         cfg, look = self.cfg, self.look
         W, H = cfg.width, cfg.height
         img = cam.background.copy()
@@ -311,7 +308,7 @@ class CameraRenderer:
             img = cv2.add(img, cam.rain_bank[world.frame % len(cam.rain_bank)])
         return img
 
-    def _draw_box(self, img, cam: _Camera, C, R, pc, corners, colour, fog_a: float, kind) -> None:  # noqa: ANN001
+    def _draw_box(self, img, cam: _Camera, C, R, pc, corners, colour, fog_a: float, kind) -> None:
         look = self.look
         gain = look.body_gain if kind == "car" else max(look.body_gain, 0.5)
         centre = corners.mean(axis=0)
@@ -446,7 +443,7 @@ class CameraRenderer:
         return img
 
 
-def _fogged(colour, shade: float, fog_a: float, fog) -> tuple[int, int, int]:  # noqa: ANN001
+def _fogged(colour, shade: float, fog_a: float, fog) -> tuple[int, int, int]:
     return tuple(int((1 - fog_a) * c * shade + fog_a * f) for c, f in zip(colour, fog, strict=True))  # type: ignore[return-value]
 
 
@@ -499,7 +496,7 @@ def _project_clipped(cam: _Camera, poly: np.ndarray) -> np.ndarray | None:
     return np.round(pts * 4).astype(np.int32)
 
 
-def _light_geometry(route: BuiltRoute):  # noqa: ANN202
+def _light_geometry(route: BuiltRoute):
     """Pole and head boxes, and lamp centres, for every intersection approach."""
     out = []
     net = route.builder.net

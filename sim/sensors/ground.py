@@ -197,20 +197,20 @@ class GroundMap:
         return np.round((pts - self.origin) / self.res * 4.0).astype(np.int32)
 
 
-def _iter_lanes(net):  # noqa: ANN001, ANN202
+def _iter_lanes(net):
     for a, tos in net.graph.items():
         for b, lanes in tos.items():
             for i, lane in enumerate(lanes):
                 yield (a, b, i), lane
 
 
-def _lane_edges(lane, lateral: float, step: float) -> tuple[np.ndarray, np.ndarray]:  # noqa: ANN001
+def _lane_edges(lane, lateral: float, step: float) -> tuple[np.ndarray, np.ndarray]:
     n = max(2, int(math.ceil(lane.length / step)) + 1)
     lons = np.linspace(0.0, lane.length, n)
     return np.array([lane.position(float(s), lateral) for s in lons]), lons
 
 
-def _lane_polygon(lane, half: float) -> np.ndarray:  # noqa: ANN001
+def _lane_polygon(lane, half: float) -> np.ndarray:
     left = _lane_edges(lane, -half, 1.0)[0]
     right = _lane_edges(lane, half, 1.0)[0]
     return np.concatenate([left, right[::-1]])

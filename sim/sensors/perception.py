@@ -48,7 +48,7 @@ class Perception:
         return np.array([(o.x, o.y) for o in self.objects])
 
 
-def perceive(world, rng: np.random.Generator) -> Perception:  # noqa: ANN001
+def perceive(world, rng: np.random.Generator) -> Perception:
     """Detections for the ego of ``world`` (noise drawn from ``rng``)."""
     ego = world.ego
     objs = []

@@ -24,25 +24,10 @@ from sim.road.plan import (
     path_leader,
 )
 from sim.road.routes import BuiltRoute, Instruction, get_route
+from sim.vocab import MOTION_FIELDS
 from sim.world.control import Action, to_dynamics
 from sim.world.scoring import LAYOUT_MARGIN, RouteScore, Scorer
 from sim.world.traffic import BackgroundVehicle, EgoVehicle, TrafficManager, TrafficRoad
-
-MOTION_FIELDS = (
-    "speed",  # [m/s]
-    "accel",  # longitudinal acceleration [m/s^2]
-    "s",  # route progress along the desired path [m]
-    "lateral",  # signed offset from the desired path, + right [m]
-    "x",  # world position [m]
-    "y",  # world position [m]
-    "heading",  # world heading [rad], highway-env convention (+ toward +y)
-    "heading_error",  # heading minus path heading, wrapped to [-pi, pi) [rad]
-    "yaw_rate",  # [rad/s]
-    "steer",  # executed steer [-1, 1]
-    "throttle",  # executed throttle [0, 1]
-    "brake",  # executed brake [0, 1]
-)
-"""Order of :meth:`MotionState.as_vector`."""
 
 
 def wrap(a: float) -> float:
@@ -103,7 +88,7 @@ class PlanQuantities:
     """Distance to its stop line [m] (inf if none)."""
     targets: tuple[float, ...] = ()
     """Route target points in the ego frame, ``(forward, right)`` pairs [m] at the arc lengths
-    ``sim.road.plan.TARGET_DISTANCES`` ahead (:meth:`sim.road.plan.RoutePlan.targets`)."""
+    ``sim.vocab.TARGET_DISTANCES`` ahead (:meth:`sim.road.plan.RoutePlan.targets`)."""
 
 
 @dataclass(frozen=True)

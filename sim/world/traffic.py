@@ -247,7 +247,7 @@ class TrafficManager:
     def background(self) -> list[Vehicle]:
         return [v for v in self.road.vehicles if isinstance(v, BackgroundVehicle)]
 
-    def _free(self, lane, lon: float, min_gap: float = 10.0) -> bool:  # noqa: ANN001
+    def _free(self, lane, lon: float, min_gap: float = 10.0) -> bool:
         """No vehicle within ``min_gap`` along ``lane`` (nor overlapping it anywhere else)."""
         pos = lane.position(lon, 0.0)
         for v in self.road.vehicles:

@@ -35,7 +35,7 @@ def test_no_server_errors(live_app):
         @given(case=op.as_strategy())
         @settings(max_examples=12, deadline=None, database=None,
                   suppress_health_check=list(HealthCheck))  # fmt: skip
-        def check(case) -> None:  # noqa: ANN001
+        def check(case) -> None:
             r = case.call()
             assert r.status_code < 500, (case.method, case.path, r.status_code, r.text[:300])
 

@@ -21,7 +21,7 @@ STEER = {101: 0.6, 102: -0.6}
 agent drives and the car stays on the road."""
 
 
-def _constant_model(path, steer: float) -> None:  # noqa: ANN001
+def _constant_model(path, steer: float) -> None:
     net, _ = load_checkpoint(resolve_model("pi0").path)
     with torch.no_grad():
         net.head_act.weight.zero_()

@@ -116,14 +116,14 @@ class TickClock:
     deadman is counted in ticks whatever the machine's load; ``script`` runs there too, with
     the tick number, before the clock moves on."""
 
-    def __init__(self, period: float, script) -> None:  # noqa: ANN001
+    def __init__(self, period: float, script) -> None:
         self.t, self.period, self.script, self.tick = 1000.0, period, script, 0
         self.modes: list[str] = []
 
     def __call__(self) -> float:
         return self.t
 
-    def on_tick(self, snap, dt) -> None:  # noqa: ANN001
+    def on_tick(self, snap, dt) -> None:
         self.modes.append(snap.mode)
         self.script(self.tick)
         self.tick += 1
@@ -150,7 +150,7 @@ def test_the_deadman_trips_on_the_tick_its_window_ends(loop_factory):
     + the next period is still within 0.5 s); the 7th would run past it, so it brakes."""
     last = 10
 
-    def script(lp, k):  # noqa: ANN001, ANN202
+    def script(lp, k):
         if k == 0:
             lp.controls.request("takeover")
         elif 0 < k <= last:
@@ -174,7 +174,7 @@ def test_late_ticks_brake_on_the_first_tick_past_the_window(loop_factory, tick_s
     7th (2.1 s at 0.3 s a tick)."""
     last = 5
 
-    def script(lp, k):  # noqa: ANN001, ANN202
+    def script(lp, k):
         if k == 0:
             lp.controls.request("takeover")
         elif 0 < k <= last:
@@ -189,7 +189,7 @@ def test_late_ticks_brake_on_the_first_tick_past_the_window(loop_factory, tick_s
 
 
 def test_no_deadman_with_10hz_heartbeats_over_5s(loop_factory):
-    def script(lp, k):  # noqa: ANN001, ANN202
+    def script(lp, k):
         if k == 0:
             lp.controls.request("takeover")
         elif k % 3 != 2:  # 10 Hz on a 15 Hz clock: two of every three ticks

@@ -46,7 +46,7 @@ def _conclude(monkeypatch, world, cand_ds: list[float]) -> dict:
     figures = {pi0: _val(OPT), cand: _val(cand_ds)}
     seen: list[int] = []
 
-    def fake_validate(cfg_, rec, ids, desc, on_route=None):  # noqa: ANN001, ANN202
+    def fake_validate(cfg_, rec, ids, desc, on_route=None):
         assert sorted(ids) == sorted(ROUTES)
         seen.append(rec.id)
         return figures[rec.id]
@@ -85,7 +85,7 @@ def test_a_candidate_that_does_not_win_is_rejected_and_never_active(monkeypatch,
     assert s["val_ds"] == _val(cand_ds)["ds"] and s["val_ds_opt"] == _val(OPT)["ds"]
 
 
-def _worse_checkpoint(path) -> dict:  # noqa: ANN001
+def _worse_checkpoint(path) -> dict:
     """The shipped pi_0 made to take over (P_to ~ 1) and steer hard right on every frame."""
     import torch
 
@@ -117,7 +117,7 @@ def test_a_worse_candidate_from_a_live_round_is_refused_and_never_served(tmp_pat
     from trainer.worker import worker_main
     from workflow.jobs import JOBS
 
-    def worse_training(url, **kw):  # noqa: ANN001, ANN003, ANN202
+    def worse_training(url, **kw):
         e = open_database(url)
         man = _worse_checkpoint(tmp_path / "worse.safetensors")
         vid = write_transaction(e, lambda s: registry.register_in(

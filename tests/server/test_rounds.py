@@ -73,7 +73,7 @@ def test_bad_configs_are_refused(tmp_path, capsys):
     assert list(tmp_path.iterdir()) == []
 
 
-def _q(db, sql):  # noqa: ANN001, ANN202
+def _q(db, sql):
     with sqlite3.connect(db) as c:
         return c.execute(sql).fetchall()
 

@@ -127,7 +127,7 @@ class _ConstPolicy:
     def reset(self) -> None:
         self.resets += 1
 
-    def act(self, observation):  # noqa: ANN001, ANN201
+    def act(self, observation):
         assert observation.cameras is not None and observation.privileged is None
         self.calls += 1
         return self.action, self.p_to, 0.25
@@ -158,7 +158,7 @@ def test_a_supervisor_overrides_both_base_and_policy():
     assert iv and all(r.a_exec == r.a_human for r in iv)
 
 
-def drive_all(gen, recs):  # noqa: ANN001, ANN201
+def drive_all(gen, recs):
     return drive(gen, recs.append)
 
 

@@ -83,7 +83,7 @@ class _Const:
     def reset(self) -> None:
         pass
 
-    def act(self, observation):  # noqa: ANN001, ANN201
+    def act(self, observation):
         return Action(0.0, 0.0, 1.0), self.p_to, None
 
 

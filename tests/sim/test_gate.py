@@ -46,7 +46,7 @@ class _Scripted:
     def reset(self) -> None:
         self.i = 0
 
-    def act(self, observation):  # noqa: ANN001, ANN201
+    def act(self, observation):
         p = self.p_tos[min(self.i, len(self.p_tos) - 1)]
         self.i += 1
         return Action(0.0, 0.3, 0.0), p, 0.01
@@ -68,7 +68,7 @@ def test_the_session_records_requests_and_counts_them():
     assert all(r.request is None for r in iter(s2.step, None)) and s2.result().requests == 0
 
 
-def _greedy_with(w: World, sup, request_at=lambda frame: None, frames: int = 450):  # noqa: ANN001
+def _greedy_with(w: World, sup, request_at=lambda frame: None, frames: int = 450):
     """Drive greedy under ``sup``; returns (first takeover frame, first T crossing, crashed)."""
     ag = make_agent("greedy")
     ag.reset(w.route)

@@ -81,7 +81,7 @@ def test_a_human_intervention_is_never_perturbed():
     assert all(f.a_exec == f.a_human for f in iv)
 
 
-def _drain(gen):  # noqa: ANN001, ANN202
+def _drain(gen):
     while True:
         try:
             yield next(gen)

@@ -69,7 +69,7 @@ def _stopped_car_scene(on_plan: bool) -> World:
     return w
 
 
-def _drive_greedy(w: World, supervisor=None, frames: int = 400):  # noqa: ANN001
+def _drive_greedy(w: World, supervisor=None, frames: int = 400):
     ag = make_agent("greedy")
     ag.reset(w.route)
     if supervisor is not None:

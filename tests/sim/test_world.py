@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from sim.vocab import MOTION_FIELDS
 from sim.world.control import Action
-from sim.world.core import MOTION_FIELDS, World, WorldConfig, observe
+from sim.world.core import World, WorldConfig, observe
 from tests.sim.helpers import EMPTY, place_ego, route_of
 
 
@@ -190,8 +191,8 @@ def test_observation_hides_privileged_state_unless_asked():
 def test_route_targets_are_the_plan_ahead_in_the_ego_frame():
     """Each target point, rotated back to the world, is the desired path at s + d; a car to
     the right of its path sees the path ahead to its left."""
-    from sim.road.plan import TARGET_DISTANCES
     from sim.road.routes import get_route
+    from sim.vocab import TARGET_DISTANCES
 
     w = World(get_route("short-01"))
     for _ in range(40):

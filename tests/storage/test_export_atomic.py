@@ -58,7 +58,7 @@ def test_a_database_error_mid_export_keeps_the_previous_files(engine, tmp_path):
     selects = 0
 
     @event.listens_for(engine, "before_cursor_execute")
-    def fail_later(conn, cursor, statement, *args):  # noqa: ANN001
+    def fail_later(conn, cursor, statement, *args):
         nonlocal selects
         if statement.lstrip().upper().startswith("SELECT") and "frames" in statement:
             selects += 1

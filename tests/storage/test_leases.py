@@ -29,7 +29,7 @@ def _engine(url):
 def _add(engine, table, beat_age_s: float | None) -> int:
     now = datetime.now(UTC)
 
-    def add(s):  # noqa: ANN001, ANN202
+    def add(s):
         kw = {"trigger": "request"} if table is TrainingRound else {"suite": "tiny-00",
                                                                      "agent": "weak"}  # fmt: skip
         r = table(status="running", owner=ELSEWHERE, **kw, heartbeat_at=None if beat_age_s is None
@@ -106,7 +106,7 @@ def test_the_worker_beats_while_it_works(sqlite_url, monkeypatch):
     e.dispose()
 
 
-def _queued(s) -> int:  # noqa: ANN001
+def _queued(s) -> int:
     r = TrainingRound(status="queued", trigger="request")
     s.add(r)
     s.flush()
@@ -118,7 +118,7 @@ def _slow_job(url: str, rid: int, stop: threading.Event) -> None:
     time.sleep(1.8)
     e = make_engine(url)
 
-    def finish(s):  # noqa: ANN001, ANN202
+    def finish(s):
         r = s.get(TrainingRound, rid)
         if r.status == "running":
             r.status = "finished"

@@ -37,7 +37,7 @@ def db(request, tmp_path, monkeypatch):
     return url, e
 
 
-def views(e) -> dict[int, bool]:  # noqa: ANN001
+def views(e) -> dict[int, bool]:
     with e.connect() as c:
         return {i: v for i, v in c.execute(select(Frame.id, Frame.img_left.is_not(None)))}
 
@@ -81,7 +81,7 @@ def test_recent_episodes_a_running_round_and_a_dry_run_clear_nothing(db):
     dry = prune_views(e, keep_hours=1.0, now=LATER, dry_run=True)
     assert dry.frames > 0 and all(views(e).values())
 
-    def queue(s):  # noqa: ANN001, ANN202
+    def queue(s):
         s.add(TrainingRound(status="queued", trigger="request"))
 
     write_transaction(e, queue)

@@ -260,7 +260,7 @@ def test_policy_with_cached_features_equals_predict_on_the_window():
         for _ in range(5)
     ]  # fmt: skip
 
-    def prep(views):  # noqa: ANN001, ANN202  BGR full size -> (3, 3, 72, 128) uint8 RGB
+    def prep(views):  # BGR full size -> (3, 3, 72, 128) uint8 RGB
         small = [cv2.resize(v, (128, 72), interpolation=cv2.INTER_AREA)[..., ::-1] for v in views]
         return torch.from_numpy(np.stack(small).transpose(0, 3, 1, 2).copy())
 

@@ -23,12 +23,12 @@ class _Scripted(nn.Module):
         super().__init__()
         self.out = out
 
-    def predict(self, images, motion, targets=None):  # noqa: ANN001, ANN201
+    def predict(self, images, motion, targets=None):
         k = motion[:, -1, 0].long()
         return {name: v[k] for name, v in self.out.items()}
 
 
-def _rows(labels):  # noqa: ANN001, ANN202
+def _rows(labels):
     """Samples from (episode, intervention, steer, throttle, y_brk) tuples."""
     out = []
     for k, (ep, iv, st, th, brk) in enumerate(labels):
@@ -107,7 +107,7 @@ class _Items(Dataset):
         return self.items[i]
 
 
-def _round(seed: int):  # noqa: ANN202
+def _round(seed: int):
     cfg = TrainConfig(model=MobcConfig(**SMALL), epochs=2, batch_size=8, seed=seed)
     return train_round(cfg, (_Items(24, 0), _Items(12, 1)))
 

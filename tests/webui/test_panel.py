@@ -280,7 +280,7 @@ def test_the_panel_does_not_start_when_the_share_hook_is_missing(served, monkeyp
         renamed = type("ShareUrlRequested", (vm.ShareUrlRequest,), {})
         real = cls.register_handler
 
-        def register(self, message_cls, callback):  # noqa: ANN001, ANN202
+        def register(self, message_cls, callback):
             real(self, renamed if message_cls is vm.ShareUrlRequest else message_cls, callback)
 
         monkeypatch.setattr(cls, "register_handler", register)

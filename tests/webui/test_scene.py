@@ -66,7 +66,7 @@ def test_the_alert_notification_updates_and_goes_with_the_alert():
         def __init__(self) -> None:
             self.notes: list[Note] = []
 
-        def add_notification(self, title, body, **kw) -> Note:  # noqa: ANN001
+        def add_notification(self, title, body, **kw) -> Note:
             assert kw["auto_close_seconds"] is None  # it lasts as long as the alert
             self.notes.append(Note(body))
             return self.notes[-1]

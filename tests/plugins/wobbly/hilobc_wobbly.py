@@ -3,7 +3,7 @@
 from sim.agents.base import FunctionAgent
 
 
-def act(obs):  # noqa: ANN001, ANN201
+def act(obs):
     """Follow the desired path at the plan's speed: steer on the path and heading errors,
     throttle or brake on the speed error."""
     p, m = obs.plan, obs.motion
