@@ -222,14 +222,31 @@ def cmd_models(args: argparse.Namespace) -> int:
     from storage import registry
 
     try:
-        engine = _open_db(args.db, create=False)
+        engine = _open_db(args.db, create=args.action == "register")
     except _CliError as e:
         return _fail(str(e))
     try:
+        if args.action == "register":
+            from workflow.models import ModelSpecError, register_model
+
+            if args.id is None:
+                return _fail("models register needs a checkpoint path or a shipped model's name")
+            try:
+                got = register_model(engine, args.id, args.db)
+            except ModelSpecError as e:
+                return _fail(str(e))
+            r = got.record
+            what = "registered" if got.new else "already registered"
+            print(f"{args.id}: {what} as model version {r.id} ({r.status}, role {r.role})")
+            return 0
         if args.action == "activate":
             if args.id is None:
                 return _fail("models activate needs a version id: hilobc models activate ID")
-            rec = registry.promote(engine, args.id, reason="activate", force=args.force)
+            try:
+                vid = _positive_int(args.id)
+            except argparse.ArgumentTypeError as e:
+                return _fail(f"models activate: {e}")
+            rec = registry.promote(engine, vid, reason="activate", force=args.force)
             print(f"model version {rec.id} is active ({rec.checkpoint_path})")
             return 0
         if args.action == "rollback":
@@ -311,9 +328,12 @@ def add_commands(cmd: Command) -> None:
         if name == "train":
             tr.add_argument(
                 "--init",
-                choices=["active", "none", "auto"],
                 default="auto",
-                help="warm-start from the active model (auto: when there is one)",
+                type=_nonempty("--init"),
+                metavar="SPEC",
+                help="warm-start from: auto (the active model when there is one), active, none "
+                "(from scratch), or any model: a .safetensors path, a shipped name (pi0) or a "
+                "version id; a file is registered first (into an empty registry as pi_0)",
             )
             tr.add_argument(
                 "--mode", choices=["finetune", "full", "bayes"], default="finetune",
@@ -426,11 +446,16 @@ def add_commands(cmd: Command) -> None:
     ro.set_defaults(func=cmd_rounds)
 
     mo = cmd(
-        "models", "list model versions; activate one; roll back to the previous one",
-        "hilobc models --db data/hilobc.db   |   hilobc models activate 3   |   hilobc models rollback",
+        "models", "list model versions; activate one; roll back to the previous one; register a checkpoint",
+        "hilobc models --db data/hilobc.db   |   hilobc models activate 3   |   hilobc models rollback"
+        "   |   hilobc models register pi0",
     )  # fmt: skip
-    mo.add_argument("action", nargs="?", choices=["list", "activate", "rollback"], default="list")
-    mo.add_argument("id", nargs="?", type=_positive_int, default=None, help="version id (activate)")
+    mo.add_argument("action", nargs="?", choices=["list", "activate", "rollback", "register"],
+                    default="list")  # fmt: skip
+    mo.add_argument("id", nargs="?", default=None, metavar="ID|SPEC",
+                    help="activate: a version id; register: a .safetensors path or a shipped "
+                    "model's name (pi0, weak-opt, ...), verified and registered once (into an "
+                    "empty registry as the active pi_0, otherwise as a candidate)")  # fmt: skip
     mo.add_argument("--force", action="store_true",
                     help="activate a rejected version anyway (validation refused it)")  # fmt: skip
     db_arg(mo)

@@ -14,7 +14,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy import Engine, func, select
+from sqlalchemy import func, select
 
 from server.hotswap import LoadedModel, ModelMailbox, ModelWatcher, SwapRefused, load_verified
 from server.live_recorder import LiveRecorder
@@ -22,7 +22,6 @@ from server.loop import LoopConfig, SupervisionLoop
 from server.settings import Settings
 from sim.hil.gate import RobotGate
 from storage import registry
-from storage.engine import write_transaction
 from storage.lifecycle import check_integrity, lease_s, recover
 from storage.models import Frame, TrainingRound
 from storage.schema import open_database
@@ -43,30 +42,6 @@ class ModelChoice:
     follow: bool
     """Follow the registry's active model (promotions and roll backs swap in)."""
     model: LoadedModel | None
-
-
-def register_shipped_pi0(engine: Engine, name: str = "pi0") -> int:
-    """Register the shipped pi_0 as the active model of an empty registry (``make run`` on a
-    fresh database drives base + MOBC from the start)."""
-    from trainer.agent import resolve_model
-    from trainer.checkpoint import load_checkpoint
-
-    ref = resolve_model(name)
-    net, manifest = load_checkpoint(ref.path)
-
-    def reg(s):
-        # Stations starting together on one fresh database register pi_0 once: the first
-        # takes the lock and registers, the others then find it active.
-        registry.lock_registry(s)
-        active = registry.active_id_in(s)
-        if active is not None:
-            return active
-        return registry.register_in(
-            s, ref.path, manifest["sha256"], net.cfg.to_dict(), role="pi0",
-            metrics={"imported": name},
-        )  # fmt: skip
-
-    return write_transaction(engine, reg)
 
 
 class LiveServer:
@@ -147,7 +122,10 @@ class LiveServer:
         if spec == "active":
             rec = registry.active(self.engine)
             if rec is None:
-                register_shipped_pi0(self.engine)
+                # A fresh database drives base + the shipped pi_0 from the start (make run).
+                from workflow.models import register_model
+
+                register_model(self.engine, "pi0")
                 rec = registry.active(self.engine)
             assert rec is not None
             try:

@@ -46,7 +46,6 @@ from dataclasses import dataclass, field
 from sqlalchemy import Engine, select
 
 from storage import registry
-from storage.engine import write_transaction
 from storage.models import TrainingRound
 from storage.schema import open_database
 from trainer.model import MobcConfig
@@ -195,20 +194,12 @@ def ensure_pi0(engine: Engine, cfg: RoundsConfig, sets: dict[str, list[str]]) ->
     if registry.active(engine) is not None:
         return
     if cfg.init_model:
-        from trainer.agent import resolve_model
-        from trainer.checkpoint import load_checkpoint
+        from workflow.models import register_model
 
-        ref = resolve_model(cfg.init_model)
-        net, manifest = load_checkpoint(ref.path, expected_sha256=ref.sha256)
-
-        def reg(s):
-            return registry.register_in(
-                s, ref.path, manifest["sha256"], net.cfg.to_dict(), role="pi0",
-                metrics={"imported": cfg.init_model},
-            )  # fmt: skip
-
-        vid = write_transaction(engine, reg)
-        _say(f"registered {cfg.init_model} as pi_0 (model version {vid}, active)")
+        rec = register_model(engine, cfg.init_model, cfg.url).record
+        if registry.active(engine) is None:
+            registry.promote(engine, rec.id, reason="pi0")
+        _say(f"registered {cfg.init_model} as pi_0 (model version {rec.id}, active)")
         return
     from storage.datasets import d_init
     from workflow.recording import collect_routes

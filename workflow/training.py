@@ -138,7 +138,10 @@ def run_training(
     marked aborted).
 
     ``init``: 'active' warm-starts from the database's active model (an error if there is
-    none), 'none' starts from scratch, 'auto' warm-starts when there is an active model.
+    none), 'none' starts from scratch, 'auto' warm-starts when there is an active model; any
+    other model spec (a checkpoint path, a shipped name such as ``pi0``, a version id) warm-
+    starts from that model, registered first if it is a file (:mod:`workflow.models`; into an
+    empty registry it becomes pi_0).
 
     ``max_frames`` restricts the round to the oldest episodes holding at most that many frames
     (at least one episode), for data-size studies and the benchmark; ``workers`` is the number
@@ -177,7 +180,8 @@ def run_training(
     elif mode == "bayes":
         if role == "pi0":
             raise TrainingError("mode 'bayes' updates an active model: pretrain pi_0 first")
-        init = "active"
+        if init in ("none", "auto"):
+            init = "active"
     if trigger not in ROUND_TRIGGER:
         raise TrainingError(f"trigger must be one of {', '.join(ROUND_TRIGGER)}")
     engine = open_database(url)
@@ -207,9 +211,15 @@ def run_training(
     init_state = None
     model_cfg = model or MobcConfig()
     if init not in ("active", "none", "auto"):
-        raise TrainingError("--init must be 'active', 'none' or 'auto'")
-    if init in ("active", "auto"):
+        from workflow.models import ModelSpecError, register_model
+
+        try:
+            row = register_model(engine, init, url).record
+        except ModelSpecError as e:
+            raise TrainingError(f"--init {init}: {e}") from None
+    elif init in ("active", "auto"):
         row = registry.active(engine)
+    if init != "none":
         if row is None and init == "active":
             raise TrainingError(
                 "--init active: the database has no active model (run hilobc pretrain)"

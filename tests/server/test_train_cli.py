@@ -172,3 +172,12 @@ def test_train_mode_bayes_gives_a_posterior_and_eval_reports_uncertainty(tmp_pat
     bad = _run("train", "--db", empty, "--mode", "bayes", "--epochs", "1", check=False)
     assert bad.returncode == 2, bad.stderr  # a usage error, not a crash
     assert "--init active: the database has no active model (run hilobc pretrain)" in bad.stderr
+    # ... and from the shipped pi_0, with no pretrain: --init names any model (registered first).
+    p = _run("train", "--db", empty, "--mode", "bayes", "--init", "pi0", "--epochs", "1",
+             "--max-samples", "300", "--out", str(tmp_path / "m2"))  # fmt: skip
+    assert "bayes:" in p.stdout, p.stderr
+    rows = json.loads(_run("models", "--db", empty, "--json").stdout)
+    pi0, cand = rows[0], rows[1]
+    assert pi0["role"] == "pi0" and pi0["metrics"]["imported"] == "pi0"
+    assert cand["parent"] == pi0["id"] and cand["role"] == "candidate"
+    assert load_checkpoint(cand["checkpoint"])[0].posterior_std
