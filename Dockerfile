@@ -26,9 +26,11 @@ COPY README.md ./
 COPY sim ./sim
 COPY storage ./storage
 COPY trainer ./trainer
-COPY server ./server
+COPY workflow ./workflow
 COPY webui ./webui
-RUN pip install --no-deps . && python -c "import hilobc.cli, trainer.model, storage.schema"
+COPY server ./server
+COPY hilobc ./hilobc
+RUN pip install --no-deps . && python -c "import hilobc.cli, server.app, workflow.rounds, trainer.model, storage.schema"
 
 FROM ${BASE_IMAGE}
 ENV PYTHONUNBUFFERED=1 PYTHONDONTWRITEBYTECODE=1 PATH=/opt/venv/bin:$PATH \

@@ -68,6 +68,15 @@ def test_dockerfile_layers_and_runtime():
     ignored = (ROOT / ".dockerignore").read_text().split()
     for k in (".venv", "data", "results", "*.db", ".env", ".git"):
         assert k in ignored, k
+    # Every package the project installs is copied into the image (a new layer once was not).
+    import tomllib
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"][
+        "packages"]["find"]["include"]  # fmt: skip
+    packages = {x.rstrip("*") for x in include}
+    assert packages == {p.name for p in ROOT.iterdir() if (p / "__init__.py").is_file()} - {"tests"}
+    for pkg in packages:
+        assert f"COPY {pkg} ./{pkg}" in lines, pkg
 
 
 def test_compose_resolves_and_wires_the_services(tmp_path):
