@@ -49,6 +49,7 @@ from sqlalchemy import Engine, func, select
 from sqlalchemy.exc import SQLAlchemyError
 from sqlalchemy.orm import Session
 
+from sim.vocab import VIEWS
 from storage.engine import explain_db_error
 from storage.files import fsync_path
 from storage.models import Episode, Frame
@@ -84,13 +85,11 @@ FRAME_SCHEMA = pa.schema(
         ("model_version_id", pa.int64()),
         ("targets", pa.list_(pa.float64())),
         ("a_mobc", pa.list_(pa.float64())),
-        ("img_left", pa.binary()),
-        ("img_middle", pa.binary()),
-        ("img_right", pa.binary()),
+        *[(f"img_{v}", pa.binary()) for v in VIEWS],  # the stored JPEGs, in view order
     ]
 )
 _EPISODE_COLS = ("route", "agent", "supervisor", "station", "episode_status")
-IMAGE_COLS = ("img_left", "img_middle", "img_right")
+IMAGE_COLS = tuple(f"img_{v}" for v in VIEWS)
 TABLES = ("frames", "episodes")
 
 

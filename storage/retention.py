@@ -27,6 +27,7 @@ from datetime import UTC, datetime, timedelta
 
 from sqlalchemy import Engine, func, select, update
 
+from sim.vocab import VIEWS
 from storage.engine import write_transaction
 from storage.models import Episode, Frame, Relabel, TrainingRound
 
@@ -38,7 +39,7 @@ MAX_WINDOW = 16
 cleared frame among its last ``MAX_WINDOW``."""
 BATCH = 500
 """Frames cleared per write transaction (short transactions: the recorder writes meanwhile)."""
-_VIEWS = ("img_left", "img_middle", "img_right")
+_VIEWS = tuple(f"img_{v}" for v in VIEWS)
 
 
 @dataclass(frozen=True)

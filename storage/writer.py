@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 from sqlalchemy import Engine, insert
 from sqlalchemy.exc import SQLAlchemyError
 
-from sim.vocab import INTERVENTIONS, N_TARGETS
+from sim.vocab import INTERVENTIONS, N_TARGETS, VIEWS
 from storage.engine import explain_db_error
 from storage.models import Frame
 
@@ -122,7 +122,7 @@ class FrameRow:
             v = getattr(self, name)
             if not isinstance(v, int | float) or not math.isfinite(v):
                 raise MalformedRecord(f"{name} must be finite, got {v!r}")
-        for name in ("img_left", "img_middle", "img_right"):
+        for name in (f"img_{v}" for v in VIEWS):
             v = getattr(self, name)
             if v is not None and (not isinstance(v, bytes) or not v.startswith(b"\xff\xd8")):
                 raise MalformedRecord(f"{name} must be JPEG bytes")

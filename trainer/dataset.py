@@ -24,7 +24,7 @@ import torch
 from sqlalchemy import Engine, and_, or_, select
 from torch.utils.data import Dataset
 
-from sim.vocab import BRAKE_ON, N_TARGETS
+from sim.vocab import BRAKE_ON, N_TARGETS, VIEWS
 from storage.datasets import LATERAL_MOTION, SampleRef
 from storage.engine import make_engine
 from storage.images import decode_jpeg, model_views
@@ -92,7 +92,7 @@ class FrameWindowDataset(Dataset):
     """
 
     _COLS = ("index", "motion", "a_base", "a_human", "a_exec", "intervention", "targets",
-             "img_left", "img_middle", "img_right")  # fmt: skip
+             *(f"img_{v}" for v in VIEWS))  # fmt: skip
 
     def __init__(
         self,
@@ -160,7 +160,7 @@ class FrameWindowDataset(Dataset):
             raise ValueError(
                 f"frame {ref.episode_id}/{f['index']} has no camera views (collected with --no-images)"
             )
-        l_, m_, r_ = (self._decode(f[k]) for k in ("img_left", "img_middle", "img_right"))
+        l_, m_, r_ = (self._decode(f[f"img_{v}"]) for v in VIEWS)
         if ref.flip:
             l_, m_, r_ = mirror_views(l_, m_, r_)
         if ref.rotate_deg:

@@ -32,6 +32,7 @@ from collections import deque
 
 import numpy as np
 
+from sim.vocab import VIEWS
 from webui.markup import md_text
 from webui.replay_tab import ReplayTab
 from webui.scene import Scene
@@ -166,7 +167,7 @@ class Panel(TrainingTab, ReplayTab):
         gui = srv.gui
         blank = np.zeros((144, 256, 3), np.uint8)
         self.views = [gui.add_image(blank, label=v, format="jpeg", jpeg_quality=80)
-                      for v in ("left", "middle", "right")]  # fmt: skip
+                      for v in VIEWS]  # fmt: skip
         self.hud = gui.add_markdown("")
         self.gauges = gui.add_html(_gauges(0.0, 0.6, None, None))
         if getattr(self.lv, "settings", None) is not None:

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from sim.vocab import VIEWS
 from webui.markup import md_text
 from webui.scene import DRIVER_COLOURS
 
@@ -106,7 +107,7 @@ class ReplayTab:
             gui.add_button("Previous frame").on_click(lambda _: self._step_replay(-1))
             gui.add_button("Next frame").on_click(lambda _: self._step_replay(1))
         self.replay_views = [gui.add_image(blank, label=f"replay {v}", format="jpeg")
-                             for v in ("left", "middle", "right")]  # fmt: skip
+                             for v in VIEWS]  # fmt: skip
         self.replay_md = gui.add_markdown("pick an episode")
         # The replayed car and its trail stay out of the live scene unless asked for here.
         self.replay_ghost = gui.add_checkbox("Show the replayed car in the 3D scene", False)

@@ -57,7 +57,9 @@ def register_model(engine: Engine, spec: str, db_url: str | None = None) -> Regi
     try:
         ref = resolve_model(spec, db_url)
     except KeyError as e:
-        raise ModelSpecError(str(e.args[0] if e.args else spec).replace("--model ", "", 1)) from None
+        raise ModelSpecError(
+            str(e.args[0] if e.args else spec).replace("--model ", "", 1)
+        ) from None
     try:
         net, manifest = load_checkpoint(ref.path, expected_sha256=ref.sha256)
     except CheckpointError as e:
