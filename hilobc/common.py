@@ -5,11 +5,9 @@ the options."""
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 from collections.abc import Callable
-from pathlib import Path
 
 from sim.agents import registered_agents
 from sim.hil.supervisors import PROFILES
@@ -105,9 +103,10 @@ def _agent_spec(args: argparse.Namespace) -> tuple[str, dict, tuple[str, dict] |
     except (*_db_errors(), KeyError) as e:
         raise _CliError(str(e.args[0]) if isinstance(e, KeyError) else str(e)) from None
     try:
-        load_checkpoint(ref.path, expected_sha256=ref.sha256)
+        _, manifest = load_checkpoint(ref.path, expected_sha256=ref.sha256)
     except CheckpointError as e:
         raise _CliError(str(e)) from None
+    args.model_manifest = manifest  # verified once; the options that depend on it read it here
     kw = {"model": ref.path, "sha256": ref.sha256, "version": ref.version}
     if args.agent == "learned":
         return "learned", kw, None
@@ -174,11 +173,8 @@ def _gate(args: argparse.Namespace, policy: tuple | None):
     except ValueError as e:
         raise _CliError(str(e)) from None
     if u is not None:
-        try:  # verified by _agent_spec already; the manifest says whether a posterior came
-            man = json.loads(Path(policy[1]["path"]).with_suffix(".json").read_text())
-        except (OSError, ValueError):
-            man = {}
-        if not man.get("posterior"):
+        # The manifest of the checkpoint _agent_spec verified says whether a posterior came.
+        if not (getattr(args, "model_manifest", None) or {}).get("posterior"):
             raise _CliError(
                 "--gate-uncertainty needs a model with a posterior (hilobc train --mode bayes); "
                 f"{policy[1]['path']} has none"
