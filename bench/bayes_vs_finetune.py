@@ -81,7 +81,7 @@ def main() -> None:
     from storage import registry
     from storage.schema import open_database
     from workflow.training import run_training
-    from workflow.validation import _policy_of
+    from workflow.validation import policy_of
 
     torch.set_num_threads(2)
     work = Path(tempfile.mkdtemp(prefix="hilobc-bvf-"))
@@ -102,8 +102,8 @@ def main() -> None:
     print(f"pi_opt v{opt.id}; evaluation: {len(ids)} routes ({args.suite}); "
           f"D_Init-only routes: {', '.join(forget) or 'none'}")  # fmt: skip
     t0 = time.monotonic()
-    before = {"eval": _eval(ids, args.agent, _policy_of(opt), args.workers),
-              "forget": _eval(forget, args.agent, _policy_of(opt), args.workers) if forget else None}  # fmt: skip
+    before = {"eval": _eval(ids, args.agent, policy_of(opt), args.workers),
+              "forget": _eval(forget, args.agent, policy_of(opt), args.workers) if forget else None}  # fmt: skip
     print(f"pi_opt: eval DS {before['eval']['ds']:.1f}"
           + (f", D_Init-only DS {before['forget']['ds']:.1f}" if forget else "")
           + f" ({time.monotonic() - t0:.0f} s)")  # fmt: skip
@@ -119,8 +119,8 @@ def main() -> None:
         row = {
             "model_version": rec.id, "round_wall_s": round(wall, 1), "val_da": last.get("val_da"),
             "val_action_error": last.get("val_action_error"),
-            "eval": _eval(ids, args.agent, _policy_of(rec), args.workers),
-            "forget": _eval(forget, args.agent, _policy_of(rec), args.workers) if forget else None,
+            "eval": _eval(ids, args.agent, policy_of(rec), args.workers),
+            "forget": _eval(forget, args.agent, policy_of(rec), args.workers) if forget else None,
             "bayes": {k: v for k, v in (out.get("bayes") or {}).items() if k not in ("history", "adapted")} or None,
         }  # fmt: skip
         results[mode] = row

@@ -1,6 +1,6 @@
 """Headless rollout speed: steps/s and real-time factor with 1 and 2 worker processes.
 
-Runs the same routes with the same agent through :func:`sim.evaluate.evaluate` with 1 and then 2
+Runs the same routes with the same agent through :func:`sim.hil.evaluate.evaluate` with 1 and then 2
 workers. Real-time factor = simulated seconds / wall seconds (15 Hz control). Prints a table and
 writes results/eval_speed.json. Run on an otherwise idle machine.
 

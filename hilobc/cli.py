@@ -19,7 +19,7 @@ import os
 import sys
 
 from hilobc import data, drive, serve, training
-from hilobc.common import EXIT_RUNTIME, _CliError, _fail, _Help
+from hilobc.common import EXIT_RUNTIME, CliError, HelpFormatter, fail
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -44,7 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
             help=helptext,
             description=helptext,
             epilog=f"example:\n  {example}",
-            formatter_class=_Help,
+            formatter_class=HelpFormatter,
         )
 
     for group in (drive, data, training, serve):
@@ -62,11 +62,11 @@ def main(argv: list[str] | None = None) -> None:
         try:
             code = args.func(args)
         except KeyError as e:
-            code = _fail(str(e.args[0]))
+            code = fail(str(e.args[0]))
         except JobError as e:
-            code = _fail(str(e), EXIT_RUNTIME)
-        except _CliError as e:
-            code = _fail(str(e))
+            code = fail(str(e), EXIT_RUNTIME)
+        except CliError as e:
+            code = fail(str(e))
         sys.stdout.flush()
     except JobStopped as e:
         print(

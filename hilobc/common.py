@@ -13,28 +13,26 @@ from sim.agents import registered_agents
 from sim.hil.supervisors import PROFILES
 
 EXIT_USAGE = 2
-
-
+"""Bad input: an unknown route, agent, checkpoint or argument (one line on stderr)."""
 EXIT_RUNTIME = 1
-
-
+"""A job failed at run time, e.g. a read-only database (one line on stderr)."""
 MAX_SEED = 2**31 - 1
 """Seeds are stored in 32-bit integer columns (PostgreSQL ``integer``)."""
 
 
-def _fail(msg: str, code: int = EXIT_USAGE) -> int:
+def fail(msg: str, code: int = EXIT_USAGE) -> int:
     print(f"hilobc: error: {msg}", file=sys.stderr)
     return code
 
 
-def _console():
+def console():
     """A rich console; into a pipe or file it does not cut lines to 80 columns."""
     from rich.console import Console
 
     return Console() if sys.stdout.isatty() else Console(width=1000, no_color=True)
 
 
-def _seed(v: str) -> int:
+def seed_type(v: str) -> int:
     """An argparse type: a seed in 0..2^31-1."""
     try:
         n = int(v)
@@ -45,7 +43,7 @@ def _seed(v: str) -> int:
     return n
 
 
-def _nonempty(what: str):
+def nonempty(what: str):
     def parse(v: str) -> str:
         if not v.strip():
             raise argparse.ArgumentTypeError(f"{what} must not be empty")
@@ -54,7 +52,7 @@ def _nonempty(what: str):
     return parse
 
 
-def _int_at_least(minimum: int, what: str):
+def int_at_least(minimum: int, what: str):
     """An argparse type: an integer >= ``minimum``."""
 
     def parse(v: str) -> int:
@@ -69,13 +67,11 @@ def _int_at_least(minimum: int, what: str):
     return parse
 
 
-_positive_int = _int_at_least(1, "a positive integer")
+positive_int = int_at_least(1, "a positive integer")
+nonneg_int = int_at_least(0, "a non-negative integer")
 
 
-_nonneg_int = _int_at_least(0, "a non-negative integer")
-
-
-def _agent_spec(args: argparse.Namespace) -> tuple[str, dict, tuple[str, dict] | None]:
+def agent_spec(args: argparse.Namespace) -> tuple[str, dict, tuple[str, dict] | None]:
     """The agent name, its kwargs, and the learned policy that drives beside it (eq. 4).
 
     * ``--agent A --model M``: base agent A together with MOBC M through eq. 4;
@@ -95,17 +91,17 @@ def _agent_spec(args: argparse.Namespace) -> tuple[str, dict, tuple[str, dict] |
     if spec is None:
         spec = "active" if db else None
         if spec is None:
-            raise _CliError(
+            raise CliError(
                 "the learned agent needs --model PATH or --db URL (whose active model it loads)"
             )
     try:
         ref = resolve_model(spec, db)
-    except (*_db_errors(), KeyError) as e:
-        raise _CliError(str(e.args[0]) if isinstance(e, KeyError) else str(e)) from None
+    except (*db_errors(), KeyError) as e:
+        raise CliError(str(e.args[0]) if isinstance(e, KeyError) else str(e)) from None
     try:
         _, manifest = load_checkpoint(ref.path, expected_sha256=ref.sha256)
     except CheckpointError as e:
-        raise _CliError(str(e)) from None
+        raise CliError(str(e)) from None
     args.model_manifest = manifest  # verified once; the options that depend on it read it here
     kw = {"model": ref.path, "sha256": ref.sha256, "version": ref.version}
     if args.agent == "learned":
@@ -117,9 +113,7 @@ def _agent_spec(args: argparse.Namespace) -> tuple[str, dict, tuple[str, dict] |
     )
 
 
-def _model_json(
-    kw: dict, policy: tuple[str, dict] | None, fusion: str | None = None
-) -> dict | None:
+def model_json(kw: dict, policy: tuple[str, dict] | None, fusion: str | None = None) -> dict | None:
     """What the JSON of drive/eval says about the model that drove (None without one);
     ``fusion`` is the arbitration that ran (``EpisodeResult.fusion``)."""
     src = policy[1] if policy else (kw if "model" in kw else None)
@@ -134,19 +128,19 @@ def _model_json(
     }
 
 
-def _resolve(route: str, agent: str):
+def route_and_agent(route: str, agent: str):
     from sim.agents import make_agent
     from sim.road.routes import get_route
 
     return get_route(route), make_agent(agent)
 
 
-def _supervisor(args: argparse.Namespace):
+def supervisor_of(args: argparse.Namespace):
     from sim.hil.supervisors import make_supervisor
 
     if getattr(args, "supervisor", None) is None:
         if getattr(args, "attention", "watch") != "watch":
-            raise _CliError("--attention needs --supervisor")
+            raise CliError("--attention needs --supervisor")
         return None
     return make_supervisor(
         args.supervisor,
@@ -156,33 +150,33 @@ def _supervisor(args: argparse.Namespace):
     )
 
 
-def _gate(args: argparse.Namespace, policy: tuple | None):
-    """The robot gate of --gate-p-to / --gate-uncertainty (None without), or a _CliError."""
+def gate_of(args: argparse.Namespace, policy: tuple | None):
+    """The robot gate of --gate-p-to / --gate-uncertainty (None without), or a CliError."""
     from sim.hil.gate import RobotGate
 
     p, u = args.gate_p_to, args.gate_uncertainty
     if p is None and u is None:
         return None
     if policy is None:
-        raise _CliError(
+        raise CliError(
             "--gate-p-to / --gate-uncertainty need a base agent with --model beside it (eq. 4: "
             "MOBC's P_to and uncertainty; --agent learned drives alone)"
         )
     try:
         gate = RobotGate(p, u)
     except ValueError as e:
-        raise _CliError(str(e)) from None
+        raise CliError(str(e)) from None
     if u is not None:
-        # The manifest of the checkpoint _agent_spec verified says whether a posterior came.
+        # The manifest of the checkpoint agent_spec verified says whether a posterior came.
         if not (getattr(args, "model_manifest", None) or {}).get("posterior"):
-            raise _CliError(
+            raise CliError(
                 "--gate-uncertainty needs a model with a posterior (hilobc train --mode bayes); "
                 f"{policy[1]['path']} has none"
             )
     return gate
 
 
-def _fusion(args: argparse.Namespace, policy: tuple | None):
+def fusion_of(args: argparse.Namespace, policy: tuple | None):
     """The arbitration of --fusion and its options (None: the model's own, else eq. 4)."""
     from sim.hil.fusion import FusionConfig
 
@@ -192,34 +186,32 @@ def _fusion(args: argparse.Namespace, policy: tuple | None):
     if args.fusion is None and not given and not flags:
         return None
     if policy is None:
-        raise _CliError("--fusion and its options arbitrate a base agent and MOBC: add --model")
+        raise CliError("--fusion and its options arbitrate a base agent and MOBC: add --model")
     if given and args.fusion != "gate":
-        raise _CliError("--tau-on / --tau-off / --dwell-s are options of --fusion gate")
+        raise CliError("--tau-on / --tau-off / --dwell-s are options of --fusion gate")
     try:
         return FusionConfig(mode=args.fusion or "blend", **given, **flags)
     except (ValueError, TypeError) as e:
-        raise _CliError(str(e)) from None
+        raise CliError(str(e)) from None
 
 
-def _suite_agent_supervisor(args: argparse.Namespace) -> list[str]:
-    """Validate --suite/--seed, --agent and --supervisor; the route ids, or a _CliError."""
-    from sim.agents import registered_agents
+def check_suite(args: argparse.Namespace) -> list[str]:
+    """Validate --suite/--seed, --agent and --supervisor; the route ids, or a CliError."""
     from sim.hil.evaluate import resolve_suite
-    from sim.hil.supervisors import PROFILES
 
     try:
         ids = resolve_suite(args.suite, args.seed)
     except KeyError as e:
-        raise _CliError(str(e.args[0])) from None
+        raise CliError(str(e.args[0])) from None
     known = registered_agents()
     if args.agent not in known:
-        raise _CliError(f"unknown agent {args.agent!r}; known agents: {', '.join(known)}")
+        raise CliError(f"unknown agent {args.agent!r}; known agents: {', '.join(known)}")
     if args.supervisor is not None and args.supervisor not in PROFILES:
-        raise _CliError(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
+        raise CliError(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
     return ids
 
 
-def _open_db(url: str, create: bool = True):
+def open_db(url: str, create: bool = True):
     """``open_database`` with its errors as one line (``create=False`` for reading commands)."""
     from storage.engine import DatabaseError, redact_text
     from storage.migrate import SchemaError
@@ -228,21 +220,21 @@ def _open_db(url: str, create: bool = True):
     try:
         return open_database(url, create=create)
     except (SchemaError, DatabaseError) as e:
-        raise _CliError(redact_text(str(e), url)) from None
+        raise CliError(redact_text(str(e), url)) from None
 
 
-class _CliError(Exception):
+class CliError(Exception):
     pass
 
 
-def _db_errors() -> tuple[type[BaseException], ...]:
+def db_errors() -> tuple[type[BaseException], ...]:
     from storage.engine import DatabaseError
     from storage.migrate import SchemaError
 
     return (DatabaseError, SchemaError)
 
 
-def _workers(requested: int, n_jobs: int, what: str) -> int:
+def worker_count(requested: int, n_jobs: int, what: str) -> int:
     """``--workers`` capped at the work and the cores; says so when it caps."""
     from sim.jobs import effective_workers
 
@@ -255,7 +247,7 @@ def _workers(requested: int, n_jobs: int, what: str) -> int:
     return n
 
 
-class _Help(argparse.RawDescriptionHelpFormatter):
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
     """Shows meaningful defaults (not None/False) and keeps the examples' line breaks."""
 
     def _get_help_string(self, action: argparse.Action) -> str:
@@ -267,26 +259,18 @@ class _Help(argparse.RawDescriptionHelpFormatter):
 
 
 SMOKE_HELP = "smoke = the fixed 6-route subset (long-00/01, short-00/01, tiny-00/01)"
-
-
 SUITE_HELP = (
     f"smoke | full | long | short | tiny | comma-separated route ids ({SMOKE_HELP}; "
     "full = all 64 routes)"
 )
-
-
 MODEL_HELP = (
     "MOBC beside the agent through eq. 4 (a = P_to MOBC + (1 - P_to) agent; MOBC alone with "
     "--agent learned): a .safetensors path, 'active' or a version id (with --db)"
 )
-
-
 BUDGET_HELP = (
     "cap on the simulated supervisor's intervention frames per episode (15 Hz frames; "
     "0 = never intervene; default unlimited)"
 )
-
-
 Command = Callable[[str, str, str], argparse.ArgumentParser]
 """``cmd(name, help, example)``: a new subcommand's parser."""
 
@@ -350,7 +334,7 @@ def arch_args(q: argparse.ArgumentParser) -> None:
     g.add_argument("--view-pool", choices=list(VIEW_POOLS), default=None,
                    help="per-view token: a 3x4 grid of cells (default) or one average")  # fmt: skip
     g.add_argument(
-        "--window", type=_positive_int, default=None, help="frames of history (default 4)"
+        "--window", type=positive_int, default=None, help="frames of history (default 4)"
     )
     g.add_argument("--no-route-targets", dest="route_targets", action="store_const",
                    const=False, default=None, help="do not read the route target points")  # fmt: skip
@@ -362,7 +346,7 @@ def arch_args(q: argparse.ArgumentParser) -> None:
 
 def workers_arg(q: argparse.ArgumentParser) -> None:
     q.add_argument(
-        "--workers", type=_positive_int, default=2,
+        "--workers", type=positive_int, default=2,
         help="worker processes (capped at the routes and the cores)",
     )  # fmt: skip
 

@@ -9,20 +9,20 @@ from hilobc.common import (
     EXIT_RUNTIME,
     MODEL_HELP,
     SUITE_HELP,
+    CliError,
     Command,
-    _agent_spec,
-    _CliError,
-    _fail,
-    _nonempty,
-    _nonneg_int,
-    _open_db,
-    _seed,
-    _suite_agent_supervisor,
-    _workers,
     agent_arg,
+    agent_spec,
     backend_arg,
+    check_suite,
     db_arg,
+    fail,
+    nonempty,
+    nonneg_int,
+    open_db,
+    seed_type,
     sup_arg,
+    worker_count,
     workers_arg,
 )
 
@@ -46,9 +46,9 @@ def cmd_db(args: argparse.Namespace) -> int:
         else:
             print(f"{where}: revision {current_revision(engine)} (head {head_revision()})")
     except DatabaseError as e:
-        return _fail(str(e))
+        return fail(str(e))
     except SQLAlchemyError as e:
-        return _fail(explain_db_error(e, args.db))
+        return fail(explain_db_error(e, args.db))
     return 0
 
 
@@ -56,7 +56,7 @@ def _prune_views(engine, args: argparse.Namespace) -> int:
     from storage.retention import KEEP_CONTEXT, prune_views
 
     if args.keep_hours is None or not args.keep_hours >= 0:
-        return _fail("prune-views needs --keep-hours H (>= 0): views of frames older than that")
+        return fail("prune-views needs --keep-hours H (>= 0): views of frames older than that")
     r = prune_views(engine, args.keep_hours, dry_run=args.dry_run)
     if r.skipped:
         print(f"nothing pruned: {r.skipped}")
@@ -73,20 +73,20 @@ def cmd_collect(args: argparse.Namespace) -> int:
     from storage.engine import redact
 
     try:
-        ids = _suite_agent_supervisor(args)
-        spec, kw, policy = _agent_spec(args)
-    except _CliError as e:
-        return _fail(str(e))
+        ids = check_suite(args)
+        spec, kw, policy = agent_spec(args)
+    except CliError as e:
+        return fail(str(e))
     if not 1 <= args.quality <= 100:
-        return _fail("--quality must be in 1..100")
+        return fail("--quality must be in 1..100")
     if not 0.0 <= args.noise <= 1.0:
-        return _fail("--noise must be in [0, 1] (peak steer perturbation)")
+        return fail("--noise must be in [0, 1] (peak steer perturbation)")
     if args.budget is not None and not args.supervisor:
-        return _fail("--budget caps a supervisor's interventions: give --supervisor too")
+        return fail("--budget caps a supervisor's interventions: give --supervisor too")
     try:
-        _open_db(args.db).dispose()
-    except _CliError as e:
-        return _fail(str(e))
+        open_db(args.db).dispose()
+    except CliError as e:
+        return fail(str(e))
     from workflow.recording import collect_routes
 
     results = collect_routes(
@@ -97,7 +97,7 @@ def cmd_collect(args: argparse.Namespace) -> int:
         policy,
         args.supervisor,
         args.seed,
-        _workers(args.workers, len(ids), "routes"),
+        worker_count(args.workers, len(ids), "routes"),
         args.quality,
         not args.no_images,
         args.noise,
@@ -119,17 +119,17 @@ def cmd_export(args: argparse.Namespace) -> int:
     from storage.export import ExportError, export_parquet
 
     if not args.out.strip():
-        return _fail("--out must name a directory")
+        return fail("--out must name a directory")
     try:
-        engine = _open_db(args.db, create=False)
-    except _CliError as e:
-        return _fail(str(e))
+        engine = open_db(args.db, create=False)
+    except CliError as e:
+        return fail(str(e))
     try:
         counts = export_parquet(engine, args.out)
     except ExportError as e:
-        return _fail(str(e), EXIT_RUNTIME)
+        return fail(str(e), EXIT_RUNTIME)
     except OSError as e:
-        return _fail(f"cannot write to {args.out}: {e}", EXIT_RUNTIME)
+        return fail(f"cannot write to {args.out}: {e}", EXIT_RUNTIME)
     print(
         f"exported {counts['episodes']} episodes, {counts['frames']} frames to {args.out}/frames.parquet"
     )
@@ -159,8 +159,8 @@ def add_commands(cmd: Command) -> None:
         "collect", "run headless episodes into the database",
         "hilobc collect --suite smoke --agent weak --supervisor experienced --db data/x.db",
     )  # fmt: skip
-    co.add_argument("--suite", default="smoke", type=_nonempty("--suite"), help=SUITE_HELP)
-    co.add_argument("--seed", type=_seed, default=0, help="suite and episode seed")
+    co.add_argument("--suite", default="smoke", type=nonempty("--suite"), help=SUITE_HELP)
+    co.add_argument("--seed", type=seed_type, default=0, help="suite and episode seed")
     agent_arg(co, required=True)
     sup_arg(co)
     co.add_argument(
@@ -174,7 +174,7 @@ def add_commands(cmd: Command) -> None:
     )
     co.add_argument("--no-images", action="store_true", help="do not render or store camera views")
     co.add_argument(
-        "--budget", type=_nonneg_int, default=None,
+        "--budget", type=nonneg_int, default=None,
         help="cap on the supervisor's intervention frames for the WHOLE collection (shared by "
         "all workers; recorded on every episode); default unlimited",
     )  # fmt: skip

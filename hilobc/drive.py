@@ -11,29 +11,29 @@ from pathlib import Path
 from hilobc.common import (
     BUDGET_HELP,
     SUITE_HELP,
+    CliError,
     Command,
-    _agent_spec,
-    _CliError,
-    _console,
-    _fail,
-    _fusion,
-    _gate,
-    _model_json,
-    _nonempty,
-    _nonneg_int,
-    _open_db,
-    _positive_int,
-    _resolve,
-    _seed,
-    _suite_agent_supervisor,
-    _supervisor,
-    _workers,
     agent_arg,
+    agent_spec,
     backend_arg,
+    check_suite,
+    console,
     db_arg,
+    fail,
+    fusion_of,
     gate_args,
+    gate_of,
     model_args,
+    model_json,
+    nonempty,
+    nonneg_int,
+    open_db,
+    positive_int,
+    route_and_agent,
+    seed_type,
     sup_arg,
+    supervisor_of,
+    worker_count,
     workers_arg,
 )
 
@@ -95,7 +95,7 @@ def cmd_routes(args: argparse.Namespace) -> int:
             str(r["instructions"]),
             str(r["manoeuvres"]),
         )
-    _console().print(t)
+    console().print(t)
     return 0
 
 
@@ -107,15 +107,15 @@ def cmd_drive(args: argparse.Namespace) -> int:
 
     try:
         built = get_route(args.route)
-        spec, kw, policy = _agent_spec(args)
+        spec, kw, policy = agent_spec(args)
         ag = make_agent(spec, **kw)
-        sup = _supervisor(args)
-        gate = _gate(args, policy)
-        fusion = _fusion(args, policy)
-    except _CliError as e:
-        return _fail(str(e))
+        sup = supervisor_of(args)
+        gate = gate_of(args, policy)
+        fusion = fusion_of(args, policy)
+    except CliError as e:
+        return fail(str(e))
     except (KeyError, ValueError) as e:
-        return _fail(str(e.args[0]))
+        return fail(str(e.args[0]))
     if policy or spec == "learned":
         import torch
 
@@ -130,12 +130,12 @@ def cmd_drive(args: argparse.Namespace) -> int:
                                 fusion=fusion, cameras=True, observer=vr.observe,
                                 on_frame=vr.on_frame)  # fmt: skip
         except OSError as e:
-            return _fail(f"cannot write the video {args.video}: {e}")
+            return fail(f"cannot write the video {args.video}: {e}")
         print(f"wrote {vr.writer.frames} frames to {args.video}", file=sys.stderr)
     else:
         res = run_route(built, ag, seed=args.seed, supervisor=sup, policy=pol, gate=gate,
                         fusion=fusion)  # fmt: skip
-    model = _model_json(kw, policy, res.fusion)
+    model = model_json(kw, policy, res.fusion)
     if args.json:
         print(json.dumps(res.to_json() | {"model": model}))
         return 0
@@ -168,15 +168,15 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from workflow.videos import VideoError, episode_video
 
     try:
-        engine = _open_db(args.db, create=False)
-    except _CliError as e:
-        return _fail(str(e))
+        engine = open_db(args.db, create=False)
+    except CliError as e:
+        return fail(str(e))
     try:
         n = episode_video(engine, args.episode, args.video)
     except VideoError as e:
-        return _fail(str(e))
+        return fail(str(e))
     except OSError as e:
-        return _fail(f"cannot write the video {args.video}: {e}")
+        return fail(f"cannot write the video {args.video}: {e}")
     finally:
         engine.dispose()
     print(f"wrote episode {args.episode}: {n} frames to {args.video}")
@@ -190,11 +190,11 @@ def cmd_render(args: argparse.Namespace) -> int:
     from sim.vocab import VIEWS
 
     try:
-        built, ag = _resolve(args.route, args.agent)
+        built, ag = route_and_agent(args.route, args.agent)
     except KeyError as e:
-        return _fail(str(e.args[0]))
+        return fail(str(e.args[0]))
     if (args.out is None) == (args.video is None):
-        return _fail("give --out DIR (PNGs) or --video MP4")
+        return fail("give --out DIR (PNGs) or --video MP4")
     if args.video:
         from sim.video import DriveRecorder
 
@@ -203,14 +203,14 @@ def cmd_render(args: argparse.Namespace) -> int:
                 run_route(built, ag, seed=args.seed, cameras=True, observer=vr.observe,
                           on_frame=vr.on_frame, max_steps=args.frames * args.every)  # fmt: skip
         except OSError as e:
-            return _fail(f"cannot write the video {args.video}: {e}")
+            return fail(f"cannot write the video {args.video}: {e}")
         print(f"wrote {vr.writer.frames} frames to {args.video} ({built.spec.id})")
         return 0
     out = Path(args.out)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        return _fail(f"cannot create output directory {out}: {e}")
+        return fail(f"cannot create output directory {out}: {e}")
     written = 0
 
     def save(world) -> None:
@@ -229,7 +229,7 @@ def cmd_render(args: argparse.Namespace) -> int:
             built, ag, seed=args.seed, observer=save, max_steps=args.frames * args.every
         )
     except OSError as e:
-        return _fail(str(e))
+        return fail(str(e))
     print(f"wrote {written} frames x 4 images to {out} ({res.route}, {built.spec.condition.name})")
     return 0
 
@@ -238,20 +238,20 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from sim.hil.evaluate import evaluate
 
     try:
-        ids = _suite_agent_supervisor(args)
-    except _CliError as e:
-        return _fail(str(e))
+        ids = check_suite(args)
+    except CliError as e:
+        return fail(str(e))
     from tqdm import tqdm
 
     try:
-        spec, kw, policy = _agent_spec(args)
-        gate = _gate(args, policy)
-        fusion = _fusion(args, policy)
+        spec, kw, policy = agent_spec(args)
+        gate = gate_of(args, policy)
+        fusion = fusion_of(args, policy)
         if args.attention != "watch" and args.supervisor is None:
-            raise _CliError("--attention needs --supervisor")
-    except _CliError as e:
-        return _fail(str(e))
-    workers = _workers(args.workers, len(ids), "routes")
+            raise CliError("--attention needs --supervisor")
+    except CliError as e:
+        return fail(str(e))
+    workers = worker_count(args.workers, len(ids), "routes")
     bar = tqdm(
         total=len(ids), desc=f"eval {args.agent}", unit="route", disable=args.json, file=sys.stderr
     )
@@ -273,7 +273,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         )
     finally:
         bar.close()
-    res["model"] = _model_json(kw, policy, (res["routes"] or [{}])[0].get("fusion"))
+    res["model"] = model_json(kw, policy, (res["routes"] or [{}])[0].get("fusion"))
     if args.json:
         print(json.dumps(res))
         return 0
@@ -304,7 +304,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         extra += [str(v["intervention_frames"])] if args.supervisor else []
         extra += [str(v["requests"])] if gate is not None else []
         t.add_row(g, str(v["n"]), f"{v['ds']:.1f}", f"{v['rc']:.1f}", f"{v['is']:.3f}", *extra)
-    _console().print(t)
+    console().print(t)
     return 0
 
 
@@ -316,7 +316,7 @@ def add_commands(cmd: Command) -> None:
     ag.set_defaults(func=cmd_agents)
 
     r = cmd("routes", "list the route suite", "hilobc routes --seed 7 --json | head -c 300")
-    r.add_argument("--seed", type=_seed, default=0, help="suite seed (0 = the fixed suite)")
+    r.add_argument("--seed", type=seed_type, default=0, help="suite seed (0 = the fixed suite)")
     r.add_argument("--json", action="store_true", help="print JSON instead of a table")
     r.set_defaults(func=cmd_routes)
 
@@ -325,17 +325,17 @@ def add_commands(cmd: Command) -> None:
         "hilobc drive --route tiny-02 --agent weak --supervisor experienced --json",
     )  # fmt: skip
     d.add_argument(
-        "--route", required=True, type=_nonempty("--route"),
+        "--route", required=True, type=nonempty("--route"),
         help="route id, e.g. tiny-03 or s777/long-03",
     )  # fmt: skip
     agent_arg(d, required=False)
-    d.add_argument("--seed", type=_seed, default=0, help="episode seed (traffic)")
+    d.add_argument("--seed", type=seed_type, default=0, help="episode seed (traffic)")
     model_args(d)
     sup_arg(d)
-    d.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
+    d.add_argument("--budget", type=nonneg_int, default=None, help=BUDGET_HELP)
     gate_args(d)
     d.add_argument("--json", action="store_true", help="print the result as JSON")
-    d.add_argument("--video", default=None, type=_nonempty("--video"), metavar="MP4",
+    d.add_argument("--video", default=None, type=nonempty("--video"), metavar="MP4",
                    help="also write the drive as an H.264 video: the three views, the "
                    "bird's-eye view and a HUD (who drives, instruction, speed, T, P_to, "
                    "infractions)")  # fmt: skip
@@ -344,8 +344,8 @@ def add_commands(cmd: Command) -> None:
     rp = cmd("replay", "render a recorded episode from its stored frames as a video",
              "hilobc replay --db data/hilobc.db --episode 3 --video results/ep3.mp4")  # fmt: skip
     db_arg(rp)
-    rp.add_argument("--episode", required=True, type=_positive_int, help="episode id")
-    rp.add_argument("--video", required=True, type=_nonempty("--video"), metavar="MP4",
+    rp.add_argument("--episode", required=True, type=positive_int, help="episode id")
+    rp.add_argument("--video", required=True, type=nonempty("--video"), metavar="MP4",
                     help="the MP4 to write")  # fmt: skip
     rp.set_defaults(func=cmd_replay)
 
@@ -353,12 +353,12 @@ def add_commands(cmd: Command) -> None:
         "eval", "evaluate an agent on a suite (parallel processes)",
         "hilobc eval --suite smoke --agent greedy --workers 2",
     )  # fmt: skip
-    ev.add_argument("--suite", default="smoke", type=_nonempty("--suite"), help=SUITE_HELP)
-    ev.add_argument("--seed", type=_seed, default=0, help="draw the suite from this seed")
+    ev.add_argument("--suite", default="smoke", type=nonempty("--suite"), help=SUITE_HELP)
+    ev.add_argument("--seed", type=seed_type, default=0, help="draw the suite from this seed")
     agent_arg(ev, required=True)
     sup_arg(ev)
     model_args(ev)
-    ev.add_argument("--budget", type=_nonneg_int, default=None, help=BUDGET_HELP)
+    ev.add_argument("--budget", type=nonneg_int, default=None, help=BUDGET_HELP)
     gate_args(ev)
     workers_arg(ev)
     backend_arg(ev)
@@ -369,13 +369,13 @@ def add_commands(cmd: Command) -> None:
         "render", "write PNGs of the three views and a bird's-eye view",
         "hilobc render --route tiny-00 --frames 3 --out results/render",
     )  # fmt: skip
-    rn.add_argument("--route", required=True, type=_nonempty("--route"))
-    rn.add_argument("--frames", type=_positive_int, default=10, help="frames to save")
-    rn.add_argument("--every", type=_positive_int, default=1, help="save every N-th step")
-    rn.add_argument("--out", default=None, type=_nonempty("--out"),
+    rn.add_argument("--route", required=True, type=nonempty("--route"))
+    rn.add_argument("--frames", type=positive_int, default=10, help="frames to save")
+    rn.add_argument("--every", type=positive_int, default=1, help="save every N-th step")
+    rn.add_argument("--out", default=None, type=nonempty("--out"),
                     help="output directory for the PNGs")  # fmt: skip
-    rn.add_argument("--video", default=None, type=_nonempty("--video"), metavar="MP4",
+    rn.add_argument("--video", default=None, type=nonempty("--video"), metavar="MP4",
                     help="write the frames as an H.264 video with the HUD instead")  # fmt: skip
     agent_arg(rn, required=False)
-    rn.add_argument("--seed", type=_seed, default=0)
+    rn.add_argument("--seed", type=seed_type, default=0)
     rn.set_defaults(func=cmd_render)

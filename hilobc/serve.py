@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from hilobc.common import Command, _CliError, _fail, _nonempty, _positive_int, default_db
+from hilobc.common import CliError, Command, default_db, fail, nonempty, positive_int
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
@@ -57,19 +57,19 @@ def cmd_serve(args: argparse.Namespace) -> int:
     except ValidationError as e:
         errs = "; ".join(f"{'.'.join(map(str, x['loc'])) or 'settings'}: {x['msg']}"
                          for x in e.errors())  # fmt: skip
-        raise _CliError(f"bad settings: {errs}") from None
+        raise CliError(f"bad settings: {errs}") from None
     from server.loop import LoopConfig
 
     try:
         LoopConfig(routes=tuple(settings.routes), agent=settings.agent)
     except ValueError as e:
-        raise _CliError(str(e)) from None
+        raise CliError(str(e)) from None
     # viser binds loopback only, whatever --host says (the API proxies it: server.dashboard).
     for what, host, port in (("API", settings.host, settings.port),
                              ("dashboard", "127.0.0.1", settings.viser_port)):  # fmt: skip
         if settings.ui or what == "API":
             if port and not _port_free(host, port):
-                raise _CliError(f"the {what} port {port} on {host} is taken; choose "
+                raise CliError(f"the {what} port {port} on {host} is taken; choose "
                                 f"another ({'--port' if what == 'API' else '--viser-port'})")  # fmt: skip
     from storage.lifecycle import check_integrity
     from storage.migrate import SchemaError
@@ -83,7 +83,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         finally:
             eng.dispose()
     except (DatabaseError, SchemaError) as e:
-        raise _CliError(str(e)) from None
+        raise CliError(str(e)) from None
     import uvicorn
 
     from server.app import create_app
@@ -117,7 +117,7 @@ def cmd_trainer(args: argparse.Namespace) -> int:
         try:
             ddp = distributed.init_from_env("trainer")
         except RuntimeError as e:
-            return _fail(str(e))
+            return fail(str(e))
         try:
             if ddp.main:
                 print(f"trainer: claiming queued rounds from {redact(args.db)} with {ddp.world} "
@@ -162,7 +162,7 @@ def add_commands(cmd: Command) -> None:
              "hilobc trainer --db postgresql://hilobc@db/hilobc")  # fmt: skip
     tw.add_argument("--db", default=default_db(),
                     help="database URL (default: $HILOBC_DB_URL, else sqlite:///data/hilobc.db)")  # fmt: skip
-    tw.add_argument("--threads", type=_positive_int, default=1, help="torch threads")
+    tw.add_argument("--threads", type=positive_int, default=1, help="torch threads")
     tw.add_argument("--once", action="store_true", help="run at most one round, then exit")
     tw.add_argument("--distributed", action="store_true",
                     help="train each round with DDP under torchrun (torchrun --nproc-per-node N "
@@ -172,5 +172,5 @@ def add_commands(cmd: Command) -> None:
     dm = cmd(
         "demo", "headless demo drive (the expert on one route)", "hilobc demo --route short-01"
     )
-    dm.add_argument("--route", default="short-01", type=_nonempty("--route"))
+    dm.add_argument("--route", default="short-01", type=nonempty("--route"))
     dm.set_defaults(func=cmd_demo)

@@ -10,20 +10,20 @@ import json
 import os
 
 from hilobc.common import (
+    CliError,
     Command,
-    _agent_spec,
-    _CliError,
-    _console,
-    _fail,
-    _fusion,
-    _nonempty,
-    _nonneg_int,
-    _open_db,
-    _positive_int,
-    _workers,
     agent_arg,
+    agent_spec,
     arch_args,
+    console,
     db_arg,
+    fail,
+    fusion_of,
+    nonempty,
+    nonneg_int,
+    open_db,
+    positive_int,
+    worker_count,
     workers_arg,
 )
 
@@ -49,7 +49,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     try:
         ddp = distributed.init_from_env(args.cmd)
     except RuntimeError as e:
-        return _fail(str(e))
+        return fail(str(e))
     try:
         if ddp.main:
             return _train(args)
@@ -86,11 +86,11 @@ def _train(args: argparse.Namespace) -> int:
             opts["micro_batches"] = args.micro_batches
             TrainConfig(**opts)
         # pretrain may start from an empty database (it collects D_Init); train needs data.
-        engine = _open_db(args.db, create=role == "pi0")
-    except (_CliError, ValueError) as e:
-        return _fail(str(e))
+        engine = open_db(args.db, create=role == "pi0")
+    except (CliError, ValueError) as e:
+        return fail(str(e))
     if role == "pi0" and context().main:
-        ensure_d_init(engine, args.db, _workers(2, 6, "routes"))
+        ensure_d_init(engine, args.db, worker_count(2, 6, "routes"))
     context().barrier()  # with --distributed, every rank starts on the collected D_Init
     engine.dispose()
     try:
@@ -112,7 +112,7 @@ def _train(args: argparse.Namespace) -> int:
             progress=context().main,
         )
     except (TrainingError, ValueError) as e:
-        return _fail(str(e))
+        return fail(str(e))
     if not context().main:
         return 0
     if out.get("bayes"):
@@ -171,7 +171,7 @@ def _train_options(args: argparse.Namespace) -> dict:
 
 
 def _rounds_fusion(args: argparse.Namespace) -> dict | None:
-    f = _fusion(args, ("mobc", {}))
+    f = fusion_of(args, ("mobc", {}))
     return None if f is None else f.to_json()
 
 
@@ -186,20 +186,20 @@ def cmd_rounds(args: argparse.Namespace) -> int:
         cfg = RoundsConfig(
             url=args.db, agent=args.agent, supervisor=args.supervisor, rounds=args.rounds,
             scale=args.scale, budget=args.budget, capacity=args.capacity, margin=args.margin,
-            workers=_workers(args.workers, 64, "routes"), init_model=args.init_model,
+            workers=worker_count(args.workers, 64, "routes"), init_model=args.init_model,
             model=_model_config(args), out_dir=args.out, mode=args.mode,
             se_factor=args.se_factor, is_tolerance=args.is_tolerance,
             train_options=_train_options(args), fusion=_rounds_fusion(args),
         )  # fmt: skip
         if args.init_model:
-            _agent_spec(argparse.Namespace(agent="learned", model=args.init_model, db=None))
-        _open_db(args.db).dispose()
-    except (ValueError, _CliError) as e:
-        return _fail(str(e))
+            agent_spec(argparse.Namespace(agent="learned", model=args.init_model, db=None))
+        open_db(args.db).dispose()
+    except (ValueError, CliError) as e:
+        return fail(str(e))
     try:
         rows = run_rounds(cfg)
     except (TrainingError, ValueError, KeyError) as e:
-        return _fail(str(e.args[0]) if isinstance(e, KeyError) else str(e), 1)
+        return fail(str(e.args[0]) if isinstance(e, KeyError) else str(e), 1)
     if args.json:
         print(json.dumps(rows))
         return 0
@@ -222,30 +222,30 @@ def cmd_models(args: argparse.Namespace) -> int:
     from storage import registry
 
     try:
-        engine = _open_db(args.db, create=args.action == "register")
-    except _CliError as e:
-        return _fail(str(e))
+        engine = open_db(args.db, create=args.action == "register")
+    except CliError as e:
+        return fail(str(e))
     try:
         if args.action == "register":
             from workflow.models import ModelSpecError, register_model
 
             if args.id is None:
-                return _fail("models register needs a checkpoint path or a shipped model's name")
+                return fail("models register needs a checkpoint path or a shipped model's name")
             try:
                 got = register_model(engine, args.id, args.db)
             except ModelSpecError as e:
-                return _fail(str(e))
+                return fail(str(e))
             r = got.record
             what = "registered" if got.new else "already registered"
             print(f"{args.id}: {what} as model version {r.id} ({r.status}, role {r.role})")
             return 0
         if args.action == "activate":
             if args.id is None:
-                return _fail("models activate needs a version id: hilobc models activate ID")
+                return fail("models activate needs a version id: hilobc models activate ID")
             try:
-                vid = _positive_int(args.id)
+                vid = positive_int(args.id)
             except argparse.ArgumentTypeError as e:
-                return _fail(f"models activate: {e}")
+                return fail(f"models activate: {e}")
             rec = registry.promote(engine, vid, reason="activate", force=args.force)
             print(f"model version {rec.id} is active ({rec.checkpoint_path})")
             return 0
@@ -254,7 +254,7 @@ def cmd_models(args: argparse.Namespace) -> int:
             print(f"rolled back: model version {rec.id} is active again ({rec.checkpoint_path})")
             return 0
     except registry.RegistryError as e:
-        return _fail(str(e))
+        return fail(str(e))
     rows = registry.list_versions(engine)
     if args.json:
         print(
@@ -302,7 +302,7 @@ def cmd_models(args: argparse.Namespace) -> int:
             "n/a" if da is None else f"{da:.1f} %", "" if loss is None else f"{loss:.3f}", vds,
             r.created_at.strftime("%Y-%m-%d %H:%M"), r.checkpoint_path,
         )  # fmt: skip
-    _console().print(t)
+    console().print(t)
     return 0
 
 
@@ -329,7 +329,7 @@ def add_commands(cmd: Command) -> None:
             tr.add_argument(
                 "--init",
                 default="auto",
-                type=_nonempty("--init"),
+                type=nonempty("--init"),
                 metavar="SPEC",
                 help="warm-start from: auto (the active model when there is one), active, none "
                 "(from scratch), or any model: a .safetensors path, a shipped name (pi0) or a "
@@ -360,26 +360,24 @@ def add_commands(cmd: Command) -> None:
             tr.add_argument("--iv-weight", type=float, default=None,
                             help="weight of intervention frames in the action loss")  # fmt: skip
         tr.add_argument(
-            "--epochs", type=_positive_int, default=None, help="override the scale's epochs"
+            "--epochs", type=positive_int, default=None, help="override the scale's epochs"
         )
         tr.add_argument(
-            "--max-samples", type=_positive_int, default=None, help="cap training samples per epoch"
+            "--max-samples", type=positive_int, default=None, help="cap training samples per epoch"
         )
         tr.add_argument(
             "--max-frames",
-            type=_positive_int,
+            type=positive_int,
             default=None,
             help="train on the oldest episodes holding at most this many frames",
         )
+        tr.add_argument("--workers", type=nonneg_int, default=0, help="DataLoader worker processes")
         tr.add_argument(
-            "--workers", type=_nonneg_int, default=0, help="DataLoader worker processes"
-        )
-        tr.add_argument(
-            "--threads", type=_positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
+            "--threads", type=positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
             help="torch threads for training (per rank with --distributed)",
         )  # fmt: skip
         tr.add_argument(
-            "--micro-batches", type=_positive_int, default=1, metavar="M",
+            "--micro-batches", type=positive_int, default=1, metavar="M",
             help="accumulate gradients over M micro-batches per step (less memory; with M = N "
             "one process takes the steps of N --distributed ranks)",
         )  # fmt: skip
@@ -396,16 +394,16 @@ def add_commands(cmd: Command) -> None:
         "hilobc rounds --agent weak --supervisor experienced --rounds 2 --scale smoke --db data/loop.db",
     )  # fmt: skip
     agent_arg(ro, required=True)
-    ro.add_argument("--supervisor", required=True, type=_nonempty("--supervisor"),
+    ro.add_argument("--supervisor", required=True, type=nonempty("--supervisor"),
                     help="simulated supervisor profile (experienced, inexperienced)")  # fmt: skip
-    ro.add_argument("--rounds", type=_positive_int, required=True, help="rounds to have finished")
+    ro.add_argument("--rounds", type=positive_int, required=True, help="rounds to have finished")
     db_arg(ro)
     ro.add_argument("--scale", choices=["smoke", "full", "ci"], default="smoke",
                     help="smoke: 6 deployment and 4 validation routes, minutes per round; "
                     "full: 64 and 12; ci: 2 and 2 tiny routes (tests)")  # fmt: skip
-    ro.add_argument("--budget", type=_nonneg_int, default=None,
+    ro.add_argument("--budget", type=nonneg_int, default=None,
                     help="cap on intervention frames per deployment (whole collection)")  # fmt: skip
-    ro.add_argument("--capacity", type=_positive_int, default=None,
+    ro.add_argument("--capacity", type=positive_int, default=None,
                     help="capacity trigger: new intervention frames per round (scale default)")  # fmt: skip
     ro.add_argument("--margin", type=float, default=1.0,
                     help="validation DS points a candidate must gain to be promoted")  # fmt: skip
@@ -417,7 +415,7 @@ def add_commands(cmd: Command) -> None:
                     help="how each round updates pi_opt (see hilobc train --mode)")  # fmt: skip
     workers_arg(ro)
     ro.add_argument(
-        "--threads", type=_positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
+        "--threads", type=positive_int, default=max(1, min(os.cpu_count() or 1, 8)),
         help="torch threads for training",
     )  # fmt: skip
     ro.add_argument("--json", action="store_true", help="print the rounds as JSON")
@@ -425,7 +423,7 @@ def add_commands(cmd: Command) -> None:
     g.add_argument("--freeze-trunk", action="store_true",
                    help="finetune the last layer and heads on cached trunk tokens")  # fmt: skip
     g.add_argument("--lr", type=float, default=None, help="learning rate of a round")
-    g.add_argument("--epochs", type=_positive_int, default=None, help="epochs of a round")
+    g.add_argument("--epochs", type=positive_int, default=None, help="epochs of a round")
     g.add_argument("--gamma-to", type=float, default=None, help="focal gamma of P_to's loss")
     g.add_argument("--iv-weight", type=float, default=None,
                    help="weight of intervention frames in the action loss")  # fmt: skip

@@ -1,14 +1,14 @@
-"""The FastAPI app of the live server: ``create_app(settings)`` with a lifespan that starts the
-:class:`server.live.LiveServer` (loop thread, recorder, model watcher, trainer worker,
-dashboard) and stops and joins it. Routes are thin: they validate (pydantic), call a service,
-return. Input routes only *request* (``ControlEvents``, ``SessionCommands``); the loop thread
-consumes.
+"""The FastAPI app of the live server, composed: ``create_app(settings)`` includes the routers
+of :mod:`server.routes` (session and control, recorded data, training), the dashboard proxy
+(``server.dashboard``) and the cockpit (``server.cockpit``), with the middleware: a body limit
+(413), CORS when origins are configured, and the trusted-host check outermost. Its lifespan
+starts the :class:`server.live.LiveServer` (loop thread, recorder, model watcher, trainer
+worker, dashboard) and stops and joins it.
 
 Security (``server.auth``): once ``HILOBC_API_TOKEN`` is set, mutating routes need
 ``Authorization: Bearer <token>`` and the WebSockets the bearer header or the dashboard's
-session cookie; foreign origins and hosts are refused; bodies over ``max_body_bytes`` get 413;
-each WebSocket client has a message budget (``server.ratelimit``); CORS is off unless origins
-are configured. The dashboard is served here too (``server.dashboard``).
+session cookie; foreign origins and hosts are refused; each WebSocket client has a message
+budget (``server.ratelimit``).
 """
 
 from __future__ import annotations

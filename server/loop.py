@@ -38,7 +38,6 @@ from sim.hil.gate import RobotGate
 from sim.world.core import Observation, observe
 from workflow.control import (
     DEADMAN_S,
-    HUMAN_PHASES,
     ControlEvents,
     HumanInput,
     IllegalTransition,
@@ -582,6 +581,3 @@ def _a(a) -> tuple[float, float, float] | None:
     if a is None:
         return None
     return (round(a.steer, 4), round(a.throttle, 4), round(a.brake, 4))
-
-
-__all__ = ["HUMAN_PHASES", "LatestSlot", "LoopConfig", "Snapshot", "SupervisionLoop"]

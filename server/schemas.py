@@ -29,8 +29,6 @@ class Strict(BaseModel):
 
 Num = Annotated[float, Field(strict=True, allow_inf_nan=False)]
 """A finite JSON number (an integer is a number too; a bool or a string is not)."""
-
-
 Int = Annotated[int, Field(strict=True)]
 
 

@@ -59,13 +59,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from sqlalchemy import Engine, select
 
-from sim.vocab import MOTION_FIELDS
 from storage.models import RELABEL, Episode, Frame, Relabel, SupervisionEvent
-
-LATERAL_MOTION = tuple(
-    MOTION_FIELDS.index(f) for f in ("lateral", "heading_error", "yaw_rate", "steer")
-)
-
 
 TARGET_RATIO = 4.0
 """Non-intervention samples per intervention sample in D_EH."""

@@ -17,7 +17,8 @@ the CLI) sit on the workflow."""
 MODULE = re.compile("^(" + "|".join(LAYERS) + r")(\.\w+)*(:[\w.]+)?$")
 MAX_LINES = 600
 ROUTES = ("server/routes",)
-"""Routes call services: they import neither SQLAlchemy nor the storage engine."""
+"""Routes call services: they import neither SQLAlchemy, nor the storage engine, nor the ORM
+models."""
 
 
 def imported(path: Path, root: Path = ROOT) -> list[tuple[int, str]]:
@@ -61,7 +62,7 @@ def sql_in_routes(root: Path = ROOT) -> list[str]:
     return [f"{p.relative_to(root)}:{line}: a route imports {mod}"
             for d in ROUTES for p in sorted((root / d).rglob("*.py"))
             for line, mod in imported(p, root)
-            if mod.split(".")[0] == "sqlalchemy" or mod == "storage.engine"]  # fmt: skip
+            if mod.split(".")[0] == "sqlalchemy" or mod in ("storage.engine", "storage.models")]  # fmt: skip
 
 
 def too_long(root: Path = ROOT) -> list[str]:
@@ -100,6 +101,7 @@ def test_no_source_file_is_over_600_lines():
         ("storage/x.py", "from sim.world.core import World\n", upward),
         ("server/routes/x.py", "from sqlalchemy import select\n", sql_in_routes),
         ("server/routes/x.py", "from storage.engine import read_session\n", sql_in_routes),
+        ("server/routes/x.py", "from storage.models import Frame\n", sql_in_routes),
         ("hilobc/x.py", "x = 1\n" * 601, too_long),
     ],
 )

@@ -24,11 +24,16 @@ import torch
 from sqlalchemy import Engine, and_, or_, select
 from torch.utils.data import Dataset
 
-from sim.vocab import BRAKE_ON, N_TARGETS, VIEWS
-from storage.datasets import LATERAL_MOTION, SampleRef
+from sim.vocab import BRAKE_ON, MOTION_FIELDS, N_TARGETS, VIEWS
+from storage.datasets import SampleRef
 from storage.engine import make_engine
 from storage.images import decode_jpeg, model_views
 from storage.models import Frame
+
+LATERAL_MOTION = tuple(
+    MOTION_FIELDS.index(f) for f in ("lateral", "heading_error", "yaw_rate", "steer")
+)
+"""The motion fields a horizontal flip negates (world x / y / heading are left as they are)."""
 
 
 def mirror_views(

@@ -121,8 +121,6 @@ class Panel(TrainingTab, ReplayTab):
             self.message = f"refused: {e}"
         return self.message
 
-    # -- replay and relabel (viser's thread pool; database reads only) -----------------------
-
     # -- building and publishing --------------------------------------------------------------
 
     def start(self) -> None:

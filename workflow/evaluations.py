@@ -18,7 +18,7 @@ from sqlalchemy import Engine, func, select
 from storage.engine import write_transaction
 from storage.models import Evaluation
 from storage.schema import open_database
-from workflow.records import NothingToCancel
+from workflow.records import NothingToCancel, latest_rows, one_row
 
 MAX_OPEN = 2
 """Evaluations that may be queued or running at once."""
@@ -163,3 +163,23 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
         if why == ["cancelled"]:
             halt.clear()  # this evaluation's stop, not the worker's: later jobs run
         engine.dispose()
+
+
+def eval_out(ev: Evaluation) -> dict:
+    return {
+        "id": ev.id, "status": ev.status, "suite": ev.suite, "seed": ev.seed, "agent": ev.agent,
+        "model_version": ev.model_version_id, "model": (ev.spec or {}).get("model"),
+        "groups": ev.groups, "routes": ev.routes, "error": ev.error,
+        "created_at": ev.created_at.isoformat() if ev.created_at else None,
+        "finished_at": ev.finished_at.isoformat() if ev.finished_at else None,
+    }  # fmt: skip
+
+
+def list_evaluations(engine: Engine, limit: int) -> list[dict]:
+    """The newest ``limit`` evaluations as the API returns them."""
+    return latest_rows(engine, Evaluation, eval_out, limit)
+
+
+def get_evaluation(engine: Engine, eval_id: int) -> dict:
+    """One evaluation; :class:`workflow.records.NotFound` if there is none."""
+    return one_row(engine, Evaluation, eval_out, eval_id, "evaluation")

@@ -1,6 +1,6 @@
 """Recording episodes into the database: sim frame records -> storage rows.
 
-This is where ``sim`` and ``storage`` meet (neither imports the other). An episode is
+This is where the simulator and storage meet (storage takes only ``sim.vocab`` from ``sim``). An episode is
 ``running`` while recorded and ends ``finished`` (scored), ``aborted`` (stopped: a signal, the
 stop flag, or found orphaned at the next start) or ``failed`` (an error); the frames committed
 before an abort are kept.

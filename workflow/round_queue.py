@@ -1,4 +1,4 @@
-"""The rounds as rows of the database: the triggers that queue one (capacity, interval, request),
+"""The rounds as rows of the database: the triggers that queue one (capacity, bottleneck, request),
 queueing, progress, cancelling, and the round as the API and the dashboard show it (queue
 position, elapsed time, ETA). The live server, the trainer worker and the faces share these."""
 
@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 
 from storage.engine import write_transaction
 from storage.models import Episode, Frame, TrainingRound
+from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
 from workflow.scales import route_sets
 
 
@@ -95,7 +96,7 @@ class RoundTrigger:
             return None
 
 
-def _iv_frames_after(engine: Engine, frame_id: int) -> int:
+def iv_frames_after(engine: Engine, frame_id: int) -> int:
     with engine.connect() as c:
         return int(
             c.execute(
@@ -106,7 +107,7 @@ def _iv_frames_after(engine: Engine, frame_id: int) -> int:
         )
 
 
-def _max_frame_id(engine: Engine) -> int:
+def max_frame_id(engine: Engine) -> int:
     with engine.connect() as c:
         return int(c.execute(select(func.max(Frame.id))).scalar_one() or 0)
 
@@ -252,7 +253,6 @@ def cancel_round(engine: Engine, round_id: int) -> str:
     """Cancel a queued round at once, or ask a running one to stop at its next batch (the
     worker sees ``cancel_requested``). Returns the round's status; raises
     :class:`workflow.records.NotFound` or :class:`workflow.records.NothingToCancel`."""
-    from workflow.records import NotFound, NothingToCancel
 
     def cancel(s: Session) -> str:
         r = s.get(TrainingRound, round_id)
@@ -283,3 +283,13 @@ def round_progress(engine: Engine, round_id: int, progress: dict) -> None:
         r.metrics = m
 
     write_transaction(engine, upd)
+
+
+def list_rounds(engine: Engine, limit: int) -> list[dict]:
+    """The newest ``limit`` rounds as the API and the dashboard show them (:func:`round_out`)."""
+    return latest_rows(engine, TrainingRound, round_out, limit)
+
+
+def get_round(engine: Engine, round_id: int) -> dict:
+    """One round (:func:`round_out`); :class:`workflow.records.NotFound` if there is none."""
+    return one_row(engine, TrainingRound, round_out, round_id, "training round")

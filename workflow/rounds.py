@@ -1,19 +1,19 @@
 """Online rounds (paper Algorithm 1), headless: deploy, aggregate, train, validate, promote.
 
-One **round** of ``hilobc rounds`` (and, later, of the live server's trainer, which calls the
-same functions):
+One **round** of ``hilobc rounds`` (and of the live server's trainer, :func:`run_queued_round`,
+which calls the same functions):
 
 1. **deploy** the current policy, base agent A + the active MOBC through eq. 4, on the
    *deployment* routes with a simulated supervisor, recording every frame
    (:func:`workflow.recording.collect_routes`); deployments repeat until a round trigger fires
-   (:class:`RoundTrigger`; ``rounds`` uses the capacity trigger: N new intervention frames);
+   (:class:`workflow.round_queue.RoundTrigger`; ``rounds`` uses the capacity trigger: N new intervention frames);
 2. build D_EH (:mod:`storage.datasets`: D_Init, the interventions and the supervised frames
    without intervention) and train a **candidate** warm-started from the active model
    (:func:`workflow.training.run_training`);
 3. **validate** the candidate, A + candidate with no supervisor, on the *validation* routes
    and compare its mean DS with pi_opt's (the active model; its validation DS is measured
    once, with the same routes and traffic seeds, and kept on its registry record);
-4. **promote** it when it wins pair by pair (:func:`promotion_decision`): the mean over the
+4. **promote** it when it wins pair by pair (:func:`workflow.validation.promotion_decision`): the mean over the
    validation routes of the candidate's DS minus pi_opt's on the same route and traffic exceeds
    ``se_factor`` (2) standard errors of that mean and ``margin`` DS points, and the mean IS does
    not fall by more than ``is_tolerance`` (0.01); otherwise it is marked ``rejected`` and pi_opt
@@ -50,11 +50,10 @@ from storage.models import TrainingRound
 from storage.schema import open_database
 from trainer.model import MobcConfig
 from workflow.round_queue import (
-    RoundBusy,
     RoundTrigger,
     TriggerConfig,
-    _iv_frames_after,
-    _max_frame_id,
+    iv_frames_after,
+    max_frame_id,
     round_progress,
 )
 from workflow.scales import SCALES, route_sets
@@ -62,7 +61,7 @@ from workflow.validation import (
     IS_TOLERANCE,
     PROMOTION_MARGIN,
     SE_FACTOR,
-    _policy_of,
+    policy_of,
     promotion_decision,
     validate,
 )
@@ -328,7 +327,7 @@ def run_rounds(
             break
         opt = registry.active(engine)
         assert opt is not None
-        start_frame = _max_frame_id(engine)
+        start_frame = max_frame_id(engine)
         deploys: list[dict] = []
         fired = None
         # 1. Deploy until a trigger fires (at most max_deploys deployments).
@@ -336,7 +335,7 @@ def run_rounds(
             _say(f"round {k}/{cfg.rounds} · deploy {d + 1} · {cfg.agent} + MOBC v{opt.id} "
                  f"with {cfg.supervisor} supervisor on {len(sets['deploy'])} routes")  # fmt: skip
             res = collect_routes(
-                cfg.url, sets["deploy"], cfg.agent, {}, _policy_of(opt), cfg.supervisor,
+                cfg.url, sets["deploy"], cfg.agent, {}, policy_of(opt), cfg.supervisor,
                 seed=1000 * k + d, workers=cfg.workers, desc=f"round {k} deploy",
                 budget=cfg.budget,
             )  # fmt: skip
@@ -349,10 +348,10 @@ def run_rounds(
                 "intervention_rate": round(iv / max(frames, 1), 4),
                 "ds": round(sum(r["ds"] for r in res) / max(len(res), 1), 2),
             })  # fmt: skip
-            fired = trigger.fired(_iv_frames_after(engine, start_frame))
+            fired = trigger.fired(iv_frames_after(engine, start_frame))
             if fired is not None:
                 break
-        new_iv = _iv_frames_after(engine, start_frame)
+        new_iv = iv_frames_after(engine, start_frame)
         why = fired or "request"
         _say(f"round {k}/{cfg.rounds} · train · trigger {why} ({new_iv} new intervention frames)")
         # 2. Train a candidate, warm-started from pi_opt.
@@ -487,16 +486,3 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
         raise
     finally:
         engine.dispose()
-
-
-__all__ = [
-    "PROMOTION_MARGIN",
-    "RoundBusy",
-    "SCALES",
-    "RoundTrigger",
-    "RoundsConfig",
-    "TriggerConfig",
-    "finished_rounds",
-    "route_sets",
-    "run_rounds",
-]

@@ -22,7 +22,7 @@ IS_TOLERANCE = 0.01
 """The candidate's mean validation IS may fall at most this much below pi_opt's."""
 
 
-def _policy_of(rec: registry.ModelRecord) -> tuple[str, dict]:
+def policy_of(rec: registry.ModelRecord) -> tuple[str, dict]:
     return ("mobc", {"path": rec.checkpoint_path, "sha256": rec.sha256, "version": rec.id})
 
 
@@ -51,8 +51,8 @@ def validate(
 
     with tqdm(total=len(ids), desc=desc, unit="route", file=sys.stderr) as bar:
         out = evaluate(
-            ids, cfg.agent, seed=0, workers=cfg.workers, policy=_policy_of(rec),
-            progress=each, fusion=_fusion_of(cfg),
+            ids, cfg.agent, seed=0, workers=cfg.workers, policy=policy_of(rec),
+            progress=each, fusion=fusion_of(cfg),
         )  # fmt: skip
     rows = out["routes"]
     return {
@@ -66,7 +66,7 @@ def validate(
     }
 
 
-def _fusion_of(cfg: RoundsConfig):
+def fusion_of(cfg: RoundsConfig):
     from sim.hil.fusion import FusionConfig
 
     return FusionConfig.from_json(cfg.fusion) if cfg.fusion else None
@@ -76,7 +76,7 @@ def promotion_decision(
     cand_val: dict, opt_val: dict, margin: float = PROMOTION_MARGIN,
     se_factor: float = SE_FACTOR, is_tolerance: float = IS_TOLERANCE,
 ) -> dict:  # fmt: skip
-    """The paired rule (module docstring, step 4) on two :func:`validate` results: per route
+    """The paired rule (this module's docstring; step 4 of ``workflow.rounds``) on two :func:`validate` results: per route
     the candidate's DS minus pi_opt's, on routes both drove. Returns the decision with its
     figures: ``promoted``, ``delta_ds`` (mean), ``se`` (its standard error), ``delta_is``,
     ``routes`` and ``why``."""

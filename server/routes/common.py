@@ -12,14 +12,8 @@ from server.schemas import SessionOut
 from workflow.control import IllegalTransition
 
 Auth = [Depends(require_token)]
-
-
 Login = [Depends(require_login)]
-
-
 Id = Annotated[int, Path(ge=0, le=2**31 - 1, description="a database id")]
-
-
 Offset = Annotated[int, Query(ge=0, le=2**31 - 1)]
 
 

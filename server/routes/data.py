@@ -42,12 +42,13 @@ def episode(
 def add_relabel(request: Request, episode_id: Id, body: RelabelIn) -> dict:
     """Mark a recorded span as "should have intervened"; its uncorrected frames enter D_IA as
     type ``relabel`` with the reviewer's name."""
-    from workflow.review import NotFound, relabel
+    from workflow.review import NotFound as ReviewNotFound
+    from workflow.review import relabel
 
     try:
         return relabel(live(request).engine, episode_id, body.start, body.end, body.reviewer,
                        body.action, body.command)  # fmt: skip
-    except NotFound as e:
+    except ReviewNotFound as e:
         raise HTTPException(404, str(e)) from None
     except ValueError as e:  # ReviewError, UnknownCommand, a bad action channel
         raise HTTPException(422, str(e)) from None

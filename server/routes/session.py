@@ -24,19 +24,12 @@ from workflow.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTrans
 
 PING_S = 1.0
 """The control WebSocket pings its client this often [s] (round trip: ``workflow.control``)."""
-
-
 CONTROL_RATE = 120.0
 """Messages/s a control WebSocket client may send (the teleop page sends <= 60 input changes,
 a heartbeat and a pong a second); beyond it they are dropped, and a flood is closed (1008)."""
 
-
 ops = APIRouter(tags=["operations"])
-
-
 session_r = APIRouter(prefix="/api/session", tags=["session"])
-
-
 control_r = APIRouter(prefix="/api/control", tags=["control"])
 
 

@@ -10,10 +10,9 @@ from fastapi import APIRouter, HTTPException, Query, Request
 from server.routes.common import Auth, Id, live
 from server.schemas import EvaluationIn, RoundIn
 from storage import registry
-from storage.models import Evaluation, TrainingRound
-from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
-from workflow.round_queue import cancel_round as cancel_round_of
-from workflow.round_queue import round_out
+from workflow import evaluations, round_queue
+from workflow.records import NotFound, NothingToCancel
+from workflow.round_queue import RoundBusy
 
 
 def _model_out(rec: registry.ModelRecord, active_id: int | None) -> dict:
@@ -29,8 +28,6 @@ train_r = APIRouter(prefix="/api", tags=["training"])
 
 @train_r.post("/training/rounds", status_code=202, dependencies=Auth)
 def start_round(request: Request, body: RoundIn | None = None) -> dict:
-    from workflow.rounds import RoundBusy
-
     lv = live(request)
     try:
         rid = lv.request_round("request")
@@ -42,13 +39,13 @@ def start_round(request: Request, body: RoundIn | None = None) -> dict:
 
 @train_r.get("/training/rounds")
 def list_rounds(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> dict:
-    return {"rounds": latest_rows(live(request).engine, TrainingRound, round_out, limit)}
+    return {"rounds": round_queue.list_rounds(live(request).engine, limit)}
 
 
 @train_r.get("/training/rounds/{round_id}")
 def get_round(request: Request, round_id: Id) -> dict:
     try:
-        return one_row(live(request).engine, TrainingRound, round_out, round_id, "training round")
+        return round_queue.get_round(live(request).engine, round_id)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
 
@@ -56,7 +53,7 @@ def get_round(request: Request, round_id: Id) -> dict:
 @train_r.post("/training/rounds/{round_id}/cancel", dependencies=Auth)
 def cancel_round(request: Request, round_id: Id) -> dict:
     try:
-        status = cancel_round_of(live(request).engine, round_id)
+        status = round_queue.cancel_round(live(request).engine, round_id)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
     except NothingToCancel as e:
@@ -97,25 +94,15 @@ def cancel_evaluation(request: Request, eval_id: Id) -> dict:
             "note": "stops within an episode step" if status == "running" else None}  # fmt: skip
 
 
-def _eval_out(ev: Evaluation) -> dict:
-    return {
-        "id": ev.id, "status": ev.status, "suite": ev.suite, "seed": ev.seed, "agent": ev.agent,
-        "model_version": ev.model_version_id, "model": (ev.spec or {}).get("model"),
-        "groups": ev.groups, "routes": ev.routes, "error": ev.error,
-        "created_at": ev.created_at.isoformat() if ev.created_at else None,
-        "finished_at": ev.finished_at.isoformat() if ev.finished_at else None,
-    }  # fmt: skip
-
-
 @train_r.get("/evaluations")
 def list_evaluations(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 50) -> dict:
-    return {"evaluations": latest_rows(live(request).engine, Evaluation, _eval_out, limit)}
+    return {"evaluations": evaluations.list_evaluations(live(request).engine, limit)}
 
 
 @train_r.get("/evaluations/{eval_id}")
 def get_evaluation(request: Request, eval_id: Id) -> dict:
     try:
-        return one_row(live(request).engine, Evaluation, _eval_out, eval_id, "evaluation")
+        return evaluations.get_evaluation(live(request).engine, eval_id)
     except NotFound as e:
         raise HTTPException(404, str(e)) from None
 

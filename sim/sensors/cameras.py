@@ -103,11 +103,7 @@ _FACES = {
     "right": (1, 2, 6, 5),
     "top": (4, 5, 6, 7),
 }
-
-
 _FACE_SHADE = {"rear": 0.85, "front": 0.9, "left": 0.7, "right": 0.7, "top": 1.0}
-
-
 _BODY_COLOURS = [
     (40, 40, 200),
     (200, 120, 40),
@@ -118,11 +114,7 @@ _BODY_COLOURS = [
     (150, 150, 150),
     (140, 60, 120),
 ]
-
-
 NEAR = 0.3
-
-
 VEHICLE_HEIGHT = 1.5
 
 

@@ -5,11 +5,11 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
-from storage.datasets import LATERAL_MOTION, SampleRef, d_eh, d_ia, d_init, split_by_episode
+from storage.datasets import SampleRef, d_eh, d_ia, d_init, split_by_episode
 from storage.engine import make_engine
 from storage.migrate import upgrade
 from tests.storage.conftest import _fresh_pg, need_pg
-from trainer.dataset import FrameWindowDataset
+from trainer.dataset import LATERAL_MOTION, FrameWindowDataset
 from workflow.recording import record_route
 
 

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from storage.datasets import LATERAL_MOTION
 from trainer.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from trainer.dataset import LATERAL_MOTION
 from trainer.losses import ALPHA, GAMMA, mobc_loss
 from trainer.model import Mobc, MobcConfig, parameter_count
 from trainer.policy import MobcPolicy
