@@ -39,7 +39,7 @@ import sys, time
 import numpy as np
 from storage.images import encode_jpeg
 from storage.engine import make_engine
-from storage.writer import FrameRow
+from storage.frame import FrameRow
 from workflow.recording import EpisodeRecorder
 
 engine = make_engine(sys.argv[1])

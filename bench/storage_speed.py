@@ -23,10 +23,11 @@ from sim.agents import make_agent
 from sim.world.core import World, observe
 from storage.datasets import SampleRef
 from storage.engine import make_engine, write_transaction
+from storage.frame import FrameRow
 from storage.images import encode_jpeg
 from storage.migrate import upgrade
 from storage.models import Episode, Frame
-from storage.writer import FrameRow, FrameWriter
+from storage.writer import FrameWriter
 from trainer.dataset import FrameWindowDataset
 
 

@@ -545,7 +545,7 @@ class SupervisionLoop:
                 t_terms=(float(tr.obstacle), float(tr.path), float(tr.state)),
                 alert=self.sup.alert, request=rec.request, p_to=rec.p_to,
                 uncertainty=rec.uncertainty,
-                instruction=rec.instruction, a_base=_a(rec.a_base), a_policy=_a(rec.a_policy),
+                instruction=rec.instruction, a_base=_a(rec.a_base), a_mobc=_a(rec.a_mobc),
                 vehicles=tuple(
                     (float(v.position[0]), float(v.position[1]), float(v.heading), v.LENGTH,
                      v.WIDTH, float(v.speed)) for v in w.road.vehicles if v is not w.ego

@@ -107,7 +107,7 @@ class SessionOut(BaseModel):
     model: str | None
     instruction: str
     a_base: tuple[float, float, float]
-    a_policy: tuple[float, float, float] | None
+    a_mobc: tuple[float, float, float] | None
     a_human: tuple[float, float, float] | None
     a_exec: tuple[float, float, float]
     input_seq: int

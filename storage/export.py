@@ -52,6 +52,7 @@ from sqlalchemy.orm import Session
 from sim.vocab import VIEWS
 from storage.engine import explain_db_error
 from storage.files import fsync_path
+from storage.frame import frame_columns
 from storage.models import Episode, Frame
 
 
@@ -59,36 +60,16 @@ class ExportError(RuntimeError):
     """The export could not be completed (the previous files, if any, are untouched)."""
 
 
-FRAME_SCHEMA = pa.schema(
-    [
-        ("episode_id", pa.int64()),
-        ("index", pa.int64()),
-        ("route", pa.string()),
-        ("agent", pa.string()),
-        ("supervisor", pa.string()),
-        ("station", pa.string()),
-        ("episode_status", pa.string()),
-        ("time", pa.float64()),
-        ("motion", pa.list_(pa.float64())),
-        ("a_base", pa.list_(pa.float64())),
-        ("a_human", pa.list_(pa.float64())),
-        ("a_exec", pa.list_(pa.float64())),
-        ("intervention", pa.string()),
-        ("prompt", pa.string()),
-        ("instruction", pa.string()),
-        ("t_value", pa.float64()),
-        ("t_obstacle", pa.float64()),
-        ("t_path", pa.float64()),
-        ("t_state", pa.float64()),
-        ("p_to", pa.float64()),
-        ("uncertainty", pa.float64()),
-        ("model_version_id", pa.int64()),
-        ("targets", pa.list_(pa.float64())),
-        ("a_mobc", pa.list_(pa.float64())),
-        *[(f"img_{v}", pa.binary()) for v in VIEWS],  # the stored JPEGs, in view order
-    ]
-)
-_EPISODE_COLS = ("route", "agent", "supervisor", "station", "episode_status")
+_ARROW = {"int": pa.int64(), "float": pa.float64(), "str": pa.string(), "bytes": pa.binary(),
+          "vector": pa.list_(pa.float64())}  # fmt: skip
+_EPISODE_FIELDS = [(c, pa.string()) for c in ("route", "agent", "supervisor", "station",
+                                              "episode_status")]  # fmt: skip
+_EPISODE_COLS = tuple(name for name, _ in _EPISODE_FIELDS)
+_FRAME_FIELDS = [(c.name, _ARROW[c.kind]) for c in frame_columns()]
+
+FRAME_SCHEMA = pa.schema([*_FRAME_FIELDS[:2], *_EPISODE_FIELDS, *_FRAME_FIELDS[2:]])
+"""``frames.parquet``: the stored frame's fields (``storage.frame.FrameRow``, in order, the JPEG
+views last in ``sim.vocab.VIEWS`` order), with the episode's columns after ``index``."""
 IMAGE_COLS = tuple(f"img_{v}" for v in VIEWS)
 TABLES = ("frames", "episodes")
 

@@ -1,4 +1,5 @@
-"""Camera views <-> JPEG bytes (OpenCV). Quality is configurable; at 256x144 and quality 85 a
+"""Camera views <-> JPEG bytes (OpenCV): the codec only; what MOBC makes of a view is
+``trainer.processor``. Quality is configurable; at 256x144 and quality 85 a
 view is about 6-9 kB, so a frame's three views are about 20-27 kB (bench/storage_speed.py)."""
 
 from __future__ import annotations
@@ -33,17 +34,3 @@ def decode_jpeg(data: bytes, reduce: int = 1) -> np.ndarray:
     if img is None:
         raise ValueError("not a decodable JPEG")
     return img
-
-
-def model_views(
-    views: tuple[np.ndarray, ...] | list[np.ndarray], hw: tuple[int, int] | None
-) -> np.ndarray:
-    """The one preprocessing of camera views for MOBC, shared by the training dataset and the
-    driving policy: (H, W, 3) uint8 BGR views -> (n, h, w, 3) uint8 **RGB**, each resized to
-    ``hw`` with area averaging unless it already has that size (``hw`` None: as they are)."""
-    out = []
-    for v in views:
-        if hw is not None and v.shape[:2] != tuple(hw):
-            v = cv2.resize(v, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
-        out.append(v)
-    return np.stack(out)[..., ::-1]

@@ -12,7 +12,7 @@ from sim import vocab
 from sim.vocab import INTERVENTIONS, MOTION_FIELDS, N_TARGETS, TARGET_DISTANCES, VIEWS
 from sim.world.core import MotionState
 from storage import export, models
-from storage.writer import FrameRow
+from storage.frame import FrameRow, frame_columns
 from trainer import model as mobc
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -45,6 +45,26 @@ def test_view_order_in_the_records_the_database_and_the_export():
     assert [c.name for c in models.Frame.__table__.columns if c.name.startswith("img_")] == [
         f"img_{v}" for v in VIEWS
     ]
+
+
+def test_the_stored_frame_is_defined_once():
+    """``FrameRow``'s fields are the table's columns (bar the id), in order, with the same kinds
+    and nullability, and the export's columns (with the episode's after ``index``)."""
+    import sqlalchemy as sa
+
+    cols = frame_columns()
+    table = [c for c in models.Frame.__table__.columns if c.name != "id"]
+    assert [c.name for c in table] == [c.name for c in cols]
+    sql = {"int": sa.Integer, "float": sa.Float, "str": (sa.String, sa.Text),
+           "bytes": sa.LargeBinary, "vector": sa.JSON}  # fmt: skip
+    for want, got in zip(cols, table, strict=True):
+        assert isinstance(got.type, sql[want.kind]), (want, got.type)
+        assert got.nullable == want.nullable, want
+    frame_names = [n for n in export.FRAME_SCHEMA.names if n not in export._EPISODE_COLS]
+    assert frame_names == [c.name for c in cols]
+    row = FrameRow(episode_id=1, index=0, time=0.0, motion=(0.0,) * 12, a_base=(0, 0, 0),
+                   a_human=None, a_exec=(0, 0, 0))  # fmt: skip
+    assert list(row.to_row()) == [c.name for c in cols]
 
 
 def test_intervention_kinds():

@@ -24,11 +24,11 @@ import torch
 from sqlalchemy import Engine, and_, or_, select
 from torch.utils.data import Dataset
 
-from sim.vocab import BRAKE_ON, MOTION_FIELDS, N_TARGETS, VIEWS
+from sim.vocab import MOTION_FIELDS, N_TARGETS, VIEWS
 from storage.datasets import SampleRef
 from storage.engine import make_engine
-from storage.images import decode_jpeg, model_views
 from storage.models import Frame
+from trainer.processor import ViewProcessor, brake_target
 
 LATERAL_MOTION = tuple(
     MOTION_FIELDS.index(f) for f in ("lateral", "heading_error", "yaw_rate", "steer")
@@ -82,7 +82,7 @@ class FrameWindowDataset(Dataset):
       ``(H, W)`` is ``image_hw`` when given, else the stored size (144 x 256 by default);
     * ``motion``: (window, 12) float32 motion states;
     * ``action``: (3,) the label: ``a_human`` on intervention frames, else the executed action;
-    * ``a_base``: (3,); ``brake``: () 1.0 if the label's brake > ``BRAKE_ON``; ``intervention``: () 0/1;
+    * ``a_base``: (3,); ``brake``: () the brake target (``trainer.processor.brake_target``); ``intervention``: () 0/1;
     * ``act_mask``: () 1.0 when the label trains the action heads (0 for D_Dep, P_to only);
     * ``to_mask``: () 1.0 when the frame trains the takeover head (0 for D_Init);
     * ``targets``: (2 * N_TARGETS,) float32 route target points of the last frame [m] (zeros
@@ -91,9 +91,8 @@ class FrameWindowDataset(Dataset):
 
     Reads fetch exactly the frames a sample (or, through ``__getitems__``, a whole DataLoader
     batch) needs in one query, so random access costs one round trip per batch rather than a
-    chunk per sample. ``image_hw`` at half the stored size decodes the JPEGs at half scale
-    directly (libjpeg's DCT scaling: about 2x faster than a full decode, and a proper low-pass);
-    any other size is resized with area averaging.
+    chunk per sample. The views are decoded by :class:`trainer.processor.ViewProcessor`, the
+    serving policy's own processing (at half the stored size, libjpeg's half-scale decode).
     """
 
     _COLS = ("index", "motion", "a_base", "a_human", "a_exec", "intervention", "targets",
@@ -119,8 +118,8 @@ class FrameWindowDataset(Dataset):
         self._pid: int | None = None
         self._engine: Engine | None = None
         self._cache: dict[tuple[int, int], dict] = {}
-        self._half_scale: bool | None = None
-        """Whether half-scale decoding gives ``image_hw`` (None until the first frame)."""
+        self.processor = ViewProcessor(self.image_hw)
+        """The serving policy's own view processing (``trainer.processor``)."""
 
     def __len__(self) -> int:
         return len(self.refs)
@@ -165,24 +164,12 @@ class FrameWindowDataset(Dataset):
             raise ValueError(
                 f"frame {ref.episode_id}/{f['index']} has no camera views (collected with --no-images)"
             )
-        l_, m_, r_ = (self._decode(f[f"img_{v}"]) for v in VIEWS)
+        l_, m_, r_ = (self.processor.decode(f[f"img_{v}"]) for v in VIEWS)
         if ref.flip:
             l_, m_, r_ = mirror_views(l_, m_, r_)
         if ref.rotate_deg:
             l_, m_, r_ = (_rotate(v, ref.rotate_deg) for v in (l_, m_, r_))
-        return model_views((l_, m_, r_), None)  # BGR -> RGB (decoded at image_hw already)
-
-    def _decode(self, data: bytes) -> np.ndarray:
-        if self.image_hw is None:
-            return decode_jpeg(data)
-        if self._half_scale is not False:
-            img = decode_jpeg(data, reduce=2)
-            # Views of one database share a size: learn once whether half scale fits, rather
-            # than decoding every frame twice when it does not.
-            self._half_scale = img.shape[:2] == self.image_hw
-            if self._half_scale:
-                return img
-        return model_views((decode_jpeg(data),), self.image_hw)[0, ..., ::-1]  # stays BGR here
+        return self.processor.to_model((l_, m_, r_))
 
     def _item(self, ref: SampleRef) -> dict[str, torch.Tensor]:
         last = self._cache.get((ref.episode_id, ref.index))
@@ -223,7 +210,7 @@ class FrameWindowDataset(Dataset):
             "motion": torch.from_numpy(motion),
             "action": torch.from_numpy(action),
             "a_base": torch.from_numpy(a_base),
-            "brake": torch.tensor(1.0 if action[2] > BRAKE_ON else 0.0),
+            "brake": torch.tensor(brake_target(action)),
             "intervention": torch.tensor(1.0 if labelled else 0.0),
             "act_mask": torch.tensor(1.0 if ref.act_label else 0.0),
             "to_mask": torch.tensor(1.0 if ref.to_label else 0.0),

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 from sim.hil.fusion import FusionConfig
-from sim.vocab import BRAKE_ON
-from storage.images import model_views
+from storage.images import DEFAULT_QUALITY
 from trainer.model import N_VIEWS, Mobc
+from trainer.processor import ViewProcessor, to_action
 
 
 class MobcPolicy:
@@ -40,8 +40,11 @@ class MobcPolicy:
         seed: int = 0,
         calibration: tuple[float, float] = (1.0, 0.0),
         fusion: FusionConfig | None = None,
+        jpeg_quality: int = DEFAULT_QUALITY,
     ) -> None:
         self.model = model.eval()
+        self.processor = ViewProcessor(model.cfg.image_hw, jpeg_quality)
+        """The dataset's own view processing (``trainer.processor``): no train/serve skew."""
         self.mc_samples = mc_samples
         self.calibration = (float(calibration[0]), float(calibration[1]))
         """Platt scaling ``(a, b)`` of the takeover logit (identity: (1, 0))."""
@@ -54,7 +57,6 @@ class MobcPolicy:
         self._views: deque[torch.Tensor] = deque(maxlen=self.model.cfg.window)
         self._motion: deque[np.ndarray] = deque(maxlen=self.model.cfg.window)
 
-    @torch.inference_mode()
     def act_arrays(
         self,
         views: tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -63,13 +65,22 @@ class MobcPolicy:
     ):
         """One step from three (H, W, 3) uint8 BGR views, a 12-d motion state and the route
         target points (``2 * N_TARGETS`` numbers [m], the plan's)."""
+        # The render goes through the stored JPEG encoding and the dataset's decode, so the
+        # model sees what it was trained on; the decode also downscales in uint8, before any
+        # float work.
+        return self.act_input(self.processor.from_render(views), motion, targets)
+
+    @torch.inference_mode()
+    def act_input(
+        self,
+        rgb: np.ndarray,
+        motion: np.ndarray,
+        targets: np.ndarray | tuple[float, ...] | None = None,
+    ):
+        """One step from model input as the processor makes it: (3, h, w, 3) uint8 RGB at the
+        model's ``image_hw`` (``trainer.processor.ViewProcessor``)."""
         from sim.world.control import Action
 
-        h, w = self.model.cfg.image_hw
-        # Downscale in uint8 (area averaging, what training's half-scale JPEG decode
-        # approximates) before any float work: ~10x cheaper than pooling float tensors. The
-        # same function prepares the training dataset's views.
-        rgb = model_views(views, (h, w))
         imgs = torch.from_numpy(np.ascontiguousarray(rgb.transpose(0, 3, 1, 2)))
         feats = self.model.encode_views(imgs)  # (3, d) from uint8
         self._views.append(feats)
@@ -97,12 +108,10 @@ class MobcPolicy:
             else:
                 cov = getattr(self.model, "head_covariance", None)
                 unc = float(head_uncertainty(self.model, post, z, cov)[0])
-        if float(torch.sigmoid(out["brake_logit"])[0]) > 0.5:
-            # The brake decision fires: apply the regressed brake (at least the label threshold).
-            throttle, brake = 0.0, max(float(out["brake"][0]), BRAKE_ON)
-        else:
-            throttle, brake = float(out["throttle"][0]), 0.0
-        a = Action.clipped(float(out["steer"][0]), throttle, brake)
+        a = Action.clipped(*to_action(
+            float(out["steer"][0]), float(out["throttle"][0]), float(out["brake"][0]),
+            float(torch.sigmoid(out["brake_logit"])[0]),
+        ))  # fmt: skip
         ca, cb = self.calibration
         p_to = float(torch.sigmoid(ca * out["to_logit"][0].float() + cb))
         return a, p_to, unc

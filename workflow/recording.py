@@ -17,10 +17,11 @@ from sqlalchemy import Engine
 
 from sim.jobs import JobError, JobStopped, shared_counter, stop_requested
 from storage.engine import write_transaction
+from storage.frame import FrameRow
 from storage.images import DEFAULT_QUALITY, encode_jpeg
 from storage.lifecycle import owner_token
 from storage.models import Episode
-from storage.writer import FrameRow, FrameWriter
+from storage.writer import FrameWriter
 
 BUDGET_COUNTER = "intervention_budget"
 """Name of the shared counter of a collection-wide intervention budget (sim/jobs.py)."""
@@ -60,7 +61,7 @@ def frame_row(
         uncertainty=rec.uncertainty,
         model_version_id=model_version_id,
         targets=rec.observation.plan.targets or None,
-        a_mobc=tuple(rec.a_policy.as_array().tolist()) if rec.a_policy is not None else None,
+        a_mobc=tuple(rec.a_mobc.as_array().tolist()) if rec.a_mobc is not None else None,
         img_left=imgs[0],
         img_middle=imgs[1],
         img_right=imgs[2],

@@ -52,7 +52,7 @@ class Snapshot:
     """The serving model's label (``v<id>``, a path, a shipped name) or None (base alone)."""
     instruction: str = ""
     a_base: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    a_policy: tuple[float, float, float] | None = None
+    a_mobc: tuple[float, float, float] | None = None
     a_human: tuple[float, float, float] | None = None
     a_exec: tuple[float, float, float] = (0.0, 0.0, 0.0)
     input_seq: int = 0

@@ -199,7 +199,7 @@ async def control_ws(ws: WebSocket) -> None:
                 await ws.send_json({"type": "state", "mode": s.mode, "frame": s.frame,
                                     "input_seq": s.input_seq, "speed": s.speed,
                                     "a_exec": s.a_exec, "a_base": s.a_base,
-                                    "a_policy": s.a_policy, "alert": s.alert,
+                                    "a_mobc": s.a_mobc, "alert": s.alert,
                                     "wheel": None if h is None else ("you" if h == me else "other"),
                                     "control_requested": h == me
                                     and wheel.requested_by is not None,

@@ -49,7 +49,7 @@ class FrameRecord:
     """What the policy saw (cameras present when rendered)."""
     a_base: Action
     """What the running base agent proposed."""
-    a_policy: Action | None
+    a_mobc: Action | None
     """The learned policy's own proposal before eq. 4 (None without one)."""
     a_human: Action | None
     """What the supervisor commanded, or None when it did not intervene."""
@@ -258,7 +258,7 @@ class EpisodeSession:
             time=t,
             observation=obs,
             a_base=a_base,
-            a_policy=a_pol,
+            a_mobc=a_pol,
             a_human=iv.action if iv is not None else None,
             a_exec=a_exec,
             intervention=iv.kind if iv is not None else "none",

@@ -43,7 +43,7 @@ def two_models(tmp_path_factory, probe):  # noqa: F811
 
 def _who(m: FrameMsg) -> int | None:
     """The version whose policy made this frame's proposal, read from the proposal itself."""
-    a = m.record.a_policy
+    a = m.record.a_mobc
     if a is None:
         return None
     return min(STEER, key=lambda v: abs(STEER[v] - a.steer))
@@ -79,7 +79,7 @@ def test_every_frame_is_the_version_it_names_and_swaps_change_it(loop_factory, t
     assert lp.stats.swaps == n_swaps
     assert all(m.model_version in STEER for m in frames)
     # Each frame's proposal is the named version's: the version recorded is the one that drove.
-    wrong = [(m.record.frame, m.model_version, m.record.a_policy) for m in frames
+    wrong = [(m.record.frame, m.model_version, m.record.a_mobc) for m in frames
              if _who(m) != m.model_version]  # fmt: skip
     assert wrong == []
     served = [m.model_version for m in frames]

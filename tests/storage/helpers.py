@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from storage.frame import FrameRow
 from storage.images import encode_jpeg
-from storage.writer import FrameRow
 
 _JPEG = None
 

@@ -7,9 +7,10 @@ import pytest
 from sqlalchemy import func, select, text
 
 from storage.engine import make_engine, write_transaction
+from storage.frame import FrameRow, MalformedRecord
 from storage.migrate import SchemaError, check, head_revision, upgrade
 from storage.models import Episode, Frame
-from storage.writer import FrameRow, FrameWriter, MalformedRecord
+from storage.writer import FrameWriter
 from tests.storage.helpers import row
 
 

@@ -22,7 +22,7 @@ from trainer.bayes import BayesConfig, bayes_update
 from trainer.cvae import CvaeConfig
 from trainer.losses import mobc_loss
 from trainer.model import Mobc, MobcConfig
-from trainer.policy import model_views
+from trainer.processor import ViewProcessor, brake_target
 
 CLEAR = Condition("Clear", "Noon")
 ROUTES = ("tiny-00", "tiny-01", "tiny-03")
@@ -49,7 +49,9 @@ class _Windows(torch.utils.data.Dataset):
             win: deque = deque(maxlen=CFG.window)
             mot: deque = deque(maxlen=CFG.window)
             for views, motion, targets, a in ep:
-                rgb = model_views(views, CFG.image_hw).transpose(0, 3, 1, 2)  # (3, 3, h, w)
+                rgb = (
+                    ViewProcessor(CFG.image_hw).from_render(views).transpose(0, 3, 1, 2)
+                )  # (3, 3, h, w)
                 win.append(torch.from_numpy(np.ascontiguousarray(rgb)))
                 mot.append(torch.as_tensor(motion, dtype=torch.float32))
                 while len(win) < CFG.window:
@@ -59,7 +61,7 @@ class _Windows(torch.utils.data.Dataset):
                 self.items.append({
                     "images": torch.stack(list(win)), "motion": torch.stack(list(mot)),
                     "targets": torch.from_numpy(targets), "action": act,
-                    "brake": torch.tensor(float(a.brake > 0.05)),
+                    "brake": torch.tensor(brake_target(act)),
                     "intervention": torch.tensor(0.0), "act_mask": torch.tensor(1.0),
                 })  # fmt: skip
 

@@ -226,9 +226,9 @@ def test_policy_keeps_history_and_resets():
     a, p_to, unc = p.act_arrays(views, np.zeros(12), np.zeros(8))
     # The served P_to and steering are the model's on the padded window (the first frame
     # repeated), not just numbers in range.
-    from storage.images import model_views
+    from trainer.processor import ViewProcessor
 
-    img = torch.from_numpy(np.ascontiguousarray(model_views(views, m.cfg.image_hw)
+    img = torch.from_numpy(np.ascontiguousarray(ViewProcessor(m.cfg.image_hw).from_render(views)
                                                 .transpose(0, 3, 1, 2)))  # fmt: skip
     with torch.no_grad():
         ref = m.predict(img[None, None].expand(1, m.cfg.window, *img.shape),
@@ -249,7 +249,8 @@ def test_policy_keeps_history_and_resets():
 def test_policy_with_cached_features_equals_predict_on_the_window():
     """act() runs the backbone only on the newest views and reuses past features; its output
     must equal predict() on the same window, preprocessed the way the dataset does it."""
-    import cv2
+    from storage.images import encode_jpeg
+    from trainer.processor import ViewProcessor
 
     torch.manual_seed(0)
     m = Mobc(MobcConfig(image_hw=(72, 128), window=3, dropout=0.0)).eval()
@@ -260,9 +261,9 @@ def test_policy_with_cached_features_equals_predict_on_the_window():
         for _ in range(5)
     ]  # fmt: skip
 
-    def prep(views):  # BGR full size -> (3, 3, 72, 128) uint8 RGB
-        small = [cv2.resize(v, (128, 72), interpolation=cv2.INTER_AREA)[..., ::-1] for v in views]
-        return torch.from_numpy(np.stack(small).transpose(0, 3, 1, 2).copy())
+    def prep(views):  # BGR full size -> stored JPEG -> the dataset's (3, 3, 72, 128) uint8 RGB
+        small = ViewProcessor((72, 128)).from_stored([encode_jpeg(v) for v in views])
+        return torch.from_numpy(small.transpose(0, 3, 1, 2).copy())
 
     for k, (views, motion) in enumerate(frames):
         tg = np.arange(8, dtype=np.float32) + k
