@@ -337,9 +337,20 @@ def test_a_second_browser_observes_until_given_the_wheel(live, browser):
     b.keyboard.press("t")  # now b drives
     wait_for(lambda: api(url)["mode"] == "manual", 5)
     b.keyboard.down("d")
-    # Right, where a steered left: b's key now drives. Not a fixed size, since keyboard
-    # steering shrinks with speed (full lock below 5 m/s, 0.25 at 10 m/s).
-    wait_for(lambda: (api(url)["a_human"] or [0, 0, 0])[0] > 0.02, 3)
+
+    # Right, where a steered left: b's key now drives. Not a fixed size: keyboard steering
+    # shrinks with speed (full lock below 5 m/s, 0.017 at 30 m/s), so the bound is half of what
+    # b's page asks for at the speed it reads (keySteerNow).
+    def b_steers() -> bool:
+        steer = (api(url)["a_human"] or [0, 0, 0])[0]
+        return steer > 0 and steer >= 0.5 * b.evaluate("keySteerNow()")
+
+    try:
+        wait_for(b_steers, 3)
+    except AssertionError as e:  # say what was seen: the session and what b's page asked for
+        s = api(url)
+        raise AssertionError(f"{e}: mode {s['mode']}, a_human {s['a_human']}, speed "
+                             f"{s.get('speed')}, b asks {b.evaluate('keySteerNow()')}") from e  # fmt: skip
     b.keyboard.up("d")
     b.keyboard.press("r")
     wait_for(lambda: api(url)["mode"] in POLICY, 5)
