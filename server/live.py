@@ -200,7 +200,8 @@ class LiveServer:
                 "mode": s.round_mode, "models_dir": s.models_dir,
                 "se_factor": s.round_se_factor, "is_tolerance": s.round_is_tolerance,
                 "train_options": s.round_train_options(),
-                "fusion": s.round_fusion_json()}  # fmt: skip
+                "fusion": s.round_fusion_json(),
+                "validation_workers": s.round_validation_workers}  # fmt: skip
 
     def open_rounds(self) -> int:
         with self.engine.connect() as c:

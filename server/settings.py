@@ -95,6 +95,9 @@ class Settings(BaseSettings):
     """A round's learning rate (None: the fine-tuning default)."""
     round_epochs: int | None = Field(None, ge=1, le=1000)
     """A round's epochs (None: the scale's)."""
+    round_validation_workers: int | None = Field(None, ge=1, le=16)
+    """Validation routes a live round drives at a time (None: two where the trainer's machine
+    has 4 cores or more, else one: ``workflow.rounds.live_validation_workers``)."""
     round_fusion: Literal["blend", "gate"] | None = None
     """The arbitration a round's candidate is validated with and ships in its manifest (which
     the live loop then drives it with); None: eq. 4 (``blend``)."""

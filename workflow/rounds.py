@@ -37,6 +37,7 @@ shipped ``pi0``) as pi_0.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import threading
 import time
@@ -68,6 +69,15 @@ from workflow.validation import (
 
 LIVE_SUPERVISOR = "human"
 """The supervisor of the live server's rounds: people at the dashboard deploy, not ``rounds``."""
+
+
+def live_validation_workers(cores: int | None = None) -> int:
+    """How many validation routes a live round drives at a time on a machine with ``cores``
+    (default: this one's): two where cores allow, one otherwise. The live loop needs a core of
+    its own at 15 Hz and the round's process another, so two routes at a time take 4 cores."""
+    if cores is None:
+        cores = os.cpu_count() or 1
+    return 2 if cores >= 4 else 1
 
 
 @dataclass(frozen=True)
@@ -384,6 +394,21 @@ def run_rounds(
     return summaries
 
 
+def live_rounds_config(url: str, live: dict) -> RoundsConfig:
+    """The :class:`RoundsConfig` of a live round from what the server queued it with
+    (``server.live.LiveServer.live_spec``: agent, scale, promotion rule, fusion, workers)."""
+    return RoundsConfig(
+        url=url, agent=live.get("agent", "weak"), supervisor=LIVE_SUPERVISOR, rounds=1,
+        scale=live.get("scale", "smoke"), margin=float(live.get("margin", PROMOTION_MARGIN)),
+        out_dir=live.get("models_dir", "data/models"),
+        workers=int(live.get("validation_workers") or live_validation_workers()),
+        mode=live.get("mode", "finetune"),
+        se_factor=float(live.get("se_factor", SE_FACTOR)),
+        is_tolerance=float(live.get("is_tolerance", IS_TOLERANCE)),
+        train_options=dict(live.get("train_options") or {}), fusion=live.get("fusion"),
+    )  # fmt: skip
+
+
 def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | None:
     """The trainer worker's job (``trainer.worker``): one round of the live loop, claimed from
     the queue. The deployments are what the live server recorded (people supervising); then the
@@ -399,15 +424,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
         ).one()
     live = ((row.metrics or {}).get("extra") or {}).get("live") or {}
     try:
-        cfg = RoundsConfig(
-            url=url, agent=live.get("agent", "weak"), supervisor=LIVE_SUPERVISOR, rounds=1,
-            scale=live.get("scale", "smoke"), margin=float(live.get("margin", PROMOTION_MARGIN)),
-            out_dir=live.get("models_dir", "data/models"), workers=1,
-            mode=live.get("mode", "finetune"),
-            se_factor=float(live.get("se_factor", SE_FACTOR)),
-            is_tolerance=float(live.get("is_tolerance", IS_TOLERANCE)),
-            train_options=dict(live.get("train_options") or {}), fusion=live.get("fusion"),
-        )  # fmt: skip
+        cfg = live_rounds_config(url, live)
         opt = registry.active(engine)
         if opt is None:
             raise RuntimeError("no active model to warm-start from (the server registers pi_0)")

@@ -505,6 +505,13 @@ def test_settings_refusals(tmp_path):
     assert fj["mode"] == "gate" and fj["steer_only"] and fj["tau_on"] == 0.5
     assert st.round_train_options() == {"freeze_trunk": True, "lr": 1e-4}
     assert settings(tmp_path).round_fusion_json() is None
+    with pytest.raises(ValidationError):
+        settings(tmp_path, round_validation_workers=0)
+
+
+def test_a_queued_round_carries_the_validation_workers(client):
+    spec = client.app.state.live.live_spec()
+    assert "validation_workers" in spec and spec["validation_workers"] is None  # the default
 
 
 def test_teleop_page_is_served(client):

@@ -60,3 +60,16 @@ def test_elapsed_and_eta_while_training_and_validating(engine):
         assert done["elapsed_s"] == pytest.approx(400, abs=1) and done["eta_s"] is None
         q = _add(s, "queued", {"phase": "queued"})
         assert round_clock(round_out(q)) == " · position 1 in the queue"
+
+
+def test_a_live_round_validates_two_routes_at_a_time_where_cores_allow():
+    from workflow.rounds import live_rounds_config, live_validation_workers
+
+    assert [live_validation_workers(c) for c in (1, 2, 3, 4, 16)] == [1, 1, 1, 2, 2]
+    url = "sqlite:///unused.db"
+    assert live_rounds_config(url, {}).workers == live_validation_workers()
+    assert (
+        live_rounds_config(url, {"validation_workers": None}).workers == live_validation_workers()
+    )
+    cfg = live_rounds_config(url, {"validation_workers": 3, "agent": "medium", "scale": "ci"})
+    assert (cfg.workers, cfg.agent, cfg.scale, cfg.rounds) == (3, "medium", "ci", 1)
