@@ -28,6 +28,7 @@ from server.routes.data import data_r
 from server.routes.session import control_r, ops, session_r
 from server.routes.training import train_r
 from server.settings import Settings
+from workflow.records import NotFound, NothingToCancel
 
 
 class BodyLimit:
@@ -79,6 +80,16 @@ async def _invalid_request(_request: Request, exc: Exception) -> JSONResponse:
     return JSONResponse({"detail": detail}, status_code=422)
 
 
+async def _not_found(_request: Request, exc: Exception) -> JSONResponse:
+    """A service's ``NotFound`` (no such episode, frame, round, evaluation): 404 with its reason."""
+    return JSONResponse({"detail": str(exc)}, status_code=404)
+
+
+async def _nothing_to_cancel(_request: Request, exc: Exception) -> JSONResponse:
+    """A cancel of a round or evaluation that has ended: 409 with its reason."""
+    return JSONResponse({"detail": str(exc)}, status_code=409)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """The app; nothing starts until its lifespan runs (uvicorn, or a TestClient)."""
     settings = settings or Settings()
@@ -110,6 +121,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessions = Sessions()
     app.state.login_attempts = LoginAttempts()
     app.add_exception_handler(RequestValidationError, _invalid_request)
+    # The routes call services and let their "no such row" and "already ended" errors through.
+    app.add_exception_handler(NotFound, _not_found)
+    app.add_exception_handler(NothingToCancel, _nothing_to_cancel)
     from server.cockpit import ViewEncoder
     from server.cockpit import router as cockpit_r
 

@@ -18,7 +18,7 @@ from sqlalchemy import Engine, func, select
 from storage.engine import write_transaction
 from storage.models import Evaluation
 from storage.schema import open_database
-from workflow.records import NothingToCancel, latest_rows, one_row
+from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
 
 MAX_OPEN = 2
 """Evaluations that may be queued or running at once."""
@@ -79,13 +79,13 @@ def queue_evaluation(
 
 def cancel_evaluation(engine: Engine, eval_id: int) -> str:
     """Cancel: a queued evaluation is ``cancelled`` now; a running one is asked to stop (its
-    worker records ``cancelled``). Returns the status it has now. Raises ``LookupError`` (no
+    worker records ``cancelled``). Returns the status it has now. Raises :class:`workflow.records.NotFound` (no
     such evaluation) or :class:`NothingToCancel`."""
 
     def cancel(s):
         ev = s.get(Evaluation, eval_id)
         if ev is None:
-            raise LookupError(f"no evaluation {eval_id}")
+            raise NotFound(f"no evaluation {eval_id}")
         if ev.status == "queued":
             ev.status, ev.error = "cancelled", "cancelled on request"
             ev.finished_at = datetime.now(UTC)

@@ -11,7 +11,7 @@ from fastapi.responses import FileResponse, Response
 from server.routes.common import Auth, Id, Login, Offset, live
 from server.schemas import RelabelIn
 from sim.vocab import VIEWS
-from workflow.records import NotFound, episode_detail, frame_jpeg, list_episodes
+from workflow.records import episode_detail, frame_jpeg, list_episodes
 
 data_r = APIRouter(prefix="/api", tags=["data"])
 
@@ -32,10 +32,7 @@ def episode(
     limit: Annotated[int, Query(ge=1, le=1000)] = 100,
     offset: Offset = 0,
 ) -> dict:
-    try:
-        return episode_detail(live(request).engine, episode_id, limit, offset)
-    except NotFound as e:
-        raise HTTPException(404, str(e)) from None
+    return episode_detail(live(request).engine, episode_id, limit, offset)
 
 
 @data_r.post("/episodes/{episode_id}/relabels", status_code=201, dependencies=Auth)
@@ -64,11 +61,8 @@ def list_relabels(request: Request, episode_id: Id) -> dict:
 @data_r.get("/episodes/{episode_id}/frames/{index}/views/{view}.jpg",
             response_class=Response, responses={200: {"content": {"image/jpeg": {}}}})  # fmt: skip
 def frame_view(request: Request, episode_id: Id, index: Id, view: Literal[VIEWS]) -> Response:  # type: ignore[valid-type]
-    try:
-        jpeg = frame_jpeg(live(request).engine, episode_id, index, view)
-    except NotFound as e:
-        raise HTTPException(404, str(e)) from None
-    return Response(jpeg, media_type="image/jpeg")
+    return Response(frame_jpeg(live(request).engine, episode_id, index, view),
+                    media_type="image/jpeg")  # fmt: skip
 
 
 @data_r.get("/episodes/{episode_id}/video.mp4", response_class=FileResponse, dependencies=Login,

@@ -11,7 +11,6 @@ from server.routes.common import Auth, Id, live
 from server.schemas import EvaluationIn, RoundIn
 from storage import registry
 from workflow import evaluations, round_queue
-from workflow.records import NotFound, NothingToCancel
 from workflow.round_queue import RoundBusy
 
 
@@ -44,20 +43,12 @@ def list_rounds(request: Request, limit: Annotated[int, Query(ge=1, le=500)] = 5
 
 @train_r.get("/training/rounds/{round_id}")
 def get_round(request: Request, round_id: Id) -> dict:
-    try:
-        return round_queue.get_round(live(request).engine, round_id)
-    except NotFound as e:
-        raise HTTPException(404, str(e)) from None
+    return round_queue.get_round(live(request).engine, round_id)
 
 
 @train_r.post("/training/rounds/{round_id}/cancel", dependencies=Auth)
 def cancel_round(request: Request, round_id: Id) -> dict:
-    try:
-        status = round_queue.cancel_round(live(request).engine, round_id)
-    except NotFound as e:
-        raise HTTPException(404, str(e)) from None
-    except NothingToCancel as e:
-        raise HTTPException(409, str(e)) from None
+    status = round_queue.cancel_round(live(request).engine, round_id)
     return {"id": round_id, "status": status,
             "note": "stops at the next batch" if status == "running" else None}  # fmt: skip
 
@@ -84,12 +75,7 @@ def cancel_evaluation(request: Request, eval_id: Id) -> dict:
     (its worker records ``cancelled``, with no scores)."""
     from workflow.evaluations import cancel_evaluation as cancel
 
-    try:
-        status = cancel(live(request).engine, eval_id)
-    except LookupError as e:
-        raise HTTPException(404, str(e)) from None
-    except NothingToCancel as e:
-        raise HTTPException(409, str(e)) from None
+    status = cancel(live(request).engine, eval_id)
     return {"id": eval_id, "status": status,
             "note": "stops within an episode step" if status == "running" else None}  # fmt: skip
 
@@ -101,10 +87,7 @@ def list_evaluations(request: Request, limit: Annotated[int, Query(ge=1, le=500)
 
 @train_r.get("/evaluations/{eval_id}")
 def get_evaluation(request: Request, eval_id: Id) -> dict:
-    try:
-        return evaluations.get_evaluation(live(request).engine, eval_id)
-    except NotFound as e:
-        raise HTTPException(404, str(e)) from None
+    return evaluations.get_evaluation(live(request).engine, eval_id)
 
 
 @train_r.get("/models")

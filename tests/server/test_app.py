@@ -264,6 +264,10 @@ def test_evaluations_queue_and_run_in_the_worker(client):
     assert ev["groups"]["tiny"]["p_to_mean"] is not None
     assert client.get("/api/evaluations").json()["evaluations"][0]["id"] == eid
     assert client.get("/api/evaluations/99999").status_code == 404
+    r = client.post("/api/evaluations/99999/cancel")
+    assert r.status_code == 404 and r.json()["detail"] == "no evaluation 99999"
+    r = client.post(f"/api/evaluations/{eid}/cancel")  # it has finished
+    assert r.status_code == 409 and r.json()["detail"]
 
 
 def test_models_activate_and_rollback(client):
