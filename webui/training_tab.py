@@ -27,6 +27,8 @@ def round_clock(r: dict) -> str:
         bits.append(f"elapsed {_mmss(r['elapsed_s'])}")
     if r.get("eta_s") is not None:
         bits.append(f"ETA {_mmss(r['eta_s'])}")
+    elif r.get("eta_training_s") is not None:  # a first round: validation has no pace yet
+        bits.append(f"training ETA {_mmss(r['eta_training_s'])}, then validation")
     if r.get("phase") == "validating" and pr.get("routes_total"):
         bits.append(f"validation route {pr.get('routes_done', 0)}/{pr['routes_total']}"
                     + (f" ({pr['route']})" if pr.get("route") else ""))  # fmt: skip

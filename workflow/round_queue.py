@@ -121,7 +121,7 @@ def round_out(r: TrainingRound) -> dict:
     m = r.metrics or {}
     hist = m.get("history") or []
     s = object_session(r)
-    elapsed, eta = _timing(s, r)
+    elapsed, eta, eta_training = _timing(s, r)
     return {
         "id": r.id, "status": r.status, "trigger": r.trigger,
         "queue_position": queue_position(s, TrainingRound, r)
@@ -131,37 +131,38 @@ def round_out(r: TrainingRound) -> dict:
                    for h in hist],
         "summary": m.get("summary"), "model_version": r.model_version_id,
         "dataset": r.dataset_snapshot or {}, "cancel_requested": bool(m.get("cancel_requested")),
-        "elapsed_s": elapsed, "eta_s": eta,
+        "elapsed_s": elapsed, "eta_s": eta, "eta_training_s": eta_training,
         "created_at": r.created_at.isoformat() if r.created_at else None,
         "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
     }  # fmt: skip
 
 
-def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None]:
-    """A live round's elapsed time since its trainer started it, and the estimated time left
-    [s]: from the epochs' pace while training (plus the validation routes at the last finished
-    round's pace, when one is known), from the routes' pace while validating. None where
-    nothing is known yet."""
+def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, float | None]:
+    """A live round's elapsed time since its trainer started it, the estimated time left [s]
+    (from the epochs' pace while training, plus the validation routes at the last finished
+    round's pace; from the routes' pace while validating), and the training time left alone
+    while training (known from the first epoch, also in a first round, whose validation has no
+    pace yet). None where nothing is known yet."""
     pr = (r.metrics or {}).get("progress") or {}
     start = pr.get("started")
     if not isinstance(start, (int, float)):
-        return None, None
+        return None, None, None
     end = pr.get("finished") if r.status != "running" else None
     now = float(end) if isinstance(end, (int, float)) else time.time()
     elapsed = round(max(0.0, now - start), 1)
     if r.status != "running":
-        return elapsed, None
+        return elapsed, None, None
     in_phase = max(0.0, now - float(pr.get("phase_started") or start))
     if pr.get("phase") == "validating":
         driven, done, total = (int(pr.get(k) or 0) for k in
                                ("routes_driven", "routes_done", "routes_total"))  # fmt: skip
         if not driven or not total:
-            return elapsed, None
-        return elapsed, round(in_phase / driven * max(0, total - done), 1)
+            return elapsed, None, None
+        return elapsed, round(in_phase / driven * max(0, total - done), 1), None
     ep, eps = pr.get("epoch"), pr.get("epochs")
     if pr.get("phase") != "training" or not ep or not eps:
-        return elapsed, None
-    train_left = in_phase / ep * max(0, eps - ep)
+        return elapsed, None, None
+    train_left = round(in_phase / ep * max(0, eps - ep), 1)
     route_s = None
     if s is not None:
         prev = s.scalars(select(TrainingRound.metrics).where(  # type: ignore[attr-defined]
@@ -170,10 +171,10 @@ def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None]:
         route_s = next((p["progress"]["route_s"] for p in prev
                         if (p or {}).get("progress", {}).get("route_s")), None)  # fmt: skip
     if route_s is None:
-        return elapsed, None  # how long validation takes is not known yet
+        return elapsed, None, train_left  # how long validation takes is not known yet
     n_val = len(route_sets(((r.metrics or {}).get("extra") or {}).get("live", {})
                            .get("scale", "smoke"))["validate"])  # fmt: skip
-    return elapsed, round(train_left + 2 * n_val * float(route_s), 1)
+    return elapsed, round(train_left + 2 * n_val * float(route_s), 1), train_left
 
 
 def round_history(engine: Engine, limit: int = 30) -> list[dict]:

@@ -41,11 +41,14 @@ def test_elapsed_and_eta_while_training_and_validating(engine):
         out = round_out(r)
         assert out["elapsed_s"] == pytest.approx(100, abs=2)
         assert out["eta_s"] is None  # validation's pace is not known before a round has finished
+        assert out["eta_training_s"] == pytest.approx(100, abs=3)  # two epochs left at 50 s
+        assert re.search(r"training ETA 1:(39|40|41|42), then validation", round_clock(out))
         _add(s, "finished", {"phase": "done", "started": now - 900, "finished": now - 500,
                              "route_s": 10.0})  # fmt: skip
         r2 = _add(s, "running", train)
         # Two epochs left at 50 s each, then both models over the validation routes at 10 s.
         assert round_out(r2)["eta_s"] == pytest.approx(100 + 2 * n_val * 10.0, abs=3)
+        assert "training ETA" not in round_clock(round_out(r2))
         now = time.time()
         r3 = _add(s, "running", {"phase": "validating", "started": now - 300,
                                  "phase_started": now - 60, "routes_driven": 3,
