@@ -289,6 +289,15 @@ def sup_arg(q: argparse.ArgumentParser) -> None:
     )  # fmt: skip
 
 
+def suite_args(q: argparse.ArgumentParser, seed_help: str) -> None:
+    """``--suite``, ``--seed``, ``--agent`` (required) and ``--supervisor``: what every command
+    that drives a suite takes (``collect``, ``eval``)."""
+    q.add_argument("--suite", default="smoke", type=nonempty("--suite"), help=SUITE_HELP)
+    q.add_argument("--seed", type=seed_type, default=0, help=seed_help)
+    agent_arg(q, required=True)
+    sup_arg(q)
+
+
 def gate_args(q: argparse.ArgumentParser) -> None:
     from sim.hil.supervisors import ATTENTION
 

@@ -8,20 +8,16 @@ import argparse
 from hilobc.common import (
     EXIT_RUNTIME,
     MODEL_HELP,
-    SUITE_HELP,
     CliError,
     Command,
-    agent_arg,
     agent_spec,
     backend_arg,
     check_suite,
     db_arg,
     fail,
-    nonempty,
     nonneg_int,
     open_db,
-    seed_type,
-    sup_arg,
+    suite_args,
     worker_count,
     workers_arg,
 )
@@ -159,10 +155,7 @@ def add_commands(cmd: Command) -> None:
         "collect", "run headless episodes into the database",
         "hilobc collect --suite smoke --agent weak --supervisor experienced --db data/x.db",
     )  # fmt: skip
-    co.add_argument("--suite", default="smoke", type=nonempty("--suite"), help=SUITE_HELP)
-    co.add_argument("--seed", type=seed_type, default=0, help="suite and episode seed")
-    agent_arg(co, required=True)
-    sup_arg(co)
+    suite_args(co, "suite and episode seed")
     co.add_argument(
         "--model", default=None, help=MODEL_HELP + "; frames record its version and P_to"
     )

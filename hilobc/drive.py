@@ -10,7 +10,6 @@ from pathlib import Path
 
 from hilobc.common import (
     BUDGET_HELP,
-    SUITE_HELP,
     CliError,
     Command,
     agent_arg,
@@ -31,6 +30,7 @@ from hilobc.common import (
     positive_int,
     route_and_agent,
     seed_type,
+    suite_args,
     sup_arg,
     supervisor_of,
     worker_count,
@@ -353,10 +353,7 @@ def add_commands(cmd: Command) -> None:
         "eval", "evaluate an agent on a suite (parallel processes)",
         "hilobc eval --suite smoke --agent greedy --workers 2",
     )  # fmt: skip
-    ev.add_argument("--suite", default="smoke", type=nonempty("--suite"), help=SUITE_HELP)
-    ev.add_argument("--seed", type=seed_type, default=0, help="draw the suite from this seed")
-    agent_arg(ev, required=True)
-    sup_arg(ev)
+    suite_args(ev, "draw the suite from this seed")
     model_args(ev)
     ev.add_argument("--budget", type=nonneg_int, default=None, help=BUDGET_HELP)
     gate_args(ev)
