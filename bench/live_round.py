@@ -148,6 +148,8 @@ def main() -> None:
     }  # fmt: skip
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(res, indent=1))
+    summ = res.get("round", {}).get("summary") or {}
+    print(f"decision: promoted {summ.get('promoted')} ({summ.get('why')})")
     print(f"round: {res.get('round', {}).get('status')}, request to end "
           f"{res.get('request_to_end_min')} min (goal <= 15), "
           f"{res.get('intervention_frames')} intervention frames")  # fmt: skip
