@@ -1,4 +1,4 @@
-"""MOBC speed: act() latency at batch 1 on 1 thread (tiny, resnet18; tiny with a Bayesian
+"""MOBC speed: act() latency at batch 1 on 1 thread, on three rendered camera views (tiny, resnet18; tiny with a Bayesian
 round's uncertainty: the closed-form head estimate the live loop uses, and 4 / 8 / 16
 Monte-Carlo draws of the whole adapted posterior), training throughput in
 samples/s on 2 threads (forward + backward + AdamW step on random batches at the model's input
@@ -30,6 +30,21 @@ from trainer.model import Mobc, MobcConfig, parameter_count
 from trainer.policy import MobcPolicy
 
 
+def rendered_views() -> tuple[np.ndarray, ...]:
+    """The three cameras' first frame of a validation route (s4/tiny-00), BGR as rendered:
+    act() JPEG-encodes its views as the recorder does (trainer.processor), and a rendered
+    scene encodes in a fraction of the time random pixels would."""
+    import gymnasium
+
+    import sim.envs  # noqa: F401  (registers hilobc/Drive-v0)
+    from sim.vocab import VIEWS
+
+    env = gymnasium.make("hilobc/Drive-v0", route="s4/tiny-00", seed=4, cameras=True)
+    obs, _ = env.reset(seed=4)
+    env.close()
+    return tuple(obs[v][..., ::-1].copy() for v in VIEWS)
+
+
 def act_latency(
     backbone: str, n: int = 200, mc_samples: int = 0, covariance: bool = False
 ) -> list[float]:
@@ -47,8 +62,7 @@ def act_latency(
             d = m.head_act.weight.shape[1] + 1
             m.head_covariance = torch.eye(d).expand(3, d, d).contiguous() * 0.02**2
     p = MobcPolicy(m, mc_samples=mc_samples if mc_samples > 1 else 0)
-    rng = np.random.default_rng(0)
-    views = tuple(rng.integers(0, 255, (144, 256, 3), dtype=np.uint8) for _ in range(3))
+    views = rendered_views()
     motion = np.zeros(12, np.float32)
     for _ in range(10):
         p.act_arrays(views, motion, np.zeros(8, np.float32))
