@@ -103,6 +103,7 @@ _FACES = {
     "right": (1, 2, 6, 5),
     "top": (4, 5, 6, 7),
 }
+_FACE_IDS = {name: np.array(ids) for name, ids in _FACES.items()}
 _FACE_SHADE = {"rear": 0.85, "front": 0.9, "left": 0.7, "right": 0.7, "top": 1.0}
 _BODY_COLOURS = [
     (40, 40, 200),
@@ -304,8 +305,8 @@ class CameraRenderer:
         look = self.look
         gain = look.body_gain if kind == "car" else max(look.body_gain, 0.5)
         centre = corners.mean(axis=0)
-        for name, ids in _FACES.items():
-            face_w = corners[list(ids)]
+        for name, ids in _FACE_IDS.items():
+            face_w = corners[ids]
             fc = face_w.mean(axis=0)
             normal = fc - centre
             if name == "top":
@@ -314,13 +315,13 @@ class CameraRenderer:
                 continue
             shade = _FACE_SHADE[name] * gain
             col = _fogged(colour, shade, fog_a, look.fog)
-            pts = _project_clipped(cam, pc[list(ids)])
+            pts = _project_clipped(cam, pc[ids])
             if pts is None:
                 continue
             cv2.fillConvexPoly(img, pts, col, cv2.LINE_AA, shift=2)
             if kind == "car" and name in ("rear", "front"):
                 # Window band and, on the rear face, tail lights.
-                q = pc[list(ids)]
+                q = pc[ids]
                 win = _sub_quad(q, 0.12, 0.88, 0.62, 0.92)
                 wpts = _project_clipped(cam, win)
                 if wpts is not None:
@@ -484,7 +485,7 @@ def _project_clipped(cam: _Camera, poly: np.ndarray) -> np.ndarray | None:
     u = K[0, 0] * poly[:, 0] / poly[:, 2] + K[0, 2]
     v = K[1, 1] * poly[:, 1] / poly[:, 2] + K[1, 2]
     pts = np.stack([u, v], axis=1)
-    pts = np.clip(pts, -4000, 4000)
+    pts = np.minimum(np.maximum(pts, -4000.0), 4000.0)  # np.clip's result, without its overhead
     return np.round(pts * 4).astype(np.int32)
 
 

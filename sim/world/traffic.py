@@ -20,14 +20,17 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
 from sim.road.network import Intersection, LaneGrid, NetBuilder, YieldPoint
+from sim.world.occupancy import Occupancy
 
 if TYPE_CHECKING:
     from collections.abc import Callable
 
 
 class TrafficRoad(Road):
-    """A highway-env Road with a lane grid, lights and yield points attached, and a neighbour
-    search that prefilters by distance (same result: vehicles beyond 150 m are never leaders)."""
+    """A highway-env Road with a lane grid, lights and yield points attached, a neighbour
+    search that reads each lane's vehicles from an index built once a step (``occupancy``),
+    and a collision pass that skips pairs too far apart to touch (both give highway-env's
+    answers)."""
 
     def __init__(self, builder: NetBuilder, np_random: np.random.RandomState) -> None:
         super().__init__(
@@ -45,21 +48,68 @@ class TrafficRoad(Road):
         }
         self.yield_of: dict[tuple[str, str], YieldPoint] = {y.entry: y for y in builder.yields}
         self._prev: dict[str, list[tuple[str, int]]] = {}
+        self._occupancy = Occupancy()
         for a, tos in builder.net.graph.items():
             for b in tos:
                 self._prev.setdefault(b, []).append((a, len(tos[b])))
+
+    def step(self, dt: float) -> None:
+        """highway-env's step (every vehicle moves, then every pair is checked for a
+        collision), with the pairs that are too far apart to touch left out: for those its
+        ``handle_collisions`` returns at its own distance test, so the outcome is the same."""
+        vehicles = self.vehicles
+        for vehicle in vehicles:
+            vehicle.step(dt)
+        n = len(vehicles)
+        if n > 1:
+            pos = np.array([v.position for v in vehicles], dtype=float)
+            reach = np.array([v.diagonal / 2 + abs(v.speed) * dt for v in vehicles])
+            d2 = ((pos[:, None, :] - pos[None, :, :]) ** 2).sum(-1)
+            # 1 m of slack over highway-env's own bound, so rounding never skips a real test
+            lim = reach[:, None] + reach[None, :] + 1.0
+            near = np.argwhere(np.triu(d2 <= lim * lim, k=1))
+            for i, j in near:
+                vehicles[i].handle_collisions(vehicles[j], dt)
+        for vehicle in vehicles:
+            for other in self.objects:
+                vehicle.handle_collisions(other, dt)
 
     def light_state(self, road: tuple[str, str]) -> str | None:
         inter = self.light_of.get(road)
         return inter.state(road, self.time) if inter else None
 
+    def act(self) -> None:
+        """Every vehicle decides (highway-env's act), with the lanes' occupancy frozen: nothing
+        moves until :meth:`step`, so each lane's vehicles are found once (``occupancy``)."""
+        self._occupancy.freeze(self.vehicles)
+        try:
+            super().act()
+        finally:
+            self._occupancy.thaw()
+
     def neighbour_vehicles(self, vehicle, lane_index=None):  # type: ignore[override]
+        """The vehicles ahead of and behind ``vehicle`` on ``lane_index`` (its own lane by
+        default), searching the lane, the lanes that follow it and those that lead into it, as
+        highway-env's search with connected lanes does; vehicles beyond 150 m are ignored."""
         lane_index = lane_index or vehicle.lane_index
         if not lane_index:
             return None, None
+        offsets = self._search_lanes(lane_index)
+        s = offsets[0][0].local_coordinates(vehicle.position)[0]
+        s_front = s_rear = None
+        v_front = v_rear = None
+        for v, s_v in self._candidates(vehicle, offsets):
+            if s <= s_v and (s_front is None or s_v <= s_front):
+                s_front, v_front = s_v, v
+            if s_v < s and (s_rear is None or s_v > s_rear):
+                s_rear, v_rear = s_v, v
+        return v_front, v_rear
+
+    def _search_lanes(self, lane_index) -> list[tuple[object, float]]:
+        """(lane, offset of its coordinates) for the lane, the lanes it leads into and the
+        lanes that lead into it, the lane first."""
         net = self.network
         lane = net.get_lane(lane_index)
-        s = lane.local_coordinates(vehicle.position)[0]
         _from, _to, _id = lane_index
         offsets = [(lane, 0.0)]
         for nxt in net.graph.get(_to, {}).values():
@@ -68,8 +118,32 @@ class TrafficRoad(Road):
             prev_lanes = net.graph[a][_from]
             pl = prev_lanes[_id] if _id < n else prev_lanes[0]
             offsets.append((pl, -pl.length))
-        s_front = s_rear = None
-        v_front = v_rear = None
+        return offsets
+
+    def _candidates(self, vehicle, offsets) -> list[tuple[object, float]]:
+        """Every other vehicle within 150 m that is on one of ``offsets``' lanes, in the
+        road's order, with its coordinate on the first of them it is on plus that lane's
+        offset; from the lane index while the road acts, else by the scan."""
+        if not self._occupancy.frozen:
+            return self._scan(vehicle, offsets)
+        seen: dict[int, tuple[object, float]] = {}
+        for search_lane, off in offsets:
+            for i, v, s_v in self._occupancy.on(search_lane):
+                if i not in seen:
+                    seen[i] = (v, s_v + off)
+        px, py = vehicle.position
+        out = []
+        for i in sorted(seen):
+            v, s_v = seen[i]
+            dx, dy = v.position[0] - px, v.position[1] - py
+            if v is not vehicle and dx * dx + dy * dy <= 150.0 * 150.0:
+                out.append((v, s_v))
+        return out
+
+    def _scan(self, vehicle, offsets) -> list[tuple[object, float]]:
+        """The search without the index (outside :meth:`act`): every other vehicle within
+        150 m, on the first of ``offsets``' lanes it is on, with its offset coordinate."""
+        out = []
         px, py = vehicle.position
         for v in self.vehicles:
             if v is vehicle:
@@ -79,15 +153,10 @@ class TrafficRoad(Road):
                 continue
             for search_lane, off in offsets:
                 s_v, lat_v = search_lane.local_coordinates(v.position)
-                if not search_lane.on_lane(v.position, s_v, lat_v, margin=1):
-                    continue
-                s_v += off
-                if s <= s_v and (s_front is None or s_v <= s_front):
-                    s_front, v_front = s_v, v
-                if s_v < s and (s_rear is None or s_v > s_rear):
-                    s_rear, v_rear = s_v, v
-                break
-        return v_front, v_rear
+                if search_lane.on_lane(v.position, s_v, lat_v, margin=1):
+                    out.append((v, s_v + off))
+                    break
+        return out
 
 
 class _GridLaneMixin:
