@@ -23,7 +23,8 @@ def start(db: Path, *args: str, env: dict | None = None, timeout: float = 180.0,
         port = s.getsockname()[1]
     url = f"http://127.0.0.1:{port}"
     e = {**os.environ, "HILOBC_MODELS_DIR": str(db.parent / "models"),
-         "HILOBC_AUTO_ROUNDS": "false", **(env or {})}  # fmt: skip
+         "HILOBC_AUTO_ROUNDS": "false", "HILOBC_ROUND_PREVALIDATE": "false",
+         **(env or {})}  # fmt: skip
     log = db.parent / "serve.log"
     p = subprocess.Popen(
         [sys.executable, "-m", "hilobc", "serve", "--db", str(db), "--port", str(port),

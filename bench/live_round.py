@@ -8,7 +8,9 @@ promotion decision in <= 15 min on this machine while the loop holds 15 Hz. This
 2. the real ``hilobc serve`` (three cameras, the base agent beside the shipped pi_0, every
    frame recorded, the in-process trainer, the round options of ``--env``);
 3. a supervisor takes over ``--takeovers`` times for ``--supervise-s`` seconds each (WebSocket
-   input at 20 Hz, weaving), so the round has intervention frames to learn from;
+   input at 20 Hz, weaving), so the round has intervention frames to learn from; meanwhile the
+   trainer validates the served model (the server's prevalidation, on unless
+   ``--no-prevalidate``), and the bench waits for it to finish, as a supervisor driving would;
 4. ``POST /api/training/rounds``, then every 5 s the round (phase, elapsed, ETA, validation
    progress) and the loop's counters, until the round ends.
 
@@ -63,6 +65,29 @@ async def supervise(ws_url: str, seconds: float) -> None:
         await asyncio.sleep(0.5)
 
 
+def wait_prevalidation(http: httpx.Client, t_up: float, first: dict, limit_s: float) -> dict:
+    """Wait for the served model's validation (queued by the server at start) to end: its
+    status and minutes since the server came up, and the loop's overruns since then (``first``:
+    the loop's counters when it came up)."""
+    from workflow.evaluations import PREVALIDATION
+
+    while time.monotonic() - t_up < limit_s:
+        evs = http.get("/api/evaluations").json()["evaluations"]
+        pre = [e for e in evs if e["suite"] == PREVALIDATION]
+        if pre and pre[0]["status"] not in ("queued", "running"):
+            break
+        if not pre and time.monotonic() - t_up > 60:
+            break  # none was queued (the model's validation was kept already)
+        time.sleep(2.0)
+    s = http.get("/api/session/stats").json()
+    ticks, over = s["ticks"] - first["ticks"], s["overruns"] - first["overruns"]
+    out = {"status": pre[0]["status"] if pre else None,
+           "minutes_after_start": round((time.monotonic() - t_up) / 60, 2),
+           "overrun_pct": round(100 * over / max(1, ticks), 2), "ticks": ticks}  # fmt: skip
+    print(f"prevalidation: {out}", file=sys.stderr)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--agent", default="weak")
@@ -72,6 +97,11 @@ def main() -> None:
     ap.add_argument("--supervise-s", type=float, default=15.0)
     ap.add_argument("--env", action="append", default=[], metavar="KEY=VALUE",
                     help="server settings for the round, e.g. HILOBC_ROUND_FREEZE_TRUNK=true")  # fmt: skip
+    ap.add_argument(
+        "--no-prevalidate",
+        action="store_true",
+        help="no validation of the served model before the request",
+    )
     ap.add_argument("--limit-min", type=float, default=90.0, help="give up after this long")
     ap.add_argument("--out", default=str(ROOT / "results" / "live_round.json"))
     args = ap.parse_args()
@@ -90,14 +120,19 @@ def main() -> None:
                             "--seed", "1", "--agent", "expert", "--db", f"sqlite:///{db}"],
                            cwd=ROOT, check=True, stdout=subprocess.DEVNULL)  # fmt: skip
         res["d_init_min"] = round((time.monotonic() - t0) / 60, 2)
+        pre_env = {"HILOBC_ROUND_PREVALIDATE": "false" if args.no_prevalidate else "true"}
         p, url = _serve.start(db, "--route", args.route, "--agent", args.agent, "--model",
-                              "active", env={"HILOBC_DEADMAN_S": "0.5", **env})  # fmt: skip
+                              "active", env={"HILOBC_DEADMAN_S": "0.5", **pre_env, **env})  # fmt: skip
+        t_up = time.monotonic()
         ws_url = url.replace("http://", "ws://") + "/api/control/ws"
         http = httpx.Client(base_url=url, timeout=30)
+        first = http.get("/api/session/stats").json()
         try:
             for _ in range(args.takeovers):
                 asyncio.run(supervise(ws_url, args.supervise_s))
                 time.sleep(2.0)
+            if not args.no_prevalidate:
+                res["prevalidation"] = wait_prevalidation(http, t_up, first, args.limit_min * 60)
             st = http.get("/api/session/stats").json()
             res["intervention_frames"] = st["intervention_frames"]
             rid = http.post("/api/training/rounds").json()["id"]
@@ -150,6 +185,11 @@ def main() -> None:
     Path(args.out).write_text(json.dumps(res, indent=1))
     summ = res.get("round", {}).get("summary") or {}
     print(f"decision: promoted {summ.get('promoted')} ({summ.get('why')})")
+    if res.get("prevalidation"):
+        pv = res["prevalidation"]
+        print(f"prevalidation of the served model: {pv['status']}, done "
+              f"{pv['minutes_after_start']} min after the server came up "
+              f"(loop overruns meanwhile {pv['overrun_pct']} %)")  # fmt: skip
     print(f"round: {res.get('round', {}).get('status')}, request to end "
           f"{res.get('request_to_end_min')} min (goal <= 15), "
           f"{res.get('intervention_frames')} intervention frames")  # fmt: skip

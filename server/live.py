@@ -245,6 +245,7 @@ class LiveServer:
                 with contextlib.suppress(Exception):
                     recover(self.engine)
                 last_recover = time.monotonic()
+            self._prevalidate()
             if not self.settings.auto_rounds:
                 continue
             try:
@@ -266,6 +267,18 @@ class LiveServer:
                     self._frame_mark = self._max_frame_id()
             except Exception:  # noqa: BLE001  (a busy database: look again next time)
                 continue
+
+    def _prevalidate(self) -> None:
+        """Have the trainer measure the served model's validation while no round is open
+        (``workflow.evaluations.queue_prevalidation``: once per model and settings)."""
+        st = self.settings
+        if not st.round_prevalidate or st.trainer_mode == "off":
+            return
+        with contextlib.suppress(Exception):  # a busy database: look again next time
+            if not self.open_rounds():
+                from workflow.evaluations import queue_prevalidation
+
+                queue_prevalidation(self.engine, self.live_spec())
 
     def _retention_loop(self) -> None:
         """Clear the views no training set needs, every ``retention_interval_s`` (its own

@@ -98,6 +98,9 @@ class Settings(BaseSettings):
     round_validation_workers: int | None = Field(None, ge=1, le=16)
     """Validation routes a live round drives at a time (None: two where the trainer's machine
     has 4 cores or more, else one: ``workflow.rounds.live_validation_workers``)."""
+    round_prevalidate: bool = True
+    """Validate the served model on the rounds' validation routes while the supervisor drives
+    (in the trainer, once per model), so a requested round validates only its candidate."""
     round_fusion: Literal["blend", "gate"] | None = None
     """The arbitration a round's candidate is validated with and ships in its manifest (which
     the live loop then drives it with); None: eq. 4 (``blend``)."""

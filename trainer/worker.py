@@ -5,7 +5,8 @@ the live loop.
   this process in one write transaction (``BEGIN IMMEDIATE`` on SQLite, ``SELECT ... FOR UPDATE
   SKIP LOCKED`` on PostgreSQL), so two workers never take the same round.
 * **Modes.** ``inprocess``: :class:`TrainerWorker` runs :func:`worker_main` in a child process
-  (spawned, at a lower OS priority and with few torch threads: on two cores the GIL and the CPU
+  (spawned, not a daemon so that its validation can drive routes in processes of its own, at a
+  lower OS priority and with few torch threads: on two cores the GIL and the CPU
   then never starve the 15 Hz loop); the parent watches it, marks the rounds of a dead child
   failed (:func:`storage.lifecycle.recover`) and starts a new one. ``external``: ``hilobc
   trainer --db URL`` runs :func:`worker_main` itself (the docker-compose service).
@@ -20,6 +21,7 @@ the live loop.
 
 from __future__ import annotations
 
+import atexit
 import contextlib
 import multiprocessing as mp
 import os
@@ -269,11 +271,17 @@ class TrainerWorker:
             target=_child,
             args=(self.url, self.jobs, self.threads, self.nice, self.poll_s, os.getpid()),
             name="hilobc-trainer",
-            daemon=True,
+            # Not a daemon: a round's validation drives routes in a pool of its own processes,
+            # which a daemonic process may not have. The child still ends with this process:
+            # stop() at exit (atexit, below) or, if this one is killed, its orphan watch.
+            daemon=False,
         )
         self.proc.start()
 
     def start(self) -> None:
+        # Before multiprocessing's own exit hook, which would wait for the child (atexit runs
+        # the last registered first).
+        atexit.register(self.stop)
         self._spawn()
         self._watch.start()
 
@@ -301,6 +309,7 @@ class TrainerWorker:
         """Ask the child to stop (SIGTERM: a round in training stops at its next batch and is
         marked aborted, an evaluation within an episode step), then kill it if it has not
         within ``timeout`` (what it was running is then marked failed)."""
+        atexit.unregister(self.stop)
         self._stop.set()
         self._watch_stop.set()
         if self.proc is not None and self.proc.is_alive():

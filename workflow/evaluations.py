@@ -15,13 +15,18 @@ from datetime import UTC, datetime
 
 from sqlalchemy import Engine, func, select
 
+from storage import registry
 from storage.engine import write_transaction
 from storage.models import Evaluation
 from storage.schema import open_database
 from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
 
 MAX_OPEN = 2
-"""Evaluations that may be queued or running at once."""
+"""Evaluations that may be queued or running at once (requested ones; a prevalidation does not
+count)."""
+PREVALIDATION = "validation"
+"""The suite name of a prevalidation: the served model's validation, measured ahead of a live
+round (:func:`queue_prevalidation`)."""
 CANCEL_POLL_S = 0.25
 """How often a running evaluation looks for a cancel request [s]."""
 
@@ -64,7 +69,8 @@ def queue_evaluation(
 
     def add(s):
         n = s.scalar(select(func.count(Evaluation.id)).where(
-            Evaluation.status.in_(("queued", "running"))))  # fmt: skip
+            Evaluation.status.in_(("queued", "running")),
+            Evaluation.suite != PREVALIDATION))  # fmt: skip
         if n >= MAX_OPEN:
             raise EvaluationBusy(f"{n} evaluations are queued or running (at most {MAX_OPEN}): "
                                  "wait for one, or cancel it (POST /api/evaluations/{id}/cancel)")  # fmt: skip
@@ -75,6 +81,60 @@ def queue_evaluation(
         return ev.id
 
     return write_transaction(engine, add)
+
+
+def queue_prevalidation(engine: Engine, live: dict) -> int | None:
+    """Queue the served model's validation under a live round's settings ``live``
+    (``server.live.LiveServer.live_spec``), unless it is kept already, or queued, running or
+    tried before for that model: its id, or None. A round validates its candidate against the
+    served model on the same routes; measured while the supervisor drives, that half of the
+    round's validation is done by the time a round is asked for (issue "cockpit" 4)."""
+    from workflow.rounds import cached_validation, live_rounds_config
+    from workflow.scales import route_sets
+
+    cfg = live_rounds_config("", live)
+    rec = registry.active(engine)
+    if rec is None:
+        return None
+    ids = route_sets(cfg.scale)["validate"]
+    if cached_validation(rec, cfg, ids) is not None:
+        return None
+
+    def tried(conn) -> bool:
+        rows = conn.execute(select(Evaluation.spec, Evaluation.status).where(
+            Evaluation.suite == PREVALIDATION, Evaluation.model_version_id == rec.id))  # fmt: skip
+        # Once per model and settings; again only after a trainer stopped mid-way.
+        return any((sp or {}).get("live") == live and st != "aborted" for sp, st in rows)
+
+    with engine.connect() as c:  # a read first: the server asks every few seconds
+        if tried(c):
+            return None
+
+    def add(s):
+        if tried(s):
+            return None
+        ev = Evaluation(suite=PREVALIDATION, seed=0, agent=cfg.agent, status="queued",
+                        model_version_id=rec.id,
+                        spec={"kind": PREVALIDATION, "routes": ids, "model": "active",
+                              "live": live})  # fmt: skip
+        s.add(ev)
+        s.flush()
+        return ev.id
+
+    return write_transaction(engine, add)
+
+
+def _prevalidate(url: str, engine: Engine, version: int, spec: dict) -> dict:
+    """Run a queued prevalidation: the model's validation as a round measures it, kept in its
+    registry metrics (``workflow.rounds.opt_validation``); per-route DS and IS for the row."""
+    from workflow.rounds import live_rounds_config, opt_validation
+
+    cfg = live_rounds_config(url, spec["live"])
+    got = opt_validation(engine, cfg, spec["routes"], rec=registry.get(engine, version))
+    routes = [
+        {"route": r, "ds": ds, "is": got["routes_is"].get(r)} for r, ds in got["routes"].items()
+    ]
+    return {"groups": got["groups"], "routes": routes}
 
 
 def cancel_evaluation(engine: Engine, eval_id: int) -> str:
@@ -127,15 +187,21 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
         try:
             with engine.connect() as c:
                 row = c.execute(
-                    select(Evaluation.agent, Evaluation.seed, Evaluation.spec).where(
-                        Evaluation.id == eval_id
-                    )
+                    select(
+                        Evaluation.agent,
+                        Evaluation.seed,
+                        Evaluation.spec,
+                        Evaluation.model_version_id,
+                    ).where(Evaluation.id == eval_id)
                 ).one()
             spec = row.spec or {}
             ck = spec.get("checkpoint")
             policy = None if not ck else ("mobc", {"path": ck["path"], "sha256": ck["sha256"],
                                                    "version": ck["version"]})  # fmt: skip
-            out = evaluate(spec["routes"], row.agent, seed=row.seed, workers=1, policy=policy)
+            if spec.get("kind") == PREVALIDATION:
+                out = _prevalidate(url, engine, row.model_version_id, spec)
+            else:
+                out = evaluate(spec["routes"], row.agent, seed=row.seed, workers=1, policy=policy)
         except BaseException as e:  # noqa: BLE001  (recorded on the row)
             status, err = (
                 ("aborted" if not isinstance(e, Exception) else "failed"),

@@ -139,8 +139,8 @@ def round_out(r: TrainingRound) -> dict:
 
 def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, float | None]:
     """A live round's elapsed time since its trainer started it, the estimated time left [s]
-    (from the epochs' pace while training, plus the validation routes at the last finished
-    round's pace; from the routes' pace while validating), and the training time left alone
+    (from the epochs' pace while training, plus the validation drives, one or two per route as
+    pi_opt's result is kept or not, at the last finished round's pace; from the routes' pace while validating), and the training time left alone
     while training (known from the first epoch, also in a first round, whose validation has no
     pace yet). None where nothing is known yet."""
     pr = (r.metrics or {}).get("progress") or {}
@@ -172,9 +172,9 @@ def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, fl
                         if (p or {}).get("progress", {}).get("route_s")), None)  # fmt: skip
     if route_s is None:
         return elapsed, None, train_left  # how long validation takes is not known yet
-    n_val = len(route_sets(((r.metrics or {}).get("extra") or {}).get("live", {})
-                           .get("scale", "smoke"))["validate"])  # fmt: skip
-    return elapsed, round(train_left + 2 * n_val * float(route_s), 1), train_left
+    drives = pr.get("val_drives") or 2 * len(route_sets(
+        ((r.metrics or {}).get("extra") or {}).get("live", {}).get("scale", "smoke"))["validate"])  # fmt: skip
+    return elapsed, round(train_left + int(drives) * float(route_s), 1), train_left
 
 
 def round_history(engine: Engine, limit: int = 30) -> list[dict]:

@@ -37,6 +37,7 @@ shipped ``pi0``) as pi_0.
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import sys
 import threading
@@ -176,7 +177,18 @@ def finished_rounds(engine: Engine, key: dict) -> list[dict]:
 
 
 def _val_key(cfg: RoundsConfig) -> str:
-    return f"val:{cfg.agent}:{cfg.scale}"
+    """Where a model's validation result is kept in its registry metrics: per base agent,
+    scale and arbitration (a result under another fusion is another measurement)."""
+    key = f"val:{cfg.agent}:{cfg.scale}"
+    if cfg.fusion:
+        key += ":" + json.dumps(cfg.fusion, sort_keys=True, separators=(",", ":"))
+    return key
+
+
+def cached_validation(rec: registry.ModelRecord, cfg: RoundsConfig, ids: list[str]) -> dict | None:
+    """``rec``'s kept validation result on the routes ``ids`` under ``cfg``, or None."""
+    got = (rec.metrics or {}).get(_val_key(cfg))
+    return got if got is not None and sorted(got["routes"]) == sorted(ids) else None
 
 
 def opt_validation(
@@ -184,13 +196,15 @@ def opt_validation(
     cfg: RoundsConfig,
     ids: list[str],
     on_route: Callable[[int, int, str], None] | None = None,
+    rec: registry.ModelRecord | None = None,
 ) -> dict:
-    """pi_opt's (the active model's) validation result with this base agent, measured once and
-    kept in its registry metrics."""
-    rec = registry.active(engine)
+    """pi_opt's (the active model's, or ``rec``'s) validation result with this base agent,
+    measured once and kept in its registry metrics: a round reuses it, and the live server has
+    it measured ahead of the first round (``workflow.evaluations.queue_prevalidation``)."""
+    rec = rec or registry.active(engine)
     assert rec is not None
-    got = (rec.metrics or {}).get(_val_key(cfg))
-    if got is not None and sorted(got["routes"]) == sorted(ids):
+    got = cached_validation(rec, cfg, ids)
+    if got is not None:
         return got
     got = validate(cfg, rec, ids, f"validate pi_opt (v{rec.id})", on_route)
     registry.update_metrics(engine, rec.id, {_val_key(cfg): got})
@@ -443,8 +457,11 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
                 )  # fmt: skip
             return None
         t0 = time.time()
+        val_ids = route_sets(cfg.scale)["validate"]
+        # The drives validation will take (for the ETA): pi_opt's may be kept already.
+        drives = len(val_ids) * (1 if cached_validation(opt, cfg, val_ids) else 2)
         round_progress(engine, round_id, {"phase": "training", "epoch": 0, "started": t0,
-                                          "phase_started": t0})  # fmt: skip
+                                          "phase_started": t0, "val_drives": drives})  # fmt: skip
 
         def on_epoch(h: dict) -> None:
             round_progress(engine, round_id, {
@@ -459,7 +476,6 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             round_id=round_id, on_epoch=on_epoch, progress=False, mode=cfg.mode,
             options=cfg.train_options, fusion=cfg.fusion,
         )  # fmt: skip
-        val_ids = route_sets(cfg.scale)["validate"]
         t_val = time.time()
         round_progress(engine, round_id, {"phase": "validating", "phase_started": t_val,
                                           "routes_total": 2 * len(val_ids), "routes_done": 0,

@@ -34,7 +34,9 @@ def serve(
     port = free_port()
     cmd = [sys.executable, "-m", "hilobc", "serve", "--db", str(db), "--port", str(port),
            *([] if ui else ["--no-ui"]), "--route", "tiny-00", "--route", "tiny-01", *args]  # fmt: skip
-    e = {**os.environ, "HILOBC_MODELS_DIR": str(db.parent / "models"), **(env or {})}
+    # No prevalidation unless a test asks: its background drives would load the other tests.
+    e = {**os.environ, "HILOBC_MODELS_DIR": str(db.parent / "models"),
+         "HILOBC_ROUND_PREVALIDATE": "false", **(env or {})}  # fmt: skip
     # Output to a file, not a pipe: an unread pipe fills up and blocks the server.
     log = open(db.parent / f"serve-{port}.log", "w")  # noqa: SIM115
     # Its own process group, stopped by the session's reaper if the test cannot (tests/reaper.py).

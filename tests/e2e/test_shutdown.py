@@ -67,3 +67,30 @@ def test_the_trainer_child_ends_with_the_server(tmp_path, sig):
     with sqlite3.connect(db) as c:
         st, err = c.execute("select status, error from evaluations where id = ?", (eid,)).fetchone()
     assert st == "aborted" and err == "the trainer stopped", (st, err)
+
+
+def test_the_trainer_child_validates_two_routes_at_a_time(tmp_path):
+    """The served model's validation (the server's prevalidation, issue "cockpit" 4) in the
+    in-process trainer with two validation workers: the child runs a pool of its own (a
+    daemonic child could not: "daemonic processes are not allowed to have children")."""
+    db = tmp_path / "live.db"
+    env = {"HILOBC_ROUND_SCALE": "ci", "HILOBC_ROUND_PREVALIDATE": "true",
+           "HILOBC_ROUND_VALIDATION_WORKERS": "2"}  # fmt: skip
+    p, url = serve(db, "--trainer", "inprocess", env=env)
+    try:
+        t0 = time.monotonic()
+        while True:
+            evs = httpx.get(f"{url}/api/evaluations", timeout=5).json()["evaluations"]
+            if evs and evs[0]["status"] not in ("queued", "running"):
+                break
+            assert time.monotonic() - t0 < 240, evs
+            time.sleep(1.0)
+        (ev,) = evs
+        assert ev["suite"] == "validation" and ev["status"] == "finished", ev
+        assert sorted(r["route"] for r in ev["routes"]) == ["s4/tiny-00", "s4/tiny-01"], ev
+        assert all(0.0 <= r["ds"] <= 100.0 for r in ev["routes"]), ev
+    finally:
+        stop(p)
+    with sqlite3.connect(db) as c:
+        (metrics,) = c.execute("select metrics from model_versions where id = 1").fetchone()
+    assert '"val:weak:ci"' in metrics, metrics[:500]

@@ -47,6 +47,7 @@ EXTRA = {
     "HILOBC_ROUTES": '["tiny-00", "tiny-01"]',
     "HILOBC_EPISODE_FRAMES": "45",
     "HILOBC_AUTO_ROUNDS": "false",
+    "HILOBC_ROUND_PREVALIDATE": "false",
     "HILOBC_LEASE_S": "6",
     # Rounds that fit a test: heads only on cached tokens, the steer-only gate.
     "HILOBC_ROUND_FREEZE_TRUNK": "true",
