@@ -97,7 +97,7 @@ class Settings(BaseSettings):
     """A round's epochs (None: the scale's)."""
     round_validation_workers: int | None = Field(None, ge=1, le=16)
     """Validation routes a live round drives at a time (None: two where the trainer's machine
-    has 4 cores or more, else one: ``workflow.rounds.live_validation_workers``)."""
+    has 2 cores or more, else one: ``workflow.rounds.live_validation_workers``)."""
     round_prevalidate: bool = True
     """Validate the served model on the rounds' validation routes while the supervisor drives
     (in the trainer, once per model), so a requested round validates only its candidate."""

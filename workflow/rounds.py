@@ -74,11 +74,13 @@ LIVE_SUPERVISOR = "human"
 
 def live_validation_workers(cores: int | None = None) -> int:
     """How many validation routes a live round drives at a time on a machine with ``cores``
-    (default: this one's): two where cores allow, one otherwise. The live loop needs a core of
-    its own at 15 Hz and the round's process another, so two routes at a time take 4 cores."""
+    (default: this one's): two where there are two cores or more, else one. The routes run in
+    the trainer's processes at its lower priority, so the 15 Hz loop keeps its share: on 2
+    cores, with two validation routes at a time, it held a median 15.0 Hz with 0.1 % of its
+    ticks overrunning (``bench/live_round.py``, docs/measured.md)."""
     if cores is None:
         cores = os.cpu_count() or 1
-    return 2 if cores >= 4 else 1
+    return 2 if cores >= 2 else 1
 
 
 @dataclass(frozen=True)
@@ -477,18 +479,20 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             options=cfg.train_options, fusion=cfg.fusion,
         )  # fmt: skip
         t_val = time.time()
+        # The drives to come: the candidate's, and pi_opt's unless its result is kept (from
+        # an earlier round, or measured ahead while the supervisor drove).
+        drives = len(val_ids) * (1 if cached_validation(registry.get(engine, opt.id), cfg,
+                                                        val_ids) else 2)  # fmt: skip
         round_progress(engine, round_id, {"phase": "validating", "phase_started": t_val,
-                                          "routes_total": 2 * len(val_ids), "routes_done": 0,
-                                          "validation": {}})  # fmt: skip
+                                          "routes_total": drives, "routes_done": 0,
+                                          "val_drives": drives, "validation": {}})  # fmt: skip
         per: dict[str, dict[str, int]] = {}
 
         def on_route(who: str, done: int, total: int, route: str) -> None:
             per[who] = {"done": done, "total": total}
+            n = sum(v["done"] for v in per.values())
             round_progress(engine, round_id, {
-                # pi_opt's result may be kept from an earlier round: its routes count as done.
-                "routes_done": sum(v["done"] for v in per.values())
-                + (total if who == "candidate" and "pi_opt" not in per else 0),
-                "routes_driven": sum(v["done"] for v in per.values()),
+                "routes_done": n, "routes_driven": n,
                 "route": f"{who} {route}", "validation": dict(per)})  # fmt: skip
 
         summary = conclude_round(

@@ -22,9 +22,7 @@ def evaluations(c: TestClient) -> list[dict]:
     return c.get("/api/evaluations").json()["evaluations"]
 
 
-def test_a_round_reuses_the_validation_measured_while_the_supervisor_drove(
-    tmp_path, monkeypatch
-):
+def test_a_round_reuses_the_validation_measured_while_the_supervisor_drove(tmp_path, monkeypatch):
     import workflow.training
     from server.app import create_app
     from trainer.worker import worker_main
@@ -85,5 +83,5 @@ def test_a_round_reuses_the_validation_measured_while_the_supervisor_drove(
         assert len(drove) == 1 and drove[0].startswith("validate candidate"), drove
         pr = r["progress"]
         assert pr["val_drives"] == 2 and set(pr["validation"]) == {"candidate"}, pr
-        assert pr["routes_done"] == pr["routes_total"] == 4, pr
+        assert pr["routes_done"] == pr["routes_total"] == pr["routes_driven"] == 2, pr
         assert r["summary"]["val_ds_opt"] == opt_val["ds"], r["summary"]

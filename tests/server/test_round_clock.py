@@ -68,7 +68,7 @@ def test_elapsed_and_eta_while_training_and_validating(engine):
 def test_a_live_round_validates_two_routes_at_a_time_where_cores_allow():
     from workflow.rounds import live_rounds_config, live_validation_workers
 
-    assert [live_validation_workers(c) for c in (1, 2, 3, 4, 16)] == [1, 1, 1, 2, 2]
+    assert [live_validation_workers(c) for c in (1, 2, 3, 4, 16)] == [1, 2, 2, 2, 2]
     url = "sqlite:///unused.db"
     assert live_rounds_config(url, {}).workers == live_validation_workers()
     assert (
