@@ -9,10 +9,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from storage import registry
-from storage.engine import write_transaction
-from storage.schema import open_database
 from tests.server.test_app import settings, wait_for
-from tests.server.test_promotion import _worse_checkpoint
+from tests.server.test_promotion import worse_training
 
 pytestmark = [pytest.mark.server, pytest.mark.slow]
 LONG = {"suite": "s5/long-00,s5/long-01", "agent": "expert", "model": None}
@@ -29,17 +27,7 @@ def test_a_round_reuses_the_validation_measured_while_the_supervisor_drove(tmp_p
     from workflow.evaluations import PREVALIDATION
     from workflow.jobs import JOBS
 
-    def worse_training(url, **kw):
-        e = open_database(url)
-        man = _worse_checkpoint(tmp_path / "worse.safetensors")
-        vid = write_transaction(e, lambda s: registry.register_in(
-            s, str(tmp_path / "worse.safetensors"), man["sha256"], man["config"],
-            role="candidate", parent_id=1))  # fmt: skip
-        e.dispose()
-        return {"round": kw["round_id"], "model_version": vid, "dataset": {"samples": 0},
-                "history": [{"loss": 1.0, "l_act": 1.0, "l_to": 0.0}]}  # fmt: skip
-
-    monkeypatch.setattr(workflow.training, "run_training", worse_training)
+    monkeypatch.setattr(workflow.training, "run_training", worse_training(tmp_path))
     st = settings(tmp_path, round_scale="ci", trainer_mode="external", round_prevalidate=True)
     with TestClient(create_app(st)) as c:
         url = c.app.state.settings.db_url

@@ -101,6 +101,23 @@ def _worse_checkpoint(path) -> dict:
     return save_checkpoint(net, path, parent=1)
 
 
+def worse_training(tmp_path):
+    """A stand-in for ``workflow.training.run_training`` that registers the worse model
+    (:func:`_worse_checkpoint`) as the round's candidate, in no time."""
+
+    def train(url, **kw):
+        e = open_database(url)
+        man = _worse_checkpoint(tmp_path / "worse.safetensors")
+        vid = write_transaction(e, lambda s: registry.register_in(
+            s, str(tmp_path / "worse.safetensors"), man["sha256"], man["config"],
+            role="candidate", parent_id=1))  # fmt: skip
+        e.dispose()
+        return {"round": kw["round_id"], "model_version": vid, "dataset": {"samples": 0},
+                "history": [{"loss": 1.0, "l_act": 1.0, "l_to": 0.0}]}  # fmt: skip
+
+    return train
+
+
 @pytest.mark.server
 @pytest.mark.slow
 def test_a_worse_candidate_from_a_live_round_is_refused_and_never_served(tmp_path, monkeypatch):
@@ -117,17 +134,7 @@ def test_a_worse_candidate_from_a_live_round_is_refused_and_never_served(tmp_pat
     from trainer.worker import worker_main
     from workflow.jobs import JOBS
 
-    def worse_training(url, **kw):
-        e = open_database(url)
-        man = _worse_checkpoint(tmp_path / "worse.safetensors")
-        vid = write_transaction(e, lambda s: registry.register_in(
-            s, str(tmp_path / "worse.safetensors"), man["sha256"], man["config"],
-            role="candidate", parent_id=1))  # fmt: skip
-        e.dispose()
-        return {"round": kw["round_id"], "model_version": vid, "dataset": {"samples": 0},
-                "history": [{"loss": 1.0, "l_act": 1.0, "l_to": 0.0}]}  # fmt: skip
-
-    monkeypatch.setattr(workflow.training, "run_training", worse_training)
+    monkeypatch.setattr(workflow.training, "run_training", worse_training(tmp_path))
     with TestClient(create_app(settings(tmp_path, round_scale="ci"))) as c:
         wait_for(lambda: c.get("/api/session").json()["state"] == "running")
         assert c.get("/api/session").json()["model_version"] == 1
