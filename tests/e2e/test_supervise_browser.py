@@ -316,6 +316,9 @@ def test_start_training_round_from_the_training_tab(live, browser):
 def test_a_second_browser_observes_until_given_the_wheel(live, browser):
     url, _, _ = live
     a, b = teleop(browser, url), teleop(browser, url)
+    # A fresh episode: one that ends mid-test starts the next in autonomous (a tiny route is
+    # about 30 s; the slow tier once took over 0.6 s before the route's end).
+    to_route(url, "tiny-04")
     a.keyboard.press("t")
     wait_for(lambda: api(url)["mode"] == "manual", 5)
     b.wait_for_function("document.getElementById('info').textContent.includes('observing')",
