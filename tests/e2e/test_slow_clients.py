@@ -29,6 +29,9 @@ def trickle(port: int, head: bytes, drip: bytes, for_s: float) -> float | None:
                     return time.monotonic() - t0
             except TimeoutError:
                 pass
+            except ConnectionResetError:
+                # Closed with a byte of ours unread, the kernel resets instead: cut all the same.
+                return time.monotonic() - t0
             try:
                 s.sendall(drip[i % len(drip) : i % len(drip) + 1])
             except OSError:
