@@ -193,6 +193,12 @@ def cached_validation(rec: registry.ModelRecord, cfg: RoundsConfig, ids: list[st
     return got if got is not None and sorted(got["routes"]) == sorted(ids) else None
 
 
+def _validation_drives(engine: Engine, opt_id: int, cfg: RoundsConfig, ids: list[str]) -> int:
+    """The drives a round's validation makes: the candidate's routes, and pi_opt's unless its
+    result is kept (from an earlier round, or measured ahead while the supervisor drove)."""
+    return len(ids) * (1 if cached_validation(registry.get(engine, opt_id), cfg, ids) else 2)
+
+
 def opt_validation(
     engine: Engine,
     cfg: RoundsConfig,
@@ -460,8 +466,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             return None
         t0 = time.time()
         val_ids = route_sets(cfg.scale)["validate"]
-        # The drives validation will take (for the ETA): pi_opt's may be kept already.
-        drives = len(val_ids) * (1 if cached_validation(opt, cfg, val_ids) else 2)
+        drives = _validation_drives(engine, opt.id, cfg, val_ids)  # for the ETA
         round_progress(engine, round_id, {"phase": "training", "epoch": 0, "started": t0,
                                           "phase_started": t0, "val_drives": drives})  # fmt: skip
 
@@ -479,10 +484,7 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             options=cfg.train_options, fusion=cfg.fusion,
         )  # fmt: skip
         t_val = time.time()
-        # The drives to come: the candidate's, and pi_opt's unless its result is kept (from
-        # an earlier round, or measured ahead while the supervisor drove).
-        drives = len(val_ids) * (1 if cached_validation(registry.get(engine, opt.id), cfg,
-                                                        val_ids) else 2)  # fmt: skip
+        drives = _validation_drives(engine, opt.id, cfg, val_ids)  # kept since training began?
         round_progress(engine, round_id, {"phase": "validating", "phase_started": t_val,
                                           "routes_total": drives, "routes_done": 0,
                                           "val_drives": drives, "validation": {}})  # fmt: skip

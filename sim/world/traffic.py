@@ -26,6 +26,10 @@ if TYPE_CHECKING:
     from collections.abc import Callable
 
 
+NEIGHBOUR_RANGE_2 = 150.0 * 150.0
+"""Squared distance beyond which a vehicle is never a leader or follower [m^2]."""
+
+
 class TrafficRoad(Road):
     """A highway-env Road with a lane grid, lights and yield points attached, a neighbour
     search that reads each lane's vehicles from an index built once a step (``occupancy``),
@@ -136,7 +140,7 @@ class TrafficRoad(Road):
         for i in sorted(seen):
             v, s_v = seen[i]
             dx, dy = v.position[0] - px, v.position[1] - py
-            if v is not vehicle and dx * dx + dy * dy <= 150.0 * 150.0:
+            if v is not vehicle and dx * dx + dy * dy <= NEIGHBOUR_RANGE_2:
                 out.append((v, s_v))
         return out
 
@@ -149,7 +153,7 @@ class TrafficRoad(Road):
             if v is vehicle:
                 continue
             dx, dy = v.position[0] - px, v.position[1] - py
-            if dx * dx + dy * dy > 150.0 * 150.0:
+            if dx * dx + dy * dy > NEIGHBOUR_RANGE_2:
                 continue
             for search_lane, off in offsets:
                 s_v, lat_v = search_lane.local_coordinates(v.position)
