@@ -177,7 +177,7 @@ def _fusion(args: argparse.Namespace):
         return None
     kw = {"mode": args.fusion, "brake_safe": args.brake_safe, "steer_only": args.steer_only}
     if args.fusion == "gate":
-        kw |= {"tau_on": args.tau_on, "tau_off": args.tau_off}
+        kw |= {"tau_on": args.tau_on, "tau_off": args.tau_off, "tau_share": args.tau_share}
     return FusionConfig(**kw)
 
 
@@ -223,6 +223,9 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=None, help="a round's epochs")
     ap.add_argument("--fusion", choices=["blend", "gate"], default=None)
     ap.add_argument("--tau-on", type=float, default=0.5)
+    ap.add_argument("--tau-share", type=float, default=None,
+                    help="gate: each model's tau_on chosen on held-out frames (hilobc rounds "
+                    "--tau-share); pi_opt is then evaluated with its own thresholds")  # fmt: skip
     ap.add_argument("--tau-off", type=float, default=0.3)
     ap.add_argument("--brake-safe", action="store_true")
     ap.add_argument("--steer-only", action="store_true")

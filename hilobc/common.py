@@ -180,15 +180,17 @@ def fusion_of(args: argparse.Namespace, policy: tuple | None):
     """The arbitration of --fusion and its options (None: the model's own, else eq. 4)."""
     from sim.hil.fusion import FusionConfig
 
-    given = {k: getattr(args, k) for k in ("tau_on", "tau_off", "dwell_s") if getattr(args, k)
-             is not None}  # fmt: skip
+    given = {k: getattr(args, k) for k in ("tau_on", "tau_off", "dwell_s", "tau_share")
+             if getattr(args, k, None) is not None}  # fmt: skip
     flags = {k: True for k in ("brake_safe", "steer_only") if getattr(args, k)}
     if args.fusion is None and not given and not flags:
         return None
     if policy is None:
         raise CliError("--fusion and its options arbitrate a base agent and MOBC: add --model")
     if given and args.fusion != "gate":
-        raise CliError("--tau-on / --tau-off / --dwell-s are options of --fusion gate")
+        raise CliError(
+            "--tau-on / --tau-off / --dwell-s / --tau-share are options of --fusion gate"
+        )
     try:
         return FusionConfig(mode=args.fusion or "blend", **given, **flags)
     except (ValueError, TypeError) as e:
@@ -318,6 +320,9 @@ def gate_args(q: argparse.ArgumentParser) -> None:
     f.add_argument("--tau-on", type=float, default=None, help="gate: take over above (0.5)")
     f.add_argument("--tau-off", type=float, default=None, help="gate: hand back below (0.3)")
     f.add_argument("--dwell-s", type=float, default=None, help="gate: hold at least [s] (1)")
+    f.add_argument("--tau-share", type=float, default=None, metavar="S",
+                   help="gate: each model's tau_on is raised (never lowered) until at most S of "
+                   "its held-out ordinary frames pass it; a model chosen so drives with its own")  # fmt: skip
     f.add_argument("--brake-safe", action="store_true",
                    help="the larger brake wins, no throttle while either brakes")  # fmt: skip
     f.add_argument("--steer-only", action="store_true",

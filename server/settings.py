@@ -106,6 +106,9 @@ class Settings(BaseSettings):
     the live loop then drives it with); None: eq. 4 (``blend``)."""
     round_tau_on: float = Field(0.5, gt=0.0, lt=1.0)
     round_tau_off: float = Field(0.3, ge=0.0, lt=1.0)
+    round_tau_share: float | None = Field(None, gt=0.0, lt=1.0)
+    """Gate: each candidate's thresholds are chosen on held-out frames so that at most this
+    share of ordinary frames pass ``tau_on`` (``sim.hil.fusion``); None: as given."""
     round_steer_only: bool = False
     round_brake_safe: bool = False
     models_dir: str = "data/models"
@@ -135,8 +138,10 @@ class Settings(BaseSettings):
     def round_fusion_json(self) -> dict | None:
         """The rounds' fusion (``sim.hil.fusion.FusionConfig`` as JSON), or None for eq. 4."""
         if self.round_fusion is None:
-            if self.round_steer_only or self.round_brake_safe:
-                raise ValueError("round_steer_only and round_brake_safe need round_fusion")
+            if self.round_steer_only or self.round_brake_safe or self.round_tau_share:
+                raise ValueError(
+                    "round_steer_only, round_brake_safe and round_tau_share need round_fusion"
+                )
             return None
         from sim.hil.fusion import FusionConfig
 
@@ -144,6 +149,8 @@ class Settings(BaseSettings):
                     "steer_only": self.round_steer_only}  # fmt: skip
         if self.round_fusion == "gate":
             kw |= {"tau_on": self.round_tau_on, "tau_off": self.round_tau_off}
+        if self.round_tau_share is not None:
+            kw["tau_share"] = self.round_tau_share  # FusionConfig refuses it beside blend
         return FusionConfig(**kw).to_json()
 
     def round_train_options(self) -> dict:

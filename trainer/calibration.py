@@ -11,6 +11,10 @@
 * The mean calibrated P_to on ordinary frames: how much authority eq. 4 hands MOBC where nobody
   needed it.
 
+* **The gate's thresholds for a share** (:func:`gate_for_share`): with a ``tau_share`` (see
+  ``sim.hil.fusion``), ``tau_on`` is raised to the calibrated P_to that at most that share of the
+  held-out ordinary frames exceed.
+
 The calibration is stored in the model's manifest (:data:`MANIFEST_KEY`) and applied by
 ``trainer.policy.MobcPolicy`` wherever P_to is used.
 """
@@ -115,7 +119,24 @@ def calibration_of(manifest: dict) -> tuple[float, float]:
     return a, b
 
 
-__all__ = ["MANIFEST_KEY", "apply", "auroc", "calibration_of", "ece", "fit_platt", "report"]
+def gate_for_share(fusion, p_ordinary: np.ndarray):
+    """``fusion`` with its thresholds chosen, for a gate with a ``tau_share``: ``tau_on`` becomes
+    the larger of the given one and the smallest calibrated P_to that at most ``tau_share`` of
+    ``p_ordinary`` exceed; ``tau_off`` keeps its distance below it. Never lowers ``tau_on``: the
+    share is a ceiling on MOBC's unneeded authority, not a target. Unchanged without a share or
+    without ordinary frames."""
+    from dataclasses import replace
+
+    p = np.asarray(p_ordinary, np.float64).ravel()
+    if fusion.mode != "gate" or fusion.tau_share is None or len(p) == 0:
+        return fusion
+    q = float(np.quantile(p, 1.0 - fusion.tau_share, method="higher"))
+    on = min(1.0, max(fusion.tau_on, q))
+    return replace(fusion, tau_on=on, tau_off=max(0.0, on - (fusion.tau_on - fusion.tau_off)))
+
+
+__all__ = ["MANIFEST_KEY", "apply", "auroc", "calibration_of", "choose_gate", "ece",
+           "fit_platt", "gate_for_share", "report"]  # fmt: skip
 
 
 def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: int = 32) -> dict:
@@ -145,12 +166,36 @@ def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: 
             "episodes": np.concatenate(eps)}  # fmt: skip
 
 
+def halves(held: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Masks of the held-out frames to fit on (every other episode) and to report on (the
+    rest; the same frames when there is one episode only)."""
+    eps = np.unique(held["episodes"])
+    fit = np.isin(held["episodes"], eps[0::2])
+    return fit, (np.isin(held["episodes"], eps[1::2]) if len(eps) > 1 else fit)
+
+
+def choose_gate(fusion, held: dict, cal: tuple[float, float]):
+    """``(fusion, figures)``: :func:`gate_for_share` on the ordinary frames of the calibration's
+    fit half of ``held``; the figures (shares of ordinary and of positive frames above the
+    chosen ``tau_on``) are measured on the report half, frames the choice did not see."""
+    fit, rep = halves(held)
+    p = apply(held["logits"], cal)
+    pos = held["labels"] >= 0.5
+    chosen = gate_for_share(fusion, p[fit & ~pos])
+
+    def above(m: np.ndarray) -> float | None:
+        return _r(float((p[m] > chosen.tau_on).mean())) if m.any() else None
+
+    return chosen, {"tau_share": fusion.tau_share, "tau_on": round(chosen.tau_on, 4),
+                    "tau_off": round(chosen.tau_off, 4), "ordinary_above": above(rep & ~pos),
+                    "positive_above": above(rep & pos)}  # fmt: skip
+
+
 def calibrate(held: dict) -> tuple[tuple[float, float], dict]:
     """Platt scaling fitted on half of the held-out episodes, reported on the other half (both
     halves the same when there is one episode only): ``(calibration, report)``."""
+    fit, rep = halves(held)
     eps = np.unique(held["episodes"])
-    fit = np.isin(held["episodes"], eps[0::2])
-    rep = np.isin(held["episodes"], eps[1::2]) if len(eps) > 1 else fit
     cal = fit_platt(held["logits"][fit], held["labels"][fit])
     y = held["labels"][rep]
     out = report(held["logits"][rep], y, y < 0.5, cal)

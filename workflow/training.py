@@ -314,9 +314,13 @@ def run_training(
         )
         settings: dict = {}
         if fusion:
+            from dataclasses import replace
+
             from sim.hil.fusion import FusionConfig
 
-            settings["fusion"] = FusionConfig.from_json(fusion).to_json()
+            # A tau_share in a manifest says "these thresholds were chosen under it": none is
+            # claimed unless the choice below is made on held-out frames.
+            settings["fusion"] = replace(FusionConfig.from_json(fusion), tau_share=None).to_json()
         if calibrate and role != "pi0":
             from trainer.calibration import calibrate as fit_calibration
             from trainer.calibration import takeover_logits
@@ -326,6 +330,11 @@ def run_training(
             )
             cal, p_to_report = fit_calibration(held)
             settings["calibration"] = {"a": cal[0], "b": cal[1], "method": "platt"}
+            if fusion and FusionConfig.from_json(fusion).tau_share is not None:
+                from trainer.calibration import choose_gate
+
+                chosen, p_to_report["gate"] = choose_gate(FusionConfig.from_json(fusion), held, cal)
+                settings["fusion"] = chosen.to_json()
             if init_state is not None:  # the parent on the same held-out frames, as served
                 from trainer.calibration import auroc
 

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
-from sim.hil.fusion import Arbiter, FusionConfig, blend  # noqa: F401  (re-exported: eq. 4)
+from sim.hil.fusion import Arbiter, FusionConfig, blend, resolve  # noqa: F401  (blend: eq. 4)
 from sim.hil.gate import RobotGate
 from sim.hil.noise import SteerNoise
 from sim.hil.trigger import TriggerValue, from_plan
@@ -209,9 +209,9 @@ class EpisodeSession:
             policy.reset()
 
     def _arbiter_for(self, policy) -> Arbiter:
-        """The session's fusion if it was given one, else the model's own (its manifest)."""
-        fusion = self._fusion if self._fusion is not None else getattr(policy, "fusion", None)
-        return Arbiter(fusion, self.world.dt)
+        """The session's fusion if it was given one, else the model's own (its manifest);
+        a given ``tau_share`` defers to the thresholds the model chose (``fusion.resolve``)."""
+        return Arbiter(resolve(self._fusion, getattr(policy, "fusion", None)), self.world.dt)
 
     def step(self) -> FrameRecord | None:
         """One frame: base action, learned policy and eq. 4, supervisor, world step."""

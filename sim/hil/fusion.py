@@ -12,6 +12,13 @@
   this frame, and there is no throttle while either brakes: a blend never averages a brake away.
 * ``steer_only`` (either mode): MOBC's authority applies to the steering only; the base keeps
   the pedals (a diagnostic of issue "learn").
+* ``tau_share`` (gate): the thresholds are chosen per model, on held-out data. Training raises
+  ``tau_on`` (never lowers it) until at most this share of the held-out *ordinary* frames (no
+  takeover near) would hand MOBC the wheel, moves ``tau_off`` with it, and stores the chosen
+  pair in the model's manifest (``trainer.calibration.gate_for_share``). A session given a
+  setting with a ``tau_share`` then drives each model with the thresholds it chose under that
+  share (:func:`resolve`), so a weak takeover predictor cannot buy MOBC a large share of frames
+  nobody needed it on.
 
 The authority (0..1, MOBC's weight this frame) is reported per frame, so an evaluation can say
 on what share of frames MOBC held control. A live human input overrides all of this
@@ -51,6 +58,9 @@ class FusionConfig:
     """The larger brake wins and no throttle while either brakes."""
     steer_only: bool = False
     """MOBC's authority on the steering only; the base keeps the pedals."""
+    tau_share: float | None = None
+    """Gate: the largest share (0..1) of held-out ordinary frames above ``tau_on``; training
+    chooses the thresholds per model (module docstring). None: the thresholds as given."""
 
     def __post_init__(self) -> None:
         if self.mode not in FUSIONS:
@@ -63,6 +73,12 @@ class FusionConfig:
             raise ValueError("need 0 <= tau_off <= tau_on <= 1")
         if self.dwell_s < 0 or self.ramp_s < 0 or self.dwell_s > 60 or self.ramp_s > 10:
             raise ValueError("dwell_s must be in [0, 60] and ramp_s in [0, 10] seconds")
+        if self.tau_share is not None:
+            v = self.tau_share
+            if not isinstance(v, int | float) or isinstance(v, bool) or not 0.0 < v < 1.0:
+                raise ValueError(f"tau_share must be a number in (0, 1), got {v!r}")
+            if self.mode != "gate":
+                raise ValueError("tau_share chooses the gate's thresholds: it needs mode 'gate'")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -80,12 +96,30 @@ class FusionConfig:
     def describe(self) -> str:
         s = self.mode
         if self.mode == "gate":
-            s += f" (on {self.tau_on:g}, off {self.tau_off:g}, dwell {self.dwell_s:g} s)"
+            s += f" (on {self.tau_on:.3g}, off {self.tau_off:.3g}, dwell {self.dwell_s:g} s"
+            s += f", share {self.tau_share:g})" if self.tau_share is not None else ")"
         if self.brake_safe:
             s += " + brake-safe"
         if self.steer_only:
             s += " (steer only)"
         return s
+
+
+def resolve(given: FusionConfig | None, own: FusionConfig | None) -> FusionConfig | None:
+    """The arbitration a model drives under: ``given`` (a session's, a round's, ``--fusion``) when
+    there is one, else the model's ``own`` (its manifest). One exception: a given ``tau_share``
+    asks for the thresholds each model chose under it, so a model whose own gate was chosen with
+    the same share and mode keeps its own. A model without one (pi_0) drives under ``given``."""
+    if given is None:
+        return own
+    if (
+        given.tau_share is not None
+        and own is not None
+        and own.mode == given.mode
+        and own.tau_share == given.tau_share
+    ):
+        return own
+    return given
 
 
 def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
@@ -145,4 +179,4 @@ class Arbiter:
         return Action.clipped(steer, throttle, brake)
 
 
-__all__ = ["FUSIONS", "Arbiter", "FusionConfig", "blend"]
+__all__ = ["FUSIONS", "Arbiter", "FusionConfig", "blend", "resolve"]

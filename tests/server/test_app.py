@@ -500,13 +500,18 @@ def test_settings_refusals(tmp_path):
     assert settings(tmp_path, model="none").model is None
     # The rounds' fusion: checked at start, and what a queued round trains with.
     for kw in ({"round_fusion": "gate", "round_tau_on": 0.3, "round_tau_off": 0.5},
-               {"round_steer_only": True}, {"round_lr": 0.0}, {"round_fusion": "fuse"}):  # fmt: skip
+               {"round_steer_only": True}, {"round_lr": 0.0}, {"round_fusion": "fuse"},
+               {"round_tau_share": 0.05}, {"round_fusion": "blend", "round_tau_share": 0.05},
+               {"round_fusion": "gate", "round_tau_share": 1.5}):  # fmt: skip
         with pytest.raises(ValidationError):
             settings(tmp_path, **kw)
     st = settings(tmp_path, round_fusion="gate", round_steer_only=True, round_freeze_trunk=True,
                   round_lr=1e-4)  # fmt: skip
     fj = st.round_fusion_json()
     assert fj["mode"] == "gate" and fj["steer_only"] and fj["tau_on"] == 0.5
+    assert fj["tau_share"] is None
+    fj = settings(tmp_path, round_fusion="gate", round_tau_share=0.05).round_fusion_json()
+    assert fj["tau_share"] == 0.05
     assert st.round_train_options() == {"freeze_trunk": True, "lr": 1e-4}
     assert settings(tmp_path).round_fusion_json() is None
     with pytest.raises(ValidationError):

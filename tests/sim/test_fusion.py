@@ -65,6 +65,10 @@ def test_steer_only_keeps_the_base_pedals():
         {"tau_on": float("nan")},
         {"dwell_s": -1.0},
         {"tau_on": True},
+        {"mode": "gate", "tau_share": 0.0},
+        {"mode": "gate", "tau_share": 1.0},
+        {"mode": "gate", "tau_share": True},
+        {"mode": "blend", "tau_share": 0.05},
     ],  # fmt: skip
 )
 def test_bad_settings_are_refused(kw):
@@ -122,3 +126,25 @@ def test_a_policy_put_in_later_brings_its_fusion():
                         fusion=FusionConfig("blend"))  # fmt: skip
     s4.set_policy(_Const(0.4, gate))
     assert s4.step().authority == pytest.approx(0.4)
+
+
+def test_a_given_share_defers_to_the_thresholds_a_model_chose_under_it():
+    """``resolve``: an explicit setting wins, except that one with a ``tau_share`` lets each
+    model drive with the thresholds it chose under that share; pi_0 (none chosen) keeps the
+    given ones. Run through a session, as validation and the live loop use it."""
+    from sim.hil.fusion import resolve
+
+    given = FusionConfig("gate", tau_on=0.5, tau_off=0.3, tau_share=0.05, ramp_s=0.0)
+    chose = FusionConfig("gate", tau_on=0.8, tau_off=0.6, tau_share=0.05, ramp_s=0.0)
+    other = FusionConfig("gate", tau_on=0.8, tau_off=0.6, tau_share=0.2, ramp_s=0.0)
+    assert resolve(given, chose) is chose and resolve(None, chose) is chose
+    assert resolve(given, None) is given and resolve(given, other) is given
+    plain = FusionConfig("gate", tau_on=0.5, tau_off=0.3, ramp_s=0.0)
+    assert resolve(plain, chose) is plain  # no share asked: the given thresholds, as before
+    # P_to 0.7: above the given 0.5, below the chosen 0.8.
+    s = EpisodeSession("tiny-00", "expert", policy=_Const(0.7, chose), config=EMPTY,
+                       max_steps=5, fusion=given)  # fmt: skip
+    assert s.step().authority == 0.0 and "share 0.05" in s.arbiter.config.describe()
+    s = EpisodeSession("tiny-00", "expert", policy=_Const(0.7, None), config=EMPTY,
+                       max_steps=5, fusion=given)  # fmt: skip
+    assert s.step().authority == 1.0

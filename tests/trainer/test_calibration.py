@@ -41,6 +41,42 @@ def test_calibrate_fits_on_half_the_episodes_and_reports_on_the_other():
     assert rep["ece"] < 0.05 < rep["ece_raw"] and rep["auroc"] > 0.75
 
 
+def test_a_share_raises_the_gate_never_lowers_it():
+    from sim.hil.fusion import FusionConfig
+    from trainer.calibration import gate_for_share
+
+    rng = np.random.default_rng(1)
+    p = rng.beta(2, 5, 5000)  # ordinary frames' calibrated P_to, mean ~0.29
+    g = FusionConfig("gate", tau_on=0.5, tau_off=0.3, tau_share=0.02)
+    chosen = gate_for_share(g, p)
+    assert 0.5 < chosen.tau_on < 1.0 and (p > chosen.tau_on).mean() <= 0.02
+    assert (p > chosen.tau_on - 0.01).mean() > 0.02  # the smallest such threshold, not any
+    assert chosen.tau_off == pytest.approx(chosen.tau_on - 0.2) and chosen.tau_share == 0.02
+    # Ordinary frames far below 0.5 keep the given gate: a share is a ceiling, not a target.
+    assert gate_for_share(g, p / 10) == g
+    assert gate_for_share(g, np.zeros(0)) == g
+    assert gate_for_share(FusionConfig("gate"), p) == FusionConfig("gate")  # no share asked
+
+
+def test_the_gate_is_chosen_on_one_half_and_measured_on_the_other():
+    from sim.hil.fusion import FusionConfig
+    from trainer.calibration import choose_gate
+
+    logits, y = _overconfident()
+    eps = np.arange(len(y)) % 8
+    held = {"logits": logits, "labels": y, "episodes": eps}
+    cal, _ = calibrate(held)
+    chosen, fig = choose_gate(FusionConfig("gate", tau_share=0.01), held, cal)
+    p = apply(logits, cal)
+    fit_neg = (eps % 2 == 0) & (y < 0.5)
+    assert (p[fit_neg] > chosen.tau_on).mean() <= 0.01 and chosen.tau_on > 0.5
+    rep = eps % 2 == 1
+    assert fig["ordinary_above"] == pytest.approx((p[rep & (y < 0.5)] > chosen.tau_on).mean(),
+                                                  abs=1e-4)  # fmt: skip
+    assert fig["positive_above"] > fig["ordinary_above"]  # the head ranks: positives pass more
+    assert fig["tau_on"] == pytest.approx(chosen.tau_on, abs=1e-4) and fig["tau_share"] == 0.01
+
+
 def test_manifest_calibration_is_checked_and_applied(tmp_path):
     from trainer.agent import ModelRef, load_policy
     from trainer.checkpoint import save_checkpoint

@@ -32,6 +32,7 @@ def test_a_candidates_p_to_separates_held_out_takeovers_better_than_its_parent(t
     out = run_training(
         url, init="active", out_dir=str(tmp_path), progress=False,
         options={"freeze_trunk": True, "epochs": 20, "max_samples": 3000},
+        fusion={"mode": "gate", "tau_share": 0.05},
     )  # fmt: skip
     p = out["p_to"]
     assert p["positives"] > 20 and p["frames"] > p["positives"]
@@ -41,3 +42,11 @@ def test_a_candidates_p_to_separates_held_out_takeovers_better_than_its_parent(t
     # The calibration went into the manifest, and the served policy applies it.
     _, manifest = load_checkpoint(out["checkpoint"])
     assert manifest["calibration"]["a"] > 0
+    # The gate's thresholds were chosen on the held-out frames under the share, and ship.
+    g, f = p["gate"], manifest["fusion"]
+    assert (
+        f["tau_share"] == 0.05
+        and f["tau_on"] >= 0.5
+        and f["tau_on"] == pytest.approx(g["tau_on"], abs=1e-4)
+    )
+    assert g["positive_above"] is not None and g["ordinary_above"] is not None
