@@ -4,6 +4,7 @@ anyone but the proxy, no token in any page or message, and a flooding client cut
 loop keeps its rate."""
 
 import asyncio
+import json
 import time
 
 import msgspec
@@ -227,14 +228,26 @@ def test_a_driver_keeps_the_car_while_an_observer_floods(served):
     done, flood_code = threading.Event(), []
 
     def flood() -> None:
+        # It sends until it is cut. (A fixed count can be sent slower than twice the limit's
+        # rate on a loaded machine, and is then only throttled: the designed behaviour.)
+        msg = json.dumps({"type": "input", "steer": 0.9, "throttle": 1.0, "brake": 0.0})
+        cut = threading.Event()
         with c.websocket_connect("/api/control/ws", headers=auth) as w:
-            try:
-                for _ in range(5000):
-                    w.send_json({"type": "input", "steer": 0.9, "throttle": 1.0, "brake": 0.0})
-                while not done.is_set():
-                    w.receive_json()
-            except WebSocketDisconnect as e:
-                flood_code.append(e.code)
+
+            def read() -> None:
+                try:
+                    while True:
+                        w.receive_json()
+                except WebSocketDisconnect as e:
+                    flood_code.append(e.code)
+                finally:
+                    cut.set()
+
+            r = threading.Thread(target=read, daemon=True)
+            r.start()
+            while not (cut.is_set() or done.is_set()):
+                w.send_text(msg)
+            r.join(5)
 
     with c.websocket_connect("/api/control/ws", headers=auth) as drv:
         drv.send_json({"type": "takeover"})
@@ -242,7 +255,8 @@ def test_a_driver_keeps_the_car_while_an_observer_floods(served):
         t = threading.Thread(target=flood, daemon=True)
         f0, t0 = lv.loop.latest.get().tick, time.monotonic()
         t.start()
-        while time.monotonic() - t0 < 4.0:
+        # The driver holds the wheel for 4 s, and on until the flood is cut (at most 30 s).
+        while time.monotonic() - t0 < 4.0 or (t.is_alive() and time.monotonic() - t0 < 30.0):
             drv.send_json({"type": "input", "steer": 0.0, "throttle": 0.0, "brake": 0.3})
             drv.send_json({"type": "heartbeat"})
             assert mode(lv) == "manual", f"the driver lost the car: {mode(lv)}"
