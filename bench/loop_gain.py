@@ -223,10 +223,10 @@ def main() -> None:
     ap.add_argument("--epochs", type=int, default=None, help="a round's epochs")
     ap.add_argument("--fusion", choices=["blend", "gate"], default=None)
     ap.add_argument("--tau-on", type=float, default=0.5)
+    ap.add_argument("--tau-off", type=float, default=0.3)
     ap.add_argument("--tau-share", type=float, default=None,
                     help="gate: each model's tau_on chosen on held-out frames (hilobc rounds "
                     "--tau-share); pi_opt is then evaluated with its own thresholds")  # fmt: skip
-    ap.add_argument("--tau-off", type=float, default=0.3)
     ap.add_argument("--brake-safe", action="store_true")
     ap.add_argument("--steer-only", action="store_true")
     ap.add_argument("--png", default=str(ROOT / "docs" / "loop_gain.png"))

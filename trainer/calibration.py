@@ -10,7 +10,6 @@
   a takeover 30 % of the time?
 * The mean calibrated P_to on ordinary frames: how much authority eq. 4 hands MOBC where nobody
   needed it.
-
 * **The gate's thresholds for a share** (:func:`gate_for_share`): with a ``tau_share`` (see
   ``sim.hil.fusion``), ``tau_on`` is raised to the calibrated P_to that at most that share of the
   held-out ordinary frames exceed.

@@ -141,8 +141,9 @@ def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, fl
     """A live round's elapsed time since its trainer started it, the estimated time left [s]
     (from the epochs' pace while training, plus the validation drives, one or two per route as
     pi_opt's result is kept or not, at the last finished round's pace; from the routes' pace
-    while validating), and the training time left alone while training (known from the first epoch, also in a first round, whose validation has no
-    pace yet). None where nothing is known yet."""
+    while validating), and the training time left alone while training (known from the first
+    epoch, also in a first round, whose validation has no pace yet). None where nothing is
+    known yet."""
     pr = (r.metrics or {}).get("progress") or {}
     start = pr.get("started")
     if not isinstance(start, (int, float)):

@@ -313,14 +313,16 @@ def run_training(
             stop=stop,
         )
         settings: dict = {}
+        given = None
         if fusion:
             from dataclasses import replace
 
             from sim.hil.fusion import FusionConfig
 
+            given = FusionConfig.from_json(fusion)
             # A tau_share in a manifest says "these thresholds were chosen under it": none is
             # claimed unless the choice below is made on held-out frames.
-            settings["fusion"] = replace(FusionConfig.from_json(fusion), tau_share=None).to_json()
+            settings["fusion"] = replace(given, tau_share=None).to_json()
         if calibrate and role != "pi0":
             from trainer.calibration import calibrate as fit_calibration
             from trainer.calibration import takeover_logits
@@ -330,10 +332,10 @@ def run_training(
             )
             cal, p_to_report = fit_calibration(held)
             settings["calibration"] = {"a": cal[0], "b": cal[1], "method": "platt"}
-            if fusion and FusionConfig.from_json(fusion).tau_share is not None:
+            if given is not None and given.tau_share is not None:
                 from trainer.calibration import choose_gate
 
-                chosen, p_to_report["gate"] = choose_gate(FusionConfig.from_json(fusion), held, cal)
+                chosen, p_to_report["gate"] = choose_gate(given, held, cal)
                 settings["fusion"] = chosen.to_json()
             if init_state is not None:  # the parent on the same held-out frames, as served
                 from trainer.calibration import auroc
