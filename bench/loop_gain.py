@@ -177,7 +177,10 @@ def _fusion(args: argparse.Namespace):
         return None
     kw = {"mode": args.fusion, "brake_safe": args.brake_safe, "steer_only": args.steer_only}
     if args.fusion == "gate":
-        kw |= {"tau_on": args.tau_on, "tau_off": args.tau_off, "tau_share": args.tau_share}
+        kw |= {"tau_on": args.tau_on, "tau_off": args.tau_off, "tau_share": args.tau_share,
+               "agree_steer": args.agree_steer}  # fmt: skip
+        if args.max_hold_s is not None:
+            kw["max_hold_s"] = args.max_hold_s
     return FusionConfig(**kw)
 
 
@@ -227,6 +230,18 @@ def main() -> None:
     ap.add_argument("--tau-share", type=float, default=None,
                     help="gate: each model's tau_on chosen on held-out frames (hilobc rounds "
                     "--tau-share); pi_opt is then evaluated with its own thresholds")  # fmt: skip
+    ap.add_argument(
+        "--agree-steer",
+        type=float,
+        default=None,
+        help="gate: hand back only when the base steers within this of MOBC",
+    )
+    ap.add_argument(
+        "--max-hold-s",
+        type=float,
+        default=None,
+        help="gate with --agree-steer: hand back anyway after this [s]",
+    )
     ap.add_argument("--brake-safe", action="store_true")
     ap.add_argument("--steer-only", action="store_true")
     ap.add_argument("--png", default=str(ROOT / "docs" / "loop_gain.png"))

@@ -176,12 +176,15 @@ def gate_of(args: argparse.Namespace, policy: tuple | None):
     return gate
 
 
+GATE_OPTIONS = ("tau_on", "tau_off", "dwell_s", "tau_share", "agree_steer", "max_hold_s")
+"""The gate's numeric options (``sim.hil.fusion.FusionConfig`` fields, ``--tau-on`` ...)."""
+
+
 def fusion_of(args: argparse.Namespace, policy: tuple | None):
     """The arbitration of --fusion and its options (None: the model's own, else eq. 4)."""
     from sim.hil.fusion import FusionConfig
 
-    given = {k: getattr(args, k) for k in ("tau_on", "tau_off", "dwell_s", "tau_share")
-             if getattr(args, k, None) is not None}  # fmt: skip
+    given = {k: getattr(args, k) for k in GATE_OPTIONS if getattr(args, k, None) is not None}
     flags = {k: True for k in ("brake_safe", "steer_only") if getattr(args, k)}
     if args.fusion is None and not given and not flags:
         return None
@@ -189,7 +192,8 @@ def fusion_of(args: argparse.Namespace, policy: tuple | None):
         raise CliError("--fusion and its options arbitrate a base agent and MOBC: add --model")
     if given and args.fusion != "gate":
         raise CliError(
-            "--tau-on / --tau-off / --dwell-s / --tau-share are options of --fusion gate"
+            " / ".join("--" + k.replace("_", "-") for k in GATE_OPTIONS)
+            + " are options of --fusion gate"
         )
     try:
         return FusionConfig(mode=args.fusion or "blend", **given, **flags)
@@ -323,6 +327,11 @@ def gate_args(q: argparse.ArgumentParser) -> None:
     f.add_argument("--tau-share", type=float, default=None, metavar="S",
                    help="gate: each model's tau_on is raised (never lowered) until at most S of "
                    "its held-out ordinary frames pass it; a model chosen so drives with its own")  # fmt: skip
+    f.add_argument("--agree-steer", type=float, default=None, metavar="D",
+                   help="gate: once P_to falls, hand back only when the base steers within D of "
+                   "MOBC (or after --max-hold-s), not half-way through a manoeuvre")  # fmt: skip
+    f.add_argument("--max-hold-s", type=float, default=None, metavar="S",
+                   help="gate with --agree-steer: hand back anyway after S s (5)")  # fmt: skip
     f.add_argument("--brake-safe", action="store_true",
                    help="the larger brake wins, no throttle while either brakes")  # fmt: skip
     f.add_argument("--steer-only", action="store_true",

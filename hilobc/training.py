@@ -438,6 +438,13 @@ def add_commands(cmd: Command) -> None:
     g.add_argument("--tau-on", type=float, default=None, help="gate: take over above (0.5)")
     g.add_argument("--tau-off", type=float, default=None, help="gate: hand back below (0.3)")
     g.add_argument("--dwell-s", type=float, default=None, help="gate: hold at least [s] (1)")
+    g.add_argument("--tau-share", type=float, default=None, metavar="S",
+                   help="gate: each candidate raises tau_on until at most S of its held-out "
+                   "ordinary frames pass it")  # fmt: skip
+    g.add_argument("--agree-steer", type=float, default=None, metavar="D",
+                   help="gate: hand back only when the base steers within D of MOBC")  # fmt: skip
+    g.add_argument("--max-hold-s", type=float, default=None, metavar="S",
+                   help="gate with --agree-steer: hand back anyway after S s (5)")  # fmt: skip
     g.add_argument("--brake-safe", action="store_true", help="the larger brake wins")
     g.add_argument("--steer-only", action="store_true", help="MOBC steers, the base pedals")
     arch_args(ro)

@@ -109,6 +109,10 @@ class Settings(BaseSettings):
     round_tau_share: float | None = Field(None, gt=0.0, lt=1.0)
     """Gate: each candidate's thresholds are chosen on held-out frames so that at most this
     share of ordinary frames pass ``tau_on`` (``sim.hil.fusion``); None: as given."""
+    round_agree_steer: float | None = Field(None, gt=0.0, le=2.0)
+    """Gate: MOBC hands back only when the base steers within this of it, or after
+    ``round_max_hold_s`` (``sim.hil.fusion``); None: P_to alone decides."""
+    round_max_hold_s: float = Field(5.0, ge=0.0, le=60.0)
     round_steer_only: bool = False
     round_brake_safe: bool = False
     models_dir: str = "data/models"
@@ -138,9 +142,15 @@ class Settings(BaseSettings):
     def round_fusion_json(self) -> dict | None:
         """The rounds' fusion (``sim.hil.fusion.FusionConfig`` as JSON), or None for eq. 4."""
         if self.round_fusion is None:
-            if self.round_steer_only or self.round_brake_safe or self.round_tau_share:
+            if (
+                self.round_steer_only
+                or self.round_brake_safe
+                or self.round_tau_share
+                or self.round_agree_steer
+            ):
                 raise ValueError(
-                    "round_steer_only, round_brake_safe and round_tau_share need round_fusion"
+                    "round_steer_only, round_brake_safe, round_tau_share and round_agree_steer "
+                    "need round_fusion"
                 )
             return None
         from sim.hil.fusion import FusionConfig
@@ -151,6 +161,8 @@ class Settings(BaseSettings):
             kw |= {"tau_on": self.round_tau_on, "tau_off": self.round_tau_off}
         if self.round_tau_share is not None:
             kw["tau_share"] = self.round_tau_share  # FusionConfig refuses it beside blend
+        if self.round_agree_steer is not None:
+            kw |= {"agree_steer": self.round_agree_steer, "max_hold_s": self.round_max_hold_s}
         return FusionConfig(**kw).to_json()
 
     def round_train_options(self) -> dict:

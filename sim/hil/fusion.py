@@ -19,6 +19,11 @@
   setting with a ``tau_share`` then drives each model with the thresholds it chose under that
   share (:func:`resolve`), so a weak takeover predictor cannot buy MOBC a large share of frames
   nobody needed it on.
+* ``agree_steer`` (gate): once P_to has fallen below ``tau_off``, MOBC hands back only when the
+  base's steering is within this of its own, or after ``max_hold_s``. A takeover ends when the
+  situation looks resolved, which is often half-way through a manoeuvre the base had missed
+  (an exit begun from the wrong lane): a base that would steer back into its old lane must not
+  get the wheel there. The supervisor's release rule asks the same of the base's pedals.
 
 The authority (0..1, MOBC's weight this frame) is reported per frame, so an evaluation can say
 on what share of frames MOBC held control. A live human input overrides all of this
@@ -61,11 +66,17 @@ class FusionConfig:
     tau_share: float | None = None
     """Gate: the largest share (0..1) of held-out ordinary frames above ``tau_on``; training
     chooses the thresholds per model (module docstring). None: the thresholds as given."""
+    agree_steer: float | None = None
+    """Gate: hand back only when |base steer - MOBC steer| is at most this (steer units, 0..2;
+    module docstring). None: P_to alone decides."""
+    max_hold_s: float = 5.0
+    """Gate with ``agree_steer``: hand back anyway this long after P_to fell below ``tau_off``
+    [s], so a base that never agrees does not leave MOBC driving the rest of the route."""
 
     def __post_init__(self) -> None:
         if self.mode not in FUSIONS:
             raise ValueError(f"fusion must be one of {', '.join(FUSIONS)}, got {self.mode!r}")
-        for k in ("tau_on", "tau_off", "dwell_s", "ramp_s"):
+        for k in ("tau_on", "tau_off", "dwell_s", "ramp_s", "max_hold_s"):
             v = getattr(self, k)
             if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v):
                 raise ValueError(f"{k} must be a finite number, got {v!r}")
@@ -79,6 +90,16 @@ class FusionConfig:
                 raise ValueError(f"tau_share must be a number in (0, 1), got {v!r}")
             if self.mode != "gate":
                 raise ValueError("tau_share chooses the gate's thresholds: it needs mode 'gate'")
+        if not 0.0 <= self.max_hold_s <= 60.0:
+            raise ValueError(f"max_hold_s must be in [0, 60] seconds, got {self.max_hold_s!r}")
+        if self.agree_steer is not None:
+            v = self.agree_steer
+            if not isinstance(v, int | float) or isinstance(v, bool) or not 0.0 < v <= 2.0:
+                raise ValueError(f"agree_steer must be a number in (0, 2], got {v!r}")
+            if self.mode != "gate":
+                raise ValueError(
+                    "agree_steer is a hand-back rule of the gate: it needs mode 'gate'"
+                )
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -97,7 +118,12 @@ class FusionConfig:
         s = self.mode
         if self.mode == "gate":
             s += f" (on {self.tau_on:.3g}, off {self.tau_off:.3g}, dwell {self.dwell_s:g} s"
-            s += f", share {self.tau_share:g})" if self.tau_share is not None else ")"
+            s += f", share {self.tau_share:g}" if self.tau_share is not None else ""
+            s += (
+                f", hand back on steer within {self.agree_steer:g} or after {self.max_hold_s:g} s)"
+                if self.agree_steer is not None
+                else ")"
+            )
         if self.brake_safe:
             s += " + brake-safe"
         if self.steer_only:
@@ -143,6 +169,7 @@ class Arbiter:
     def reset(self) -> None:
         self._on = False
         self._since = -math.inf
+        self._low_since: float | None = None
         self._t = 0.0
         self.authority = 0.0
         """MOBC's weight on the last frame (0 = the base drove alone)."""
@@ -157,7 +184,16 @@ class Arbiter:
             if not self._on and p > c.tau_on:
                 self._on, self._since = True, self._t
             elif self._on and p < c.tau_off and self._t - self._since >= c.dwell_s - 1e-9:
-                self._on = False
+                if self._low_since is None:
+                    self._low_since = self._t
+                if (
+                    c.agree_steer is None
+                    or abs(a_base.steer - a_policy.steer) <= c.agree_steer
+                    or self._t - self._low_since >= c.max_hold_s - 1e-9
+                ):
+                    self._on, self._low_since = False, None
+            elif self._on:
+                self._low_since = None  # P_to rose again: the hold clock restarts
             target = 1.0 if self._on else 0.0
             step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s
             w = self.authority + max(-step, min(step, target - self.authority))

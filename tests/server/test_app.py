@@ -502,7 +502,9 @@ def test_settings_refusals(tmp_path):
     for kw in ({"round_fusion": "gate", "round_tau_on": 0.3, "round_tau_off": 0.5},
                {"round_steer_only": True}, {"round_lr": 0.0}, {"round_fusion": "fuse"},
                {"round_tau_share": 0.05}, {"round_fusion": "blend", "round_tau_share": 0.05},
-               {"round_fusion": "gate", "round_tau_share": 1.5}):  # fmt: skip
+               {"round_fusion": "gate", "round_tau_share": 1.5}, {"round_agree_steer": 0.25},
+               {"round_fusion": "blend", "round_agree_steer": 0.25},
+               {"round_fusion": "gate", "round_agree_steer": 0.25, "round_max_hold_s": -1}):  # fmt: skip
         with pytest.raises(ValidationError):
             settings(tmp_path, **kw)
     st = settings(tmp_path, round_fusion="gate", round_steer_only=True, round_freeze_trunk=True,
@@ -512,6 +514,9 @@ def test_settings_refusals(tmp_path):
     assert fj["tau_share"] is None
     fj = settings(tmp_path, round_fusion="gate", round_tau_share=0.05).round_fusion_json()
     assert fj["tau_share"] == 0.05
+    fj = settings(tmp_path, round_fusion="gate", round_agree_steer=0.25).round_fusion_json()
+    assert fj["agree_steer"] == 0.25 and fj["max_hold_s"] == 5.0
+    assert st.round_fusion_json()["agree_steer"] is None
     assert st.round_train_options() == {"freeze_trunk": True, "lr": 1e-4}
     assert settings(tmp_path).round_fusion_json() is None
     with pytest.raises(ValidationError):

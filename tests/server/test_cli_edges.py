@@ -88,6 +88,46 @@ def test_agents_come_from_the_registry_only():
             "--attention needs --supervisor",
         ),
         (("train", "--db", "x.db", "--prior-scale", "0.1"), "--prior-scale is for --mode bayes"),
+        (
+            ("drive", "--route", "tiny-00", "--model", "pi0", "--agree-steer", "0.25"),
+            "--agree-steer / --max-hold-s are options of --fusion gate",
+        ),
+        (
+            tuple(
+                [
+                    "eval",
+                    "--suite",
+                    "tiny-00",
+                    "--agent",
+                    "weak",
+                    "--model",
+                    "pi0",
+                    "--fusion",
+                    "gate",
+                    "--agree-steer",
+                    "3",
+                ]
+            ),
+            "agree_steer must be a number in (0, 2]",
+        ),
+        (
+            tuple(
+                [
+                    "rounds",
+                    "--agent",
+                    "weak",
+                    "--supervisor",
+                    "experienced",
+                    "--rounds",
+                    "1",
+                    "--fusion",
+                    "gate",
+                    "--max-hold-s",
+                    "-2",
+                ]
+            ),
+            "max_hold_s must be in [0, 60]",
+        ),
         (("train", "--db", "x.db", "--mode", "bayes", "--prior-scale", "-1"), "prior_scale"),
     ],
 )

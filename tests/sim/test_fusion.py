@@ -57,10 +57,35 @@ def test_steer_only_keeps_the_base_pedals():
     assert a.steer == pytest.approx(0.6) and a.throttle == pytest.approx(0.8) and a.brake == 0.0
 
 
+def test_agree_steer_holds_until_the_base_would_steer_alike():
+    cfg = FusionConfig("gate", tau_on=0.5, tau_off=0.3, dwell_s=0.0, ramp_s=0.0,
+                       agree_steer=0.25, max_hold_s=1.0)  # fmt: skip
+    arb = Arbiter(cfg, dt=0.1)
+    assert arb(POL, BASE, 0.9) == POL
+    # P_to has fallen, but the base would steer 0.8 the other way: MOBC keeps the wheel ...
+    assert [arb(POL, BASE, 0.1) == POL for _ in range(5)] == [True] * 5
+    # ... and hands back on the first frame the base steers within 0.25 of it.
+    near = Action(0.45, 0.8, 0.0)
+    assert arb(POL, near, 0.1) == near and arb.authority == 0.0
+    # A base that never agrees gets the wheel back after max_hold_s (1 s = 10 frames).
+    assert arb(POL, BASE, 0.9) == POL
+    held = [arb(POL, BASE, 0.1) == POL for _ in range(12)]
+    assert held[:10] == [True] * 10 and not held[-1]
+    # Without the option, P_to alone decides: the same frames hand back at once.
+    plain = Arbiter(FusionConfig("gate", dwell_s=0.0, ramp_s=0.0), dt=0.1)
+    plain(POL, BASE, 0.9)
+    assert plain(POL, BASE, 0.1) == BASE
+
+
 @pytest.mark.parametrize(
     "kw",
     [
         {"mode": "vote"},
+        {"mode": "gate", "agree_steer": 0.0},
+        {"mode": "gate", "agree_steer": 2.5},
+        {"mode": "blend", "agree_steer": 0.25},
+        {"mode": "gate", "agree_steer": 0.25, "max_hold_s": -1.0},
+        {"mode": "gate", "max_hold_s": float("inf")},
         {"tau_on": 0.2, "tau_off": 0.5},
         {"tau_on": float("nan")},
         {"dwell_s": -1.0},
