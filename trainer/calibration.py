@@ -82,7 +82,15 @@ def report(logits: np.ndarray, labels: np.ndarray, ordinary: np.ndarray,
     """The figures of issue "learn" on held-out frames: ``labels`` 1 for lead-up and
     intervention frames, ``ordinary`` marks the frames far from any takeover (the rest of the
     negatives are the margin frames, in no set)."""
-    p = apply(logits, cal)
+    out = figures(apply(logits, cal), labels, ordinary)
+    keep = np.asarray(ordinary, bool) | (np.asarray(labels).astype(int) == 1)
+    out["ece_raw"] = _r(ece(apply(logits, IDENTITY)[keep], np.asarray(labels).astype(int)[keep]))
+    out["calibration"] = [round(cal[0], 5), round(cal[1], 5)]
+    return out
+
+
+def figures(p: np.ndarray, labels: np.ndarray, ordinary: np.ndarray) -> dict:
+    """:func:`report`'s figures on calibrated probabilities ``p``."""
     y = np.asarray(labels).astype(int)
     o = np.asarray(ordinary, bool)
     keep = o | (y == 1)
@@ -91,10 +99,8 @@ def report(logits: np.ndarray, labels: np.ndarray, ordinary: np.ndarray,
         "positives": int((y[keep] == 1).sum()),
         "auroc": _r(auroc(p[keep], y[keep])),
         "ece": _r(ece(p[keep], y[keep])),
-        "ece_raw": _r(ece(apply(logits, IDENTITY)[keep], y[keep])),
         "p_to_ordinary": _r(float(p[o].mean()) if o.any() else None),
         "p_to_positive": _r(float(p[y == 1].mean()) if (y == 1).any() else None),
-        "calibration": [round(cal[0], 5), round(cal[1], 5)],
     }
 
 
@@ -135,7 +141,7 @@ def gate_for_share(fusion, p_ordinary: np.ndarray):
 
 
 __all__ = ["MANIFEST_KEY", "apply", "auroc", "calibration_of", "choose_gate", "ece",
-           "fit_platt", "gate_for_share", "report"]  # fmt: skip
+           "figures", "fit_platt", "gate_for_share", "report"]  # fmt: skip
 
 
 def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: int = 32) -> dict:
@@ -191,13 +197,23 @@ def choose_gate(fusion, held: dict, cal: tuple[float, float]):
 
 
 def calibrate(held: dict) -> tuple[tuple[float, float], dict]:
-    """Platt scaling fitted on half of the held-out episodes, reported on the other half (both
-    halves the same when there is one episode only): ``(calibration, report)``."""
+    """Platt scaling fitted on half of the held-out episodes (the calibration served), and the
+    figures cross-fitted: each half is reported under the calibration fitted on the *other*
+    half, and the two are pooled, so every held-out episode is reported on, out of fold (with
+    one episode only, both halves are that episode): ``(calibration, report)``.
+
+    Why pooled: with three held-out episodes the report half is one episode (two runs of the
+    same strong round reported AUROC 0.65 and 0.38 on one episode each, session 21), and the
+    parent's AUROC is measured on all the held-out frames, as the candidate's now is."""
     fit, rep = halves(held)
     eps = np.unique(held["episodes"])
-    cal = fit_platt(held["logits"][fit], held["labels"][fit])
-    y = held["labels"][rep]
-    out = report(held["logits"][rep], y, y < 0.5, cal)
+    logits, y = held["logits"], held["labels"]
+    cal = fit_platt(logits[fit], y[fit])
+    out = report(logits[rep], y[rep], y[rep] < 0.5, cal)
+    if len(eps) > 1:  # the fit half under the report half's calibration, pooled with it
+        p = np.where(rep, apply(logits, cal), apply(logits, fit_platt(logits[rep], y[rep])))
+        out.update(figures(p, y, y < 0.5))
+        out["ece_raw"] = report(logits, y, y < 0.5, IDENTITY)["ece_raw"]
     out["fit_frames"] = int(fit.sum())
     out["episodes"] = int(len(eps))
     return cal, out

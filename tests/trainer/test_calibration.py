@@ -41,6 +41,27 @@ def test_calibrate_fits_on_half_the_episodes_and_reports_on_the_other():
     assert rep["ece"] < 0.05 < rep["ece_raw"] and rep["auroc"] > 0.75
 
 
+def test_the_report_covers_every_held_out_episode_out_of_fold():
+    """Three held-out episodes: the calibration is fitted on two, yet the figures cover all
+    three, each half under the calibration fitted on the other (the parent's AUROC is on all
+    three too, so the two compare like for like)."""
+    from trainer.calibration import apply, figures, halves
+
+    logits, y = _overconfident(3000, seed=3)
+    eps = np.repeat([4, 7, 9], 1000)
+    held = {"logits": logits, "labels": y, "episodes": eps}
+    cal, rep = calibrate(held)
+    assert rep["episodes"] == 3 and rep["fit_frames"] == 2000 and rep["frames"] == 3000
+    fit, half = halves(held)
+    assert cal == fit_platt(logits[fit], y[fit])  # the served calibration: the fit half's
+    other = fit_platt(logits[half], y[half])
+    p = np.where(half, apply(logits, cal), apply(logits, other))
+    assert (
+        rep["auroc"] == figures(p, y, y < 0.5)["auroc"] == pytest.approx(auroc(logits, y), abs=2e-3)
+    )
+    assert rep["ece"] == figures(p, y, y < 0.5)["ece"] < 0.05 < rep["ece_raw"]
+
+
 def test_a_share_raises_the_gate_never_lowers_it():
     from sim.hil.fusion import FusionConfig
     from trainer.calibration import gate_for_share
