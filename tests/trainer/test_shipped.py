@@ -28,10 +28,11 @@ def test_drive_with_the_shipped_pi0_beside_a_base_agent(capsys):
     assert out["p_to_mean"] is not None and out["steps"] > 0
 
 
-@pytest.mark.parametrize("name", ["weak-opt", "medium-opt"])
+@pytest.mark.parametrize("name", ["weak-opt", "medium-opt", "strong-opt"])
 def test_opt_models_are_shipped_with_their_calibration_and_fusion(name):
-    """weak-opt and medium-opt (issue "learn"): verified like pi_0, and each manifest chooses
-    the steer-only gate and carries P_to's calibration and the commands that made it."""
+    """weak-opt, medium-opt and strong-opt (issue "learn"): verified like pi_0, and each
+    manifest chooses the steer-only gate and carries P_to's calibration and the commands that
+    made it (strong-opt's gate also hands back only when strong steers alike, as validated)."""
     from trainer.agent import load_policy
 
     assert name in shipped_models()
@@ -41,3 +42,4 @@ def test_opt_models_are_shipped_with_their_calibration_and_fusion(name):
     assert pol.fusion is not None and pol.fusion.mode == "gate" and pol.fusion.steer_only
     assert pol.calibration == (manifest["calibration"]["a"], manifest["calibration"]["b"])
     assert manifest["parent"] is not None and manifest["shipped"]["made_by"]
+    assert pol.fusion.agree_steer == (0.25 if name == "strong-opt" else None)
