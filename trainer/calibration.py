@@ -213,7 +213,7 @@ def calibrate(held: dict) -> tuple[tuple[float, float], dict]:
     if len(eps) > 1:  # the fit half under the report half's calibration, pooled with it
         p = np.where(rep, apply(logits, cal), apply(logits, fit_platt(logits[rep], y[rep])))
         out.update(figures(p, y, y < 0.5))
-        out["ece_raw"] = report(logits, y, y < 0.5, IDENTITY)["ece_raw"]
+        out["ece_raw"] = figures(apply(logits, IDENTITY), y, y < 0.5)["ece"]
     out["fit_frames"] = int(fit.sum())
     out["episodes"] = int(len(eps))
     return cal, out
