@@ -175,7 +175,8 @@ def _fusion(args: argparse.Namespace):
 
     if args.fusion is None:
         return None
-    kw = {"mode": args.fusion, "brake_safe": args.brake_safe, "steer_only": args.steer_only}
+    kw = {"mode": args.fusion, "brake_safe": args.brake_safe, "steer_only": args.steer_only,
+          "side_yield": args.side_yield}  # fmt: skip
     if args.fusion == "gate":
         kw |= {"tau_on": args.tau_on, "tau_off": args.tau_off, "tau_share": args.tau_share,
                "agree_steer": args.agree_steer}  # fmt: skip
@@ -241,6 +242,13 @@ def main() -> None:
         type=float,
         default=None,
         help="gate with --agree-steer: hand back anyway after this [s]",
+    )
+    ap.add_argument(
+        "--side-yield",
+        type=float,
+        default=None,
+        help="the base steers while a perceived car is beside the ego on the side MOBC would "
+        "steer toward by more than this (hilobc rounds --side-yield)",
     )
     ap.add_argument("--brake-safe", action="store_true")
     ap.add_argument("--steer-only", action="store_true")

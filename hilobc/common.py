@@ -186,6 +186,8 @@ def fusion_of(args: argparse.Namespace, policy: tuple | None):
 
     given = {k: getattr(args, k) for k in GATE_OPTIONS if getattr(args, k, None) is not None}
     flags = {k: True for k in ("brake_safe", "steer_only") if getattr(args, k)}
+    if getattr(args, "side_yield", None) is not None:  # either mode
+        flags["side_yield"] = args.side_yield
     if args.fusion is None and not given and not flags:
         return None
     if policy is None:
@@ -332,6 +334,9 @@ def gate_args(q: argparse.ArgumentParser) -> None:
                    "MOBC (or after --max-hold-s), not half-way through a manoeuvre")  # fmt: skip
     f.add_argument("--max-hold-s", type=float, default=None, metavar="S",
                    help="gate with --agree-steer: hand back anyway after S s (5)")  # fmt: skip
+    f.add_argument("--side-yield", type=float, default=None, metavar="D",
+                   help="the base steers on frames where the car's perception has a vehicle "
+                   "beside it on the side MOBC would steer toward by more than D")  # fmt: skip
     f.add_argument("--brake-safe", action="store_true",
                    help="the larger brake wins, no throttle while either brakes")  # fmt: skip
     f.add_argument("--steer-only", action="store_true",

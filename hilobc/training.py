@@ -445,6 +445,9 @@ def add_commands(cmd: Command) -> None:
                    help="gate: hand back only when the base steers within D of MOBC")  # fmt: skip
     g.add_argument("--max-hold-s", type=float, default=None, metavar="S",
                    help="gate with --agree-steer: hand back anyway after S s (5)")  # fmt: skip
+    g.add_argument("--side-yield", type=float, default=None, metavar="D",
+                   help="the base steers while a perceived car is beside the ego on the side "
+                   "MOBC would steer toward by more than D")  # fmt: skip
     g.add_argument("--brake-safe", action="store_true", help="the larger brake wins")
     g.add_argument("--steer-only", action="store_true", help="MOBC steers, the base pedals")
     arch_args(ro)

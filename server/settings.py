@@ -113,6 +113,9 @@ class Settings(BaseSettings):
     """Gate: MOBC hands back only when the base steers within this of it, or after
     ``round_max_hold_s`` (``sim.hil.fusion``); None: P_to alone decides."""
     round_max_hold_s: float = Field(5.0, ge=0.0, le=60.0)
+    round_side_yield: float | None = Field(None, ge=0.0, le=2.0)
+    """The base steers while its perception has a car beside the ego on the side MOBC would
+    steer toward by more than this (``sim.hil.fusion``); None: off."""
     round_steer_only: bool = False
     round_brake_safe: bool = False
     models_dir: str = "data/models"
@@ -147,10 +150,11 @@ class Settings(BaseSettings):
                 or self.round_brake_safe
                 or self.round_tau_share
                 or self.round_agree_steer
+                or self.round_side_yield is not None
             ):
                 raise ValueError(
-                    "round_steer_only, round_brake_safe, round_tau_share and round_agree_steer "
-                    "need round_fusion"
+                    "round_steer_only, round_brake_safe, round_tau_share, round_agree_steer "
+                    "and round_side_yield need round_fusion"
                 )
             return None
         from sim.hil.fusion import FusionConfig
@@ -163,6 +167,8 @@ class Settings(BaseSettings):
             kw["tau_share"] = self.round_tau_share  # FusionConfig refuses it beside blend
         if self.round_agree_steer is not None:
             kw |= {"agree_steer": self.round_agree_steer, "max_hold_s": self.round_max_hold_s}
+        if self.round_side_yield is not None:
+            kw["side_yield"] = self.round_side_yield
         return FusionConfig(**kw).to_json()
 
     def round_train_options(self) -> dict:

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from typing import Protocol
 
 from sim.agents.base import Agent, make_agent
-from sim.hil.fusion import Arbiter, FusionConfig, blend, resolve  # noqa: F401  (blend: eq. 4)
+from sim.hil.fusion import Arbiter, FusionConfig, beside, blend, resolve  # noqa: F401  (blend: eq. 4)
 from sim.hil.gate import RobotGate
 from sim.hil.noise import SteerNoise
 from sim.hil.trigger import TriggerValue, from_plan
@@ -229,7 +229,10 @@ class EpisodeSession:
         a_run = a_base
         if policy is not None:
             a_pol, p_to, unc = policy.act(_unprivileged(full))
-            a_run = self.arbiter(a_pol, a_base, p_to)
+            sides = (False, False)
+            if self.arbiter.config.side_yield is not None:
+                sides = beside(full.perception, full.motion)
+            a_run = self.arbiter(a_pol, a_base, p_to, sides)
             authority = self.arbiter.authority
             self._held += authority > 0.5
             self._p_tos.append(p_to)

@@ -24,6 +24,14 @@
   situation looks resolved, which is often half-way through a manoeuvre the base had missed
   (an exit begun from the wrong lane): a base that would steer back into its old lane must not
   get the wheel there. The supervisor's release rule asks the same of the base's pedals.
+* ``side_yield`` (either mode): the base's steering wins on any frame where the car's own
+  perception (``sim.sensors.perception``, what the base agents see, not the simulator) has a
+  vehicle beside the ego or closing from behind on one side (:func:`beside`, the window of the
+  modular agents' gap check) and MOBC would steer toward that side by more than this, compared
+  with the base. The gate sees P_to and the two actions, not the traffic: replayed, strong +
+  strong-opt's side collisions were MOBC keeping its course while strong steered away from a
+  car alongside (an aborted lane change, an evasive turn). The steering weight drops to 0 at
+  once on such a frame and ramps back over ``ramp_s`` after it.
 
 The authority (0..1, MOBC's weight this frame) is reported per frame, so an evaluation can say
 on what share of frames MOBC held control. A live human input overrides all of this
@@ -34,8 +42,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING
 
 from sim.world.control import Action
+
+if TYPE_CHECKING:
+    from sim.world.core import MotionState
 
 FUSIONS = ("blend", "gate")
 BRAKING = 0.05
@@ -43,6 +55,16 @@ BRAKING = 0.05
 ``sim.vocab.BRAKE_ON``): then no throttle under ``brake_safe``."""
 SAYS = 0.05
 """Authority above which MOBC's proposal counts as one 'that has a say' for ``brake_safe``."""
+SIDE_LAT = (0.8, 4.5)
+"""A vehicle is beside the ego when its centre is this far to one side [m] (ego frame): from
+overlapping the ego's lane to the middle of the next one."""
+SIDE_AHEAD = 8.0
+"""... and at most this far ahead of the ego's centre [m]"""
+SIDE_BEHIND = 8.0
+"""... and at most this far behind it [m], plus :data:`SIDE_CLOSING_S` of its closing speed
+(``sim.agents.controller``'s gap check uses the same window)."""
+SIDE_CLOSING_S = 2.5
+"""[s]"""
 
 
 @dataclass(frozen=True)
@@ -72,6 +94,10 @@ class FusionConfig:
     max_hold_s: float = 5.0
     """Gate with ``agree_steer``: hand back anyway this long after P_to fell below ``tau_off``
     [s], so a base that never agrees does not leave MOBC driving the rest of the route."""
+    side_yield: float | None = None
+    """The base's steering wins while a perceived vehicle is beside the ego on the side MOBC
+    would steer toward by more than this, compared with the base (steer units, 0..2; module
+    docstring). None: off."""
 
     def __post_init__(self) -> None:
         if self.mode not in FUSIONS:
@@ -92,6 +118,10 @@ class FusionConfig:
                 raise ValueError("tau_share chooses the gate's thresholds: it needs mode 'gate'")
         if not 0.0 <= self.max_hold_s <= 60.0:
             raise ValueError(f"max_hold_s must be in [0, 60] seconds, got {self.max_hold_s!r}")
+        if self.side_yield is not None:
+            v = self.side_yield
+            if not isinstance(v, int | float) or isinstance(v, bool) or not 0.0 <= v <= 2.0:
+                raise ValueError(f"side_yield must be a number in [0, 2], got {v!r}")
         if self.agree_steer is not None:
             v = self.agree_steer
             if not isinstance(v, int | float) or isinstance(v, bool) or not 0.0 < v <= 2.0:
@@ -124,6 +154,8 @@ class FusionConfig:
                 if self.agree_steer is not None
                 else ")"
             )
+        if self.side_yield is not None:
+            s += f" + side yield {self.side_yield:g}"
         if self.brake_safe:
             s += " + brake-safe"
         if self.steer_only:
@@ -158,6 +190,28 @@ def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
     )
 
 
+def beside(perception, motion: MotionState) -> tuple[bool, bool]:
+    """(left, right): whether ``perception`` (``sim.sensors.perception.Perception``) has a
+    vehicle beside the ego, or closing on it from behind, on that side (ego frame; "right" is
+    the side a positive steer turns toward)."""
+    left = right = False
+    if perception is None:
+        return left, right
+    c, s = math.cos(motion.heading), math.sin(motion.heading)
+    for o in perception.objects:
+        dx, dy = o.x - motion.x, o.y - motion.y
+        lon, lat = c * dx + s * dy, -s * dx + c * dy
+        if not SIDE_LAT[0] < abs(lat) < SIDE_LAT[1]:
+            continue
+        closing = max(o.speed - motion.speed, 0.0)
+        if -(SIDE_BEHIND + SIDE_CLOSING_S * closing) < lon < SIDE_AHEAD:
+            if lat > 0:
+                right = True
+            else:
+                left = True
+    return left, right
+
+
 class Arbiter:
     """Stateful arbitration for one episode (the gate's hysteresis, dwell and ramp)."""
 
@@ -171,11 +225,22 @@ class Arbiter:
         self._since = -math.inf
         self._low_since: float | None = None
         self._t = 0.0
+        self._w = 0.0  # the gate's (or blend's) weight, before a side yield
+        self._yield = 1.0  # 0 on a side-yield frame, ramping back to 1 after it
         self.authority = 0.0
-        """MOBC's weight on the last frame (0 = the base drove alone)."""
+        """MOBC's weight on the steering on the last frame (0 = the base steered alone)."""
+        self.yields = 0
+        """Frames on which ``side_yield`` gave the base's steering the say."""
 
-    def __call__(self, a_policy: Action, a_base: Action, p_to: float) -> Action:
-        """The executed action for this frame (advances the gate's clock by ``dt``)."""
+    def __call__(
+        self,
+        a_policy: Action,
+        a_base: Action,
+        p_to: float,
+        beside: tuple[bool, bool] = (False, False),
+    ) -> Action:
+        """The executed action for this frame (advances the gate's clock by ``dt``);
+        ``beside`` is :func:`beside` of this frame, which ``side_yield`` reads."""
         c = self.config
         p = min(max(float(p_to), 0.0), 1.0)
         if c.mode == "blend":
@@ -196,12 +261,23 @@ class Arbiter:
                 self._low_since = None  # P_to rose again: the hold clock restarts
             target = 1.0 if self._on else 0.0
             step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s
-            w = self.authority + max(-step, min(step, target - self.authority))
+            w = self._w + max(-step, min(step, target - self._w))
         self._t += self.dt
-        self.authority = w
-        if not (c.brake_safe or c.steer_only):
+        self._w = w
+        ws = w
+        if c.side_yield is not None:
+            toward = a_policy.steer - a_base.steer  # > 0: MOBC steers further right
+            if (beside[1] and toward > c.side_yield) or (beside[0] and -toward > c.side_yield):
+                self._yield = 0.0
+                self.yields += w > 0.0
+            else:
+                step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s
+                self._yield = min(1.0, self._yield + step)
+            ws = w * self._yield
+        self.authority = ws
+        if not (c.brake_safe or c.steer_only or ws != w):
             return blend(a_policy, a_base, w)
-        steer = w * a_policy.steer + (1 - w) * a_base.steer
+        steer = ws * a_policy.steer + (1 - ws) * a_base.steer
         wp = 0.0 if c.steer_only else w
         throttle = wp * a_policy.throttle + (1 - wp) * a_base.throttle
         brake = wp * a_policy.brake + (1 - wp) * a_base.brake
@@ -215,4 +291,4 @@ class Arbiter:
         return Action.clipped(steer, throttle, brake)
 
 
-__all__ = ["FUSIONS", "Arbiter", "FusionConfig", "blend", "resolve"]
+__all__ = ["FUSIONS", "Arbiter", "FusionConfig", "beside", "blend", "resolve"]

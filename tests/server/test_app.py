@@ -504,7 +504,8 @@ def test_settings_refusals(tmp_path):
                {"round_tau_share": 0.05}, {"round_fusion": "blend", "round_tau_share": 0.05},
                {"round_fusion": "gate", "round_tau_share": 1.5}, {"round_agree_steer": 0.25},
                {"round_fusion": "blend", "round_agree_steer": 0.25},
-               {"round_fusion": "gate", "round_agree_steer": 0.25, "round_max_hold_s": -1}):  # fmt: skip
+               {"round_fusion": "gate", "round_agree_steer": 0.25, "round_max_hold_s": -1},
+               {"round_side_yield": 0.1}, {"round_fusion": "gate", "round_side_yield": 3.0}):  # fmt: skip
         with pytest.raises(ValidationError):
             settings(tmp_path, **kw)
     st = settings(tmp_path, round_fusion="gate", round_steer_only=True, round_freeze_trunk=True,
@@ -517,6 +518,8 @@ def test_settings_refusals(tmp_path):
     fj = settings(tmp_path, round_fusion="gate", round_agree_steer=0.25).round_fusion_json()
     assert fj["agree_steer"] == 0.25 and fj["max_hold_s"] == 5.0
     assert st.round_fusion_json()["agree_steer"] is None
+    fj = settings(tmp_path, round_fusion="blend", round_side_yield=0.1).round_fusion_json()
+    assert fj["side_yield"] == 0.1 and st.round_fusion_json()["side_yield"] is None
     assert st.round_train_options() == {"freeze_trunk": True, "lr": 1e-4}
     assert settings(tmp_path).round_fusion_json() is None
     with pytest.raises(ValidationError):

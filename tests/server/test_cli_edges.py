@@ -92,6 +92,11 @@ def test_agents_come_from_the_registry_only():
             ("drive", "--route", "tiny-00", "--model", "pi0", "--agree-steer", "0.25"),
             "--agree-steer / --max-hold-s are options of --fusion gate",
         ),
+        (("drive", "--route", "tiny-00", "--side-yield", "0.1"), "add --model"),
+        (
+            ("drive", "--route", "tiny-00", "--model", "pi0", "--side-yield", "-1"),
+            "side_yield must be a number in [0, 2]",
+        ),
         (
             tuple(
                 [

@@ -1,10 +1,12 @@
 """Arbitration (sim.hil.fusion): eq. 4 exactly, the gate's hysteresis, dwell and ramp, the
 brake-safe variant and steer-only, and the share of frames MOBC holds control."""
 
+import math
+
 import pytest
 
 from sim.hil.episode import EpisodeSession, blend
-from sim.hil.fusion import Arbiter, FusionConfig
+from sim.hil.fusion import Arbiter, FusionConfig, beside
 from sim.world.control import Action
 from tests.sim.helpers import EMPTY
 
@@ -77,10 +79,61 @@ def test_agree_steer_holds_until_the_base_would_steer_alike():
     assert plain(POL, BASE, 0.1) == BASE
 
 
+def _seen(*objects, speed: float = 10.0):
+    """A perception of ``objects`` ((x, y, speed) in the world) around an ego at the origin
+    heading +x (so +y is on its right) at ``speed``, and that ego's motion state."""
+    from sim.sensors.perception import DetectedObject, Perception
+    from sim.world.core import MotionState
+
+    ego = MotionState(speed, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    det = tuple(DetectedObject(x, y, 0.0, v) for x, y, v in objects)
+    return Perception(det, None, math.inf), ego
+
+
+def test_beside_reads_the_cars_own_perception_in_the_ego_frame():
+    assert beside(*_seen((2.0, 3.5, 10.0))) == (False, True)  # alongside, one lane right
+    assert beside(*_seen((-1.0, -2.0, 10.0))) == (True, False)  # overlapping, on the left
+    assert beside(*_seen((15.0, 3.5, 10.0))) == (False, False)  # well ahead
+    assert beside(*_seen((0.0, 0.3, 10.0))) == (False, False)  # in line: a leader, not beside
+    assert beside(*_seen((0.0, 8.0, 10.0))) == (False, False)  # two lanes over
+    # Behind: beside only when it closes fast enough to be alongside within 2.5 s.
+    assert beside(*_seen((-20.0, 3.5, 10.0))) == (False, False)
+    assert beside(*_seen((-20.0, 3.5, 16.0))) == (False, True)
+    # The ego frame turns with the ego: heading +y, a car at +x is on its left.
+    p, m = _seen((3.5, 0.0, 10.0))
+    from dataclasses import replace
+
+    assert beside(p, replace(m, heading=math.pi / 2)) == (True, False)
+
+
+def test_side_yield_gives_the_base_the_wheel_while_mobc_steers_toward_a_car_beside():
+    cfg = FusionConfig("gate", dwell_s=0.0, ramp_s=0.2, steer_only=True, side_yield=0.1)
+    arb = Arbiter(cfg, dt=0.1)
+    keep = Action(0.05, 0.2, 0.0)  # MOBC keeps its course ...
+    away = Action(-0.4, 0.5, 0.0)  # ... while the base steers left, away from a car on the right
+    for _ in range(3):
+        arb(keep, away, 0.9)
+    assert arb.authority == 1.0
+    out = arb(keep, away, 0.9, (False, True))
+    assert out.steer == away.steer and arb.authority == 0.0 and arb.yields == 1
+    # A car on the other side, or MOBC steering away from it too, does not yield.
+    assert arb(keep, away, 0.9, (True, False)).steer > away.steer
+    # Back in control, the steering weight ramps up again (0.2 s = 2 frames from 0).
+    assert arb.authority == 0.5
+    assert arb(keep, Action(0.0, 0.5, 0.0), 0.9, (False, True)).steer == keep.steer
+    # Without the option the same frame stays MOBC's.
+    plain = Arbiter(FusionConfig("gate", dwell_s=0.0, ramp_s=0.0, steer_only=True), dt=0.1)
+    assert plain(keep, away, 0.9, (False, True)).steer == keep.steer
+
+
 @pytest.mark.parametrize(
     "kw",
     [
         {"mode": "vote"},
+        {"side_yield": -0.1},
+        {"side_yield": 2.5},
+        {"side_yield": float("nan")},
+        {"side_yield": True},
         {"mode": "gate", "agree_steer": 0.0},
         {"mode": "gate", "agree_steer": 2.5},
         {"mode": "blend", "agree_steer": 0.25},
