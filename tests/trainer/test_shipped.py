@@ -32,7 +32,8 @@ def test_drive_with_the_shipped_pi0_beside_a_base_agent(capsys):
 def test_opt_models_are_shipped_with_their_calibration_and_fusion(name):
     """weak-opt, medium-opt and strong-opt (issue "learn"): verified like pi_0, and each
     manifest chooses the steer-only gate and carries P_to's calibration and the commands that
-    made it (strong-opt's gate also hands back only when strong steers alike, as validated)."""
+    made it (strong-opt's gate also hands back only when strong steers alike, as validated, and
+    yields the steering to strong beside a car MOBC would steer toward)."""
     from trainer.agent import load_policy
 
     assert name in shipped_models()
@@ -43,3 +44,4 @@ def test_opt_models_are_shipped_with_their_calibration_and_fusion(name):
     assert pol.calibration == (manifest["calibration"]["a"], manifest["calibration"]["b"])
     assert manifest["parent"] is not None and manifest["shipped"]["made_by"]
     assert pol.fusion.agree_steer == (0.25 if name == "strong-opt" else None)
+    assert pol.fusion.side_yield == (0.1 if name == "strong-opt" else None)
