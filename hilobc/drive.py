@@ -147,6 +147,8 @@ def cmd_drive(args: argparse.Namespace) -> int:
     if res.p_to_mean is not None:
         print(f"  P_to: mean {res.p_to_mean:.3f}, > 0.5 on {100 * res.p_to_high:.1f} % of frames")
         print(f"  fusion {res.fusion}: MOBC held control on {100 * res.mobc_share:.1f} % of frames")
+        if "side yield" in (res.fusion or ""):
+            print(f"  the base kept the steering beside a car on {res.side_yields} frames")
     if res.uncertainty_mean is not None:
         print(f"  uncertainty: mean {res.uncertainty_mean:.4f}, max {res.uncertainty_max:.4f}")
     if gate is not None:

@@ -122,6 +122,9 @@ class EpisodeResult:
     None without a learned policy."""
     fusion: str | None = None
     """The arbitration used (``FusionConfig.describe``), None without a learned policy."""
+    side_yields: int | None = None
+    """Frames on which ``side_yield`` gave the base the steering MOBC held
+    (:mod:`sim.hil.fusion`), None without a learned policy."""
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -172,7 +175,7 @@ class EpisodeSession:
         self.world = World(self.route, seed=seed, config=config)
         self._fusion = fusion  # an explicit setting outlives a swap of the policy
         self.arbiter = self._arbiter_for(policy)
-        self._held = 0
+        self._held = self._yields = 0
         self.agent.reset(self.route)
         if supervisor is not None:
             supervisor.reset(self.route)
@@ -235,6 +238,7 @@ class EpisodeSession:
             a_run = self.arbiter(a_pol, a_base, p_to, sides)
             authority = self.arbiter.authority
             self._held += authority > 0.5
+            self._yields += self.arbiter.yielded
             self._p_tos.append(p_to)
             if unc is not None:
                 self._uncs.append(unc)
@@ -305,6 +309,7 @@ class EpisodeSession:
             attended_frames=getattr(self.supervisor, "attended_frames", None),
             mobc_share=round(self._held / len(p_tos), 4) if p_tos else None,
             fusion=self.arbiter.config.describe() if self.policy is not None else None,
+            side_yields=self._yields if p_tos else None,
         )
 
 

@@ -150,6 +150,8 @@ def aggregate(rows: list[dict]) -> dict:
             groups[g]["p_to_high"] = round(float(np.mean([r["p_to_high"] for r in sel])), 4)
             if all(r.get("mobc_share") is not None for r in sel):
                 groups[g]["mobc_share"] = round(float(np.mean([r["mobc_share"] for r in sel])), 4)
+            if all(r.get("side_yields") is not None for r in sel):
+                groups[g]["side_yields"] = sum(r["side_yields"] for r in sel)
         if sel and all(r.get("uncertainty_mean") is not None for r in sel):
             groups[g]["uncertainty_mean"] = round(
                 float(np.mean([r["uncertainty_mean"] for r in sel])), 5

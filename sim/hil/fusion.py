@@ -229,8 +229,8 @@ class Arbiter:
         self._yield = 1.0  # 0 on a side-yield frame, ramping back to 1 after it
         self.authority = 0.0
         """MOBC's weight on the steering on the last frame (0 = the base steered alone)."""
-        self.yields = 0
-        """Frames on which ``side_yield`` gave the base's steering the say."""
+        self.yielded = False
+        """Whether ``side_yield`` gave the base the steering MOBC held on the last frame."""
 
     def __call__(
         self,
@@ -264,12 +264,12 @@ class Arbiter:
             w = self._w + max(-step, min(step, target - self._w))
         self._t += self.dt
         self._w = w
-        ws = w
+        ws, self.yielded = w, False
         if c.side_yield is not None:
             toward = a_policy.steer - a_base.steer  # > 0: MOBC steers further right
             if (beside[1] and toward > c.side_yield) or (beside[0] and -toward > c.side_yield):
                 self._yield = 0.0
-                self.yields += w > 0.0
+                self.yielded = w > 0.0
             else:
                 step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s
                 self._yield = min(1.0, self._yield + step)

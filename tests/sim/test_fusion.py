@@ -115,9 +115,9 @@ def test_side_yield_gives_the_base_the_wheel_while_mobc_steers_toward_a_car_besi
         arb(keep, away, 0.9)
     assert arb.authority == 1.0
     out = arb(keep, away, 0.9, (False, True))
-    assert out.steer == away.steer and arb.authority == 0.0 and arb.yields == 1
+    assert out.steer == away.steer and arb.authority == 0.0 and arb.yielded
     # A car on the other side, or MOBC steering away from it too, does not yield.
-    assert arb(keep, away, 0.9, (True, False)).steer > away.steer
+    assert arb(keep, away, 0.9, (True, False)).steer > away.steer and not arb.yielded
     # Back in control, the steering weight ramps up again (0.2 s = 2 frames from 0).
     assert arb.authority == 0.5
     assert arb(keep, Action(0.0, 0.5, 0.0), 0.9, (False, True)).steer == keep.steer
@@ -183,6 +183,43 @@ def test_the_session_uses_the_models_fusion_and_reports_who_drove():
     s3 = EpisodeSession("tiny-00", "expert", policy=_Const(0.9, gate), config=EMPTY, max_steps=10)
     recs = [s3.step() for _ in range(10)]
     assert all(r.a_exec.brake == 1.0 for r in recs) and s3.result().mobc_share == 1.0
+
+
+class _Steer(_Const):
+    """A policy that steers ``steer`` with P_to 0.9."""
+
+    def __init__(self, steer: float) -> None:
+        super().__init__(0.9, None)
+        self.steer = steer
+
+    def act(self, observation):
+        return Action(self.steer, 0.0, 0.0), 0.9, None
+
+
+@pytest.mark.parametrize("toward", [True, False])
+def test_the_session_yields_the_steering_toward_a_car_its_perception_sees_beside(toward):
+    from sim.sensors.perception import perceive
+    from tests.sim.helpers import route_of
+
+    cfg = FusionConfig("gate", dwell_s=0.0, ramp_s=0.0, steer_only=True, side_yield=0.1)
+    pol = _Steer(0.0)
+    probe = EpisodeSession(route_of("highway"), "expert", policy=pol, config=EMPTY, max_steps=4,
+                           fusion=cfg)  # fmt: skip
+    w = probe.world
+    ego = w.ego.lane_index
+    other = (*ego[:2], 1 if ego[2] == 0 else ego[2] - 1)
+    lon = w.road.network.get_lane(other).local_coordinates(w.ego.position)[0]
+    w.traffic.spawn_at(other, lon, speed=float(w.ego.speed))
+    left, right = beside(perceive(w, w.perception_rng), w.motion)
+    assert left != right, "the car spawned alongside must be on one side"
+    pol.steer = steer = (0.5 if right else -0.5) * (1 if toward else -1)
+    recs = [probe.step() for _ in range(4)]
+    if toward:  # the base keeps its own steering while the car is beside
+        assert all(r.a_exec.steer == r.a_base.steer for r in recs)
+        assert probe.result().side_yields == 4
+    else:
+        assert all(r.a_exec.steer == pytest.approx(steer) for r in recs)
+        assert probe.result().side_yields == 0
 
 
 def test_a_policy_put_in_later_brings_its_fusion():
