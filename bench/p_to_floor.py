@@ -1,7 +1,8 @@
-"""How low can a calibrated P_to be on ordinary frames? The floor the takeover predictor's two
+"""How low can a calibrated P_to be on ordinary frames? How the takeover predictor's two
 targets (issue "learn": AUROC >= 0.85 *and* mean calibrated P_to on ordinary frames < 0.05)
-set each other, as a function of the share of positive frames (lead-up and intervention) in
-the held-out deployment episodes.
+constrain each other, as a function of the share of positive frames (lead-up and
+intervention) in the held-out deployment episodes, under a model of the scores (not a bound:
+scores that are not binormal can do better or worse at the same AUROC).
 
 A perfectly calibrated score is the posterior ``P(takeover | frame)``, so its mean over the
 ordinary frames depends on the base rate as well as on how well the frames separate. Under the
@@ -20,16 +21,16 @@ import argparse
 import json
 import math
 from pathlib import Path
+from statistics import NormalDist
 
 import numpy as np
-from scipy.stats import norm
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def floor(auroc: float, share: float, n: int = 400_000, seed: int = 0) -> float:
     """Mean calibrated P_to on ordinary frames under the binormal model."""
-    d = math.sqrt(2.0) * float(norm.ppf(auroc))
+    d = math.sqrt(2.0) * NormalDist().inv_cdf(auroc)
     x = np.random.default_rng(seed).normal(0.0, 1.0, n)  # negatives' scores
     lr = np.exp(d * x - d * d / 2.0)  # likelihood ratio f1 / f0 at x
     post = share * lr / (share * lr + (1.0 - share))

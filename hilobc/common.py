@@ -192,6 +192,13 @@ def fusion_of(args: argparse.Namespace, policy: tuple | None):
         return None
     if policy is None:
         raise CliError("--fusion and its options arbitrate a base agent and MOBC: add --model")
+    if flags and args.fusion is None:
+        # Without --fusion the model's own arbitration (its manifest) drives; a modifier alone
+        # would silently replace that with eq. 4.
+        raise CliError(
+            "--brake-safe / --steer-only / --side-yield modify an arbitration: add --fusion "
+            "blend or --fusion gate (without --fusion a model drives under its manifest's)"
+        )
     if given and args.fusion != "gate":
         raise CliError(
             " / ".join("--" + k.replace("_", "-") for k in GATE_OPTIONS)

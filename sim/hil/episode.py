@@ -74,8 +74,9 @@ class FrameRecord:
     """Why the learned policy asked for a takeover at this frame ('p_to' | 'uncertainty',
     :mod:`sim.hil.gate`), or None (no request, or no robot gate)."""
     authority: float | None = None
-    """MOBC's weight in the arbitration this frame, 0..1 (:mod:`sim.hil.fusion`; None without
-    a learned policy). With ``blend`` it is P_to."""
+    """MOBC's weight on the steering this frame, 0..1 (:mod:`sim.hil.fusion`; None without a
+    learned policy). With ``blend`` it is P_to; a ``side_yield`` frame has 0 here while MOBC's
+    pedal weight (outside ``steer_only``) is the gate's."""
 
 
 @dataclass(frozen=True)
@@ -118,8 +119,8 @@ class EpisodeResult:
     """Frames the simulated supervisor looked at the scene (all of them when it watches;
     ``sim.hil.supervisors`` attention), None without one."""
     mobc_share: float | None = None
-    """Share of frames on which MOBC held control (authority > 0.5, :mod:`sim.hil.fusion`),
-    None without a learned policy."""
+    """Share of frames on which MOBC held the steering (authority > 0.5, :mod:`sim.hil.fusion`;
+    a ``side_yield`` frame is the base's), None without a learned policy."""
     fusion: str | None = None
     """The arbitration used (``FusionConfig.describe``), None without a learned policy."""
     side_yields: int | None = None

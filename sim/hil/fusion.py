@@ -33,7 +33,8 @@
   car alongside (an aborted lane change, an evasive turn). The steering weight drops to 0 at
   once on such a frame and ramps back over ``ramp_s`` after it.
 
-The authority (0..1, MOBC's weight this frame) is reported per frame, so an evaluation can say
+The authority (0..1, MOBC's weight on the steering this frame; its pedal weight differs only on
+a ``side_yield`` frame outside ``steer_only``) is reported per frame, so an evaluation can say
 on what share of frames MOBC held control. A live human input overrides all of this
 (``sim.hil.episode``).
 """
@@ -80,7 +81,8 @@ class FusionConfig:
     dwell_s: float = 1.0
     """Gate: once MOBC has control it keeps it at least this long [s]."""
     ramp_s: float = 0.2
-    """Gate: authority ramps between 0 and 1 over this [s] (0 = a hard switch)."""
+    """Gate: authority ramps between 0 and 1 over this [s] (0 = a hard switch); either mode:
+    the steering weight ramps back over it after a ``side_yield`` frame."""
     brake_safe: bool = False
     """The larger brake wins and no throttle while either brakes."""
     steer_only: bool = False
@@ -193,7 +195,8 @@ def blend(a_policy: Action, a_base: Action, p_to: float) -> Action:
 def beside(perception, motion: MotionState) -> tuple[bool, bool]:
     """(left, right): whether ``perception`` (``sim.sensors.perception.Perception``) has a
     vehicle beside the ego, or closing on it from behind, on that side (ego frame; "right" is
-    the side a positive steer turns toward)."""
+    the side a positive steer turns toward). The other car's heading is not read: an oncoming
+    or crossing car inside the window counts too, which errs toward the base's steering."""
     left = right = False
     if perception is None:
         return left, right

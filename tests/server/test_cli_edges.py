@@ -94,8 +94,22 @@ def test_agents_come_from_the_registry_only():
         ),
         (("drive", "--route", "tiny-00", "--side-yield", "0.1"), "add --model"),
         (
-            ("drive", "--route", "tiny-00", "--model", "pi0", "--side-yield", "-1"),
+            (
+                "drive",
+                "--route",
+                "tiny-00",
+                "--model",
+                "pi0",
+                "--fusion",
+                "gate",
+                "--side-yield",
+                "-1",
+            ),
             "side_yield must be a number in [0, 2]",
+        ),
+        (
+            ("eval", "--suite", "tiny-00", "--agent", "weak", "--model", "pi0", "--steer-only"),
+            "modify an arbitration: add --fusion",
         ),
         (
             tuple(

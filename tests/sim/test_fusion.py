@@ -126,6 +126,21 @@ def test_side_yield_gives_the_base_the_wheel_while_mobc_steers_toward_a_car_besi
     assert plain(keep, away, 0.9, (False, True)).steer == keep.steer
 
 
+@pytest.mark.parametrize("mode", ["gate", "blend"])
+def test_a_side_yield_takes_the_steering_only_mobc_keeps_its_pedals(mode):
+    arb = Arbiter(FusionConfig(mode, dwell_s=0.0, ramp_s=0.0, side_yield=0.1), dt=0.1)
+    out = arb(POL, BASE, 0.9, (False, True))  # MOBC steers 0.8 further right, a car on the right
+    w = 1.0 if mode == "gate" else 0.9
+    assert out.steer == BASE.steer and arb.yielded
+    assert out.brake == pytest.approx(w * POL.brake) and out.throttle == pytest.approx(
+        (1 - w) * BASE.throttle
+    )
+    # No car beside: exactly the arbitration without the option (eq. 4 in blend).
+    free = arb(POL, BASE, 0.9)
+    assert not arb.yielded
+    assert free == (POL if mode == "gate" else blend(POL, BASE, 0.9))
+
+
 @pytest.mark.parametrize(
     "kw",
     [
@@ -212,6 +227,7 @@ def test_the_session_yields_the_steering_toward_a_car_its_perception_sees_beside
     w.traffic.spawn_at(other, lon, speed=float(w.ego.speed))
     left, right = beside(perceive(w, w.perception_rng), w.motion)
     assert left != right, "the car spawned alongside must be on one side"
+    assert right == (other[2] > ego[2])  # highway lanes are numbered toward +y, the right
     pol.steer = steer = (0.5 if right else -0.5) * (1 if toward else -1)
     recs = [probe.step() for _ in range(4)]
     if toward:  # the base keeps its own steering while the car is beside
