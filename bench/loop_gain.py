@@ -174,6 +174,10 @@ def _fusion(args: argparse.Namespace):
     from sim.hil.fusion import FusionConfig
 
     if args.fusion is None:
+        mods = [f"--{k.replace('_', '-')}" for k in ("brake_safe", "steer_only", "side_yield",
+                "agree_steer", "tau_share", "max_hold_s") if getattr(args, k) not in (None, False)]  # fmt: skip
+        if mods:
+            raise SystemExit(f"{' / '.join(mods)} modify an arbitration: add --fusion blend|gate")
         return None
     kw = {"mode": args.fusion, "brake_safe": args.brake_safe, "steer_only": args.steer_only,
           "side_yield": args.side_yield}  # fmt: skip
@@ -260,6 +264,10 @@ def main() -> None:
     ap.add_argument("--resume", action="store_true", help="keep existing databases (resume rounds)")
     ap.add_argument("--out", default=str(ROOT / "results" / "loop_gain.json"))
     args = ap.parse_args()
+    try:
+        _fusion(args)  # refuse a bad arbitration before any database is touched
+    except ValueError as e:
+        raise SystemExit(str(e)) from None
     import torch
 
     from sim.hil.evaluate import resolve_suite
