@@ -246,6 +246,7 @@ class Arbiter:
         ``beside`` is :func:`beside` of this frame, which ``side_yield`` reads."""
         c = self.config
         p = min(max(float(p_to), 0.0), 1.0)
+        step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s  # the ramp's change per frame
         if c.mode == "blend":
             w = p
         else:
@@ -263,7 +264,6 @@ class Arbiter:
             elif self._on:
                 self._low_since = None  # P_to rose again: the hold clock restarts
             target = 1.0 if self._on else 0.0
-            step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s
             w = self._w + max(-step, min(step, target - self._w))
         self._t += self.dt
         self._w = w
@@ -274,7 +274,6 @@ class Arbiter:
                 self._yield = 0.0
                 self.yielded = w > 0.0
             else:
-                step = 1.0 if c.ramp_s <= 0 else self.dt / c.ramp_s
                 self._yield = min(1.0, self._yield + step)
             ws = w * self._yield
         self.authority = ws
