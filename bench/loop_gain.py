@@ -93,7 +93,7 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
         train_options["epochs"] = args.epochs
     cfg = RoundsConfig(
         url=url, agent=agent, supervisor="experienced", rounds=args.rounds, scale=args.scale,
-        workers=args.workers, init_model=args.init_model or None,
+        workers=args.workers, init_model=args.init_model or None, capacity=args.capacity,
         out_dir=str(Path(args.dir) / f"{agent}-models"), mode=args.mode,
         train_options=train_options, fusion=fusion.to_json() if fusion else None,
     )  # fmt: skip
@@ -135,6 +135,7 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
         "agent": agent,
         "rounds": args.rounds,
         "scale": args.scale,
+        "capacity": args.capacity,
         "mode": args.mode,
         "train_options": train_options,
         "fusion": fusion.to_json() if fusion else None,
@@ -224,6 +225,9 @@ def main() -> None:
         help="SQLite database each agent's loop starts from (its D_Init and active pi_0), copied",
     )  # fmt: skip
     ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--capacity", type=int, default=None,
+                    help="new intervention frames that start a round (hilobc rounds --capacity; "
+                    "default: the scale's)")  # fmt: skip
     ap.add_argument("--mode", default="finetune", choices=["finetune", "full", "bayes"],
                     help="how each round updates pi_opt (hilobc rounds --mode)")  # fmt: skip
     ap.add_argument("--freeze-trunk", action="store_true", help="hilobc rounds --freeze-trunk")
@@ -268,6 +272,8 @@ def main() -> None:
         _fusion(args)  # refuse a bad arbitration before any database is touched
     except ValueError as e:
         raise SystemExit(str(e)) from None
+    if args.capacity is not None and args.capacity < 1:
+        raise SystemExit("--capacity must be >= 1")
     import torch
 
     from sim.hil.evaluate import resolve_suite
