@@ -5,8 +5,9 @@
 #            (a second start finds it done and exits 0);
 #   server   `hilobc serve`: the loop, the REST API and the dashboard (/dashboard/) on one port,
 #            published on 127.0.0.1 unless HILOBC_PUBLISH_HOST says otherwise;
-#   trainer  `hilobc trainer`: claims the rounds the server queues (external trainer mode);
-#            `--profile gpu` runs trainer-gpu instead, with one NVIDIA GPU reserved.
+#   trainer  `hilobc trainer`: claims the rounds the server queues (external trainer mode),
+#            under the profile `cpu`; trainer-gpu is the same with one NVIDIA GPU reserved,
+#            under `gpu`. COMPOSE_PROFILES in .env (cpu by default) starts exactly one.
 # The viser port is never published: viser checks no token and no Origin, so the API proxies it
 # behind the login (README, "Security"). tests/e2e/test_topology.py runs this file's services
 # as processes, with exactly the environment given here.
@@ -71,6 +72,7 @@ services:
 
   trainer:
     <<: *hilobc
+    profiles: ["cpu"]  # COMPOSE_PROFILES in .env picks one trainer: cpu (this) or gpu
     command: ["hilobc", "trainer", "--threads", "${HILOBC_TRAINER_THREADS:-2}"]
     healthcheck:
       disable: true

@@ -115,6 +115,25 @@ def test_compose_resolves_and_wires_the_services(tmp_path):
     assert gpu["deploy"]["resources"]["reservations"]["devices"][0]["capabilities"] == ["gpu"]
 
 
+def enabled(services: dict, profiles: list[str]) -> set[str]:
+    """Compose's rule: a service without ``profiles`` always starts, one with them only when
+    one of its profiles is active."""
+    return {n for n, s in services.items() if not s.get("profiles") or set(s["profiles"]) &
+            set(profiles)}  # fmt: skip
+
+
+def test_exactly_one_trainer_starts_under_each_profile(tmp_path):
+    """``docker compose up`` with the example's COMPOSE_PROFILES starts the CPU trainer, and
+    the gpu profile starts the GPU trainer instead of, not beside, it: two trainers would both
+    claim rounds."""
+    sv = compose_config(ROOT / ".env.example", tmp_path)["services"]
+    example = dict(line.split("=", 1) for line in (ROOT / ".env.example").read_text().splitlines()
+                   if line and not line.startswith("#"))  # fmt: skip
+    default = example["COMPOSE_PROFILES"].split(",")
+    assert enabled(sv, default) == {"db", "migrate", "server", "trainer"}
+    assert enabled(sv, ["gpu"]) == {"db", "migrate", "server", "trainer-gpu"}
+
+
 def test_compose_needs_the_secrets_and_commits_none(tmp_path):
     """Without an env file compose refuses (the token and password have no default), and the
     shipped example holds placeholders only; ``.env`` is ignored by git."""
