@@ -58,6 +58,34 @@ def need_pg() -> str:
     return PG_URL  # type: ignore[return-value]
 
 
+def pg_database(template: str | None = None) -> str:
+    """A new database on the test server (the storage tests own the default one), empty or a
+    copy of ``template`` (a URL from here, with no open connection: PostgreSQL's ``CREATE
+    DATABASE ... TEMPLATE``); drop it with :func:`drop_pg_database`."""
+    import uuid
+
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    base = make_url(need_pg())
+    name = f"hilobc_t_{uuid.uuid4().hex[:10]}"
+    admin = base.set(drivername="postgresql").render_as_string(hide_password=False)
+    copy = f' TEMPLATE "{make_url(template).database}"' if template else ""
+    with psycopg.connect(admin, autocommit=True) as c:
+        c.execute(f'CREATE DATABASE "{name}"{copy}')
+    return base.set(database=name).render_as_string(hide_password=False)
+
+
+def drop_pg_database(url: str) -> None:
+    import psycopg
+    from sqlalchemy.engine import make_url
+
+    u = make_url(url)
+    admin = u.set(drivername="postgresql", database="postgres")
+    with psycopg.connect(admin.render_as_string(hide_password=False), autocommit=True) as c:
+        c.execute(f'DROP DATABASE IF EXISTS "{u.database}" WITH (FORCE)')
+
+
 def need_browser() -> str:
     """Chromium's path for a browser test; skips without it, fails with
     ``HILOBC_REQUIRE_BROWSER=1``."""

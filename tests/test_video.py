@@ -99,3 +99,26 @@ def test_replay_errors_are_one_line(tmp_path):
                         "--episode", "7", "--video", str(tmp_path / "x.mp4")], cwd=ROOT,
                        capture_output=True, text=True, timeout=120)  # fmt: skip
     assert p.returncode == 2 and "no episode 7" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_drive_video_colours_the_frames_mobc_held(tmp_path):
+    """Beside weak-opt under its manifest's steer-only gate (no supervisor), the band is MOBC's
+    blue on exactly as many frames as the drive says MOBC held control (authority > 0.5)."""
+    out = tmp_path / "mobc.mp4"
+    p = _run("drive", "--route", "tiny-02", "--agent", "weak", "--model", "weak-opt", "--json",
+             "--video", str(out))  # fmt: skip
+    res = json.loads(p.stdout)
+    _, frames = decode(out)
+    drivers = [who(f) for f in frames]
+    assert set(drivers) <= {"base", "mobc"}, set(drivers)
+    held = round(res["mobc_share"] * res["steps"])
+    assert held > 0, "MOBC must take control on this route for the check to mean anything"
+    assert abs(drivers.count("mobc") - held) <= 1, (drivers.count("mobc"), held)
+
+
+def test_render_video_writes_the_first_frames(tmp_path):
+    out = tmp_path / "render.mp4"
+    _run("render", "--route", "tiny-00", "--frames", "12", "--video", str(out))
+    meta, frames = decode(out)
+    assert meta["codec"] == "h264" and meta["size"] == (768, 544) and len(frames) == 12
+    assert {who(f) for f in frames} == {"base"}

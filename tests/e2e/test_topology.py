@@ -12,9 +12,13 @@ overrides a key compose sets.
   takeover and input over the WebSocket are recorded as intervention frames; a round requested
   over REST is claimed by the external trainer; killing the trainer mid-round fails the round
   and leaves the served model alone; a restarted trainer runs the next round to its end
-  (trained, validated, decided), and a promoted model is what the next frames carry.
+  (trained, validated, decided: the decision is the paired rule on the validation figures it
+  recorded, and the registry marks the candidate active or rejected), and the model the
+  stations then serve (the promoted one, or the candidate a researcher activates over REST
+  with ``force`` when four tiny routes rejected it) is what the next frames carry.
 * **Two stations:** two servers on one database (``HILOBC_STATION`` differs), one trainer. Both
-  record; the round's D_EH holds both stations' episodes; both serve the new model.
+  record; the round's D_EH holds both stations' episodes and their intervention frames; both
+  serve the new model.
 """
 
 from __future__ import annotations
@@ -25,18 +29,17 @@ import signal
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import httpx
 import pytest
 import websockets.sync.client as ws_client
-from sqlalchemy.engine import make_url
 
-from tests.conftest import need_pg
+from tests.conftest import drop_pg_database, pg_database
 from tests.e2e.test_serve import free_port, stop, wait_for
 from tests.reaper import spawn
 from tests.test_deploy import compose_config
+from workflow.validation import promotion_decision
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 ROOT = Path(__file__).resolve().parents[2]
@@ -67,27 +70,6 @@ def compose_services(tmp: Path, station: str) -> dict:
     f = tmp / f"{station}.env"
     f.write_text(env)
     return compose_config(f, tmp)["services"]
-
-
-def fresh_database() -> str:
-    """A new, empty database on the test server (the storage tests own the default one)."""
-    import psycopg
-
-    base = make_url(need_pg())
-    name = f"hilobc_topo_{uuid.uuid4().hex[:8]}"
-    admin = base.set(drivername="postgresql").render_as_string(hide_password=False)
-    with psycopg.connect(admin, autocommit=True) as c:
-        c.execute(f'CREATE DATABASE "{name}"')
-    return base.set(database=name).render_as_string(hide_password=False)
-
-
-def drop_database(url: str) -> None:
-    import psycopg
-
-    u = make_url(url)
-    admin = u.set(drivername="postgresql", database="postgres")
-    with psycopg.connect(admin.render_as_string(hide_password=False), autocommit=True) as c:
-        c.execute(f'DROP DATABASE IF EXISTS "{u.database}" WITH (FORCE)')
 
 
 class Topology:
@@ -206,6 +188,15 @@ def intervention_frames(c: httpx.Client, station: str | None = None) -> int:
     return n
 
 
+def interventions_in(c: httpx.Client, episode_ids: set[int]) -> int:
+    """Intervention frames recorded in these episodes."""
+    n = 0
+    for eid in episode_ids:
+        d = c.get(f"/api/episodes/{eid}", params={"limit": 1000}).json()
+        n += sum(f["intervention"] not in (None, "none") for f in d["frames"])
+    return n
+
+
 def round_of(c: httpx.Client, rid: int) -> dict:
     return c.get(f"/api/training/rounds/{rid}").json()
 
@@ -221,6 +212,14 @@ def swap_to_candidate(c: httpx.Client, summary: dict) -> int:
     a researcher over REST, which the stations follow the same way). A rejected version needs
     ``force``: without it the registry refuses (409)."""
     cand = summary["candidate"]
+    # The trainer validated and decided: its decision is the paired rule (the settings'
+    # defaults) applied to the per-route validation figures it recorded, and the registry says so.
+    val = {"routes": summary["val_routes"], "is": summary["val_is"]}
+    opt = {"routes": summary["val_routes_opt"], "is": summary["val_is_opt"]}
+    assert val["routes"] and set(val["routes"]) == set(opt["routes"]), summary
+    assert promotion_decision(val, opt)["promoted"] == summary["promoted"], summary
+    status = {m["id"]: m["status"] for m in c.get("/api/models").json()["models"]}
+    assert status[cand] == ("active" if summary["promoted"] else "rejected"), status
     if not summary["promoted"]:
         assert c.post(f"/api/models/{cand}/activate").status_code == 409
         r = c.post(f"/api/models/{cand}/activate", params={"force": "true"})
@@ -230,7 +229,7 @@ def swap_to_candidate(c: httpx.Client, summary: dict) -> int:
 
 def test_compose_topology_round_and_trainer_kill(tmp_path):
     services = compose_services(tmp_path, "station-1")
-    db = fresh_database()
+    db = pg_database()
     topo = Topology(tmp_path, db)
     try:
         # Migrations: exactly once; a second start finds them done.
@@ -276,14 +275,14 @@ def test_compose_topology_round_and_trainer_kill(tmp_path):
         wait_for(carried, 30)
     finally:
         topo.close()
-        drop_database(db)
+        drop_pg_database(db)
 
 
 def test_two_stations_share_one_round(tmp_path):
     s1, s2 = compose_services(tmp_path, "bay-1"), compose_services(tmp_path, "bay-2")
     assert s1["server"]["environment"]["HILOBC_STATION"] == "bay-1"
     assert s2["server"]["environment"]["HILOBC_STATION"] == "bay-2"
-    db = fresh_database()
+    db = pg_database()
     topo = Topology(tmp_path, db)
     try:
         assert topo.run(s1["migrate"]).returncode == 0
@@ -314,9 +313,12 @@ def test_two_stations_share_one_round(tmp_path):
         for e in c1.get("/api/episodes", params={"limit": 500}).json()["episodes"]:
             by_station.setdefault(e["station"], set()).add(e["id"])
         assert eps & by_station["bay-1"] and eps & by_station["bay-2"], (eps, by_station)
+        # ... and its intervention frames come from both stations' supervisors.
+        for st in ("bay-1", "bay-2"):
+            assert interventions_in(c1, eps & by_station[st]) > 0, st
         want = swap_to_candidate(c1, got["summary"])
         for c in (c1, c2):  # every station follows the registry and swaps
             wait_for(lambda c=c: c.get("/api/session").json()["model_version"] == want, 60)
     finally:
         topo.close()
-        drop_database(db)
+        drop_pg_database(db)

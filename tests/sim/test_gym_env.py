@@ -33,6 +33,17 @@ def test_gymnasium_checker_passes_with_cameras_and_render():
     env.close()
 
 
+def test_stable_baselines3_checker_passes_with_cameras():
+    """SB3 has no ``Text`` space, so its checker gets the instruction as a command id; the
+    views are channel-last uint8 images, which SB3 accepts as they are."""
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = gymnasium.make("hilobc/Drive-v0", route="tiny-00", seed=0, cameras=True,
+                         instruction="id", render_mode="rgb_array")  # fmt: skip
+    sb3_check(env.unwrapped)
+    env.close()
+
+
 def test_stable_baselines3_checker_and_ppo_on_the_state_only_variant():
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_checker import check_env as sb3_check
@@ -94,3 +105,24 @@ def test_bad_options_are_refused():
         sim.envs.DriveEnv(instruction="tokens")
     with pytest.raises(KeyError):
         sim.envs.DriveEnv(route="nowhere-00")
+
+
+def test_the_env_is_registered_by_its_module_only():
+    """Importing the rest of the project (the CLI, the server, the workflow, the trainer)
+    registers nothing with Gymnasium; ``import sim.envs`` does (a fresh interpreter)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    code = (
+        "import gymnasium\n"
+        "import sim, sim.hil.evaluate, hilobc.cli, server.app, workflow.rounds, trainer.agent\n"
+        "assert 'hilobc/Drive-v0' not in gymnasium.registry, 'registered without sim.envs'\n"
+        "import sim.envs\n"
+        "assert 'hilobc/Drive-v0' in gymnasium.registry\n"
+        "print('ok')\n"
+    )
+    root = Path(__file__).resolve().parents[2]
+    p = subprocess.run([sys.executable, "-c", code], cwd=root, capture_output=True, text=True,
+                       timeout=300)  # fmt: skip
+    assert p.returncode == 0 and p.stdout.strip() == "ok", p.stderr[-2000:]

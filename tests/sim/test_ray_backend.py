@@ -1,16 +1,15 @@
 """Rollouts fanned out as Ray tasks (issue "deploy"): ``evaluate`` and ``collect_routes`` with
 ``backend="ray"`` on a local Ray (``ray.init(num_cpus=2)``) give the local backend's results
-route for route on the same seeds; a failing task is one ``JobError`` naming its job. Skipped,
-with the reason, where the ray extra is not installed (CI installs it and requires it)."""
+route for route on the same seeds (a collection on SQLite and on PostgreSQL); a failing task
+is one ``JobError`` naming its job. Skipped, with the reason, where the ray extra is not
+installed (CI installs it and requires it)."""
 
 from __future__ import annotations
-
-import sqlite3
 
 import pytest
 
 from sim.jobs import JobError, run_ray
-from tests.conftest import need_ray
+from tests.conftest import drop_pg_database, need_ray, pg_database
 
 pytestmark = pytest.mark.process
 ROUTES = ["tiny-00", "tiny-02", "s7/tiny-01"]
@@ -46,26 +45,40 @@ def test_evaluate_on_ray_matches_local(ray_local, monkeypatch):
     assert remote["groups"] == local["groups"]
 
 
-def test_collect_on_ray_writes_what_local_writes(ray_local, tmp_path):
+@pytest.mark.parametrize("kind", ["sqlite", "postgresql"])
+def test_collect_on_ray_writes_what_local_writes(ray_local, tmp_path, kind):
+    """Each Ray task writes its episode to the database URL itself: on SQLite here, and on
+    PostgreSQL, which a cluster needs (docs/deploy.md)."""
+    from sqlalchemy import text
+
     from storage.schema import open_database
     from workflow.recording import collect_routes
 
-    counts = []
-    for backend in ("local", "ray"):
-        url = f"sqlite:///{tmp_path / backend}.db"
-        open_database(url).dispose()
-        res = collect_routes(url, ROUTES[:2], "weak", {}, None, "experienced", seed=5,
-                             workers=2, cameras=False, backend=backend)  # fmt: skip
-        con = sqlite3.connect(tmp_path / f"{backend}.db")
-        try:
+    counts, urls = [], []
+    try:
+        for backend in ("local", "ray"):
+            url = pg_database() if kind == "postgresql" else f"sqlite:///{tmp_path / backend}.db"
+            urls.append(url)
+            open_database(url).dispose()
+            res = collect_routes(url, ROUTES[:2], "weak", {}, None, "experienced", seed=5,
+                                 workers=2, cameras=False, backend=backend)  # fmt: skip
+            engine = open_database(url, create=False)
+            try:
+                with engine.connect() as con:
+                    rows = con.execute(text(
+                        "select route, count(*) from episodes join frames on "
+                        "frames.episode_id = episodes.id group by route order by route"
+                    )).all()  # fmt: skip
+            finally:
+                engine.dispose()
             counts.append((
                 sorted((r["route"], r["frames_written"], r["interventions"]["frames"]) for r in res),
-                con.execute("select route, count(*) from episodes join frames on "
-                            "frames.episode_id = episodes.id group by route order by route"
-                            ).fetchall(),
+                [tuple(r) for r in rows],
             ))  # fmt: skip
-        finally:
-            con.close()
+    finally:
+        if kind == "postgresql":
+            for url in urls:
+                drop_pg_database(url)
     assert counts[0] == counts[1] and counts[0][1], counts
 
 

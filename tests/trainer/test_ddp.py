@@ -1,6 +1,6 @@
 """Distributed training (issue "deploy"): ``hilobc pretrain --distributed`` under torchrun with
 2 CPU processes (gloo) against the same command in one process with 2 micro-batches, on the
-same database and seed. The two take the same steps: the per-epoch training losses agree to
+same database and seed, on SQLite and on PostgreSQL (the lab's shared store). The two take the same steps: the per-epoch training losses agree to
 1e-4 (DDP averages the ranks' gradients; each rank takes half of every batch, BatchNorm and
 dropout see the same samples and masks). Rank 0 alone writes and registers one checkpoint,
 which loads and verifies. The validation figures differ slightly: BatchNorm's running
@@ -11,13 +11,13 @@ from __future__ import annotations
 
 import json
 import shutil
-import sqlite3
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from tests.conftest import drop_pg_database, pg_database
 from trainer.checkpoint import load_checkpoint
 
 pytestmark = [pytest.mark.process, pytest.mark.slow]
@@ -31,21 +31,55 @@ def _run(argv: list[str], **kw) -> subprocess.CompletedProcess:
     return p
 
 
-@pytest.fixture(scope="module")
-def d_init(tmp_path_factory) -> Path:
-    db = tmp_path_factory.mktemp("ddp") / "d_init.db"
+@pytest.fixture(scope="module", params=["sqlite", "postgresql"])
+def d_init(request, tmp_path_factory) -> str:
+    """The URL of a database holding D_Init (the expert on three tiny routes)."""
+    if request.param == "postgresql":
+        url = pg_database()
+        request.addfinalizer(lambda: drop_pg_database(url))
+    else:
+        url = f"sqlite:///{tmp_path_factory.mktemp('ddp') / 'd_init.db'}"
     _run([sys.executable, "-m", "hilobc", "collect", "--suite", "tiny-01,tiny-03,tiny-04",
-          "--agent", "expert", "--db", f"sqlite:///{db}"])  # fmt: skip
-    return db
+          "--agent", "expert", "--db", url])  # fmt: skip
+    return url
 
 
-def _history(db: Path) -> tuple[list[dict], dict, list]:
-    con = sqlite3.connect(db)
+def _copy(url: str, to: Path) -> str:
+    """A copy of the database at ``url``: a file copy, or a PostgreSQL template copy."""
+    if url.startswith("sqlite:///"):
+        shutil.copyfile(url.removeprefix("sqlite:///"), to)
+        return f"sqlite:///{to}"
+    copy = pg_database(template=url)
+    _COPIES.append(copy)
+    return copy
+
+
+_COPIES: list[str] = []
+
+
+@pytest.fixture(autouse=True)
+def _drop_copies():
+    yield
+    while _COPIES:
+        drop_pg_database(_COPIES.pop())
+
+
+def _rows(url: str, sql: str, **params) -> list[tuple]:
+    from sqlalchemy import text
+
+    from storage.schema import open_database
+
+    engine = open_database(url, create=False)
     try:
-        rows = con.execute("select checkpoint_path, sha256 from model_versions").fetchall()
-        rounds = con.execute("select status from training_rounds").fetchall()
+        with engine.connect() as con:
+            return [tuple(r) for r in con.execute(text(sql), params).all()]
     finally:
-        con.close()
+        engine.dispose()
+
+
+def _history(url: str) -> tuple[list[dict], dict, list]:
+    rows = _rows(url, "select checkpoint_path, sha256 from model_versions")
+    rounds = _rows(url, "select status from training_rounds")
     assert len(rows) == 1 and rounds == [("finished",)], (rows, rounds)
     model, manifest = load_checkpoint(rows[0][0], expected_sha256=rows[0][1])
     assert model.cfg is not None
@@ -53,13 +87,11 @@ def _history(db: Path) -> tuple[list[dict], dict, list]:
 
 
 def test_two_ranks_take_the_steps_of_one_process(d_init, tmp_path):
-    one, two = tmp_path / "one.db", tmp_path / "two.db"
-    shutil.copyfile(d_init, one)
-    shutil.copyfile(d_init, two)
+    one, two = _copy(d_init, tmp_path / "one.db"), _copy(d_init, tmp_path / "two.db")
     _run([sys.executable, "-m", "hilobc", *TRAIN, "--micro-batches", "2",
-          "--db", f"sqlite:///{one}", "--out", str(tmp_path / "m1")])  # fmt: skip
+          "--db", one, "--out", str(tmp_path / "m1")])  # fmt: skip
     p = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
-              "2", "-m", "hilobc", *TRAIN, "--distributed", "--db", f"sqlite:///{two}",
+              "2", "-m", "hilobc", *TRAIN, "--distributed", "--db", two,
               "--out", str(tmp_path / "m2")])  # fmt: skip
     assert p.stdout.count("round 1: model version 1") == 1  # rank 0 reports; rank 1 is silent
     h1, m1, _ = _history(one)
@@ -88,9 +120,7 @@ def test_a_distributed_trainer_runs_a_queued_round(d_init, tmp_path):
     from storage.schema import open_database
     from workflow.round_queue import queue_round
 
-    db = tmp_path / "live.db"
-    shutil.copyfile(d_init, db)
-    url = f"sqlite:///{db}"
+    url = _copy(d_init, tmp_path / "live.db")
     cli = [sys.executable, "-m", "hilobc"]
     _run([*cli, "pretrain", "--epochs", "1", "--max-samples", "32", "--threads", "1",
           "--db", url, "--out", str(tmp_path / "pi0")])  # fmt: skip
@@ -103,16 +133,12 @@ def test_a_distributed_trainer_runs_a_queued_round(d_init, tmp_path):
     p = _run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node",
               "2", "-m", "hilobc", "trainer", "--distributed", "--once", "--db", url])  # fmt: skip
     assert "with 2 ranks" in p.stderr
-    con = sqlite3.connect(db)
-    try:
-        status, error, metrics = con.execute(
-            "select status, error, metrics from training_rounds where id = ?", (rid,)
-        ).fetchone()
-        versions = con.execute("select id, checkpoint_path from model_versions").fetchall()
-    finally:
-        con.close()
+    ((status, error, metrics),) = _rows(
+        url, "select status, error, metrics from training_rounds where id = :rid", rid=rid
+    )
+    versions = _rows(url, "select id, checkpoint_path from model_versions order by id")
     assert status == "finished", error
-    summary = json.loads(metrics)["summary"]
+    summary = (json.loads(metrics) if isinstance(metrics, str) else metrics)["summary"]
     assert summary["parent"] == 1 and summary["candidate"] == 2 and len(versions) == 2
     _, manifest = load_checkpoint(versions[1][1])
     assert manifest["metrics"]["ranks"] == 2

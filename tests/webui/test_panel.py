@@ -135,6 +135,7 @@ def test_gauges_desired_path_and_training_tab(served):
     d0 = snap.desired[0]
     assert abs(d0[0] - snap.x) + abs(d0[1] - snap.y) < 10.0  # it starts at the car
     wait_for(lambda: "| episode | station | route |" in ui.episodes_md.content, 10)
+    wait_for(lambda: "| station\\-1 |" in ui.episodes_md.content, 10)  # its station, escaped
     wait_for(lambda: "lineage: v1 (pi0)" in ui.training.content, 10)  # the served model's
     wait_for(lambda: any(lbl.startswith("v1 ") for lbl in ui.model_pick.options), 10)
     ui.model_pick.value = next(lbl for lbl in ui.model_pick.options if lbl.startswith("v1 "))
@@ -171,6 +172,11 @@ def test_replay_and_relabel_from_the_panel(served):
     ui.replay_slider.value = 20
     md = ui.show_replay()
     assert f"episode **{ep}** frame **20**" in md and "km/h" in md
+    # The Replay tab offers the episode as a video: the link is the API's MP4.
+    assert f"(/api/episodes/{ep}/video.mp4)" in md
+    r = c.get(f"/api/episodes/{ep}/video.mp4", timeout=120)
+    assert r.status_code == 200 and r.headers["content-type"] == "video/mp4"
+    assert r.content[4:8] == b"ftyp"  # an MP4 file
     ui._step_replay(1)
     assert int(ui.replay_slider.value) == 21
     ui.rl_start.value, ui.rl_end.value = 5, 12
