@@ -340,8 +340,8 @@ def _table(results: dict) -> None:
 
 
 def _plot(results: dict, path: Path) -> None:
-    """Learning curves: pi_opt's validation DS and the deployment intervention rate per round,
-    one line per agent."""
+    """Learning curves: pi_opt's validation DS (and each round's candidate's, dashed) and the
+    deployment intervention rate per round, one line per agent."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -349,7 +349,7 @@ def _plot(results: dict, path: Path) -> None:
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 3.6))
     for a, r in results.items():
-        xs, ds, iv = [], [], []
+        xs, ds, cand, iv = [], [], [], []
         for c in r["curve"]:
             s = c.get("summary") or {}
             if not xs:
@@ -357,12 +357,16 @@ def _plot(results: dict, path: Path) -> None:
                 ds.append(s.get("val_ds_opt"))
             xs.append(s.get("round"))
             ds.append(s.get("val_ds") if s.get("promoted") else ds[-1])
+            cand.append(s.get("val_ds"))
             dep = s.get("deployments") or []
             iv.append(100 * dep[-1]["intervention_rate"] if dep else None)
-        ax1.plot(xs, ds, marker="o", label=a)
+        (line,) = ax1.plot(xs, ds, marker="o", label=f"{a}: pi_opt")
+        # Each round's candidate, promoted or not: a refused round leaves pi_opt flat.
+        ax1.plot(xs[1:], cand, marker="x", linestyle="--", color=line.get_color(),
+                 label=f"{a}: candidate")  # fmt: skip
         ax2.plot(xs[1:], iv, marker="o", label=a)
-    ax1.set(xlabel="round", ylabel="validation DS of pi_opt [0-100]",
-            title="pi_opt on the validation routes")  # fmt: skip
+    ax1.set(xlabel="round", ylabel="validation DS [0-100]",
+            title="pi_opt and each round's candidate on validation")  # fmt: skip
     ax2.set(xlabel="round", ylabel="intervention frames in deployment [%]",
             title="supervisor interventions")  # fmt: skip
     for ax in (ax1, ax2):
