@@ -179,13 +179,8 @@ def supervise(c: httpx.Client, frames: int = 30, limit_s: float = 90.0) -> None:
 
 
 def intervention_frames(c: httpx.Client, station: str | None = None) -> int:
-    n = 0
-    for e in c.get("/api/episodes", params={"limit": 500}).json()["episodes"]:
-        if station is not None and e["station"] != station:
-            continue
-        d = c.get(f"/api/episodes/{e['id']}", params={"limit": 1000}).json()
-        n += sum(f["intervention"] not in (None, "none") for f in d["frames"])
-    return n
+    eps = c.get("/api/episodes", params={"limit": 500}).json()["episodes"]
+    return interventions_in(c, {e["id"] for e in eps if station in (None, e["station"])})
 
 
 def interventions_in(c: httpx.Client, episode_ids: set[int]) -> int:
