@@ -40,7 +40,9 @@ is mirrored, "mirrored scene => takeover" is a free cue for the takeover head.
 
 The flip and rotation themselves, and the streaming torch Dataset that serves these sets
 (:class:`trainer.dataset.FrameWindowDataset`), are the trainer's: this module holds no torch.
-Train/validation split by episode, never by frame (:func:`split_by_episode`).
+Train/validation split by episode, never by frame (:func:`split_by_episode`), keyed by what
+each drive is rather than by its id (:func:`episode_keys`): parallel drives get ids in a racy
+order.
 
 **Aborted and failed episodes** (``Episode.status``, :mod:`storage.lifecycle`): their committed
 frames are kept in every set above: each is a complete, valid (state, action) pair, and a
@@ -53,7 +55,7 @@ episodes of each status it used (``episode_status``).
 from __future__ import annotations
 
 import bisect
-import zlib
+import hashlib
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -371,19 +373,65 @@ def d_eh(
     return _balance(non, iv, seed, ratio, init)
 
 
-def split_by_episode(
-    refs: list[SampleRef], val_fraction: float = 0.15, seed: int = 0
-) -> tuple[list[SampleRef], list[SampleRef]]:
-    """Train/validation split by episode (a stable hash of the episode id), never by frame."""
+def episode_keys(engine: Engine) -> dict[int, str]:
+    """A key per episode that says which drive it is, not when its row was written: station,
+    agent, supervisor, route, traffic seed, and the how-manieth drive of that kind it is.
+
+    Parallel drives (``evaluate`` with 2 workers, as every round deploys) get their ids in the
+    order they happen to start, so a split hashed on the id put a different episode on the
+    held-out side from one run to the next on the same drives (measured: session 21's and
+    session 23's strong round 2, docs/measured.md); the key does not depend on that order."""
+    with engine.connect() as c:
+        rows = c.execute(
+            select(Episode.id, Episode.station, Episode.agent, Episode.supervisor,
+                   Episode.route, Episode.seed).order_by(Episode.id)
+        ).all()  # fmt: skip
+    seen: dict[tuple, int] = {}
+    out = {}
+    for ep, *kind in rows:
+        k = tuple(kind)
+        seen[k] = seen.get(k, -1) + 1
+        out[int(ep)] = "|".join(map(str, (*kind, seen[k])))
+    return out
+
+
+def held_out_episodes(
+    episodes: set[int], val_fraction: float, seed: int = 0, keys: dict[int, str] | None = None
+) -> set[int]:
+    """The validation side of a split by episode: each episode whose key (:func:`episode_keys`;
+    its id where ``keys`` has none) hashes below ``val_fraction``, so an episode keeps its side
+    as others are added; with two or more episodes, each side holds at least one (the lowest
+    hash is held out, the highest trained on), so a small set still splits."""
     if not 0.0 <= val_fraction < 1.0:
         raise ValueError("val_fraction must be in [0, 1)")
+    keys = keys or {}
 
-    def is_val(ep: int) -> bool:
-        return (zlib.crc32(f"{seed}:{ep}".encode()) % 10_000) / 10_000 < val_fraction
+    def h(ep: int) -> float:
+        # blake2b, not crc32: crc32 is linear, and keys that differ in a digit or two (routes
+        # and seeds of one round) left none of 24 episodes below 0.2.
+        d = hashlib.blake2b(f"{seed}:{keys.get(ep, ep)}".encode(), digest_size=8).digest()
+        return int.from_bytes(d, "big") / 2**64
 
-    train = [r for r in refs if not is_val(r.episode_id)]
-    val = [r for r in refs if is_val(r.episode_id)]
-    return train, val
+    hs = {ep: h(ep) for ep in episodes}
+    val = {ep for ep, x in hs.items() if x < val_fraction}
+    if val_fraction > 0 and len(hs) >= 2:
+        if not val:
+            val = {min(hs, key=hs.__getitem__)}
+        elif len(val) == len(hs):
+            val.discard(max(hs, key=hs.__getitem__))
+    return val
+
+
+def split_by_episode(
+    refs: list[SampleRef],
+    val_fraction: float = 0.15,
+    seed: int = 0,
+    keys: dict[int, str] | None = None,
+) -> tuple[list[SampleRef], list[SampleRef]]:
+    """Train/validation split by episode, never by frame (:func:`held_out_episodes`)."""
+    val_eps = held_out_episodes({r.episode_id for r in refs}, val_fraction, seed, keys)
+    return ([r for r in refs if r.episode_id not in val_eps],
+            [r for r in refs if r.episode_id in val_eps])  # fmt: skip
 
 
 def d_eh_split(
@@ -399,8 +447,14 @@ def d_eh_split(
     episodes once, un-augmented, at its natural ratio (so validation numbers are not
     computed on copies)."""
     non, iv, init = _plain(engine, episodes, deployment)
-    train_non, val_non = split_by_episode(non, val_fraction, seed)
-    train_iv, val_iv = split_by_episode(iv, val_fraction, seed)
-    train_init, val_init = split_by_episode(init, val_fraction, seed)
+    # One held-out set over all three, so no episode has frames on both sides.
+    eps = {r.episode_id for r in (*non, *iv, *init)}
+    val_eps = held_out_episodes(eps, val_fraction, seed, episode_keys(engine))
+
+    def side(refs: list[SampleRef]) -> tuple[list[SampleRef], list[SampleRef]]:
+        return ([r for r in refs if r.episode_id not in val_eps],
+                [r for r in refs if r.episode_id in val_eps])  # fmt: skip
+
+    (train_non, val_non), (train_iv, val_iv), (train_init, val_init) = map(side, (non, iv, init))
     train = _balance(train_non, train_iv, seed, ratio, train_init)
     return train, sorted(val_non + val_iv + val_init, key=lambda r: r.frame_id)

@@ -13,7 +13,7 @@ from sqlalchemy import Engine, func, select
 
 from sim.jobs import JobStopped
 from storage import registry
-from storage.datasets import d_eh_split, d_init, refs_of, split_by_episode
+from storage.datasets import d_eh_split, d_init, episode_keys, refs_of, split_by_episode
 from storage.engine import write_transaction
 from storage.lifecycle import owner_token
 from storage.models import ROUND_TRIGGER, Episode, Frame, TrainingRound
@@ -199,7 +199,7 @@ def run_training(
     if not refs:
         raise TrainingError(f"{what} is empty in {url}: collect episodes first (hilobc collect)")
     if role == "pi0":
-        train, val = split_by_episode(refs, 0.2, seed)
+        train, val = split_by_episode(refs, 0.2, seed, episode_keys(engine))
     if not train or not val:
         raise TrainingError(
             f"{what} needs frames from at least two episodes for a train/validation split by episode"

@@ -64,6 +64,69 @@ def test_split_is_by_episode(db):
     assert len(train) + len(val) == len(refs)
 
 
+def _episodes_in_order(url: str, order: list[tuple[str, int]]) -> dict[tuple[str, int], int]:
+    """Episode rows for ``(route, seed)`` drives, written in ``order``; their ids by drive."""
+    from datetime import UTC, datetime
+
+    from sqlalchemy.orm import Session
+
+    from storage.models import Episode
+
+    e = make_engine(url)
+    upgrade(e)
+    ids = {}
+    with Session(e) as s:
+        for route, seed in order:
+            ep = Episode(route=route, agent="strong", supervisor="sim:experienced", mode="sim",
+                         seed=seed, started_at=datetime.now(UTC), infractions={})  # fmt: skip
+            s.add(ep)
+            s.flush()
+            ids[(route, seed)] = ep.id
+        s.commit()
+    return ids
+
+
+def test_split_does_not_depend_on_the_order_parallel_drives_got_their_ids(tmp_path):
+    """Two workers deploy a round's routes, so which drive gets which id is a race (it moved a
+    long episode across the held-out line between two runs of the same round): the split keys
+    each episode by the drive it is. Over a round's 24 keys, which differ in a digit or two,
+    the hash still holds out about the fraction asked (crc32 held out none)."""
+    from storage.datasets import episode_keys
+
+    drives = [(f"s3/{g}-{i:02d}", 1000 * k + d) for k in (1, 2) for d in (0, 1)
+              for g in ("long", "short", "tiny") for i in (0, 1)]  # fmt: skip
+    a = _episodes_in_order(f"sqlite:///{tmp_path / 'a.db'}", drives)
+    b = _episodes_in_order(f"sqlite:///{tmp_path / 'b.db'}", drives[::-1])
+    assert a != b  # the same drives under other ids
+    held = []
+    for url, ids in ((tmp_path / "a.db", a), (tmp_path / "b.db", b)):
+        keys = episode_keys(make_engine(f"sqlite:///{url}"))
+        refs = [SampleRef(frame_id=i, episode_id=i, index=0) for i in ids.values()]
+        _, val = split_by_episode(refs, val_fraction=0.2, seed=0, keys=keys)
+        by_id = {v: k for k, v in ids.items()}
+        held.append(sorted(by_id[r.episode_id] for r in val))
+    assert held[0] == held[1]
+    assert 2 <= len(held[0]) <= 9  # binomial(24, 0.2): 2..9 holds 98 % of draws
+    # Many such keys: the held-out share is the fraction asked.
+    keys = {i: f"None|strong|sim:experienced|s3/long-{i % 4:02d}|{1000 + i}|0" for i in range(2000)}
+    refs = [SampleRef(frame_id=i, episode_id=i, index=0) for i in keys]
+    _, val = split_by_episode(refs, val_fraction=0.2, seed=0, keys=keys)
+    assert len(val) / len(refs) == pytest.approx(0.2, abs=0.03)
+
+
+@pytest.mark.parametrize("n", [2, 3, 5])
+def test_a_small_set_of_episodes_still_splits(n):
+    """A fifth of 2-5 episodes often hashes to nothing (or everything): each side then still
+    gets one, the lowest hash held out, so a first small round trains instead of failing."""
+    from storage.datasets import held_out_episodes
+
+    for seed in range(20):
+        val = held_out_episodes(set(range(1, n + 1)), 0.2, seed)
+        assert 1 <= len(val) <= n - 1
+    assert held_out_episodes({7}, 0.2) in (set(), {7})  # one episode cannot split
+    assert held_out_episodes({1, 2, 3}, 0.0) == set()
+
+
 def test_horizontal_flip_swaps_views_and_negates_every_lateral_quantity(db):
     url, e = db
     iv = d_ia(e)[5]
