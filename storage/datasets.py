@@ -429,7 +429,11 @@ def split_by_episode(
     keys: dict[int, str] | None = None,
 ) -> tuple[list[SampleRef], list[SampleRef]]:
     """Train/validation split by episode, never by frame (:func:`held_out_episodes`)."""
-    val_eps = held_out_episodes({r.episode_id for r in refs}, val_fraction, seed, keys)
+    return _sides(refs, held_out_episodes({r.episode_id for r in refs}, val_fraction, seed, keys))
+
+
+def _sides(refs: list[SampleRef], val_eps: set[int]) -> tuple[list[SampleRef], list[SampleRef]]:
+    """(training, validation) refs: those of the ``val_eps`` episodes are held out."""
     return ([r for r in refs if r.episode_id not in val_eps],
             [r for r in refs if r.episode_id in val_eps])  # fmt: skip
 
@@ -450,11 +454,7 @@ def d_eh_split(
     # One held-out set over all three, so no episode has frames on both sides.
     eps = {r.episode_id for r in (*non, *iv, *init)}
     val_eps = held_out_episodes(eps, val_fraction, seed, episode_keys(engine))
-
-    def side(refs: list[SampleRef]) -> tuple[list[SampleRef], list[SampleRef]]:
-        return ([r for r in refs if r.episode_id not in val_eps],
-                [r for r in refs if r.episode_id in val_eps])  # fmt: skip
-
-    (train_non, val_non), (train_iv, val_iv), (train_init, val_init) = map(side, (non, iv, init))
+    (train_non, val_non), (train_iv, val_iv), (train_init, val_init) = (
+        _sides(refs, val_eps) for refs in (non, iv, init))  # fmt: skip
     train = _balance(train_non, train_iv, seed, ratio, train_init)
     return train, sorted(val_non + val_iv + val_init, key=lambda r: r.frame_id)
