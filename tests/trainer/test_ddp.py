@@ -3,9 +3,9 @@
 same database and seed, on SQLite and on PostgreSQL (the lab's shared store). The two take the same steps: the per-epoch training losses agree to
 1e-4 (DDP averages the ranks' gradients; each rank takes half of every batch, BatchNorm and
 dropout see the same samples and masks). Rank 0 alone writes and registers one checkpoint,
-which loads and verifies. The validation figures differ slightly: BatchNorm's running
-statistics follow rank 0's half of each batch (DDP broadcasts rank 0's buffers; gloo has no
-SyncBatchNorm)."""
+which loads and verifies, and holds the weights of the one-process run. The validation figures
+are not compared: BatchNorm's running statistics follow rank 0's half of each batch (DDP
+broadcasts rank 0's buffers; SyncBatchNorm needs a GPU)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 from tests.conftest import drop_pg_database, pg_database
 from trainer.checkpoint import load_checkpoint
@@ -77,13 +78,13 @@ def _rows(url: str, sql: str, **params) -> list[tuple]:
         engine.dispose()
 
 
-def _history(url: str) -> tuple[list[dict], dict, list]:
+def _history(url: str) -> tuple[list[dict], dict, torch.nn.Module]:
     rows = _rows(url, "select checkpoint_path, sha256 from model_versions")
     rounds = _rows(url, "select status from training_rounds")
     assert len(rows) == 1 and rounds == [("finished",)], (rows, rounds)
     model, manifest = load_checkpoint(rows[0][0], expected_sha256=rows[0][1])
     assert model.cfg is not None
-    return manifest["metrics"]["history"], manifest["metrics"], rows
+    return manifest["metrics"]["history"], manifest["metrics"], model
 
 
 def test_two_ranks_take_the_steps_of_one_process(d_init, tmp_path):
@@ -94,15 +95,24 @@ def test_two_ranks_take_the_steps_of_one_process(d_init, tmp_path):
               "2", "-m", "hilobc", *TRAIN, "--distributed", "--db", two,
               "--out", str(tmp_path / "m2")])  # fmt: skip
     assert p.stdout.count("round 1: model version 1") == 1  # rank 0 reports; rank 1 is silent
-    h1, m1, _ = _history(one)
-    h2, m2, _ = _history(two)
+    h1, m1, model1 = _history(one)
+    h2, m2, model2 = _history(two)
     assert m1["ranks"] == 1 and m2["ranks"] == 2
     assert len(list((tmp_path / "m2").glob("*.safetensors"))) == 1  # rank 0 alone wrote
     assert len(h1) == len(h2) == 2
     for a, b in zip(h1, h2, strict=True):
         for k in ("loss", "l_act", "l_brk", "l_to"):
             assert b[k] == pytest.approx(a[k], rel=1e-4, abs=1e-6), (k, a, b)
-        assert abs(a["val_action_error"] - b["val_action_error"]) < 0.02, (a, b)
+    # The same steps end in the same weights. The validation figures are not compared: they
+    # read BatchNorm's running statistics, which follow rank 0's half of each batch under DDP
+    # and both micro-batches in one process (after 2 epochs on 64 samples they move the action
+    # error by up to ~15 %, depending on which episodes the split holds out).
+    p1, p2 = dict(model1.named_parameters()), dict(model2.named_parameters())
+    assert p1.keys() == p2.keys()
+    for k, v in p1.items():
+        assert torch.allclose(v, p2[k], rtol=1e-3, atol=1e-5), (k, (v - p2[k]).abs().max())
+    buffers = [k for k, _ in model1.named_buffers() if k.endswith("running_mean")]
+    assert buffers  # what the note above is about exists
     # The run learned: the second epoch's loss is below the first's.
     assert h2[1]["loss"] < h2[0]["loss"]
 
