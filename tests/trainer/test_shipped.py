@@ -32,8 +32,8 @@ def test_drive_with_the_shipped_pi0_beside_a_base_agent(capsys):
 def test_opt_models_are_shipped_with_their_calibration_and_fusion(name):
     """weak-opt, medium-opt and strong-opt (issue "learn"): verified like pi_0, and each
     manifest chooses the steer-only gate and carries P_to's calibration and the commands that
-    made it (weak-opt's and strong-opt's gates also hand back only when the base steers alike,
-    as validated, and yield the steering to the base beside a car MOBC would steer toward)."""
+    made it (each gate also hands back only when the base steers alike, as validated, and
+    yields the steering to the base beside a car MOBC would steer toward)."""
     from trainer.agent import load_policy
 
     assert name in shipped_models()
@@ -43,8 +43,7 @@ def test_opt_models_are_shipped_with_their_calibration_and_fusion(name):
     assert pol.fusion is not None and pol.fusion.mode == "gate" and pol.fusion.steer_only
     assert pol.calibration == (manifest["calibration"]["a"], manifest["calibration"]["b"])
     assert manifest["parent"] is not None and manifest["shipped"]["made_by"]
-    # weak-opt (session 24) and strong-opt were made under the gate that hands back when the
-    # base steers alike and yields the steering beside a car; medium-opt (session 13) before it.
-    later = name in ("weak-opt", "strong-opt")
-    assert pol.fusion.agree_steer == (0.25 if later else None)
-    assert pol.fusion.side_yield == (0.1 if later else None)
+    # All three were made under the gate that hands back when the base steers alike and
+    # yields the steering beside a car (weak-opt session 24, medium-opt 25, strong-opt 21).
+    assert pol.fusion.agree_steer == 0.25
+    assert pol.fusion.side_yield == 0.1
