@@ -266,7 +266,9 @@ def test_a_driver_keeps_the_car_while_an_observer_floods(served):
         t.join(10)
         assert lv.loop.latest.get().a_human == (0.0, 0.0, 0.3)  # the driver's, not the flood's
         drv.send_json({"type": "release"})
-        wait_for(lambda: mode(lv) == "autonomous", 5)
+        # The release queues behind the driver's 40 messages/s on the same socket; a loaded
+        # machine drains that backlog slower (5 s failed once beside a 2-worker benchmark).
+        wait_for(lambda: mode(lv) == "autonomous", 15)
     assert flood_code == [1008]
     assert rate > 0.8 * hz, f"the loop ran at {rate:.1f} of {hz:g} Hz during the flood"
 
