@@ -91,6 +91,8 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
         train_options["lr"] = args.lr
     if args.epochs is not None:
         train_options["epochs"] = args.epochs
+    if args.calibration_folds:
+        train_options["calibration_folds"] = args.calibration_folds
     cfg = RoundsConfig(
         url=url, agent=agent, supervisor="experienced", rounds=args.rounds, scale=args.scale,
         workers=args.workers, init_model=args.init_model or None, capacity=args.capacity,
@@ -231,6 +233,8 @@ def main() -> None:
     ap.add_argument("--mode", default="finetune", choices=["finetune", "full", "bayes"],
                     help="how each round updates pi_opt (hilobc rounds --mode)")  # fmt: skip
     ap.add_argument("--freeze-trunk", action="store_true", help="hilobc rounds --freeze-trunk")
+    ap.add_argument("--calibration-folds", type=int, default=None, metavar="K",
+                    help="hilobc rounds --calibration-folds")  # fmt: skip
     ap.add_argument("--lr", type=float, default=None, help="a round's learning rate")
     ap.add_argument("--epochs", type=int, default=None, help="a round's epochs")
     ap.add_argument("--fusion", choices=["blend", "gate"], default=None)

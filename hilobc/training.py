@@ -73,7 +73,8 @@ def _train(args: argparse.Namespace) -> int:
         bayes = _bayes_overrides(args)
         opts = {}
         if role != "pi0":
-            opts = {k: getattr(args, k) for k in ("lr", "gamma_to", "iv_weight")
+            opts = {k: getattr(args, k) for k in ("lr", "gamma_to", "iv_weight",
+                                                  "calibration_folds")
                     if getattr(args, k) is not None}  # fmt: skip
             if args.freeze_trunk:
                 opts["freeze_trunk"] = True
@@ -163,7 +164,8 @@ def _model_config(args: argparse.Namespace):
 
 def _train_options(args: argparse.Namespace) -> dict:
     """``TrainConfig`` fields given on the command line (``hilobc rounds``)."""
-    out = {k: getattr(args, k) for k in ("lr", "epochs", "gamma_to", "iv_weight")
+    out = {k: getattr(args, k) for k in ("lr", "epochs", "gamma_to", "iv_weight",
+                                         "calibration_folds")
            if getattr(args, k) is not None}  # fmt: skip
     if args.freeze_trunk:
         out["freeze_trunk"] = True
@@ -355,6 +357,8 @@ def add_commands(cmd: Command) -> None:
             )  # fmt: skip
             tr.add_argument("--freeze-trunk", action="store_true",
                             help="finetune the last layer and heads on cached trunk tokens")  # fmt: skip
+            tr.add_argument("--calibration-folds", type=int, default=None, metavar="K",
+                            help="with --freeze-trunk: calibrate P_to on out-of-fold logits of K folds of the training episodes, not on half of the held-out ones (2-10; default: the held-out half)")  # fmt: skip
             tr.add_argument("--lr", type=float, default=None, help="learning rate")
             tr.add_argument("--gamma-to", type=float, default=None, help="focal gamma of L_to")
             tr.add_argument("--iv-weight", type=float, default=None,
@@ -422,6 +426,8 @@ def add_commands(cmd: Command) -> None:
     g = ro.add_argument_group("learning (issue 'learn'; defaults: the paper's)")
     g.add_argument("--freeze-trunk", action="store_true",
                    help="finetune the last layer and heads on cached trunk tokens")  # fmt: skip
+    g.add_argument("--calibration-folds", type=int, default=None, metavar="K",
+                   help="with --freeze-trunk: calibrate P_to on out-of-fold logits of K folds of the training episodes, not on half of the held-out ones (2-10; default: the held-out half)")  # fmt: skip
     g.add_argument("--lr", type=float, default=None, help="learning rate of a round")
     g.add_argument("--epochs", type=positive_int, default=None, help="epochs of a round")
     g.add_argument("--gamma-to", type=float, default=None, help="focal gamma of P_to's loss")

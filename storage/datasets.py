@@ -422,6 +422,29 @@ def held_out_episodes(
     return val
 
 
+def episode_folds(
+    episodes: set[int], folds: int, seed: int = 0, keys: dict[int, str] | None = None
+) -> dict[int, int]:
+    """Each episode's fold in ``0 .. folds - 1``: the episodes ordered by a hash of their key
+    (:func:`episode_keys`), dealt out in turn, so folds differ in size by one at most and an
+    episode's fold depends on which drive it is, not on its id."""
+    if folds < 1:
+        raise ValueError("folds must be >= 1")
+    keys = keys or {}
+
+    def h(ep: int) -> bytes:  # salted apart from held_out_episodes' hash
+        return hashlib.blake2b(f"fold:{seed}:{keys.get(ep, ep)}".encode(), digest_size=8).digest()
+
+    return {ep: i % folds for i, ep in enumerate(sorted(episodes, key=h))}
+
+
+def takeover_frames(engine: Engine, episodes: set[int]) -> list[SampleRef]:
+    """The P_to frames of ``episodes`` (D_Dep's negatives, D_IA and the lead-ups), each once,
+    un-augmented, at their natural ratio, in frame order: what a held-out set holds."""
+    non, iv, _ = _plain(engine, episodes, True)
+    return sorted(non + iv, key=lambda r: r.frame_id)
+
+
 def split_by_episode(
     refs: list[SampleRef],
     val_fraction: float = 0.15,

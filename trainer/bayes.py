@@ -222,14 +222,18 @@ def _action(out: dict[str, torch.Tensor]) -> torch.Tensor:
 
 
 @torch.no_grad()
-def cache_tokens(model: nn.Module, dataset, max_samples: int | None, batch_size: int = 32) -> dict:
+def cache_tokens(
+    model: nn.Module, dataset, max_samples: int | None, batch_size: int = 32,
+    extra: tuple[str, ...] = (),
+) -> dict:  # fmt: skip
     """Run the fixed part of MOBC once over ``dataset`` (FrameWindowDataset items): the tokens
-    the tail reads, the current policy's state feature (the VAE's condition) and the labels."""
+    the tail reads, the current policy's state feature (the VAE's condition), the labels and
+    the ``extra`` item keys (e.g. ``episode``)."""
     from torch.utils.data import DataLoader, Subset
 
     n = len(dataset) if max_samples is None else min(len(dataset), max_samples)
     idx = torch.linspace(0, len(dataset) - 1, n).long().tolist() if n else []
-    keys = LABEL_KEYS
+    keys = (*LABEL_KEYS, *extra)
     out: dict[str, list[torch.Tensor]] = {k: [] for k in ("tokens", "cond", *keys)}
     model.eval()
     for b in DataLoader(Subset(dataset, idx), batch_size=batch_size):
@@ -239,8 +243,10 @@ def cache_tokens(model: nn.Module, dataset, max_samples: int | None, batch_size:
         tok = model.body(v, model.encode_motion(motion), b.get("targets"))
         out["tokens"].append(tok.float())
         out["cond"].append(model.tail(tok).float())
-        for k in keys:  # a dataset without to_mask trains P_to on every frame
+        for k in LABEL_KEYS:  # a dataset without to_mask trains P_to on every frame
             out[k].append(b[k].float() if k in b else torch.ones(B))
+        for k in extra:
+            out[k].append(b[k])
     if not out["tokens"]:
         raise ValueError("the Bayesian update needs samples")
     return {k: torch.cat(v) for k, v in out.items()}

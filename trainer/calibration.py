@@ -140,8 +140,8 @@ def gate_for_share(fusion, p_ordinary: np.ndarray):
     return replace(fusion, tau_on=on, tau_off=max(0.0, on - (fusion.tau_on - fusion.tau_off)))
 
 
-__all__ = ["MANIFEST_KEY", "apply", "auroc", "calibration_of", "choose_gate", "ece",
-           "figures", "fit_platt", "gate_for_share", "report"]  # fmt: skip
+__all__ = ["MANIFEST_KEY", "apply", "auroc", "calibrate", "calibrate_crossfit", "calibration_of",
+           "choose_gate", "ece", "figures", "fit_platt", "gate_for_share", "report"]  # fmt: skip
 
 
 def takeover_logits(model, dataset, max_samples: int | None = 4000, batch_size: int = 32) -> dict:
@@ -216,4 +216,34 @@ def calibrate(held: dict) -> tuple[tuple[float, float], dict]:
         out["ece_raw"] = figures(apply(logits, IDENTITY), y, y < 0.5)["ece"]
     out["fit_frames"] = int(fit.sum())
     out["episodes"] = int(len(eps))
+    return cal, out
+
+
+def calibrate_crossfit(oof: dict, held: dict) -> tuple[tuple[float, float], dict]:
+    """Platt scaling fitted on the out-of-fold logits of the training episodes
+    (``trainer.heads.cross_fit``), reported on every held-out frame, which neither the fit
+    nor the heads saw: ``(calibration, report)``, the report's ``crossfit`` holding the
+    out-of-fold figures (AUROC over all of them, and per fold).
+
+    Why: a round holds out a fifth of its episodes, 3 to 8 at smoke scale, and half of them
+    fitted the calibration, so which episodes were held out decided whether a candidate could
+    take control at all (strong's held-out AUROC ranged 0.35 to 0.90 on one round's drives,
+    and one fit on 4 episodes was nearly flat: docs/measured.md, session 26)."""
+    cal = fit_platt(oof["logits"], oof["labels"])
+    y = held["labels"]
+    out = report(held["logits"], y, y < 0.5, cal) if len(y) else {}
+    per = {}
+    for f in np.unique(oof["fold"]):
+        m = oof["fold"] == f
+        per[int(f)] = _r(auroc(oof["logits"][m], oof["labels"][m]))
+    out["crossfit"] = {
+        "frames": int(len(oof["labels"])),
+        "positives": int((oof["labels"] >= 0.5).sum()),
+        "episodes": int(len(np.unique(oof["episodes"]))),
+        "folds": int(len(per)),
+        "auroc": _r(auroc(oof["logits"], oof["labels"])),
+        "auroc_per_fold": per,
+    }
+    out["fit_frames"] = int(len(oof["labels"]))
+    out["episodes"] = int(len(np.unique(held["episodes"]))) if len(y) else 0
     return cal, out

@@ -91,6 +91,10 @@ class TrainConfig:
     """Mode 'finetune': train only the last Transformer layer, the final norm and the heads
     (``trainer.bayes.adapted_names``) on cached trunk tokens: a round then costs one
     forward pass of the backbone per sample, and cannot forget what the trunk knows."""
+    calibration_folds: int = 0
+    """With ``freeze_trunk``: calibrate P_to on out-of-fold logits of this many folds of the
+    training episodes (``trainer.heads.cross_fit``) instead of on half of the held-out
+    episodes; 0 = the held-out half. Costs one heads fit per fold."""
 
     def __post_init__(self) -> None:
         import math as _m
@@ -106,6 +110,12 @@ class TrainConfig:
             v = getattr(self, k)
             if not isinstance(v, int | float) or not _m.isfinite(v) or v < 0 or v > 100:
                 raise ValueError(f"{k} must be a finite number in [0, 100], got {v!r}")
+        f = self.calibration_folds
+        if not isinstance(f, int) or isinstance(f, bool) or not (f == 0 or 2 <= f <= 10):
+            raise ValueError(f"calibration_folds must be 0 or an integer in [2, 10], got {f!r}")
+        if f and (not self.freeze_trunk or self.mode == "bayes"):
+            raise ValueError("calibration_folds needs freeze_trunk (folds refit the heads on "
+                             "cached trunk tokens)")  # fmt: skip
         if self.mode not in MODES:
             raise ValueError(f"unknown mode {self.mode!r}; use {', '.join(MODES)}")
         if self.scale not in SCALES:
@@ -128,6 +138,9 @@ class RoundResult:
     metrics: dict
     posterior_std: dict | None = None
     """Mode 'bayes': the posterior spread of the adapted weights (saved with the checkpoint)."""
+    crossfit: dict | None = None
+    """With ``TrainConfig.calibration_folds``: the out-of-fold takeover logits on the training
+    side's deployment frames (``trainer.heads.cross_fit``), for the calibration."""
 
 
 def amp_enabled(device: torch.device, mode: str = "auto") -> bool:
@@ -222,15 +235,19 @@ def train_round(
     progress: bool = False,
     on_epoch: Callable[[dict], None] | None = None,
     stop: threading.Event | None = None,
+    crossfit: tuple | None = None,
 ) -> RoundResult:
     """Train MOBC on ``dataset = (train_ds, val_ds)`` (torch Datasets yielding
-    :class:`trainer.dataset.FrameWindowDataset` items)."""
+    :class:`trainer.dataset.FrameWindowDataset` items); ``crossfit = (natural_ds, folds)``
+    with ``freeze_trunk`` (``trainer.heads.cross_fit``)."""
+    if crossfit is not None and not config.freeze_trunk:
+        raise ValueError("cross-fitting needs freeze_trunk")
     if config.mode == "bayes":
         return bayes_round(config, dataset, init, on_epoch, stop)
     if config.freeze_trunk:
         from trainer.heads import heads_round
 
-        return heads_round(config, dataset, init, on_epoch, stop)
+        return heads_round(config, dataset, init, on_epoch, stop, crossfit)
     train_ds, val_ds = dataset
     ddp = context()  # rank 0 of 1 unless under torchrun (trainer.distributed)
     micro = config.micro_batches

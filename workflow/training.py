@@ -13,7 +13,15 @@ from sqlalchemy import Engine, func, select
 
 from sim.jobs import JobStopped
 from storage import registry
-from storage.datasets import d_eh_split, d_init, episode_keys, refs_of, split_by_episode
+from storage.datasets import (
+    d_eh_split,
+    d_init,
+    episode_folds,
+    episode_keys,
+    refs_of,
+    split_by_episode,
+    takeover_frames,
+)
 from storage.engine import write_transaction
 from storage.lifecycle import owner_token
 from storage.models import ROUND_TRIGGER, Episode, Frame, TrainingRound
@@ -70,6 +78,22 @@ def end_round(
             r.error = error[:2000]
 
     write_transaction(engine, close)
+
+
+def _crossfit_sets(engine: Engine, url: str, train: list, cfg: TrainConfig, seed: int) -> tuple:
+    """``(natural_ds, folds)`` for ``trainer.heads.cross_fit``: the training side's deployment
+    episodes dealt into ``cfg.calibration_folds`` folds by drive, and their P_to frames."""
+    eps = {r.episode_id for r in train if r.to_label}
+    if len(eps) < cfg.calibration_folds:
+        raise TrainingError(
+            f"calibration_folds {cfg.calibration_folds} needs as many training deployment "
+            f"episodes; there are {len(eps)}"
+        )
+    folds = episode_folds(eps, cfg.calibration_folds, seed, episode_keys(engine))
+    natural = FrameWindowDataset(
+        url, takeover_frames(engine, eps), cfg.model.window, image_hw=cfg.model.image_hw
+    )
+    return natural, folds
 
 
 def _oldest_episodes(engine: Engine, max_frames: int) -> set[int]:
@@ -301,6 +325,9 @@ def run_training(
     round_id = write_transaction(engine, add_round)
     try:
         w = cfg.model.window
+        crossfit = None
+        if cfg.calibration_folds and calibrate and role != "pi0":
+            crossfit = _crossfit_sets(engine, url, train, cfg, seed)
         res = train_round(
             cfg,
             (
@@ -311,6 +338,7 @@ def run_training(
             progress=progress,
             on_epoch=on_epoch,
             stop=stop,
+            crossfit=crossfit,
         )
         settings: dict = {}
         given = None
@@ -330,7 +358,12 @@ def run_training(
             held = takeover_logits(
                 res.model, FrameWindowDataset(url, val, w, image_hw=cfg.model.image_hw)
             )
-            cal, p_to_report = fit_calibration(held)
+            if res.crossfit is not None:
+                from trainer.calibration import calibrate_crossfit
+
+                cal, p_to_report = calibrate_crossfit(res.crossfit, held)
+            else:
+                cal, p_to_report = fit_calibration(held)
             settings["calibration"] = {"a": cal[0], "b": cal[1], "method": "platt"}
             if given is not None and given.tau_share is not None:
                 from trainer.calibration import choose_gate
