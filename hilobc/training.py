@@ -146,6 +146,9 @@ def _train(args: argparse.Namespace) -> int:
         print(f"  P_to on {p['frames']} held-out deployment frames ({p['positives']} takeover): "
               f"AUROC {p['auroc']} (parent {p.get('parent_auroc')}), ECE {p['ece']} "
               f"(uncalibrated {p['ece_raw']}), mean on ordinary frames {p['p_to_ordinary']}")  # fmt: skip
+        if c := p.get("crossfit"):
+            print(f"  calibrated on {c['frames']} frames of {c['episodes']} training episodes, "
+                  f"out of {c['folds']} folds: AUROC {c['auroc']}")  # fmt: skip
     return 0
 
 

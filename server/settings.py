@@ -91,6 +91,9 @@ class Settings(BaseSettings):
     round_freeze_trunk: bool = False
     """Rounds train the last layer and the heads on cached tokens (``hilobc rounds
     --freeze-trunk``)."""
+    round_calibration_folds: int = Field(0, ge=0, le=10)
+    """With ``round_freeze_trunk``: P_to calibrated on out-of-fold logits of this many folds of
+    the training episodes (``hilobc rounds --calibration-folds``; 0: the held-out half)."""
     round_lr: float | None = Field(None, gt=0.0, le=1.0)
     """A round's learning rate (None: the fine-tuning default)."""
     round_epochs: int | None = Field(None, ge=1, le=1000)
@@ -140,6 +143,10 @@ class Settings(BaseSettings):
         if self.port and self.port == self.viser_port:
             raise ValueError("the API and the dashboard need different ports")
         self.round_fusion_json()  # a bad combination (tau_off > tau_on, ...) fails at start
+        if self.round_calibration_folds:  # folds need a frozen trunk (checked by the trainer)
+            from trainer.train import TrainConfig
+
+            TrainConfig(**self.round_train_options())
         return self
 
     def round_fusion_json(self) -> dict | None:
@@ -178,4 +185,6 @@ class Settings(BaseSettings):
             opts["lr"] = self.round_lr
         if self.round_epochs is not None:
             opts["epochs"] = self.round_epochs
+        if self.round_calibration_folds:
+            opts["calibration_folds"] = self.round_calibration_folds
         return opts

@@ -505,7 +505,9 @@ def test_settings_refusals(tmp_path):
                {"round_fusion": "gate", "round_tau_share": 1.5}, {"round_agree_steer": 0.25},
                {"round_fusion": "blend", "round_agree_steer": 0.25},
                {"round_fusion": "gate", "round_agree_steer": 0.25, "round_max_hold_s": -1},
-               {"round_side_yield": 0.1}, {"round_fusion": "gate", "round_side_yield": 3.0}):  # fmt: skip
+               {"round_side_yield": 0.1}, {"round_fusion": "gate", "round_side_yield": 3.0},
+               {"round_calibration_folds": 4}, {"round_calibration_folds": 1,
+                                                "round_freeze_trunk": True}):  # fmt: skip
         with pytest.raises(ValidationError):
             settings(tmp_path, **kw)
     st = settings(tmp_path, round_fusion="gate", round_steer_only=True, round_freeze_trunk=True,
@@ -521,6 +523,8 @@ def test_settings_refusals(tmp_path):
     fj = settings(tmp_path, round_fusion="blend", round_side_yield=0.1).round_fusion_json()
     assert fj["side_yield"] == 0.1 and st.round_fusion_json()["side_yield"] is None
     assert st.round_train_options() == {"freeze_trunk": True, "lr": 1e-4}
+    assert settings(tmp_path, round_freeze_trunk=True, round_calibration_folds=4
+                    ).round_train_options() == {"freeze_trunk": True, "calibration_folds": 4}  # fmt: skip
     assert settings(tmp_path).round_fusion_json() is None
     with pytest.raises(ValidationError):
         settings(tmp_path, round_validation_workers=0)
