@@ -345,7 +345,8 @@ def gate_args(q: argparse.ArgumentParser) -> None:
                    help="the base steers on frames where the car's perception has a vehicle "
                    "beside it on the side MOBC would steer toward by more than D")  # fmt: skip
     f.add_argument("--brake-safe", action="store_true",
-                   help="the larger brake wins, no throttle while either brakes")  # fmt: skip
+                   help="the larger brake wins, no throttle while either brakes (with "
+                   "--steer-only: MOBC's brake counts while it steers)")  # fmt: skip
     f.add_argument("--steer-only", action="store_true",
                    help="MOBC's authority on the steering only")  # fmt: skip
 

@@ -457,7 +457,9 @@ def add_commands(cmd: Command) -> None:
     g.add_argument("--side-yield", type=float, default=None, metavar="D",
                    help="the base steers while a perceived car is beside the ego on the side "
                    "MOBC would steer toward by more than D")  # fmt: skip
-    g.add_argument("--brake-safe", action="store_true", help="the larger brake wins")
+    g.add_argument("--brake-safe", action="store_true",
+                   help="the larger brake wins (with --steer-only: MOBC's brake counts while "
+                   "it steers)")  # fmt: skip
     g.add_argument("--steer-only", action="store_true", help="MOBC steers, the base pedals")
     arch_args(ro)
     ro.set_defaults(func=cmd_rounds)

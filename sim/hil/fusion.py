@@ -11,7 +11,9 @@
 * ``brake_safe`` (either mode): the brake is the larger of the two proposals that have a say
   this frame, and there is no throttle while either brakes: a blend never averages a brake away.
 * ``steer_only`` (either mode): MOBC's authority applies to the steering only; the base keeps
-  the pedals (a diagnostic of issue "learn").
+  the pedals (a diagnostic of issue "learn"). With ``brake_safe`` too, MOBC's brake still counts
+  (the larger brake wins, no throttle while it brakes) on frames where it holds the steering:
+  the base keeps the throttle, and MOBC can stop for what lies on the course it steers.
 * ``tau_share`` (gate): the thresholds are chosen per model, on held-out data. Training raises
   ``tau_on`` (never lowers it) until at most this share of the held-out *ordinary* frames (no
   takeover near) would hand MOBC the wheel, moves ``tau_off`` with it, and stores the chosen
@@ -84,7 +86,8 @@ class FusionConfig:
     """Gate: authority ramps between 0 and 1 over this [s] (0 = a hard switch); either mode:
     the steering weight ramps back over it after a ``side_yield`` frame."""
     brake_safe: bool = False
-    """The larger brake wins and no throttle while either brakes."""
+    """The larger brake wins and no throttle while either brakes (with ``steer_only``: MOBC's
+    brake counts while it holds the steering)."""
     steer_only: bool = False
     """MOBC's authority on the steering only; the base keeps the pedals."""
     tau_share: float | None = None
@@ -285,7 +288,9 @@ class Arbiter:
         brake = wp * a_policy.brake + (1 - wp) * a_base.brake
         if c.brake_safe:
             says = [a_base] if wp < 1.0 - 1e-9 else []
-            if wp > SAYS:
+            # Under steer_only MOBC has a say while it holds the steering: its brake still
+            # counts, so it can stop for what lies on the course it steers (strong brakes late).
+            if (ws if c.steer_only else wp) > SAYS:
                 says.append(a_policy)
             brake = max([brake, *(a.brake for a in says)])
             if brake > BRAKING or any(a.brake > BRAKING for a in says):

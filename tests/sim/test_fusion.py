@@ -279,3 +279,22 @@ def test_a_given_share_defers_to_the_thresholds_a_model_chose_under_it():
     s = EpisodeSession("tiny-00", "expert", policy=_Const(0.7, None), config=EMPTY,
                        max_steps=5, fusion=given)  # fmt: skip
     assert s.step().authority == 1.0
+
+
+def test_steer_only_brake_safe_hears_mobcs_brake_while_it_steers():
+    brake = Action(0.6, 0.0, 0.7)  # MOBC steers and brakes hard; the base is on the throttle
+    plain = Arbiter(FusionConfig("gate", steer_only=True, brake_safe=False, ramp_s=0.0))
+    assert plain(brake, BASE, 0.9).brake == 0.0  # steer-only: the base's pedals alone
+    cfg = FusionConfig("gate", steer_only=True, brake_safe=True, ramp_s=0.0, dwell_s=0.0)
+    arb = Arbiter(cfg)
+    a = arb(brake, BASE, 0.9)
+    assert a.steer == pytest.approx(0.6) and a.brake == pytest.approx(0.7) and a.throttle == 0.0
+    # MOBC steering but not braking: the base keeps its throttle (MOBC never adds throttle).
+    coast = Action(0.6, 1.0, 0.0)
+    assert arb(coast, BASE, 0.9).throttle == pytest.approx(BASE.throttle)
+    # Once the gate has handed back, MOBC's brake no longer counts.
+    assert arb(brake, BASE, 0.1) == BASE
+    # On a side-yield frame MOBC holds no steering, so it has no say on the brake either.
+    sy = Arbiter(FusionConfig("gate", steer_only=True, brake_safe=True, ramp_s=0.0,
+                              side_yield=0.1))  # fmt: skip
+    assert sy(brake, BASE, 0.9, beside=(False, True)) == BASE
