@@ -406,8 +406,9 @@ def add_commands(cmd: Command) -> None:
     ro.add_argument("--rounds", type=positive_int, required=True, help="rounds to have finished")
     db_arg(ro)
     ro.add_argument("--scale", choices=["smoke", "full", "ci"], default="smoke",
-                    help="smoke: 6 deployment and 4 validation routes, minutes per round; "
-                    "full: 64 and 12; ci: 2 and 2 tiny routes (tests)")  # fmt: skip
+                    help="smoke: 6 deployment routes (seed 3) and the 16 validation routes (seed "
+                    "4, 4 of them long), about 20 min per round; full: all 64 deployment "
+                    "routes and the same 16; ci: 2 and 2 tiny routes (tests)")  # fmt: skip
     ro.add_argument("--budget", type=nonneg_int, default=None,
                     help="cap on intervention frames per deployment (whole collection)")  # fmt: skip
     ro.add_argument("--capacity", type=positive_int, default=None,

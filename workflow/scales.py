@@ -45,7 +45,8 @@ SCALES = {
         epochs=1,
         max_samples=64,
     ),
-    # Two rounds for one base agent in about 15 minutes on a 2-core CPU (README).
+    # Two rounds for one base agent in about 40 minutes on a 2-core CPU (README: the loop
+    # benchmark); 12 min before validation grew to 16 routes.
     "smoke": RoundScale(
         deploy=("smoke", 3),
         validate=(VALIDATION_S4, 4),
