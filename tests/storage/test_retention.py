@@ -1,6 +1,7 @@
 """Retention of camera views (issue "guard" 11): what is cleared and what never is, and D_EH
 never refers to a frame whose views were cleared (every sample of it still loads)."""
 
+import shutil
 from datetime import UTC, datetime, timedelta
 
 import pytest
@@ -12,28 +13,57 @@ from storage.engine import make_engine, write_transaction
 from storage.migrate import upgrade
 from storage.models import Frame, TrainingRound
 from storage.retention import prune_views
-from tests.storage.conftest import _fresh_pg, need_pg
+from tests.conftest import drop_pg_database, need_pg, pg_database
 from trainer.dataset import FrameWindowDataset
 from workflow.recording import record_route
 
 LATER = datetime.now(UTC) + timedelta(hours=3)
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
-def db(request, tmp_path, monkeypatch):
-    # The smallest context allowed (the negative margin and a window), so that the short
-    # supervised drive has frames far from any takeover.
-    monkeypatch.setattr(retention, "KEEP_CONTEXT", 61)
-    if request.param == "postgresql":
-        need_pg()
-        url = _fresh_pg()
-    else:
-        url = f"sqlite:///{tmp_path / 'r.db'}"
+def _record(url: str) -> None:
     e = make_engine(url)
     upgrade(e)
     record_route(e, "tiny-01", "expert", cameras=True)  # D_Init
     record_route(e, "tiny-02", "weak", supervisor="experienced", cameras=True)
     record_route(e, "tiny-03", "weak", cameras=True)  # unsupervised: in no training set
+    e.dispose()
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """The three drives recorded once per database kind (the drives are deterministic); each
+    test gets its own copy, since the tests prune."""
+    made: dict[str, str] = {}
+
+    def get(kind: str) -> str:
+        if kind not in made:
+            if kind == "postgresql":
+                made[kind] = pg_database()
+            else:
+                made[kind] = f"sqlite:///{tmp_path_factory.mktemp('retention') / 'r.db'}"
+            _record(made[kind])
+        return made[kind]
+
+    yield get
+    if "postgresql" in made:
+        drop_pg_database(made["postgresql"])
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db(request, tmp_path, monkeypatch, recorded):
+    # The smallest context allowed (the negative margin and a window), so that the short
+    # supervised drive has frames far from any takeover.
+    monkeypatch.setattr(retention, "KEEP_CONTEXT", 61)
+    if request.param == "postgresql":
+        need_pg()
+        url = pg_database(template=recorded("postgresql"))
+        request.addfinalizer(lambda: drop_pg_database(url))
+    else:
+        src = recorded("sqlite").removeprefix("sqlite:///")
+        shutil.copyfile(src, tmp_path / "r.db")
+        url = f"sqlite:///{tmp_path / 'r.db'}"
+    e = make_engine(url)
+    request.addfinalizer(e.dispose)
     return url, e
 
 
