@@ -33,6 +33,9 @@ def _port_free(host: str, port: int) -> bool:
     import socket
 
     with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as sk:
+        # As uvicorn and viser bind: connections of a server that just stopped (TIME_WAIT)
+        # must not make the port look taken; a listening socket still does.
+        sk.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sk.bind((host, port))
         except OSError:
