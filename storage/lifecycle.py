@@ -32,9 +32,11 @@ LEASE_LOST = (
     "lease); its candidate, if any, was never promoted"
 )
 RECOVERED_ROUND = (
-    "its process ended mid-round (killed or crashed; marked failed at the next start); "
-    "its candidate, if any, was never promoted"
+    "its process ended mid-round (killed or crashed); its candidate, if any, was never promoted"
 )
+RECOVERED_EVALUATION = "its process ended mid-run (killed or crashed); no score was stored"
+STOPPED_MIDWAY = (RECOVERED_ROUND, RECOVERED_EVALUATION, LEASE_LOST)
+"""The errors of a job that did not fail by itself but was cut off (a rerun may succeed)."""
 
 
 LEASE_S = 30.0
@@ -147,7 +149,8 @@ def recover(engine: Engine) -> dict[str, int]:
         for table in (TrainingRound, Evaluation):
             for r in s.scalars(select(table).where(table.status == "running")):
                 if not owner_alive(r.owner):
-                    r.status, r.finished_at, r.error = "failed", now, RECOVERED_ROUND
+                    why = RECOVERED_ROUND if table is TrainingRound else RECOVERED_EVALUATION
+                    r.status, r.finished_at, r.error = "failed", now, why
                     n_rd += 1
                 elif lease_expired(r.heartbeat_at, now):
                     r.status, r.finished_at, r.error = "failed", now, LEASE_LOST

@@ -17,6 +17,7 @@ from sqlalchemy import Engine, func, select
 
 from storage import registry
 from storage.engine import write_transaction
+from storage.lifecycle import STOPPED_MIDWAY
 from storage.models import Evaluation
 from storage.schema import open_database
 from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
@@ -101,10 +102,16 @@ def queue_prevalidation(engine: Engine, live: dict) -> int | None:
         return None
 
     def tried(conn) -> bool:
-        rows = conn.execute(select(Evaluation.spec, Evaluation.status).where(
+        rows = conn.execute(select(Evaluation.spec, Evaluation.status, Evaluation.error).where(
             Evaluation.suite == PREVALIDATION, Evaluation.model_version_id == rec.id))  # fmt: skip
-        # Once per model and settings; again only after a trainer stopped mid-way.
-        return any((sp or {}).get("live") == live and st != "aborted" for sp, st in rows)
+        # Once per model and settings; again only after a trainer stopped mid-way: asked to
+        # (aborted) or cut off (killed past its grace at a server's stop, crashed, lease lost).
+        return any(
+            (sp or {}).get("live") == live
+            and st != "aborted"
+            and not (st == "failed" and err in STOPPED_MIDWAY)
+            for sp, st, err in rows
+        )
 
     with engine.connect() as c:  # a read first: the server asks every few seconds
         if tried(c):
