@@ -84,7 +84,7 @@ def hud(snap: Snapshot, threshold: float, rate_hz: float, overloaded: bool) -> d
 def cockpit(request: Request) -> HTMLResponse:
     """The cockpit page (viser's dashboard is one link away)."""
     if not logged_in(request):
-        return login_page()
+        return login_page(page="/cockpit")
     return HTMLResponse(files("webui").joinpath("cockpit.html").read_text(), headers=NO_STORE)
 
 

@@ -7,7 +7,8 @@ proxy (``webui.gate``). Here, each browser connection is checked like the contro
 viser, and each client's messages are rate limited (``server.ratelimit``).
 
 * ``GET /dashboard/``: the login form (token configured, not logged in) or viser's client.
-* ``POST /dashboard/login``: form field ``token``; sets the session cookie, 303 to the page.
+* ``POST /dashboard/login``: form fields ``token`` and ``next`` (the page the form was shown
+  on, one of :data:`PAGES`); sets the session cookie, 303 to that page.
 * ``POST /dashboard/logout``: drops the session.
 * ``WS /dashboard/``: viser's protocol (binary msgpack), pumped both ways.
 """
@@ -45,8 +46,14 @@ def _viser_page() -> str:
     return files("viser").joinpath("client", "build", "index.html").read_text()
 
 
-def login_page(message: str = "", status: int = 200) -> HTMLResponse:
+PAGES = ("/dashboard/", "/cockpit", "/teleop")
+"""The pages that show the login form; a login returns to the one it came from (an allow-list,
+so the form cannot be made to redirect anywhere else)."""
+
+
+def login_page(message: str = "", status: int = 200, page: str = PAGES[0]) -> HTMLResponse:
     note = f'<p class="err">{html.escape(message)}</p>' if message else ""
+    page = page if page in PAGES else PAGES[0]
     body = f"""<!doctype html><html lang="en"><head><meta charset="utf-8">
 <title>HiL-OBC Lab: log in</title><meta name="viewport" content="width=device-width">
 <style>body{{font:16px system-ui,sans-serif;max-width:24em;margin:12vh auto;padding:0 1em}}
@@ -55,7 +62,7 @@ input,button{{font:inherit;padding:.4em;width:100%;box-sizing:border-box;margin:
 <p>This server needs its API token (<code>HILOBC_API_TOKEN</code>) to supervise.</p>{note}
 <form method="post" action="/dashboard/login"><label>Token
 <input name="token" type="password" autocomplete="current-password" autofocus required>
-</label><button type="submit">Log in</button></form></body></html>"""
+</label><input type="hidden" name="next" value="{html.escape(page)}"><button type="submit">Log in</button></form></body></html>"""
     return HTMLResponse(body, status_code=status, headers=NO_STORE)
 
 
@@ -86,7 +93,7 @@ async def login(request: Request) -> Response:
     if not origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):
         return login_page("This page may not log in from another site.", 403)
     if settings.api_token is None:
-        return RedirectResponse("/dashboard/", status_code=303)
+        return RedirectResponse(PAGES[0], status_code=303)
     attempts, client = (
         request.app.state.login_attempts,
         request.client.host if request.client else "?",
@@ -98,10 +105,12 @@ async def login(request: Request) -> Response:
     # urlencoded by hand: a one-field form does not need python-multipart.
     form = parse_qs((await request.body()).decode("utf-8", "replace"), max_num_fields=4)
     given = (form.get("token") or [None])[0]
+    page = (form.get("next") or [PAGES[0]])[0]
+    page = page if page in PAGES else PAGES[0]
     if not token_ok(settings, given) or given is None:
         attempts.failed(client)
-        return login_page("That is not this server's token.", 401)
-    resp = RedirectResponse("/dashboard/", status_code=303)
+        return login_page("That is not this server's token.", 401, page)
+    resp = RedirectResponse(page, status_code=303)
     resp.set_cookie(COOKIE, request.app.state.sessions.new(), max_age=int(SESSION_TTL_S),
                     path="/", httponly=True, samesite="strict",
                     secure=request.url.scheme == "https")  # fmt: skip

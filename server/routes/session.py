@@ -45,7 +45,7 @@ def teleop(request: Request) -> HTMLResponse:
     from importlib.resources import files
 
     if not logged_in(request):
-        return login_page()
+        return login_page(page="/teleop")
     return HTMLResponse(files("webui").joinpath("teleop.html").read_text(), headers=NO_STORE)
 
 

@@ -6,6 +6,7 @@ loop keeps its rate."""
 import asyncio
 import json
 import time
+from urllib.parse import quote
 
 import msgspec
 import pytest
@@ -103,6 +104,15 @@ def test_the_dashboard_wants_a_login_and_never_shows_the_token(served):
                   headers={"content-type": "application/x-www-form-urlencoded",
                            "origin": "http://evil.example"})  # fmt: skip
     assert evil.status_code == 403 and COOKIE not in evil.headers.get("set-cookie", "")
+    # A login returns to the page its form was shown on, and only to one of ours.
+    form = {"content-type": "application/x-www-form-urlencoded"}
+    assert 'name="next" value="/cockpit"' in c.get("/cockpit").text
+    for nxt, to in (("/cockpit", "/cockpit"), ("/teleop", "/teleop"),
+                    ("https://evil.example/", "/dashboard/"), ("", "/dashboard/")):  # fmt: skip
+        r = c.post("/dashboard/login", content=f"token={TOKEN}&next={quote(nxt, safe='')}",
+                   headers=form, follow_redirects=False)  # fmt: skip
+        assert r.status_code == 303 and r.headers["location"] == to, (nxt, r.headers)
+    c.cookies.clear()
     sid = login(c)
     page = c.get("/dashboard/", cookies={COOKIE: sid})
     assert "<title>Viser</title>" in page.text and TOKEN not in page.text
