@@ -75,6 +75,10 @@ class Phase(StrEnum):
 
 EVENTS = ("alert", "clear", "takeover", "prompt", "release", "done", "deadman", "rearm", "reset")
 """Everything that can move the phase."""
+SUPERVISOR_EVENTS = ("takeover", "prompt", "release", "rearm")
+"""The moves a supervisor makes (``/api/control/<event>``, the WebSocket, the pages); the
+others are the loop's own (T's alert and its clearing, a prompt done, the deadman) and reset,
+which every phase allows."""
 
 _P = Phase
 TRANSITIONS: dict[tuple[Phase, str], Phase] = {
@@ -113,9 +117,10 @@ def transition(phase: Phase, event: str) -> Phase:
     try:
         return TRANSITIONS[(phase, event)]
     except KeyError:
-        legal = sorted(e for (p, e) in TRANSITIONS if p == phase and e != "reset")
+        # Only the supervisor's moves: the loop's own events are not something to send.
+        legal = sorted(e for (p, e) in TRANSITIONS if p == phase and e in SUPERVISOR_EVENTS)
         raise IllegalTransition(
-            f"cannot {event} while {phase.value}; allowed now: {', '.join(legal) or 'nothing'}"
+            f"cannot {event} while {phase.value}; allowed now: {', '.join(legal) or 'reset'}"
         ) from None
 
 

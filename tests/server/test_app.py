@@ -67,7 +67,8 @@ def test_session_reports_the_frame(client):
 
 def test_control_over_rest(client):
     r = client.post("/api/control/release")
-    assert r.status_code == 409 and "allowed now" in r.json()["detail"]
+    # The 409 names the supervisor's moves only (the loop's own alert / clear are not sendable).
+    assert r.status_code == 409 and r.json()["detail"].endswith("allowed now: prompt, takeover")
     assert client.post("/api/control/takeover").status_code == 200
     wait_for(lambda: client.get("/api/session").json()["mode"] == "manual")
     r = client.post("/api/control/action", json={"steer": -0.2, "throttle": 0, "brake": 0.5,

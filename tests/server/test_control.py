@@ -53,7 +53,8 @@ def test_deadman_holds_until_rearm():
 def test_illegal_transition_names_what_is_allowed():
     with pytest.raises(IllegalTransition) as e:
         transition(Phase.AUTONOMOUS, "release")
-    assert "alert, prompt, takeover" in str(e.value)
+    # The supervisor's moves only: "alert" is the loop's own event, not something to send.
+    assert str(e.value).endswith("allowed now: prompt, takeover")
 
 
 @pytest.mark.parametrize(
