@@ -279,8 +279,10 @@ SUITE_HELP = (
     "full = all 64 routes)"
 )
 MODEL_HELP = (
-    "MOBC beside the agent through eq. 4 (a = P_to MOBC + (1 - P_to) agent; MOBC alone with "
-    "--agent learned): a .safetensors path, 'active' or a version id (with --db)"
+    "MOBC beside the agent, under the model's own arbitration (its manifest's fusion; eq. 4, "
+    "a = P_to MOBC + (1 - P_to) agent, for a model without one, or as --fusion says; MOBC alone "
+    "with --agent learned): a shipped model (pi0, weak-opt, medium-opt, strong-opt), a "
+    ".safetensors path, 'active' or a version id (with --db)"
 )
 BUDGET_HELP = (
     "cap on the simulated supervisor's intervention frames per episode (15 Hz frames; "

@@ -100,7 +100,7 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
 
     spec = spec.strip()
     if not spec:
-        raise KeyError("--model is empty: give a checkpoint path, 'active' or a version id")
+        raise KeyError("the model is empty: give a checkpoint path, 'active' or a version id")
     if spec == "active" or spec.isdigit():
         if not db:
             raise KeyError(f"--model {spec} reads the model registry: add --db URL")
@@ -111,7 +111,9 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
         try:
             rec = registry.get(engine, int(spec))
         except registry.RegistryError as e:
-            raise KeyError(f"{e} in {redact(db)} (hilobc models --db ... lists them)") from None
+            raise KeyError(
+                f"{e} in {redact(db)} (GET /api/models or hilobc models list them)"
+            ) from None
         finally:
             engine.dispose()
         return ModelRef(rec.checkpoint_path, rec.sha256, rec.id)
@@ -120,9 +122,10 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
         return ModelRef(str(SHIPPED_DIR / f"{spec}.safetensors"))
     if not p.with_suffix(".safetensors").is_file():
         names = ", ".join(shipped_models()) or "none"
+        # Worded for the CLI and the API alike (the server resolves models with its registry).
         raise KeyError(
-            f"--model {spec!r}: no such checkpoint (give a .safetensors path, a shipped model "
-            f"({names}), 'active' or a version id with --db)"
+            f"model {spec!r}: no such checkpoint (give a .safetensors path, a shipped model "
+            f"({names}), 'active' or a version id of the model registry)"
         )
     return ModelRef(str(p.with_suffix(".safetensors")))
 
