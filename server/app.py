@@ -23,7 +23,7 @@ from fastapi.responses import JSONResponse
 
 from server.auth import LoginAttempts, Sessions
 from server.dashboard import router as dashboard_r
-from server.routes.common import safe_text
+from server.routes.common import validation_detail
 from server.routes.data import data_r
 from server.routes.session import control_r, ops, session_r
 from server.routes.training import train_r
@@ -75,9 +75,7 @@ async def _invalid_request(_request: Request, exc: Exception) -> JSONResponse:
     """422 with where and why for each error. Never the input echoed back: a NaN or a lone
     surrogate in it cannot be serialised (that was a 500), and the client sent it anyway."""
     errors = getattr(exc, "errors", lambda: [])()
-    detail = [{"loc": [safe_text(x) for x in e.get("loc", ())], "msg": safe_text(e.get("msg")),
-               "type": safe_text(e.get("type"))} for e in errors]  # fmt: skip
-    return JSONResponse({"detail": detail}, status_code=422)
+    return JSONResponse({"detail": validation_detail(errors)}, status_code=422)
 
 
 async def _not_found(_request: Request, exc: Exception) -> JSONResponse:

@@ -39,3 +39,11 @@ def request_control(lv, event: str, detail: str | None = None) -> dict:
 
 def safe_text(x: object) -> str:
     return str(x).encode("utf-8", "backslashreplace").decode("utf-8")[:300]
+
+
+def validation_detail(errors: list[dict]) -> list[dict]:
+    """Where and why for each of pydantic's errors, never the input echoed back (a NaN or a lone
+    surrogate in it cannot be serialised, and the client sent it anyway): REST's 422 and the
+    control WebSocket's error messages alike."""
+    return [{"loc": [safe_text(x) for x in e.get("loc", ())], "msg": safe_text(e.get("msg")),
+             "type": safe_text(e.get("type"))} for e in errors]  # fmt: skip

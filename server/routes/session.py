@@ -12,13 +12,21 @@ from typing import Annotated, Literal
 
 from fastapi import APIRouter, HTTPException, Query, Request, WebSocket
 from fastapi.responses import HTMLResponse, PlainTextResponse, Response
+from pydantic import ValidationError
 from starlette.websockets import WebSocketDisconnect
 
 from server.auth import logged_in, ws_refusal
 from server.dashboard import NO_STORE, login_page
 from server.ratelimit import CLOSE_CODE as RATE_CLOSE
 from server.ratelimit import RateLimit
-from server.routes.common import Auth, live, request_control, safe_text, session_out
+from server.routes.common import (
+    Auth,
+    live,
+    request_control,
+    safe_text,
+    session_out,
+    validation_detail,
+)
 from server.schemas import ActionIn, PromptIn, SessionOut, SessionPut
 from workflow.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
 
@@ -267,6 +275,8 @@ async def control_ws(ws: WebSocket) -> None:
                 await ws.send_json({"type": "error", "detail": e.detail})
             except RecursionError:  # JSON nested too deep for the parser
                 await ws.send_json({"type": "error", "detail": "message nested too deeply"})
+            except ValidationError as e:  # as REST's 422: where and why, not the input
+                await ws.send_json({"type": "error", "detail": validation_detail(e.errors())})
             except (ValueError, TypeError, AttributeError) as e:
                 await ws.send_json({"type": "error", "detail": safe_text(e)})
     except WebSocketDisconnect:

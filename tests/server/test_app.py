@@ -2,6 +2,7 @@
 recorder, registry; the trainer and the dashboard are off here: tests/e2e runs them)."""
 
 import io
+import json
 import time
 
 import cv2
@@ -610,7 +611,11 @@ def test_the_control_socket_answers_binary_and_deep_frames(client):
         ws.send_text("[" * 2000 + "]" * 2000)
         assert "nested too deeply" in error()
         ws.send_text('{"type": "input", "steer": NaN}')
-        assert "finite" in error()
+        # Where and why, as REST's 422, and never the input echoed back.
+        detail = error()
+        assert any("finite" in d["msg"] and d["loc"][-1] == "steer" for d in detail), detail
+        assert all(set(d) == {"loc", "msg", "type"} for d in detail)
+        assert "nan" not in json.dumps(detail).lower().replace("finite", ""), detail
         ws.send_json({"type": "heartbeat"})  # still served
         assert ws.receive_json()["type"] in ("ping", "state")
 
