@@ -90,23 +90,27 @@ def dashboard(request: Request) -> Response:
 @router.post("/dashboard/login")
 async def login(request: Request) -> Response:
     settings = request.app.state.settings
+    # urlencoded by hand: a small form does not need python-multipart. Parsed first, so every
+    # answer (refused, throttled, wrong token) keeps the page the form came from.
+    try:
+        form = parse_qs((await request.body()).decode("utf-8", "replace"), max_num_fields=4)
+    except ValueError:  # more fields than the form has
+        return login_page("That is not this page's login form.", 400)
+    page = (form.get("next") or [PAGES[0]])[0]
+    page = page if page in PAGES else PAGES[0]
     if not origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):
-        return login_page("This page may not log in from another site.", 403)
+        return login_page("This page may not log in from another site.", 403, page)
     if settings.api_token is None:
-        return RedirectResponse(PAGES[0], status_code=303)
+        return RedirectResponse(page, status_code=303)
     attempts, client = (
         request.app.state.login_attempts,
         request.client.host if request.client else "?",
     )
     if not attempts.allowed(client):
-        resp = login_page("Too many failed logins from here: wait a minute.", 429)
+        resp = login_page("Too many failed logins from here: wait a minute.", 429, page)
         resp.headers["Retry-After"] = "60"
         return resp
-    # urlencoded by hand: a one-field form does not need python-multipart.
-    form = parse_qs((await request.body()).decode("utf-8", "replace"), max_num_fields=4)
     given = (form.get("token") or [None])[0]
-    page = (form.get("next") or [PAGES[0]])[0]
-    page = page if page in PAGES else PAGES[0]
     if not token_ok(settings, given) or given is None:
         attempts.failed(client)
         return login_page("That is not this server's token.", 401, page)

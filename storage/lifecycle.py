@@ -35,7 +35,11 @@ RECOVERED_ROUND = (
     "its process ended mid-round (killed or crashed); its candidate, if any, was never promoted"
 )
 RECOVERED_EVALUATION = "its process ended mid-run (killed or crashed); no score was stored"
-STOPPED_MIDWAY = (RECOVERED_ROUND, RECOVERED_EVALUATION, LEASE_LOST)
+_RECOVERED_BEFORE = (
+    "its process ended mid-round (killed or crashed; marked failed at the next start); "
+    "its candidate, if any, was never promoted"
+)  # the wording of sessions before 28, for rounds and evaluations alike: still in databases
+STOPPED_MIDWAY = (RECOVERED_ROUND, RECOVERED_EVALUATION, LEASE_LOST, _RECOVERED_BEFORE)
 """The errors of a job that did not fail by itself but was cut off (a rerun may succeed)."""
 
 

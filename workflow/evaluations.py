@@ -84,6 +84,11 @@ def queue_evaluation(
     return write_transaction(engine, add)
 
 
+CUT_OFF_RETRIES = 2
+"""How many times the served model's validation is queued again after its trainer was cut
+off mid-run (killed at a stop, crashed, lease lost)."""
+
+
 def queue_prevalidation(engine: Engine, live: dict) -> int | None:
     """Queue the served model's validation under a live round's settings ``live``
     (``server.live.LiveServer.live_spec``), unless it is kept already, or queued, running or
@@ -105,13 +110,14 @@ def queue_prevalidation(engine: Engine, live: dict) -> int | None:
         rows = conn.execute(select(Evaluation.spec, Evaluation.status, Evaluation.error).where(
             Evaluation.suite == PREVALIDATION, Evaluation.model_version_id == rec.id))  # fmt: skip
         # Once per model and settings; again only after a trainer stopped mid-way: asked to
-        # (aborted) or cut off (killed past its grace at a server's stop, crashed, lease lost).
-        return any(
-            (sp or {}).get("live") == live
-            and st != "aborted"
-            and not (st == "failed" and err in STOPPED_MIDWAY)
-            for sp, st, err in rows
-        )
+        # (aborted) or cut off (killed past its grace at a server's stop, crashed, lease lost),
+        # and after a cut-off at most CUT_OFF_RETRIES times: a model that crashes its trainer
+        # every time must not be validated in a loop.
+        mine = [(st, err) for sp, st, err in rows if (sp or {}).get("live") == live]
+        cut = sum(st == "failed" and err in STOPPED_MIDWAY for st, err in mine)
+        done = any(st != "aborted" and not (st == "failed" and err in STOPPED_MIDWAY)
+                   for st, err in mine)  # fmt: skip
+        return done or cut > CUT_OFF_RETRIES
 
     with engine.connect() as c:  # a read first: the server asks every few seconds
         if tried(c):

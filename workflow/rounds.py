@@ -183,7 +183,12 @@ def _val_key(cfg: RoundsConfig) -> str:
     scale and arbitration (a result under another fusion is another measurement)."""
     key = f"val:{cfg.agent}:{cfg.scale}"
     if cfg.fusion:
-        key += ":" + json.dumps(cfg.fusion, sort_keys=True, separators=(",", ":"))
+        fusion = dict(cfg.fusion)
+        if fusion.get("steer_only") and fusion.get("brake_safe"):
+            # Since session 28 this pair lets MOBC's brake count (before, brake_safe did nothing
+            # under steer_only): a result kept under the old rule is another measurement.
+            fusion["arbitration"] = 2
+        key += ":" + json.dumps(fusion, sort_keys=True, separators=(",", ":"))
     return key
 
 

@@ -112,6 +112,11 @@ def test_the_dashboard_wants_a_login_and_never_shows_the_token(served):
         r = c.post("/dashboard/login", content=f"token={TOKEN}&next={quote(nxt, safe='')}",
                    headers=form, follow_redirects=False)  # fmt: skip
         assert r.status_code == 303 and r.headers["location"] == to, (nxt, r.headers)
+    refused = c.post("/dashboard/login", content=f"token=wrong&next={quote('/cockpit', safe='')}",
+                     headers=form, follow_redirects=False)  # fmt: skip
+    assert refused.status_code == 401 and 'name="next" value="/cockpit"' in refused.text
+    many = c.post("/dashboard/login", content="a=1&b=2&c=3&d=4&e=5", headers=form)
+    assert many.status_code == 400, many.status_code  # was a 500 (parse_qs's field limit)
     c.cookies.clear()
     sid = login(c)
     page = c.get("/dashboard/", cookies={COOKIE: sid})

@@ -12,7 +12,7 @@ from storage.engine import write_transaction
 from storage.lifecycle import RECOVERED_EVALUATION, recover
 from storage.models import Evaluation
 from storage.schema import open_database
-from workflow.evaluations import queue_prevalidation
+from workflow.evaluations import CUT_OFF_RETRIES, queue_prevalidation
 
 LIVE = {"agent": "weak", "scale": "ci"}
 DEAD = f"{socket.gethostname()}:999999999:1"  # no such process
@@ -45,3 +45,28 @@ def test_a_cut_off_prevalidation_is_recorded_as_such_and_queued_again(tmp_path):
     assert second is not None and second != first  # cut off: measured again
     _set(e, second, status="failed", error="ValueError: the checkpoint does not load")
     assert queue_prevalidation(e, LIVE) is None  # failed by itself: not retried every look
+
+
+def test_a_model_that_crashes_its_trainer_every_time_is_not_validated_in_a_loop(tmp_path):
+    e = open_database(f"sqlite:///{tmp_path / 'p.db'}")
+    write_transaction(
+        e, lambda s: registry.register_in(s, "/m/pi0.safetensors", "ab" * 32, {}, role="pi0")
+    )
+    runs = []
+    while (eid := queue_prevalidation(e, LIVE)) is not None and len(runs) < 10:
+        runs.append(eid)
+        _set(e, eid, status="running", owner=DEAD)  # the trainer dies on it, every time
+        recover(e)
+    assert len(runs) == 1 + CUT_OFF_RETRIES, runs
+
+
+def test_a_prevalidation_recovered_under_the_old_wording_is_retried(tmp_path):
+    e = open_database(f"sqlite:///{tmp_path / 'p.db'}")
+    write_transaction(
+        e, lambda s: registry.register_in(s, "/m/pi0.safetensors", "ab" * 32, {}, role="pi0")
+    )
+    first = queue_prevalidation(e, LIVE)
+    old = ("its process ended mid-round (killed or crashed; marked failed at the next start); "
+           "its candidate, if any, was never promoted")  # fmt: skip
+    _set(e, first, status="failed", error=old)
+    assert queue_prevalidation(e, LIVE) not in (None, first)

@@ -298,3 +298,19 @@ def test_steer_only_brake_safe_hears_mobcs_brake_while_it_steers():
     sy = Arbiter(FusionConfig("gate", steer_only=True, brake_safe=True, ramp_s=0.0,
                               side_yield=0.1))  # fmt: skip
     assert sy(brake, BASE, 0.9, beside=(False, True)) == BASE
+
+
+def test_a_validation_kept_under_the_old_steer_only_brake_safe_rule_is_not_reused():
+    """Before session 28 brake_safe did nothing under steer_only; a pi_opt validation kept
+    under that pair then is another measurement, so its key differs (other fusions' keys do not
+    change: their kept validations stay valid)."""
+    from workflow.rounds import RoundsConfig, _val_key
+
+    def key(**fusion):
+        f = FusionConfig("gate", **fusion).to_json()
+        return _val_key(RoundsConfig(url="sqlite://", agent="strong", supervisor="experienced",
+                                     rounds=1, fusion=f))  # fmt: skip
+
+    both = key(steer_only=True, brake_safe=True)
+    assert '"arbitration":2' in both
+    assert "arbitration" not in key(steer_only=True) and "arbitration" not in key(brake_safe=True)

@@ -38,10 +38,16 @@ def recorded(tmp_path_factory):
     def get(kind: str) -> str:
         if kind not in made:
             if kind == "postgresql":
-                made[kind] = pg_database()
+                url = pg_database()
             else:
-                made[kind] = f"sqlite:///{tmp_path_factory.mktemp('retention') / 'r.db'}"
-            _record(made[kind])
+                url = f"sqlite:///{tmp_path_factory.mktemp('retention') / 'r.db'}"
+            try:
+                _record(url)
+            except BaseException:  # a half-recorded database must not serve the next test
+                if kind == "postgresql":
+                    drop_pg_database(url)
+                raise
+            made[kind] = url
         return made[kind]
 
     yield get
