@@ -51,9 +51,13 @@ PAGES = ("/dashboard/", "/cockpit", "/teleop")
 so the form cannot be made to redirect anywhere else)."""
 
 
+def _page(p: str | None) -> str:
+    return p if p in PAGES else PAGES[0]
+
+
 def login_page(message: str = "", status: int = 200, page: str = PAGES[0]) -> HTMLResponse:
     note = f'<p class="err">{html.escape(message)}</p>' if message else ""
-    page = page if page in PAGES else PAGES[0]
+    page = _page(page)
     body = f"""<!doctype html><html lang="en"><head><meta charset="utf-8">
 <title>HiL-OBC Lab: log in</title><meta name="viewport" content="width=device-width">
 <style>body{{font:16px system-ui,sans-serif;max-width:24em;margin:12vh auto;padding:0 1em}}
@@ -96,8 +100,7 @@ async def login(request: Request) -> Response:
         form = parse_qs((await request.body()).decode("utf-8", "replace"), max_num_fields=4)
     except ValueError:  # more fields than the form has
         return login_page("That is not this page's login form.", 400)
-    page = (form.get("next") or [PAGES[0]])[0]
-    page = page if page in PAGES else PAGES[0]
+    page = _page((form.get("next") or [None])[0])
     if not origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):
         return login_page("This page may not log in from another site.", 403, page)
     if settings.api_token is None:

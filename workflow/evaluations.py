@@ -113,11 +113,10 @@ def queue_prevalidation(engine: Engine, live: dict) -> int | None:
         # (aborted) or cut off (killed past its grace at a server's stop, crashed, lease lost),
         # and after a cut-off at most CUT_OFF_RETRIES times: a model that crashes its trainer
         # every time must not be validated in a loop.
-        mine = [(st, err) for sp, st, err in rows if (sp or {}).get("live") == live]
-        cut = sum(st == "failed" and err in STOPPED_MIDWAY for st, err in mine)
-        done = any(st != "aborted" and not (st == "failed" and err in STOPPED_MIDWAY)
-                   for st, err in mine)  # fmt: skip
-        return done or cut > CUT_OFF_RETRIES
+        ends = ["cut" if st == "failed" and err in STOPPED_MIDWAY else st
+                for sp, st, err in rows if (sp or {}).get("live") == live]  # fmt: skip
+        done = any(x not in ("aborted", "cut") for x in ends)
+        return done or ends.count("cut") > CUT_OFF_RETRIES
 
     with engine.connect() as c:  # a read first: the server asks every few seconds
         if tried(c):
