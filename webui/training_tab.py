@@ -20,7 +20,8 @@ def round_clock(r: dict) -> str:
     """A round's place in the queue, or its elapsed time, ETA and validation routes, as the
     Training tab shows them (``workflow.round_queue.round_out``'s fields)."""
     if r.get("queue_position"):
-        return f" · position {r['queue_position']} in the queue"
+        why = f" · waiting: {r['waiting_for']}" if r.get("waiting_for") else ""
+        return f" · position {r['queue_position']} in the queue{why}"
     pr = r.get("progress") or {}
     bits = []
     if r.get("elapsed_s") is not None:

@@ -14,7 +14,7 @@ from sqlalchemy import Engine, func, select, update
 from sqlalchemy.orm import Session
 
 from storage.engine import write_transaction
-from storage.models import Episode, Frame, TrainingRound
+from storage.models import Episode, Evaluation, Frame, TrainingRound
 from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
 from workflow.scales import route_sets
 
@@ -126,6 +126,7 @@ def round_out(r: TrainingRound) -> dict:
         "id": r.id, "status": r.status, "trigger": r.trigger,
         "queue_position": queue_position(s, TrainingRound, r)
         if r.status == "queued" and s is not None else None,
+        "waiting_for": _waiting_for(s) if r.status == "queued" and s is not None else None,
         "phase": (m.get("progress") or {}).get("phase"), "progress": m.get("progress") or {},
         "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
                    for h in hist],
@@ -135,6 +136,23 @@ def round_out(r: TrainingRound) -> dict:
         "created_at": r.created_at.isoformat() if r.created_at else None,
         "finished_at": r.finished_at.isoformat() if r.finished_at else None, "error": r.error,
     }  # fmt: skip
+
+
+def _waiting_for(s: Session) -> str | None:
+    """Why a queued round has not started, where the database shows it: a trainer runs one job
+    at a time, and an evaluation it runs (the served model's validation, usually: measured
+    ahead of the round, which then reuses it) holds the round until it ends."""
+    from workflow.evaluations import PREVALIDATION
+
+    ev = s.execute(select(Evaluation.id, Evaluation.suite, Evaluation.model_version_id)
+                   .where(Evaluation.status == "running").order_by(Evaluation.id)
+                   .limit(1)).first()  # fmt: skip
+    if ev is None:
+        return None
+    if ev.suite == PREVALIDATION:
+        return (f"evaluation {ev.id}: the served model's (v{ev.model_version_id}) validation "
+                "runs first; the round reuses its result")  # fmt: skip
+    return f"evaluation {ev.id} ({ev.suite}) runs first: a trainer runs one job at a time"
 
 
 def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, float | None]:

@@ -126,3 +126,17 @@ def test_a_gamepad_drives_through_the_same_page(server):
         press(pg, 1, 1.0)  # B
         wait_for(lambda: session(server)["mode"] in ("autonomous", "takeover_requested"), 5)
         browser.close()
+
+
+def test_a_refused_move_stays_on_screen(server, page):
+    """A refused message's reason is shown on its own line and outlives the state messages that
+    rewrite the info line 15 times a second (it used to be overwritten within one frame)."""
+    page.click("#pad")
+    wait_for(lambda: session(server)["mode"] == "autonomous", 5)
+    page.keyboard.press("r")  # release while nobody drives: an illegal transition
+    page.wait_for_function("document.getElementById('err').textContent !== ''", timeout=5000)
+    frame0 = page.inner_text("#info")
+    time.sleep(1.5)  # about 22 state messages later
+    assert page.inner_text("#info") != frame0  # the state kept coming
+    err = page.inner_text("#err")
+    assert err.startswith("refused:") and "allowed now" in err, err

@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from storage.engine import make_engine
 from storage.migrate import upgrade
-from storage.models import TrainingRound
+from storage.models import Evaluation, TrainingRound
 from webui.training_tab import round_clock
 from workflow.round_queue import round_out
 from workflow.scales import route_sets
@@ -63,6 +63,28 @@ def test_elapsed_and_eta_while_training_and_validating(engine):
         assert done["elapsed_s"] == pytest.approx(400, abs=1) and done["eta_s"] is None
         q = _add(s, "queued", {"phase": "queued"})
         assert round_clock(round_out(q)) == " · position 1 in the queue"
+
+
+def test_a_queued_round_says_what_it_waits_for(engine):
+    """A trainer runs one job at a time: a round queued while the served model's validation (a
+    prevalidation) or another evaluation runs says so, in the API and on the Training tab."""
+    with Session(engine) as s:
+        q = _add(s, "queued", {"phase": "queued"})
+        assert round_out(q)["waiting_for"] is None
+        ev = Evaluation(suite="validation", agent="weak", status="running", spec={})
+        s.add(ev)
+        s.flush()
+        out = round_out(q)
+        assert out["waiting_for"].startswith(f"evaluation {ev.id}: the served model's")
+        assert "reuses its result" in round_clock(out)
+        ev.suite = "long"
+        s.flush()
+        assert round_out(q)["waiting_for"] == (f"evaluation {ev.id} (long) runs first: a "
+                                               "trainer runs one job at a time")  # fmt: skip
+        ev.status = "finished"
+        s.flush()
+        assert round_out(q)["waiting_for"] is None
+        assert round_out(_add(s, "running", {"phase": "training"}))["waiting_for"] is None
 
 
 def test_a_live_round_validates_two_routes_at_a_time_where_cores_allow():
