@@ -130,7 +130,13 @@ class Panel(TrainingTab, ReplayTab):
 
         from webui.gate import require_proxy
 
-        srv = viser.ViserServer(host=self.host, port=self.want_port, verbose=False)
+        import rich
+
+        # viser prints its own URL box even with verbose=False; that URL refuses a browser that
+        # does not come through the API (webui.gate), so keep it off the console. rich's
+        # capture is per thread: other threads' output is untouched.
+        with rich.get_console().capture():
+            srv = viser.ViserServer(host=self.host, port=self.want_port, verbose=False)
         try:
             self.proxy_secret = require_proxy(srv)
         except RuntimeError as e:

@@ -32,6 +32,10 @@ def test_dashboard_shows_the_live_session(tmp_path):
     token = "e2e-dashboard-token"
     p, url = serve(tmp_path / "live.db", "--trainer", "off", "--viser-port", str(vport),
                    ui=True, env={"HILOBC_API_TOKEN": token})  # fmt: skip
+    # The console names the dashboard behind the API, never viser's own port (which refuses
+    # a browser that does not come through the API): viser's URL box is kept off it.
+    log = (tmp_path / f"serve-{url.rsplit(':', 1)[1]}.log").read_text()
+    assert f"{url}/dashboard/" in log and str(vport) not in log, log
     try:
         with sync_playwright() as pw:
             browser = pw.chromium.launch(executable_path=CHROMIUM, args=ARGS)
