@@ -124,13 +124,12 @@ class Panel(TrainingTab, ReplayTab):
     # -- building and publishing --------------------------------------------------------------
 
     def start(self) -> None:
+        import rich
         import viser
         import viser.uplot
         from viser import _messages
 
         from webui.gate import require_proxy
-
-        import rich
 
         # viser prints its own URL box even with verbose=False; that URL refuses a browser that
         # does not come through the API (webui.gate), so keep it off the console. rich's
