@@ -158,5 +158,9 @@ def require_token(request: Request) -> None:
     settings: Settings = request.app.state.settings
     if not origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):
         raise HTTPException(403, "requests from this origin may not control the server")
-    if not token_ok(settings, bearer(request)):
-        raise HTTPException(401, "a bearer token is required", {"WWW-Authenticate": "Bearer"})
+    got = bearer(request)
+    if not token_ok(settings, got):
+        # A typo in the token is told apart from a missing header (which token is right is not).
+        why = "a bearer token is required" if not got else "the bearer token is not this server's"
+        raise HTTPException(401, why, {"WWW-Authenticate": 'Bearer error="invalid_token"'}
+                            if got else {"WWW-Authenticate": "Bearer"})  # fmt: skip

@@ -219,9 +219,8 @@ class LiveServer:
             q = select(TrainingRound).order_by(TrainingRound.id.desc()).limit(n)
             return [round_out(r) for r in s.scalars(q)]
 
-    def request_round(self, trigger: str = "request") -> int:
-        rid = queue_round(self.engine, trigger, self.live_spec())
-        return rid
+    def request_round(self, trigger: str = "request", note: str | None = None) -> int:
+        return queue_round(self.engine, trigger, self.live_spec(), note=note)
 
     def new_intervention_frames(self) -> int:
         """Corrections since the trigger's mark (deadman-braked frames are not corrections)."""

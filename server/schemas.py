@@ -74,7 +74,9 @@ class RelabelIn(Strict):
 
 
 class RoundIn(Strict):
-    note: str | None = Field(None, max_length=200)
+    note: str | None = Field(None, max_length=200, pattern=r"^[^\x00-\x1f\x7f]*$")
+    """The requester's words, kept on the round (``GET /api/training/rounds``); one line of
+    printable text."""
 
 
 class SessionOut(BaseModel):

@@ -191,7 +191,7 @@ def sgvb(
             tot["nll"] += float(-ll.detach().mean())
             tot["kl"] += float(kl.detach())
             nb += 1
-        row = {"epoch": epoch + 1, **{k: v / max(nb, 1) for k, v in tot.items()}}
+        row = {"epoch": epoch + 1, "epochs": epochs, **{k: v / max(nb, 1) for k, v in tot.items()}}
         row["sigma_mean"] = float(torch.cat([s.detach().flatten() for s in q.sigma()]).mean())
         history.append(row)
         if on_epoch is not None:

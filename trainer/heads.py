@@ -141,7 +141,8 @@ def _fit(
                     sums[k] += float(parts[k])
                 nb += 1
                 step += 1
-            row = {"epoch": epoch + 1, **{k: v / max(nb, 1) for k, v in sums.items()},
+            row = {"epoch": epoch + 1, "epochs": epochs,
+                   **{k: v / max(nb, 1) for k, v in sums.items()},
                    "lr": opt.param_groups[0]["lr"]}  # fmt: skip
             history.append(row)
             if on_epoch is not None and epoch < epochs - 1:

@@ -349,6 +349,7 @@ def train_round(
                 bar.set_postfix(loss=f"{info['loss']:.3f}")
         row = {
             "epoch": epoch + 1,
+            "epochs": epochs,  # the round's ETA (workflow.round_queue) counts the rest from it
             **ddp.mean({k: v / max(nb, 1) for k, v in sums.items()}),
             "lr": opt.param_groups[0]["lr"],
         }

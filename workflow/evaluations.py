@@ -14,11 +14,12 @@ import threading
 from datetime import UTC, datetime
 
 from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session, object_session
 
 from storage import registry
 from storage.engine import write_transaction
-from storage.lifecycle import STOPPED_MIDWAY
-from storage.models import Evaluation
+from storage.lifecycle import STOPPED_MIDWAY, queue_position
+from storage.models import Evaluation, TrainingRound
 from storage.schema import open_database
 from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
 
@@ -60,6 +61,15 @@ def queue_evaluation(
                               "medium, strong, expert")  # fmt: skip
     ref = None
     if model is not None:
+        # The server's own registry, in the API's words (the CLI's name the database URL).
+        want = model.strip()
+        if want == "active" and registry.active(engine) is None:
+            raise EvaluationError("the server has no active model (GET /api/models)")
+        if want.isdigit():
+            try:
+                registry.get(engine, int(want))
+            except registry.RegistryError as e:
+                raise EvaluationError(f"{e} (GET /api/models lists them)") from None
         try:
             ref = resolve_model(model, url)
         except (KeyError, OSError) as e:
@@ -244,13 +254,29 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
 
 
 def eval_out(ev: Evaluation) -> dict:
+    """An evaluation as the API shows it; a queued one with its place in the queue and the job
+    it waits for (a trainer runs one job at a time, rounds before evaluations)."""
+    s = object_session(ev)
+    queued = ev.status == "queued" and s is not None
     return {
         "id": ev.id, "status": ev.status, "suite": ev.suite, "seed": ev.seed, "agent": ev.agent,
+        "queue_position": queue_position(s, Evaluation, ev) if queued else None,
+        "waiting_for": _eval_waits_for(s, ev.id) if queued else None,
         "model_version": ev.model_version_id, "model": (ev.spec or {}).get("model"),
         "groups": ev.groups, "routes": ev.routes, "error": ev.error,
         "created_at": ev.created_at.isoformat() if ev.created_at else None,
         "finished_at": ev.finished_at.isoformat() if ev.finished_at else None,
     }  # fmt: skip
+
+
+def _eval_waits_for(s: Session, eval_id: int) -> str | None:
+    rnd = s.scalar(select(TrainingRound.id).where(TrainingRound.status.in_(("queued", "running")))
+                   .order_by(TrainingRound.id).limit(1))  # fmt: skip
+    if rnd is not None:
+        return f"round {rnd} goes first: a trainer runs rounds before evaluations"
+    ev = s.scalar(select(Evaluation.id).where(Evaluation.status == "running",
+                                              Evaluation.id != eval_id).limit(1))  # fmt: skip
+    return f"evaluation {ev} runs first: a trainer runs one job at a time" if ev else None
 
 
 def list_evaluations(engine: Engine, limit: int) -> list[dict]:

@@ -123,7 +123,7 @@ def round_out(r: TrainingRound) -> dict:
     s = object_session(r)
     elapsed, eta, eta_training = _timing(s, r)
     return {
-        "id": r.id, "status": r.status, "trigger": r.trigger,
+        "id": r.id, "status": r.status, "trigger": r.trigger, "note": m.get("note"),
         "queue_position": queue_position(s, TrainingRound, r)
         if r.status == "queued" and s is not None else None,
         "waiting_for": _waiting_for(s) if r.status == "queued" and s is not None else None,
@@ -155,6 +155,11 @@ def _waiting_for(s: Session) -> str | None:
     return f"evaluation {ev.id} ({ev.suite}) runs first: a trainer runs one job at a time"
 
 
+def _epoch_s(t: datetime) -> float:
+    """A stored time as seconds since the epoch (SQLite hands back naive UTC datetimes)."""
+    return (t if t.tzinfo else t.replace(tzinfo=UTC)).timestamp()
+
+
 def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, float | None]:
     """A live round's elapsed time since its trainer started it, the estimated time left [s]
     (from the epochs' pace while training, plus the validation drives, one or two per route as
@@ -167,6 +172,11 @@ def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, fl
     if not isinstance(start, (int, float)):
         return None, None, None
     end = pr.get("finished") if r.status != "running" else None
+    if end is None and r.status != "running" and r.finished_at is not None:
+        # Ended without the done phase (cancelled, failed, aborted): its clock stops there.
+        end = _epoch_s(r.finished_at)
+    if end is None and r.status != "running":
+        return None, None, None
     now = float(end) if isinstance(end, (int, float)) else time.time()
     elapsed = round(max(0.0, now - start), 1)
     if r.status != "running":
@@ -232,12 +242,15 @@ def round_history(engine: Engine, limit: int = 30) -> list[dict]:
     return out
 
 
-def queue_round(engine: Engine, trigger: str, live: dict, only_one: bool = True) -> int:
+def queue_round(
+    engine: Engine, trigger: str, live: dict, only_one: bool = True, note: str | None = None
+) -> int:
     """Queue a round of the live server (``POST /api/training/rounds`` or a trigger) for the
     trainer worker; ``live`` holds what it trains for (``LiveServer.live_spec``): agent, scale,
     mode, margin, models_dir, se_factor, is_tolerance, train_options and fusion. With
     ``only_one`` (the live server's rule) it raises :class:`RoundBusy` while another round is
-    queued or running; without, it only appends to the queue (several trainers drain it)."""
+    queued or running; without, it only appends to the queue (several trainers drain it).
+    ``note`` is the requester's own words, kept on the round and shown with it."""
     from storage.models import ROUND_TRIGGER
 
     if trigger not in ROUND_TRIGGER:
@@ -260,8 +273,10 @@ def queue_round(engine: Engine, trigger: str, live: dict, only_one: bool = True)
                         error="superseded by a requested round")).rowcount == 1  # fmt: skip
             if not superseded:
                 raise RoundBusy(f"round {busy.id} is already {busy.status}")
-        r = TrainingRound(status="queued", trigger=trigger, metrics={"extra": {"live": live},
-                          "progress": {"phase": "queued"}})  # fmt: skip
+        m = {"extra": {"live": live}, "progress": {"phase": "queued"}}
+        if note:
+            m["note"] = note
+        r = TrainingRound(status="queued", trigger=trigger, metrics=m)
         s.add(r)
         s.flush()
         return r.id
@@ -280,6 +295,7 @@ def cancel_round(engine: Engine, round_id: int) -> str:
             raise NotFound(f"no training round {round_id}")
         if r.status == "queued":
             r.status, r.error = "cancelled", "cancelled on request"
+            r.finished_at = datetime.now(UTC)
         elif r.status == "running":
             r.metrics = {**(r.metrics or {}), "cancel_requested": True}
         else:

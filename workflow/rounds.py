@@ -518,14 +518,17 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
             m = c.execute(
                 select(TrainingRound.metrics).where(TrainingRound.id == round_id)
             ).scalar_one()
-        if (m or {}).get("cancel_requested"):
+        cancelled = bool((m or {}).get("cancel_requested"))
+        if cancelled:
             from workflow.training import end_round
 
             end_round(engine, round_id, "cancelled", error="cancelled on request")
         else:
             _end_failed(engine, round_id, e)
         if isinstance(e, Exception):
-            _say(f"round {round_id} failed: {type(e).__name__}: {e}")
+            # The console says what the API says: a cancel is not a failure.
+            _say(f"round {round_id} cancelled on request ({e})" if cancelled
+                 else f"round {round_id} failed: {type(e).__name__}: {e}")  # fmt: skip
             return None
         raise
     finally:

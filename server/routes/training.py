@@ -29,7 +29,7 @@ train_r = APIRouter(prefix="/api", tags=["training"])
 def start_round(request: Request, body: RoundIn | None = None) -> dict:
     lv = live(request)
     try:
-        rid = lv.request_round("request")
+        rid = lv.request_round("request", body.note if body is not None else None)
     except RoundBusy as e:
         raise HTTPException(409, str(e)) from None
     return {"id": rid, "status": "queued",

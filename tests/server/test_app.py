@@ -222,16 +222,20 @@ def test_relabel_a_recorded_span(client):
 
 
 def test_training_rounds_queue_and_cancel(client):
-    r = client.post("/api/training/rounds")
+    bad = client.post("/api/training/rounds", json={"note": "a\u0000b"})
+    assert bad.status_code == 422 and "note" in bad.text  # one line of printable text
+    r = client.post("/api/training/rounds", json={"note": "after the night drives"})
     assert r.status_code == 202
     rid = r.json()["id"]
     got = client.get(f"/api/training/rounds/{rid}").json()
     assert got["status"] == "queued" and got["trigger"] == "request"
+    assert got["note"] == "after the night drives"  # kept, not only validated
     assert client.get("/api/training/rounds").json()["rounds"][0]["id"] == rid
     # One round at a time (issue "guard" 10; the dashboard already refused a second one).
     again = client.post("/api/training/rounds")
     assert again.status_code == 409 and f"round {rid} is already queued" in again.text
     assert client.post(f"/api/training/rounds/{rid}/cancel").json()["status"] == "cancelled"
+    assert client.get(f"/api/training/rounds/{rid}").json()["finished_at"]  # when it ended
     assert client.post(f"/api/training/rounds/{rid}/cancel").status_code == 409
     assert client.get("/api/training/rounds/424242").status_code == 404
 
@@ -244,10 +248,15 @@ def test_evaluations_queue_and_run_in_the_worker(client):
                 {"suite": "tiny-00", "model": "/no/model"}):  # fmt: skip
         r = client.post("/api/evaluations", json=bad)
         assert r.status_code == 422, bad
+    # An unknown version is named in the API's words, never with the server's database URL.
+    r = client.post("/api/evaluations", json={"suite": "tiny-00", "model": "999"})
+    assert r.status_code == 422 and r.json()["detail"] == (
+        "no model version 999 (GET /api/models lists them)")  # fmt: skip
     r = client.post("/api/evaluations", json={"suite": "tiny-00,tiny-01", "agent": "weak"})
     assert r.status_code == 202
     eid = r.json()["id"]
-    assert client.get(f"/api/evaluations/{eid}").json()["status"] == "queued"
+    got = client.get(f"/api/evaluations/{eid}").json()
+    assert got["status"] == "queued" and got["queue_position"] == 1, got
     # The trainer worker's loop, once, in this process (the app here has trainer=off).
     import torch
 
@@ -471,8 +480,11 @@ def test_token_guards_every_mutating_route(tmp_path):
                    .replace("{version_id}", "1").replace("{eval_id}", "1"))  # fmt: skip
             r = c.request(method, url, json={})
             assert r.status_code == 401, (method, path, r.status_code)
+            assert r.json()["detail"] == "a bearer token is required"
             r = c.request(method, url, json={}, headers={"Authorization": "Bearer wrong"})
             assert r.status_code == 401
+            # A typo is told apart from a missing header (never which token is right).
+            assert r.json()["detail"] == "the bearer token is not this server's", r.text
         ok = c.post("/api/session/pause", headers={"Authorization": "Bearer s3cret"})
         assert ok.status_code == 200
         assert c.get("/api/session").status_code == 200  # reads stay open

@@ -65,6 +65,22 @@ def test_elapsed_and_eta_while_training_and_validating(engine):
         assert round_clock(round_out(q)) == " · position 1 in the queue"
 
 
+def test_a_round_that_ended_midway_stops_its_clock(engine):
+    """A cancelled (or failed) round never reaches the done phase: its elapsed time is its span
+    to ``finished_at``, not a clock that keeps running."""
+    from datetime import UTC, datetime, timedelta
+
+    with Session(engine) as s:
+        r = _add(s, "cancelled", {"phase": "training", "started": time.time() - 60,
+                                  "epoch": 1, "epochs": 4})  # fmt: skip
+        r.finished_at = datetime.now(UTC) - timedelta(seconds=20)
+        s.flush()
+        out = round_out(r)
+        assert out["elapsed_s"] == pytest.approx(40, abs=2) and out["eta_s"] is None
+        time.sleep(1.1)
+        assert round_out(r)["elapsed_s"] == out["elapsed_s"]
+
+
 def test_a_queued_round_says_what_it_waits_for(engine):
     """A trainer runs one job at a time: a round queued while the served model's validation (a
     prevalidation) or another evaluation runs says so, in the API and on the Training tab."""
@@ -98,3 +114,26 @@ def test_a_live_round_validates_two_routes_at_a_time_where_cores_allow():
     )
     cfg = live_rounds_config(url, {"validation_workers": 3, "agent": "medium", "scale": "ci"})
     assert (cfg.workers, cfg.agent, cfg.scale, cfg.rounds) == (3, "medium", "ci", 1)
+
+
+def test_a_queued_evaluation_says_where_it_stands(engine):
+    """Rounds go before evaluations in a trainer's queue: a queued evaluation says which job
+    holds it, and its place among the queued evaluations."""
+    from workflow.evaluations import eval_out
+
+    with Session(engine) as s:
+        a = Evaluation(suite="long", agent="weak", status="queued", spec={})
+        b = Evaluation(suite="tiny", agent="weak", status="queued", spec={})
+        s.add_all([a, b])
+        s.flush()
+        assert [eval_out(e)["queue_position"] for e in (a, b)] == [1, 2]
+        assert eval_out(b)["waiting_for"] is None
+        r = _add(s, "running", {"phase": "training"})
+        assert eval_out(b)["waiting_for"] == (f"round {r.id} goes first: a trainer runs rounds "
+                                              "before evaluations")  # fmt: skip
+        r.status = "finished"
+        a.status = "running"
+        s.flush()
+        assert eval_out(b)["waiting_for"] == (f"evaluation {a.id} runs first: a trainer runs "
+                                              "one job at a time")  # fmt: skip
+        assert eval_out(b)["queue_position"] == 1 and eval_out(a)["queue_position"] is None

@@ -133,6 +133,7 @@ def test_on_epoch_reports_each_epoch_and_stop_cancels_within_a_batch():
     cfg = TrainConfig(model=MobcConfig(**SMALL), epochs=2, batch_size=8, seed=0)
     res = train_round(cfg, (_Items(24, 0), _Items(12, 1)), on_epoch=rows.append)
     assert [r["epoch"] for r in rows] == [1, 2] and rows == res.history
+    assert {r["epochs"] for r in rows} == {2}  # the live round's ETA needs it (round_queue)
     stop = threading.Event()
     stop.set()
     with pytest.raises(RoundStopped, match="epoch 1 of 2"):
