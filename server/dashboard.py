@@ -58,7 +58,7 @@ def _page(p: str | None) -> str:
 def login_page(message: str = "", status: int = 200, page: str = PAGES[0]) -> HTMLResponse:
     note = f'<p class="err">{html.escape(message)}</p>' if message else ""
     page = _page(page)
-    body = f"""<!doctype html><html lang="en"><head><meta charset="utf-8">
+    body = f"""<!doctype html><html lang="en"><head><meta charset="utf-8"><link rel="icon" href="data:,">
 <title>HiL-OBC Lab: log in</title><meta name="viewport" content="width=device-width">
 <style>body{{font:16px system-ui,sans-serif;max-width:24em;margin:12vh auto;padding:0 1em}}
 input,button{{font:inherit;padding:.4em;width:100%;box-sizing:border-box;margin:.3em 0}}
