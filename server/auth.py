@@ -142,25 +142,31 @@ def ws_refusal(conn: HTTPConnection, extra_token: str | None = None) -> tuple[in
     if not origin_ok(settings, conn.headers.get("origin"), conn.headers.get("host")):
         return 4403, "this origin may not control the server"
     if not (logged_in(conn) or token_ok(settings, extra_token) and extra_token is not None):
+        if bearer(conn) or extra_token:
+            return 4401, "the bearer token is not this server's"
         return 4401, "log in at /dashboard/ or send the bearer token"
     return None
+
+
+def _refused(got: str | None, missing: str) -> HTTPException:
+    """The 401 for a request without a valid token: a typo in the token is told apart from a
+    missing one (which token is right is not)."""
+    if got:
+        return HTTPException(401, "the bearer token is not this server's",
+                             {"WWW-Authenticate": 'Bearer error="invalid_token"'})  # fmt: skip
+    return HTTPException(401, missing, {"WWW-Authenticate": "Bearer"})
 
 
 def require_login(request: Request) -> None:
     """For reads that cost the server (an episode video): the bearer token or a dashboard
     session (the Replay tab's link sends the SameSite=Strict cookie)."""
     if not logged_in(request):
-        raise HTTPException(401, "log in at /dashboard/ or send the bearer token",
-                            {"WWW-Authenticate": "Bearer"})  # fmt: skip
+        raise _refused(bearer(request), "log in at /dashboard/ or send the bearer token")
 
 
 def require_token(request: Request) -> None:
     settings: Settings = request.app.state.settings
     if not origin_ok(settings, request.headers.get("origin"), request.headers.get("host")):
         raise HTTPException(403, "requests from this origin may not control the server")
-    got = bearer(request)
-    if not token_ok(settings, got):
-        # A typo in the token is told apart from a missing header (which token is right is not).
-        why = "a bearer token is required" if not got else "the bearer token is not this server's"
-        raise HTTPException(401, why, {"WWW-Authenticate": 'Bearer error="invalid_token"'}
-                            if got else {"WWW-Authenticate": "Bearer"})  # fmt: skip
+    if not token_ok(settings, bearer(request)):
+        raise _refused(bearer(request), "a bearer token is required")

@@ -74,7 +74,8 @@ class RelabelIn(Strict):
 
 
 class RoundIn(Strict):
-    note: str | None = Field(None, max_length=200, pattern=r"^[^\x00-\x1f\x7f]*$")
+    # No control, format (bidi overrides) or line / paragraph separator characters.
+    note: str | None = Field(None, max_length=200, pattern=r"^[^\p{Cc}\p{Cf}\p{Zl}\p{Zp}]*$")
     """The requester's words, kept on the round (``GET /api/training/rounds``); one line of
     printable text."""
 

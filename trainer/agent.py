@@ -101,6 +101,8 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
     spec = spec.strip()
     if not spec:
         raise KeyError("the model is empty: give a checkpoint path, 'active' or a version id")
+    if spec.isdigit() and not (spec.isascii() and int(spec) < 2**63):
+        raise KeyError(f"model {spec!r}: not a version id (a version id is a 64-bit integer)")
     if spec == "active" or spec.isdigit():
         if not db:
             raise KeyError(f"--model {spec} reads the model registry: add --db URL")

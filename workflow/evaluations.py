@@ -66,6 +66,8 @@ def queue_evaluation(
         if want == "active" and registry.active(engine) is None:
             raise EvaluationError("the server has no active model (GET /api/models)")
         if want.isdigit():
+            if not (want.isascii() and int(want) < 2**63):  # "²" is a digit; ids are 64-bit
+                raise EvaluationError(f"model {want!r}: not a version id (GET /api/models)")
             try:
                 registry.get(engine, int(want))
             except registry.RegistryError as e:

@@ -245,7 +245,9 @@ def test_evaluations_queue_and_run_in_the_worker(client):
     from workflow.jobs import JOBS
 
     for bad in ({"suite": "nowhere"}, {"suite": "tiny-00", "agent": "pilot"},
-                {"suite": "tiny-00", "model": "/no/model"}):  # fmt: skip
+                {"suite": "tiny-00", "model": "/no/model"},
+                {"suite": "tiny-00", "model": "\u00b2"},  # a digit, not a version id
+                {"suite": "tiny-00", "model": "1" * 30}):  # past a 64-bit id  # fmt: skip
         r = client.post("/api/evaluations", json=bad)
         assert r.status_code == 422, bad
     # An unknown version is named in the API's words, never with the server's database URL.
@@ -490,7 +492,13 @@ def test_token_guards_every_mutating_route(tmp_path):
         assert c.get("/api/session").status_code == 200  # reads stay open
         with pytest.raises(WebSocketDisconnect) as e, c.websocket_connect("/api/control/ws") as ws:
             ws.receive_json()
-        assert e.value.code == 4401
+        assert e.value.code == 4401 and "log in" in e.value.reason
+        with (
+            pytest.raises(WebSocketDisconnect) as e,
+            c.websocket_connect("/api/control/ws", headers={"Authorization": "Bearer typo"}) as ws,
+        ):
+            ws.receive_json()
+        assert (e.value.code, e.value.reason) == (4401, "the bearer token is not this server's")
         # A token in the URL is not a credential (it would land in logs and history).
         with (
             pytest.raises(WebSocketDisconnect) as e,

@@ -65,20 +65,31 @@ def test_elapsed_and_eta_while_training_and_validating(engine):
         assert round_clock(round_out(q)) == " · position 1 in the queue"
 
 
-def test_a_round_that_ended_midway_stops_its_clock(engine):
+def test_a_round_that_ended_midway_stops_its_clock(engine, monkeypatch):
     """A cancelled (or failed) round never reaches the done phase: its elapsed time is its span
-    to ``finished_at``, not a clock that keeps running."""
+    to ``finished_at``, not a clock that keeps running; read back as SQLite hands it (a naive
+    UTC time) on a machine whose local time is not UTC."""
     from datetime import UTC, datetime, timedelta
 
-    with Session(engine) as s:
-        r = _add(s, "cancelled", {"phase": "training", "started": time.time() - 60,
-                                  "epoch": 1, "epochs": 4})  # fmt: skip
-        r.finished_at = datetime.now(UTC) - timedelta(seconds=20)
-        s.flush()
-        out = round_out(r)
-        assert out["elapsed_s"] == pytest.approx(40, abs=2) and out["eta_s"] is None
-        time.sleep(1.1)
-        assert round_out(r)["elapsed_s"] == out["elapsed_s"]
+    monkeypatch.setenv("TZ", "America/New_York")
+    time.tzset()
+    try:
+        with Session(engine) as s:
+            r = _add(s, "cancelled", {"phase": "training", "started": time.time() - 60,
+                                      "epoch": 1, "epochs": 4})  # fmt: skip
+            r.finished_at = datetime.now(UTC) - timedelta(seconds=20)
+            s.commit()
+            rid = r.id
+        with Session(engine) as s:
+            r = s.get(TrainingRound, rid)
+            assert r.finished_at.tzinfo is None  # what SQLite gives back
+            out = round_out(r)
+            assert out["elapsed_s"] == pytest.approx(40, abs=2) and out["eta_s"] is None
+            time.sleep(1.1)
+            assert round_out(r)["elapsed_s"] == out["elapsed_s"]
+    finally:
+        monkeypatch.delenv("TZ")
+        time.tzset()
 
 
 def test_a_queued_round_says_what_it_waits_for(engine):
