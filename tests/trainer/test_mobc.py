@@ -190,6 +190,18 @@ def _mirror(b):
 
 @pytest.mark.slow
 def test_flip_symmetry_after_training_on_both():
+    # One thread, whatever earlier tests left: the figures then do not move with the reduction
+    # order (session 29: corr 0.846 on one thread, 0.970 on two; trained without the mirrored
+    # half it is 0.51 / 0.57 and the ratio below 0.60 / 0.58, so the bounds sit between).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        _flip_symmetry()
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _flip_symmetry() -> None:
     torch.manual_seed(2)
     m = Mobc(MobcConfig(**SMALL)).train()
     untrained = Mobc(MobcConfig(**SMALL)).eval()
@@ -213,8 +225,8 @@ def test_flip_symmetry_after_training_on_both():
         sm0 = untrained.predict(mh["images"], mh["motion"], mh["targets"])["steer"]
     # Mirrored inputs give mirrored steering on samples it never saw, far more than an
     # untrained network does (whose outputs also move with the mirrored brightness).
-    assert torch.corrcoef(torch.stack([s, -sm]))[0, 1] > 0.85
-    assert float((s + sm).abs().mean()) < 0.6 * float((s0 + sm0).abs().mean())
+    assert torch.corrcoef(torch.stack([s, -sm]))[0, 1] > 0.75
+    assert float((s + sm).abs().mean()) < 0.45 * float((s0 + sm0).abs().mean())
 
 
 def test_policy_keeps_history_and_resets():
