@@ -90,6 +90,12 @@ def shipped_models() -> list[str]:
     return sorted(p.stem for p in SHIPPED_DIR.glob("*.safetensors"))
 
 
+def check_version_id(spec: str) -> None:
+    """Refuse a digit string that is no registry version id ("²" is a digit; ids are 64-bit)."""
+    if spec.isdigit() and not (spec.isascii() and int(spec) < 2**63):
+        raise KeyError(f"model {spec!r}: not a version id (a version id is a 64-bit integer)")
+
+
 def resolve_model(spec: str, db: str | None = None) -> ModelRef:
     """``--model SPEC``: a checkpoint path, the name of a shipped model (``pi0``), ``active``
     (the registry's active model) or a version id (both need ``--db``). Raises ``KeyError``
@@ -101,8 +107,7 @@ def resolve_model(spec: str, db: str | None = None) -> ModelRef:
     spec = spec.strip()
     if not spec:
         raise KeyError("the model is empty: give a checkpoint path, 'active' or a version id")
-    if spec.isdigit() and not (spec.isascii() and int(spec) < 2**63):
-        raise KeyError(f"model {spec!r}: not a version id (a version id is a 64-bit integer)")
+    check_version_id(spec)
     if spec == "active" or spec.isdigit():
         if not db:
             raise KeyError(f"--model {spec} reads the model registry: add --db URL")

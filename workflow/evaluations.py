@@ -48,7 +48,7 @@ def queue_evaluation(
     model active at request time), so the result names the version it measured."""
     from sim.agents import registered_agents
     from sim.hil.evaluate import resolve_suite
-    from trainer.agent import resolve_model
+    from trainer.agent import check_version_id, resolve_model
 
     try:
         ids = resolve_suite(suite, seed)
@@ -66,8 +66,10 @@ def queue_evaluation(
         if want == "active" and registry.active(engine) is None:
             raise EvaluationError("the server has no active model (GET /api/models)")
         if want.isdigit():
-            if not (want.isascii() and int(want) < 2**63):  # "²" is a digit; ids are 64-bit
-                raise EvaluationError(f"model {want!r}: not a version id (GET /api/models)")
+            try:
+                check_version_id(want)
+            except KeyError as e:
+                raise EvaluationError(str(e).strip("'\"")) from None
             try:
                 registry.get(engine, int(want))
             except registry.RegistryError as e:
