@@ -227,7 +227,8 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
             if spec.get("kind") == PREVALIDATION:
                 out = _prevalidate(url, engine, row.model_version_id, spec)
             else:
-                out = evaluate(spec["routes"], row.agent, seed=row.seed, workers=1, policy=policy)
+                out = evaluate(spec["routes"], row.agent, seed=row.seed, workers=1,
+                               policy=policy, progress=lambda r: _add_route(engine, eval_id, r))  # fmt: skip
         except BaseException as e:  # noqa: BLE001  (recorded on the row)
             status, err = (
                 ("aborted" if not isinstance(e, Exception) else "failed"),
@@ -244,8 +245,8 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
             def close(s):
                 ev = s.get(Evaluation, eval_id)
                 ev.status, ev.error, ev.finished_at = status, err, datetime.now(UTC)
-                if out is not None:
-                    ev.groups, ev.routes = out["groups"], out["routes"]
+                # A partial run is no score: the routes shown while it ran go with it.
+                ev.groups, ev.routes = (out["groups"], out["routes"]) if out else ({}, [])
 
             write_transaction(engine, close)
         return out
@@ -257,9 +258,21 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
         engine.dispose()
 
 
+def _add_route(engine: Engine, eval_id: int, row: dict) -> None:
+    """A running evaluation's finished route, kept as it finishes (its progress on the API)."""
+
+    def add(s):
+        ev = s.get(Evaluation, eval_id)
+        ev.routes = [*(ev.routes or []), row]  # a new list: JSON columns track assignment only
+
+    write_transaction(engine, add)
+
+
 def eval_out(ev: Evaluation) -> dict:
     """An evaluation as the API shows it; a queued one with its place in the queue and the job
-    it waits for (a trainer runs one job at a time, rounds before evaluations)."""
+    it waits for (a trainer runs one job at a time, rounds before evaluations); a running one
+    with the routes it has finished (``routes_done`` of ``routes_total``, each route's scores in
+    ``routes``; a prevalidation's come at its end), its ``groups`` once all have."""
     s = object_session(ev)
     queued = ev.status == "queued" and s is not None
     return {
@@ -267,6 +280,8 @@ def eval_out(ev: Evaluation) -> dict:
         "queue_position": queue_position(s, Evaluation, ev) if queued else None,
         "waiting_for": _eval_waits_for(s, ev.id) if queued else None,
         "model_version": ev.model_version_id, "model": (ev.spec or {}).get("model"),
+        "routes_done": len(ev.routes or []),
+        "routes_total": len((ev.spec or {}).get("routes") or []) or None,
         "groups": ev.groups, "routes": ev.routes, "error": ev.error,
         "created_at": ev.created_at.isoformat() if ev.created_at else None,
         "finished_at": ev.finished_at.isoformat() if ev.finished_at else None,

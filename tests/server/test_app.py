@@ -266,6 +266,7 @@ def test_evaluations_queue_and_run_in_the_worker(client):
     ev = client.get(f"/api/evaluations/{eid}").json()
     assert ev["status"] == "finished", ev["error"]
     assert ev["model_version"] == 1 and [r["route"] for r in ev["routes"]] == ["tiny-00", "tiny-01"]
+    assert ev["routes_done"] == ev["routes_total"] == 2
     # The worker's figures are the evaluation's: the same routes, agent, model and seed run here
     from sim.hil.evaluate import evaluate
     from storage import registry

@@ -1,6 +1,6 @@
 """Evaluations of the live server (issue "guard" 10): a limit on open ones, a cancel route,
-and a running evaluation that stops on a cancel or on the worker's stop, within an episode
-step and with no scores stored."""
+a running evaluation that shows its finished routes as it runs, and one that stops on a cancel
+or on the worker's stop, within an episode step and with no scores stored."""
 
 import threading
 import time
@@ -80,3 +80,21 @@ def test_the_worker_stop_ends_a_running_evaluation(client):
     ev = status(c, eid)
     assert ev["status"] == "aborted" and ev["error"] == "the trainer stopped", ev
     stop_requested().clear()  # this process's flag (the worker is its own process in serve)
+
+
+def test_a_running_evaluation_shows_its_finished_routes_and_a_cancel_drops_them(client):
+    c = client
+    ids = ["tiny-00", "tiny-01", "tiny-02", "tiny-03"]
+    eid = c.post("/api/evaluations", json={"suite": ",".join(ids), "agent": "expert",
+                                           "model": None}).json()["id"]
+    assert status(c, eid)["routes_done"] == 0 and status(c, eid)["routes_total"] == 4
+    t = run_worker(c)
+    wait_for(lambda: status(c, eid)["routes_done"] >= 1, 120)
+    ev = status(c, eid)
+    assert ev["status"] == "running" and 1 <= ev["routes_done"] < 4, ev
+    assert [r["route"] for r in ev["routes"]] == ids[: ev["routes_done"]]
+    assert 0 <= ev["routes"][0]["ds"] <= 100 and not ev["groups"]  # groups only at the end
+    c.post(f"/api/evaluations/{eid}/cancel")
+    t.join(30)
+    ev = status(c, eid)
+    assert ev["status"] == "cancelled" and ev["routes"] == [] and ev["routes_done"] == 0, ev
