@@ -85,8 +85,9 @@ def test_the_worker_stop_ends_a_running_evaluation(client):
 def test_a_running_evaluation_shows_its_finished_routes_and_a_cancel_drops_them(client):
     c = client
     ids = ["tiny-00", "tiny-01", "tiny-02", "tiny-03"]
-    eid = c.post("/api/evaluations", json={"suite": ",".join(ids), "agent": "expert",
-                                           "model": None}).json()["id"]
+    eid = c.post(
+        "/api/evaluations", json={"suite": ",".join(ids), "agent": "expert", "model": None}
+    ).json()["id"]
     assert status(c, eid)["routes_done"] == 0 and status(c, eid)["routes_total"] == 4
     t = run_worker(c)
     wait_for(lambda: status(c, eid)["routes_done"] >= 1, 120)
