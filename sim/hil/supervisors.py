@@ -5,10 +5,11 @@ A supervisor watches with privileged look-ahead (it reads the world, as a person
 cameras and the map would judge the scene) and intervenes:
 
 * **when**: the trigger T exceeds its threshold, or it foresees an infraction: a red light it
-  will not stop for, a manoeuvre being missed (the car is leaving the planned path), or a
-  collision (the current trajectory's clearance over the 4 s horizon falls below 1 m while the
-  desired trajectory's stays at least 2 m larger; the same clearances as the trigger, so a
-  stopped car on the planned lane is seen as well as one off it);
+  will not stop for (or, standing at it, would move off through), a manoeuvre being missed
+  (the car is leaving the planned path), or a collision (the current trajectory's clearance
+  over the 4 s horizon falls below 1 m while the desired trajectory's stays at least 2 m
+  larger; the same clearances as the trigger, so a stopped car on the planned lane is seen as
+  well as one off it);
 * **after** its reaction time (experienced ~0.3 s, inexperienced ~0.8 s);
 * **how**: a *prompt* (a high-level command executed by the command-following controller) when a
   manoeuvre instruction is about to be missed and there is still room to make it, otherwise
@@ -193,7 +194,10 @@ class SimulatedSupervisor:
         v = obs.motion.speed
         if q.light_ahead == "red" and q.light_distance > 0:
             stop_dist = v * v / (2 * 5.0) + 2.0
-            if q.light_distance < stop_dist + 10.0 and a_base.brake < 0.2 and v > 2.0:
+            # Standing at the light counts while the base would move off: released there, a
+            # base that has chosen to run the light creeps over the line (session 30).
+            moving_off = v > 2.0 or a_base.throttle > 0.05
+            if q.light_distance < stop_dist + 10.0 and a_base.brake < 0.2 and moving_off:
                 return "red_light"
         if abs(q.e_path) > 1.8 or abs(q.heading_error) > 0.5 and v > 2.0:
             return "off_route"

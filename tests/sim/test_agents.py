@@ -82,6 +82,22 @@ def test_experienced_supervisor_rescues_the_weak_agent(rid):
     assert kinds & {"manual", "prompt"}
 
 
+def test_the_supervisor_holds_a_base_that_would_run_the_red_light_until_green():
+    # s5/long-02 (a dev route): weak has chosen to run the first light. Until session 30 the
+    # supervisor stopped the car, handed it back standing (a red-light concern needed 2 m/s),
+    # and weak crept over the line on red between takeovers (a red light at 14.2 s).
+    frames: list = []
+    sup = make_supervisor("experienced")
+    run_route("s5/long-02", "weak", supervisor=sup, on_frame=frames.append, max_steps=450)
+    red = [f for f in frames if f.observation.plan.light_ahead == "red"
+           and 0 < f.observation.plan.light_distance < 12.0]  # fmt: skip
+    assert red, "the route's first light must be red on approach"
+    assert any(f.a_base.throttle > 0.5 for f in red), "weak must want to run it"
+    assert all(f.intervention != "none" for f in red if f.a_base.throttle > 0.05)
+    assert frames[-1].infractions == 0  # nothing in 30 s: no red light
+    assert frames[-1].observation.plan.s > 40.0  # it drove on after green
+
+
 @pytest.mark.parametrize(("profile", "frames"), [("experienced", 5), ("inexperienced", 12)])
 def test_reaction_time_and_release(profile, frames):
     """Each takeover lands ``reaction_s`` (0.3 / 0.8 s = 5 / 12 frames at 15 Hz) after the
