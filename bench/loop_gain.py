@@ -48,14 +48,14 @@ def _eval(agent: str, ids: list[str], workers: int, policy=None, fusion=None) ->
     return {"groups": out["groups"], "routes": out["routes"]}
 
 
-def _ceiling(agent: str, ids: list[str], workers: int, out_dir: Path) -> dict:
+def _ceiling(agent: str, ids: list[str], workers: int, out_dir: Path, supervisor: str) -> dict:
     """The supervised ceiling: the base with the experienced supervisor at test time, on the
     evaluation routes (no learned policy, so no cameras: cheap). Measured on every run, since
     it moves with the simulated supervisor (``bench/supervisor_safety.py``)."""
     from sim.hil.evaluate import evaluate
 
-    print(f"[{agent}] supervised ceiling (experienced) on {len(ids)} routes", file=sys.stderr)
-    out = evaluate(ids, agent, seed=0, workers=workers, supervisor="experienced")
+    print(f"[{agent}] supervised ceiling ({supervisor}) on {len(ids)} routes", file=sys.stderr)
+    out = evaluate(ids, agent, seed=0, workers=workers, supervisor=supervisor)
     (out_dir / f"ceiling_{agent}.json").write_text(json.dumps(out))
     return out["groups"]
 
@@ -85,7 +85,7 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
     fusion = _fusion(args)
     print(f"[{agent}] base alone on {len(ids)} evaluation routes", file=sys.stderr)
     base = _eval(agent, ids, args.workers)
-    ceiling = _ceiling(agent, ids, args.workers, Path(args.dir))
+    ceiling = _ceiling(agent, ids, args.workers, Path(args.dir), args.supervisor)
     train_options = {"freeze_trunk": args.freeze_trunk}
     if args.lr is not None:
         train_options["lr"] = args.lr
@@ -94,7 +94,7 @@ def run_agent(agent: str, args: argparse.Namespace, ids: list[str]) -> dict:
     if args.calibration_folds:
         train_options["calibration_folds"] = args.calibration_folds
     cfg = RoundsConfig(
-        url=url, agent=agent, supervisor="experienced", rounds=args.rounds, scale=args.scale,
+        url=url, agent=agent, supervisor=args.supervisor, rounds=args.rounds, scale=args.scale,
         workers=args.workers, init_model=args.init_model or None, capacity=args.capacity,
         out_dir=str(Path(args.dir) / f"{agent}-models"), mode=args.mode,
         train_options=train_options, fusion=fusion.to_json() if fusion else None,
@@ -217,6 +217,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--agents", default="weak,medium,strong")
     ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--supervisor", default="experienced",
+                    help="simulated supervisor of the rounds and the ceiling (sim.hil.supervisors."
+                         "PROFILES; experienced-red-hold: session 30's experiment)")  # fmt: skip
     ap.add_argument("--scale", default="smoke", choices=["smoke", "full", "ci"])
     ap.add_argument(
         "--init-model", default="pi0", help="pi_0 of every database (path or shipped name)"
@@ -278,6 +281,10 @@ def main() -> None:
         raise SystemExit(str(e)) from None
     if args.capacity is not None and args.capacity < 1:
         raise SystemExit("--capacity must be >= 1")
+    from sim.hil.supervisors import PROFILES
+
+    if args.supervisor not in PROFILES:
+        raise SystemExit(f"unknown supervisor {args.supervisor!r}; known: {', '.join(PROFILES)}")
     import torch
 
     from sim.hil.evaluate import resolve_suite

@@ -26,6 +26,7 @@ from hilobc.common import (
     worker_count,
     workers_arg,
 )
+from sim.hil.supervisors import PROFILES
 
 
 def _bayes_overrides(args: argparse.Namespace) -> dict:
@@ -402,7 +403,7 @@ def add_commands(cmd: Command) -> None:
     )  # fmt: skip
     agent_arg(ro, required=True)
     ro.add_argument("--supervisor", required=True, type=nonempty("--supervisor"),
-                    help="simulated supervisor profile (experienced, inexperienced)")  # fmt: skip
+                    help=f"simulated supervisor profile ({', '.join(PROFILES)})")  # fmt: skip
     ro.add_argument("--rounds", type=positive_int, required=True, help="rounds to have finished")
     db_arg(ro)
     ro.add_argument("--scale", choices=["smoke", "full", "ci"], default="smoke",

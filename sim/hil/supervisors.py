@@ -5,8 +5,8 @@ A supervisor watches with privileged look-ahead (it reads the world, as a person
 cameras and the map would judge the scene) and intervenes:
 
 * **when**: the trigger T exceeds its threshold, or it foresees an infraction: a red light it
-  will not stop for (or, standing at it, would move off through), a manoeuvre being missed
-  (the car is leaving the planned path), or a collision (the current trajectory's clearance
+  will not stop for (with ``holds_red``, also one it would move off through from a standstill),
+  a manoeuvre being missed (the car is leaving the planned path), or a collision (the current trajectory's clearance
   over the 4 s horizon falls below 1 m while the desired trajectory's stays at least 2 m
   larger; the same clearances as the trigger, so a stopped car on the planned lane is seen as
   well as one off it);
@@ -90,11 +90,22 @@ class SupervisorProfile:
     """Std of throttle/brake noise on manual control."""
     release_s: float
     """How long the situation must stay resolved before handing back [s]."""
+    holds_red: bool = False
+    """Whether it keeps control at a red light, standing, while the base would move off (until
+    green). Without it the red-light concern needs 2 m/s, so it can hand back a stopped car to
+    a base that then creeps over the line (session 30: 4 of weak's 5 supervised red lights on
+    dev routes)."""
 
 
 PROFILES = {
     "experienced": SupervisorProfile("experienced", 0.3, 0.6, 0.02, 0.03, 0.6),
     "inexperienced": SupervisorProfile("inexperienced", 0.8, 0.9, 0.08, 0.10, 1.8),
+    # Session 30's experiment: experienced, holding red lights. It raised every supervised
+    # ceiling, and weak's fresh loop under it promoted none of three rounds (all refused on
+    # IS), so the loop's default stays "experienced" (docs/measured.md).
+    "experienced-red-hold": SupervisorProfile(
+        "experienced-red-hold", 0.3, 0.6, 0.02, 0.03, 0.6, holds_red=True
+    ),
 }
 
 
@@ -194,9 +205,10 @@ class SimulatedSupervisor:
         v = obs.motion.speed
         if q.light_ahead == "red" and q.light_distance > 0:
             stop_dist = v * v / (2 * 5.0) + 2.0
-            # Standing at the light counts while the base would move off: released there, a
-            # base that has chosen to run the light creeps over the line (session 30).
-            moving_off = v > 2.0 or a_base.throttle > 0.05
+            # A profile that holds the red light also counts standing at it while the base would
+            # move off: released there, a base that has chosen to run the light creeps over the
+            # line between takeovers (session 30, docs/measured.md).
+            moving_off = v > 2.0 or (self.profile.holds_red and a_base.throttle > 0.05)
             if q.light_distance < stop_dist + 10.0 and a_base.brake < 0.2 and moving_off:
                 return "red_light"
         if abs(q.e_path) > 1.8 or abs(q.heading_error) > 0.5 and v > 2.0:

@@ -82,20 +82,33 @@ def test_experienced_supervisor_rescues_the_weak_agent(rid):
     assert kinds & {"manual", "prompt"}
 
 
-def test_the_supervisor_holds_a_base_that_would_run_the_red_light_until_green():
-    # s5/long-02 (a dev route): weak has chosen to run the first light. Until session 30 the
-    # supervisor stopped the car, handed it back standing (a red-light concern needed 2 m/s),
-    # and weak crept over the line on red between takeovers (a red light at 14.2 s).
+def _red_light_frames(profile: str):
     frames: list = []
-    sup = make_supervisor("experienced")
-    run_route("s5/long-02", "weak", supervisor=sup, on_frame=frames.append, max_steps=450)
+    run_route("s5/long-02", "weak", supervisor=make_supervisor(profile), on_frame=frames.append,
+              max_steps=450)  # fmt: skip
     red = [f for f in frames if f.observation.plan.light_ahead == "red"
            and 0 < f.observation.plan.light_distance < 12.0]  # fmt: skip
     assert red, "the route's first light must be red on approach"
     assert any(f.a_base.throttle > 0.5 for f in red), "weak must want to run it"
+    return frames, red
+
+
+def test_a_red_hold_supervisor_keeps_a_base_that_would_run_the_light_until_green():
+    # s5/long-02 (a dev route): weak has chosen to run the first light.
+    frames, red = _red_light_frames("experienced-red-hold")
     assert all(f.intervention != "none" for f in red if f.a_base.throttle > 0.05)
     assert frames[-1].infractions == 0  # nothing in 30 s: no red light
     assert frames[-1].observation.plan.s > 40.0  # it drove on after green
+
+
+def test_the_experienced_supervisor_hands_back_standing_and_weak_creeps_over_the_line():
+    # The default profile, as session 30 measured it (docs/measured.md): its red-light concern
+    # needs 2 m/s, so it hands the stopped car back, weak creeps, and runs the light at 14.2 s.
+    frames, red = _red_light_frames("experienced")
+    handed = [f for f in red if f.intervention == "none" and f.a_base.throttle > 0.05
+              and f.observation.motion.speed < 2.0]  # fmt: skip
+    assert handed
+    assert frames[-1].infractions >= 1
 
 
 @pytest.mark.parametrize(("profile", "frames"), [("experienced", 5), ("inexperienced", 12)])
