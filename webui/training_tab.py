@@ -1,6 +1,7 @@
 """The dashboard's Training tab: the intervention buffer against capacity, start a round, the
-current round's phase, progress, clock and loss, the round history charts, the model list with
-activate and roll back, and the episode list. A part of :class:`webui.panel.Panel`."""
+current round's phase, progress, clock and loss, the newest evaluations, the round history
+charts, the model list with activate and roll back, and the episode list. A part of
+:class:`webui.panel.Panel`."""
 
 from __future__ import annotations
 
@@ -34,6 +35,24 @@ def round_clock(r: dict) -> str:
         bits.append(f"validation route {pr.get('routes_done', 0)}/{pr['routes_total']}"
                     + (f" ({pr['route']})" if pr.get("route") else ""))  # fmt: skip
     return "".join(f" · {b}" for b in bits)
+
+
+def evaluation_line(ev: dict) -> str:
+    """An evaluation as the Training tab lists it (``workflow.evaluations.eval_out``'s fields):
+    who drives what, its place in the queue or its routes so far, and its DS per group once
+    finished. The suite and the model are the requester's text, so they are escaped."""
+    model = f" + {md_text(ev['model'])}" if ev.get("model") else ""
+    head = f"evaluation **{ev['id']}** {ev['status']} · {md_text(ev['agent'])}{model} on {md_text(ev['suite'])}"
+    if ev.get("queue_position"):
+        why = f" · waiting: {ev['waiting_for']}" if ev.get("waiting_for") else ""
+        return f"{head} · position {ev['queue_position']} in the queue{why}"
+    if ev["status"] == "running" and ev.get("routes_total"):
+        return f"{head} · route {ev['routes_done']}/{ev['routes_total']} done"
+    groups = ev.get("groups") or {}
+    ds = " · ".join(f"{g} DS {v['ds']:.1f}" for g, v in groups.items() if isinstance(v, dict)
+                    and isinstance(v.get("ds"), (int, float)))  # fmt: skip
+    err = f" · {md_text(ev['error'])}" if ev.get("error") else ""
+    return head + (f" · {ds}" if ds else "") + err
 
 
 class TrainingTab:
@@ -108,6 +127,7 @@ class TrainingTab:
 
     def _show_training(self) -> None:
         from storage import registry
+        from workflow.evaluations import list_evaluations
         from workflow.review import recent_episodes
         from workflow.round_queue import round_history
 
@@ -135,6 +155,8 @@ class TrainingTab:
                          f"{' · ' + r['phase'] if r.get('phase') else ''}{ep}{loss}"
                          f"{round_clock(r)}{out}")  # fmt: skip
         served = lv.loop.served_version()
+        with contextlib.suppress(Exception):  # a busy database: next time
+            lines += [evaluation_line(ev) for ev in list_evaluations(lv.engine, 3)]
         lines.append(f"serving {'v' + str(served) if served else 'no registered model'}")
         if served:
             with contextlib.suppress(Exception):  # a busy database: next time

@@ -95,6 +95,9 @@ def test_a_running_evaluation_shows_its_finished_routes_and_a_cancel_drops_them(
     assert ev["status"] == "running" and 1 <= ev["routes_done"] < 4, ev
     assert [r["route"] for r in ev["routes"]] == ids[: ev["routes_done"]]
     assert 0 <= ev["routes"][0]["ds"] <= 100 and not ev["groups"]  # groups only at the end
+    from webui.training_tab import evaluation_line  # the Training tab's line for it
+
+    assert f"route {ev['routes_done']}/4 done" in evaluation_line(ev)
     c.post(f"/api/evaluations/{eid}/cancel")
     t.join(30)
     ev = status(c, eid)
