@@ -17,12 +17,17 @@ def _mmss(seconds: float) -> str:
     return f"{m // 60}:{m % 60:02d}:{sec:02d}" if m >= 60 else f"{m}:{sec:02d}"
 
 
+def _queued(job: dict) -> str:
+    """A queued round's or evaluation's place in the queue and what it waits for."""
+    why = f" · waiting: {job['waiting_for']}" if job.get("waiting_for") else ""
+    return f" · position {job['queue_position']} in the queue{why}"
+
+
 def round_clock(r: dict) -> str:
     """A round's place in the queue, or its elapsed time, ETA and validation routes, as the
     Training tab shows them (``workflow.round_queue.round_out``'s fields)."""
     if r.get("queue_position"):
-        why = f" · waiting: {r['waiting_for']}" if r.get("waiting_for") else ""
-        return f" · position {r['queue_position']} in the queue{why}"
+        return _queued(r)
     pr = r.get("progress") or {}
     bits = []
     if r.get("elapsed_s") is not None:
@@ -44,8 +49,7 @@ def evaluation_line(ev: dict) -> str:
     model = f" + {md_text(ev['model'])}" if ev.get("model") else ""
     head = f"evaluation **{ev['id']}** {ev['status']} · {md_text(ev['agent'])}{model} on {md_text(ev['suite'])}"
     if ev.get("queue_position"):
-        why = f" · waiting: {ev['waiting_for']}" if ev.get("waiting_for") else ""
-        return f"{head} · position {ev['queue_position']} in the queue{why}"
+        return head + _queued(ev)
     if ev["status"] == "running" and ev.get("routes_total"):
         return f"{head} · route {ev['routes_done']}/{ev['routes_total']} done"
     groups = ev.get("groups") or {}

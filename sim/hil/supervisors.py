@@ -6,10 +6,10 @@ cameras and the map would judge the scene) and intervenes:
 
 * **when**: the trigger T exceeds its threshold, or it foresees an infraction: a red light it
   will not stop for (with ``holds_red``, also one it would move off through from a standstill),
-  a manoeuvre being missed (the car is leaving the planned path), or a collision (the current trajectory's clearance
-  over the 4 s horizon falls below 1 m while the desired trajectory's stays at least 2 m
-  larger; the same clearances as the trigger, so a stopped car on the planned lane is seen as
-  well as one off it);
+  a manoeuvre being missed (the car is leaving the planned path), or a collision (the
+  current trajectory's clearance over the 4 s horizon falls below 1 m while the desired
+  trajectory's stays at least 2 m larger; the same clearances as the trigger, so a stopped car
+  on the planned lane is seen as well as one off it);
 * **after** its reaction time (experienced ~0.3 s, inexperienced ~0.8 s);
 * **how**: a *prompt* (a high-level command executed by the command-following controller) when a
   manoeuvre instruction is about to be missed and there is still room to make it, otherwise
