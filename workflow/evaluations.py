@@ -34,7 +34,12 @@ CANCEL_POLL_S = 0.25
 
 
 class EvaluationError(ValueError):
-    """A request that cannot be evaluated (with the reason)."""
+    """A request that cannot be evaluated (with the reason); ``field`` names the argument it
+    refuses (``suite``, ``agent`` or ``model``)."""
+
+    def __init__(self, msg: str, field: str) -> None:
+        super().__init__(msg)
+        self.field = field
 
 
 class EvaluationBusy(RuntimeError):
@@ -53,31 +58,31 @@ def queue_evaluation(
     try:
         ids = resolve_suite(suite, seed)
     except KeyError as e:
-        raise EvaluationError(str(e).strip("'\"")) from None
+        raise EvaluationError(str(e).strip("'\""), "suite") from None
     if not ids:
-        raise EvaluationError("the suite has no routes")
+        raise EvaluationError("the suite has no routes", "suite")
     if agent not in registered_agents() or agent == "learned":
         raise EvaluationError(f"unknown agent {agent!r}; use one of random, greedy, weak, "
-                              "medium, strong, expert")  # fmt: skip
+                              "medium, strong, expert", "agent")  # fmt: skip
     ref = None
     if model is not None:
         # The server's own registry, in the API's words (the CLI's name the database URL).
         want = model.strip()
         if want == "active" and registry.active(engine) is None:
-            raise EvaluationError("the server has no active model (GET /api/models)")
+            raise EvaluationError("the server has no active model (GET /api/models)", "model")
         if want.isdigit():
             try:
                 check_version_id(want)
             except KeyError as e:
-                raise EvaluationError(str(e).strip("'\"")) from None
+                raise EvaluationError(str(e).strip("'\""), "model") from None
             try:
                 registry.get(engine, int(want))
             except registry.RegistryError as e:
-                raise EvaluationError(f"{e} (GET /api/models lists them)") from None
+                raise EvaluationError(f"{e} (GET /api/models lists them)", "model") from None
         try:
             ref = resolve_model(model, url)
         except (KeyError, OSError) as e:
-            raise EvaluationError(str(e).strip("'\"")) from None
+            raise EvaluationError(str(e).strip("'\""), "model") from None
     spec = {"routes": ids, "model": model,
             "checkpoint": None if ref is None else {"path": ref.path, "sha256": ref.sha256,
                                                     "version": ref.version}}  # fmt: skip

@@ -41,6 +41,16 @@ def safe_text(x: object) -> str:
     return str(x).encode("utf-8", "backslashreplace").decode("utf-8")[:300]
 
 
+def unprocessable(
+    where: str | None, msg: str, kind: str = "value_error", **extra: object
+) -> HTTPException:
+    """A 422 for a value the body's schema accepts and a service refuses (an unknown route,
+    model or command), in the shape of FastAPI's own: ``detail`` is a list of where and why,
+    so a client reads every 422 one way. ``where`` is the body field (None: the body)."""
+    loc = ["body"] if where is None else ["body", where]
+    return HTTPException(422, [{"loc": loc, "msg": safe_text(msg), "type": kind, **extra}])
+
+
 def validation_detail(errors: list[dict]) -> list[dict]:
     """Where and why for each of pydantic's errors, never the input echoed back (a NaN or a lone
     surrogate in it cannot be serialised, and the client sent it anyway): REST's 422 and the

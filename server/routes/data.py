@@ -8,7 +8,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.responses import FileResponse, Response
 
-from server.routes.common import Auth, Id, Login, Offset, live
+from server.routes.common import Auth, Id, Login, Offset, live, unprocessable
 from server.schemas import RelabelIn
 from sim.vocab import VIEWS
 from workflow.records import episode_detail, frame_jpeg, list_episodes
@@ -39,16 +39,21 @@ def episode(
 def add_relabel(request: Request, episode_id: Id, body: RelabelIn) -> dict:
     """Mark a recorded span as "should have intervened"; its uncorrected frames enter D_IA as
     type ``relabel`` with the reviewer's name."""
+    from workflow.control import UNDERSTOOD, UnknownCommand
     from workflow.review import NotFound as ReviewNotFound
-    from workflow.review import relabel
+    from workflow.review import ReviewError, relabel
 
     try:
         return relabel(live(request).engine, episode_id, body.start, body.end, body.reviewer,
                        body.action, body.command)  # fmt: skip
     except ReviewNotFound as e:
         raise HTTPException(404, str(e)) from None
-    except ValueError as e:  # ReviewError, UnknownCommand, a bad action channel
-        raise HTTPException(422, str(e)) from None
+    except ReviewError as e:  # the span, the reviewer, nothing to relabel with
+        raise unprocessable(None, str(e)) from None
+    except UnknownCommand as e:
+        raise unprocessable("command", str(e), understood=list(UNDERSTOOD)) from None
+    except ValueError as e:  # a bad action channel
+        raise unprocessable("action", str(e)) from None
 
 
 @data_r.get("/episodes/{episode_id}/relabels")

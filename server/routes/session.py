@@ -25,6 +25,7 @@ from server.routes.common import (
     request_control,
     safe_text,
     session_out,
+    unprocessable,
     validation_detail,
 )
 from server.schemas import ActionIn, PromptIn, SessionOut, SessionPut
@@ -99,11 +100,12 @@ def put_session(request: Request, body: SessionPut) -> dict:
         try:
             get_route(r)
         except KeyError:
-            raise HTTPException(422, f"unknown route {r!r} (hilobc routes lists them)") from None
+            field = "route" if r == body.route else "playlist"
+            raise unprocessable(field, f"unknown route {r!r} (hilobc routes lists them)") from None
     if body.agent is not None and (
         body.agent not in registered_agents() or body.agent in ("learned", "expert")
     ):
-        raise HTTPException(422, "agent must be one of random, greedy, weak, medium, strong")
+        raise unprocessable("agent", "agent must be one of random, greedy, weak, medium, strong")
     if body.model is not None:
         from server.live import StartupError
 
@@ -111,7 +113,7 @@ def put_session(request: Request, body: SessionPut) -> dict:
         try:
             choice = lv.resolve_model(spec)  # loads and tests here, off the loop thread
         except (KeyError, StartupError, ValueError, OSError) as e:
-            raise HTTPException(422, str(e).strip("'\"")) from None
+            raise unprocessable("model", str(e).strip("'\"")) from None
         lv.mailbox.pin()  # an in-flight registry offer is void from here
         lv.watcher.follow = choice.follow
         lv.loop.commands.request("model", model=choice.model)
@@ -160,7 +162,7 @@ def prompt(request: Request, body: PromptIn) -> dict:
     try:
         cmd = lv.prompt(body.text)
     except UnknownCommand as e:
-        raise HTTPException(422, {"error": str(e), "understood": list(UNDERSTOOD)}) from None
+        raise unprocessable("text", str(e), understood=list(UNDERSTOOD)) from None
     except IllegalTransition as e:
         raise HTTPException(409, str(e)) from None
     return {"requested": "prompt", "mode": lv.loop.latest.get().mode, "command": cmd}

@@ -7,7 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Request
 
-from server.routes.common import Auth, Id, live
+from server.routes.common import Auth, Id, live, unprocessable
 from server.schemas import EvaluationIn, RoundIn
 from storage import registry
 from workflow import evaluations, round_queue
@@ -63,7 +63,7 @@ def start_evaluation(request: Request, body: EvaluationIn) -> dict:
         eid = queue_evaluation(lv.engine, lv.settings.db_url, body.suite, body.agent,
                                body.model, body.seed)  # fmt: skip
     except EvaluationError as e:
-        raise HTTPException(422, str(e)) from None
+        raise unprocessable(e.field, str(e)) from None
     except EvaluationBusy as e:
         raise HTTPException(409, str(e)) from None
     return {"id": eid, "status": "queued", "trainer": lv.settings.trainer_mode}

@@ -1,6 +1,6 @@
-"""`hilobc serve` with its trainer busy on an evaluation (issue "guard" 10): SIGTERM ends the
-server and its trainer child within 3 s, and a SIGKILLed server's child stops by itself; in
-both cases the evaluation is recorded as aborted, never left running or scored."""
+"""`hilobc serve` with its trainer busy on an evaluation (issue "guard" 10): SIGTERM or SIGINT
+ends the server and its trainer child within 3 s, and a SIGKILLed server's child stops by
+itself; in each case the evaluation is recorded as aborted, never left running or scored."""
 
 import os
 import signal
@@ -37,7 +37,7 @@ def alive(pid: int) -> bool:
         return False
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
 def test_the_trainer_child_ends_with_the_server(tmp_path, sig):
     db = tmp_path / "live.db"
     p, url = serve(db, "--trainer", "inprocess")
@@ -60,7 +60,7 @@ def test_the_trainer_child_ends_with_the_server(tmp_path, sig):
         gone = time.monotonic() - t0
     finally:
         stop(p)
-    if sig == signal.SIGTERM:
+    if sig != signal.SIGKILL:  # SIGINT: Ctrl-C in the terminal that runs `make run`
         assert exited <= 3.0 and gone <= 3.0, (exited, gone)
     else:
         assert gone <= 5.0, gone  # it notices the orphaning (0.2 s) and stops its episode

@@ -84,7 +84,7 @@ def test_control_over_rest(client):
     wait_for(lambda: client.get("/api/session").json()["mode"] == "autonomous")
     r = client.post("/api/control/prompt", json={"text": "do a barrel roll"})
     assert r.status_code == 422
-    assert "take the exit" in r.json()["detail"]["understood"]
+    assert "take the exit" in r.json()["detail"][0]["understood"]
     r = client.post("/api/control/prompt", json={"text": "slow down please"})
     assert r.status_code == 200 and r.json()["command"] == "slow_down"
     wait_for(lambda: client.get("/api/session").json()["mode"] == "prompt")
@@ -221,6 +221,45 @@ def test_relabel_a_recorded_span(client):
     assert r.status_code == 404
 
 
+def test_every_422_reads_one_way(client):
+    """A value the schema accepts and a service refuses (an unknown route, agent, model,
+    command; a bad span or channel) is a 422 in FastAPI's own shape: ``detail`` a list of where
+    (``loc``, naming the field) and why (``msg``), so a client reads every 422 alike."""
+    ep = client.get("/api/episodes").json()["episodes"][-1]["id"]
+    cases = (
+        ("put", "/api/session", {"route": "nope-99"}, ["body", "route"], "unknown route"),
+        ("put", "/api/session", {"playlist": ["tiny-00", "nope-98"]}, ["body", "playlist"],
+         "nope-98"),
+        ("put", "/api/session", {"agent": "expert"}, ["body", "agent"], "agent must be"),
+        ("put", "/api/session", {"model": "/no/such/model"}, ["body", "model"], "no such"),
+        ("post", "/api/control/prompt", {"text": "do a barrel roll"}, ["body", "text"],
+         "understood"),
+        ("post", "/api/evaluations", {"suite": "nowhere"}, ["body", "suite"], "unknown suite"),
+        ("post", "/api/evaluations", {"suite": "tiny-00", "agent": "pilot"}, ["body", "agent"],
+         "unknown agent"),
+        ("post", "/api/evaluations", {"suite": "tiny-00", "model": "999"}, ["body", "model"],
+         "no model version 999"),
+        ("post", f"/api/episodes/{ep}/relabels", {"start": 3, "end": 9, "reviewer": "ana"},
+         ["body"], "action"),
+        ("post", f"/api/episodes/{ep}/relabels",
+         {"start": 3, "end": 9, "reviewer": "ana", "command": "fly away"}, ["body", "command"],
+         "understood"),
+        ("post", f"/api/episodes/{ep}/relabels",
+         {"start": 3, "end": 9, "reviewer": "ana", "action": [3, 0, 0]}, ["body", "action"],
+         "steer"),
+        ("post", "/api/control/action", {"steer": 2}, ["body", "steer"], "less than"),
+    )  # fmt: skip
+    for method, path, body, loc, why in cases:
+        r = getattr(client, method)(path, json=body)
+        assert r.status_code == 422, (path, body, r.status_code, r.text)
+        detail = r.json()["detail"]
+        assert isinstance(detail, list) and detail, (path, body, r.text)
+        assert all({"loc", "msg", "type"} <= set(d) for d in detail), (path, body, detail)
+        assert detail[0]["loc"] == loc and why in r.text, (path, body, detail)
+    r = client.post("/api/control/prompt", json={"text": "do a barrel roll"})
+    assert "take the exit" in r.json()["detail"][0]["understood"]
+
+
 def test_training_rounds_queue_and_cancel(client):
     bad = client.post("/api/training/rounds", json={"note": "a\u0000b"})
     assert bad.status_code == 422 and "note" in bad.text  # one line of printable text
@@ -252,7 +291,7 @@ def test_evaluations_queue_and_run_in_the_worker(client):
         assert r.status_code == 422, bad
     # An unknown version is named in the API's words, never with the server's database URL.
     r = client.post("/api/evaluations", json={"suite": "tiny-00", "model": "999"})
-    assert r.status_code == 422 and r.json()["detail"] == (
+    assert r.status_code == 422 and r.json()["detail"][0]["msg"] == (
         "no model version 999 (GET /api/models lists them)")  # fmt: skip
     r = client.post("/api/evaluations", json={"suite": "tiny-00,tiny-01", "agent": "weak"})
     assert r.status_code == 202
@@ -398,7 +437,7 @@ def test_put_session_checks_and_switches(client):
     assert client.put("/api/session", json={"route": "nope-99"}).status_code == 422
     assert client.put("/api/session", json={"agent": "expert"}).status_code == 422
     r = client.put("/api/session", json={"model": "/no/such/model"})
-    assert r.status_code == 422 and "no such checkpoint" in r.json()["detail"]
+    assert r.status_code == 422 and "no such checkpoint" in r.json()["detail"][0]["msg"]
     assert client.put("/api/session", json={"model": "none"}).status_code == 200
     wait_for(lambda: client.get("/api/session").json()["model_version"] is None)
     assert client.get("/api/session").json()["p_to"] is None

@@ -1,5 +1,6 @@
 """schemathesis against the live app's OpenAPI (ASGI transport): no input gives a server error,
-and with a token set every mutating route answers 401 without it."""
+every 422 reads one way (a list of where and why), and with a token set every mutating route
+answers 401 without it."""
 
 import pytest
 import schemathesis
@@ -38,6 +39,10 @@ def test_no_server_errors(live_app):
         def check(case) -> None:
             r = case.call()
             assert r.status_code < 500, (case.method, case.path, r.status_code, r.text[:300])
+            if r.status_code == 422:  # FastAPI's shape, whoever refused: where and why
+                detail = r.json()["detail"]
+                assert isinstance(detail, list) and detail, (case.method, case.path, r.text)
+                assert all({"loc", "msg", "type"} <= set(d) for d in detail), r.text[:300]
 
         check()
     assert len(seen) >= 20, seen
