@@ -294,8 +294,9 @@ Command = Callable[[str, str, str], argparse.ArgumentParser]
 
 def agent_arg(q: argparse.ArgumentParser, required: bool) -> None:
     kw: dict = {"required": True} if required else {"default": "expert"}
+    default = "" if required else " (default: expert, the privileged reference driver)"
     q.add_argument(
-        "--agent", metavar="AGENT", help=f"one of: {', '.join(registered_agents())}", **kw
+        "--agent", metavar="AGENT", help=f"one of: {', '.join(registered_agents())}{default}", **kw
     )
 
 

@@ -134,7 +134,9 @@ class LiveServer:
                 raise StartupError(f"the active model v{rec.id} cannot serve: {e}") from None
         ref = resolve_model(spec, self.settings.db_url)
         try:
-            return ModelChoice(False, load_verified(ref, self.loop.probe(), label=spec))
+            # A version is labelled as the active one is ('v3'), a file or shipped name as given.
+            label = f"v{ref.version}" if ref.version is not None else spec
+            return ModelChoice(False, load_verified(ref, self.loop.probe(), label=label))
         except SwapRefused as e:
             raise StartupError(str(e)) from None
 

@@ -47,6 +47,7 @@ from workflow.control import (
     parse_prompt,
     transition,
 )
+from workflow.records import reason
 from workflow.snapshot import Snapshot
 
 
@@ -80,7 +81,7 @@ class LoopConfig:
             try:
                 get_route(r)
             except KeyError as e:
-                raise ValueError(str(e).strip("'\"")) from None
+                raise ValueError(reason(e)) from None
         if self.agent not in registered_agents() or self.agent in ("learned", "expert"):
             raise ValueError(f"the live base agent must be one of random, greedy, weak, medium, "
                              f"strong; got {self.agent!r}")  # fmt: skip

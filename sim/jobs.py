@@ -224,6 +224,8 @@ def run_pool(
                 except Exception as e:  # noqa: BLE001
                     raise JobError(f"{label(job)}: {type(e).__name__}: {e}") from None
                 take(out)
+            if _STOP.is_set() and len(results) < len(jobs):
+                raise JobStopped(signal.SIGTERM)  # the last job stopped: no partial result
         finally:
             for k in counters:
                 _COUNTERS.pop(k, None)
@@ -242,7 +244,11 @@ def run_pool(
         futs = {ex.submit(_call, fn, j): j for j in jobs}
         pending = set(futs)
         while pending:
-            done, pending = wait(pending, return_when=FIRST_COMPLETED)
+            # A stop set by another thread of this process (an evaluation cancelled through
+            # the API) reaches the workers too; a signal raises JobStopped in the main thread.
+            if _STOP.is_set():
+                raise JobStopped(signal.SIGTERM)
+            done, pending = wait(pending, timeout=0.2, return_when=FIRST_COMPLETED)
             for f in done:
                 if f.cancelled():
                     continue
@@ -250,6 +256,8 @@ def run_pool(
                 if e is not None:
                     raise JobError(f"{label(futs[f])}: {e}")
                 take(f.result())
+        if _STOP.is_set() and len(results) < len(jobs):
+            raise JobStopped(signal.SIGTERM)  # a job stopped: no partial result
     except BaseException as e:
         shared_stop.set()
         _STOP.set()

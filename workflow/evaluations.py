@@ -21,7 +21,7 @@ from storage.engine import write_transaction
 from storage.lifecycle import STOPPED_MIDWAY, queue_position
 from storage.models import Evaluation, TrainingRound
 from storage.schema import open_database
-from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
+from workflow.records import NotFound, NothingToCancel, latest_rows, one_row, reason
 
 MAX_OPEN = 2
 """Evaluations that may be queued or running at once (requested ones; a prevalidation does not
@@ -58,12 +58,13 @@ def queue_evaluation(
     try:
         ids = resolve_suite(suite, seed)
     except KeyError as e:
-        raise EvaluationError(str(e).strip("'\""), "suite") from None
+        raise EvaluationError(reason(e), "suite") from None
     if not ids:
         raise EvaluationError("the suite has no routes", "suite")
     if agent not in registered_agents() or agent == "learned":
-        raise EvaluationError(f"unknown agent {agent!r}; use one of random, greedy, weak, "
-                              "medium, strong, expert", "agent")  # fmt: skip
+        known = ", ".join(a for a in registered_agents() if a != "learned")
+        raise EvaluationError(f"unknown agent {agent!r}; use one of {known} (the model, if "
+                              "given, drives beside it as MOBC)", "agent")  # fmt: skip
     ref = None
     if model is not None:
         # The server's own registry, in the API's words (the CLI's name the database URL).
@@ -74,7 +75,7 @@ def queue_evaluation(
             try:
                 check_version_id(want)
             except KeyError as e:
-                raise EvaluationError(str(e).strip("'\""), "model") from None
+                raise EvaluationError(reason(e), "model") from None
             try:
                 registry.get(engine, int(want))
             except registry.RegistryError as e:
@@ -82,7 +83,7 @@ def queue_evaluation(
         try:
             ref = resolve_model(model, url)
         except (KeyError, OSError) as e:
-            raise EvaluationError(str(e).strip("'\""), "model") from None
+            raise EvaluationError(reason(e), "model") from None
     spec = {"routes": ids, "model": model,
             "checkpoint": None if ref is None else {"path": ref.path, "sha256": ref.sha256,
                                                     "version": ref.version}}  # fmt: skip
@@ -155,13 +156,19 @@ def queue_prevalidation(engine: Engine, live: dict) -> int | None:
     return write_transaction(engine, add)
 
 
-def _prevalidate(url: str, engine: Engine, version: int, spec: dict) -> dict:
+def _prevalidate(url: str, engine: Engine, eval_id: int, version: int, spec: dict) -> dict:
     """Run a queued prevalidation: the model's validation as a round measures it, kept in its
-    registry metrics (``workflow.rounds.opt_validation``); per-route DS and IS for the row."""
+    registry metrics (``workflow.rounds.opt_validation``); per-route DS and IS for the row, each
+    route's as it finishes (its progress on the API), all of them at the end."""
     from workflow.rounds import live_rounds_config, opt_validation
 
+    def each(r: dict) -> None:
+        _add_route(engine, eval_id, {"route": r["route"], "ds": r["ds"], "is": r["is"]})
+
     cfg = live_rounds_config(url, spec["live"])
-    got = opt_validation(engine, cfg, spec["routes"], rec=registry.get(engine, version))
+    got = opt_validation(
+        engine, cfg, spec["routes"], rec=registry.get(engine, version), on_row=each
+    )
     routes = [
         {"route": r, "ds": ds, "is": got["routes_is"].get(r)} for r, ds in got["routes"].items()
     ]
@@ -230,7 +237,7 @@ def run_queued_evaluation(url: str, eval_id: int, stop: threading.Event) -> dict
             policy = None if not ck else ("mobc", {"path": ck["path"], "sha256": ck["sha256"],
                                                    "version": ck["version"]})  # fmt: skip
             if spec.get("kind") == PREVALIDATION:
-                out = _prevalidate(url, engine, row.model_version_id, spec)
+                out = _prevalidate(url, engine, eval_id, row.model_version_id, spec)
             else:
                 out = evaluate(spec["routes"], row.agent, seed=row.seed, workers=1,
                                policy=policy, progress=lambda r: _add_route(engine, eval_id, r))  # fmt: skip
@@ -277,7 +284,7 @@ def eval_out(ev: Evaluation) -> dict:
     """An evaluation as the API shows it; a queued one with its place in the queue and the job
     it waits for (a trainer runs one job at a time, rounds before evaluations); a running one
     with the routes it has finished (``routes_done`` of ``routes_total``, each route's scores in
-    ``routes``; a prevalidation's come at its end), its ``groups`` once all have."""
+    ``routes``), its ``groups`` once all have."""
     s = object_session(ev)
     queued = ev.status == "queued" and s is not None
     return {

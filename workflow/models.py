@@ -17,6 +17,7 @@ from sqlalchemy.orm import Session
 from storage import registry
 from storage.engine import write_transaction
 from storage.models import ModelVersion
+from workflow.records import reason
 
 
 class ModelSpecError(KeyError):
@@ -53,7 +54,7 @@ def register_model(engine: Engine, spec: str, db_url: str | None = None) -> Regi
         try:
             return Registered(registry.get(engine, int(spec)), False)
         except registry.RegistryError as e:
-            raise ModelSpecError(str(e).strip("'\"")) from None
+            raise ModelSpecError(reason(e)) from None
     try:
         ref = resolve_model(spec, db_url)
     except KeyError as e:

@@ -25,6 +25,14 @@ class NotFound(LookupError):
     """No such episode, frame or row; the message says which."""
 
 
+def reason(e: BaseException) -> str:
+    """An error's message as a person reads it: a ``KeyError``'s own text, not its repr (whose
+    quotes stripping would also take a quote that ends the message)."""
+    if isinstance(e, KeyError) and len(e.args) == 1 and isinstance(e.args[0], str):
+        return e.args[0]
+    return str(e)
+
+
 class NothingToCancel(RuntimeError):
     """The round or evaluation is finished, failed or cancelled already."""
 

@@ -18,6 +18,9 @@ from storage.models import Episode, Evaluation, Frame, TrainingRound
 from workflow.records import NotFound, NothingToCancel, latest_rows, one_row
 from workflow.scales import route_sets
 
+LOSS_FIELDS = ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")
+"""What a round shows of each epoch's training row (``losses``)."""
+
 
 @dataclass(frozen=True)
 class TriggerConfig:
@@ -128,8 +131,9 @@ def round_out(r: TrainingRound) -> dict:
         if r.status == "queued" and s is not None else None,
         "waiting_for": _waiting_for(s) if r.status == "queued" and s is not None else None,
         "phase": (m.get("progress") or {}).get("phase"), "progress": m.get("progress") or {},
-        "losses": [{k: h.get(k) for k in ("epoch", "loss", "l_act", "l_to", "l_brk", "val_da")}
-                   for h in hist],
+        # The finished epochs' losses as they come (the history is written at the round's end).
+        "losses": [{k: h.get(k) for k in LOSS_FIELDS} for h in hist]
+        or list((m.get("progress") or {}).get("losses") or []),
         "summary": m.get("summary"), "model_version": r.model_version_id,
         "dataset": r.dataset_snapshot or {}, "cancel_requested": bool(m.get("cancel_requested")),
         "elapsed_s": elapsed, "eta_s": eta, "eta_training_s": eta_training,
@@ -191,7 +195,12 @@ def _timing(s: object, r: TrainingRound) -> tuple[float | None, float | None, fl
     ep, eps = pr.get("epoch"), pr.get("epochs")
     if pr.get("phase") != "training" or not ep or not eps:
         return elapsed, None, None
-    train_left = round(in_phase / ep * max(0, eps - ep), 1)
+    # The finished epochs' pace, less the time already spent in the current one (from the phase
+    # start, the estimate grew while an epoch ran).
+    ended = pr.get("epoch_ended")
+    ended = float(ended) if isinstance(ended, (int, float)) else now
+    per_epoch = max(0.0, ended - float(pr.get("phase_started") or start)) / ep
+    train_left = round(max(0.0, per_epoch * max(0, eps - ep) - max(0.0, now - ended)), 1)
     route_s = None
     if s is not None:
         prev = s.scalars(select(TrainingRound.metrics).where(  # type: ignore[attr-defined]

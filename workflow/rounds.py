@@ -52,6 +52,7 @@ from storage.models import TrainingRound
 from storage.schema import open_database
 from trainer.model import MobcConfig
 from workflow.round_queue import (
+    LOSS_FIELDS,
     RoundTrigger,
     TriggerConfig,
     iv_frames_after,
@@ -210,6 +211,7 @@ def opt_validation(
     ids: list[str],
     on_route: Callable[[int, int, str], None] | None = None,
     rec: registry.ModelRecord | None = None,
+    on_row: Callable[[dict], None] | None = None,
 ) -> dict:
     """pi_opt's (the active model's, or ``rec``'s) validation result with this base agent,
     measured once and kept in its registry metrics: a round reuses it, and the live server has
@@ -219,7 +221,7 @@ def opt_validation(
     got = cached_validation(rec, cfg, ids)
     if got is not None:
         return got
-    got = validate(cfg, rec, ids, f"validate pi_opt (v{rec.id})", on_route)
+    got = validate(cfg, rec, ids, f"validate pi_opt (v{rec.id})", on_route, on_row=on_row)
     registry.update_metrics(engine, rec.id, {_val_key(cfg): got})
     return got
 
@@ -475,10 +477,14 @@ def run_queued_round(url: str, round_id: int, stop: threading.Event) -> dict | N
         round_progress(engine, round_id, {"phase": "training", "epoch": 0, "started": t0,
                                           "phase_started": t0, "val_drives": drives})  # fmt: skip
 
+        losses: list[dict] = []
+
         def on_epoch(h: dict) -> None:
+            losses.append({k: h.get(k) for k in LOSS_FIELDS})
             round_progress(engine, round_id, {
                 "phase": "training", "epoch": h.get("epoch"), "epochs": h.get("epochs"),
-                "loss": h.get("loss"), "val_da": h.get("val_da"),
+                "epoch_ended": time.time(), "loss": h.get("loss"), "val_da": h.get("val_da"),
+                "losses": list(losses),
             })  # fmt: skip
 
         out = run_training(

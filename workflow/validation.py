@@ -32,10 +32,12 @@ def validate(
     ids: list[str],
     desc: str,
     on_route: Callable[[int, int, str], None] | None = None,
+    on_row: Callable[[dict], None] | None = None,
 ) -> dict:
     """Base agent + the model (eq. 4), no supervisor, on the validation routes; fixed traffic
     seed, so two models are compared on the same traffic. ``on_route(done, total, route)``
-    after each route (a live round's per-route progress)."""
+    after each route (a live round's per-route progress), ``on_row`` with its scores (a
+    prevalidation's, ``workflow.evaluations``)."""
     from tqdm import tqdm
 
     from sim.hil.evaluate import evaluate
@@ -48,6 +50,8 @@ def validate(
         done[0] += 1
         if on_route is not None:
             on_route(done[0], len(ids), r["route"])
+        if on_row is not None:
+            on_row(r)
 
     with tqdm(total=len(ids), desc=desc, unit="route", file=sys.stderr) as bar:
         out = evaluate(

@@ -37,8 +37,8 @@ def request_control(lv, event: str, detail: str | None = None) -> dict:
     return {"requested": event, "mode": mode}
 
 
-def safe_text(x: object) -> str:
-    return str(x).encode("utf-8", "backslashreplace").decode("utf-8")[:300]
+def safe_text(x: object, limit: int = 300) -> str:
+    return str(x).encode("utf-8", "backslashreplace").decode("utf-8")[:limit]
 
 
 def unprocessable(
@@ -48,7 +48,8 @@ def unprocessable(
     model or command), in the shape of FastAPI's own: ``detail`` is a list of where and why,
     so a client reads every 422 one way. ``where`` is the body field (None: the body)."""
     loc = ["body"] if where is None else ["body", where]
-    return HTTPException(422, [{"loc": loc, "msg": safe_text(msg), "type": kind, **extra}])
+    # A service's own words, whole (a prompt's lists every command understood).
+    return HTTPException(422, [{"loc": loc, "msg": safe_text(msg, 2000), "type": kind, **extra}])
 
 
 def validation_detail(errors: list[dict]) -> list[dict]:

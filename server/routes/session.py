@@ -30,6 +30,7 @@ from server.routes.common import (
 )
 from server.schemas import ActionIn, PromptIn, SessionOut, SessionPut
 from workflow.control import UNDERSTOOD, ControlEvents, HumanInput, IllegalTransition, Phase
+from workflow.records import reason
 
 PING_S = 1.0
 """The control WebSocket pings its client this often [s] (round trip: ``workflow.control``)."""
@@ -105,7 +106,10 @@ def put_session(request: Request, body: SessionPut) -> dict:
     if body.agent is not None and (
         body.agent not in registered_agents() or body.agent in ("learned", "expert")
     ):
-        raise unprocessable("agent", "agent must be one of random, greedy, weak, medium, strong")
+        base = ", ".join(a for a in registered_agents() if a not in ("learned", "expert"))
+        raise unprocessable("agent", f"unknown agent {body.agent!r}: the car drives under a base "
+                            f"agent, one of {base} (the expert is the supervisor's manual "
+                            "control, and MOBC rides along as the session's model)")  # fmt: skip
     if body.model is not None:
         from server.live import StartupError
 
@@ -113,7 +117,7 @@ def put_session(request: Request, body: SessionPut) -> dict:
         try:
             choice = lv.resolve_model(spec)  # loads and tests here, off the loop thread
         except (KeyError, StartupError, ValueError, OSError) as e:
-            raise unprocessable("model", str(e).strip("'\"")) from None
+            raise unprocessable("model", reason(e)) from None
         lv.mailbox.pin()  # an in-flight registry offer is void from here
         lv.watcher.follow = choice.follow
         lv.loop.commands.request("model", model=choice.model)

@@ -11,6 +11,7 @@ from server.routes.common import Auth, Id, live, unprocessable
 from server.schemas import EvaluationIn, RoundIn
 from storage import registry
 from workflow import evaluations, round_queue
+from workflow.records import reason
 from workflow.round_queue import RoundBusy
 
 
@@ -108,9 +109,9 @@ def activate(
     try:
         return {"active": live(request).activate(version_id, force=force)}
     except registry.RejectedModel as e:
-        raise HTTPException(409, str(e).strip("'\"")) from None
+        raise HTTPException(409, reason(e)) from None
     except registry.RegistryError as e:
-        raise HTTPException(404, str(e).strip("'\"")) from None
+        raise HTTPException(404, reason(e)) from None
 
 
 @train_r.post("/models/rollback", dependencies=Auth)
@@ -118,4 +119,4 @@ def rollback(request: Request) -> dict:
     try:
         return {"active": live(request).rollback()}
     except registry.RegistryError as e:
-        raise HTTPException(409, str(e).strip("'\"")) from None
+        raise HTTPException(409, reason(e)) from None

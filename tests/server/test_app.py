@@ -14,6 +14,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from server.app import create_app
 from server.settings import Settings
+from workflow.control import UNDERSTOOD
 
 pytestmark = pytest.mark.server
 
@@ -230,7 +231,7 @@ def test_every_422_reads_one_way(client):
         ("put", "/api/session", {"route": "nope-99"}, ["body", "route"], "unknown route"),
         ("put", "/api/session", {"playlist": ["tiny-00", "nope-98"]}, ["body", "playlist"],
          "nope-98"),
-        ("put", "/api/session", {"agent": "expert"}, ["body", "agent"], "agent must be"),
+        ("put", "/api/session", {"agent": "expert"}, ["body", "agent"], "expert is the supervisor"),
         ("put", "/api/session", {"model": "/no/such/model"}, ["body", "model"], "no such"),
         ("post", "/api/control/prompt", {"text": "do a barrel roll"}, ["body", "text"],
          "understood"),
@@ -248,6 +249,12 @@ def test_every_422_reads_one_way(client):
          {"start": 3, "end": 9, "reviewer": "ana", "action": [3, 0, 0]}, ["body", "action"],
          "steer"),
         ("post", "/api/control/action", {"steer": 2}, ["body", "steer"], "less than"),
+        # A person's text is one printable line, refused in words (not as a regular expression).
+        ("post", "/api/training/rounds", {"note": "bad\nnote"}, ["body", "note"], "U+000A"),
+        ("post", f"/api/episodes/{ep}/relabels",
+         {"start": 3, "end": 9, "reviewer": "me\u0007x", "command": "stop"},
+         ["body", "reviewer"], "one line of printable text"),
+        ("post", "/api/control/prompt", {"text": "stop\u202e"}, ["body", "text"], "U+202E"),
     )  # fmt: skip
     for method, path, body, loc, why in cases:
         r = getattr(client, method)(path, json=body)
@@ -258,6 +265,7 @@ def test_every_422_reads_one_way(client):
         assert detail[0]["loc"] == loc and why in r.text, (path, body, detail)
     r = client.post("/api/control/prompt", json={"text": "do a barrel roll"})
     assert "take the exit" in r.json()["detail"][0]["understood"]
+    assert r.json()["detail"][0]["msg"].endswith(UNDERSTOOD[-1]), r.text  # whole, not cut off
 
 
 def test_training_rounds_queue_and_cancel(client):
@@ -438,6 +446,9 @@ def test_put_session_checks_and_switches(client):
     assert client.put("/api/session", json={"agent": "expert"}).status_code == 422
     r = client.put("/api/session", json={"model": "/no/such/model"})
     assert r.status_code == 422 and "no such checkpoint" in r.json()["detail"][0]["msg"]
+    # A version named by id is labelled as the active one is ("1" read "1", "active" "v1").
+    assert client.put("/api/session", json={"model": "1"}).status_code == 200
+    wait_for(lambda: client.get("/api/session").json()["model"] == "v1")
     assert client.put("/api/session", json={"model": "none"}).status_code == 200
     wait_for(lambda: client.get("/api/session").json()["model_version"] is None)
     assert client.get("/api/session").json()["p_to"] is None

@@ -7,6 +7,7 @@ import time
 
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
 
 from server.app import create_app
 from sim.jobs import stop_requested
@@ -102,3 +103,94 @@ def test_a_running_evaluation_shows_its_finished_routes_and_a_cancel_drops_them(
     t.join(30)
     ev = status(c, eid)
     assert ev["status"] == "cancelled" and ev["routes"] == [] and ev["routes_done"] == 0, ev
+
+
+def _prevalidation(tmp_path, workers: int) -> tuple[str, int]:
+    """A database whose pi_0 is the shipped one, with its validation (the live server's
+    prevalidation at CI scale: 2 tiny routes, weak + pi_0) queued on ``workers`` workers."""
+    from storage import registry
+    from storage.schema import open_database
+    from workflow.evaluations import queue_prevalidation
+    from workflow.models import register_model
+
+    url = f"sqlite:///{tmp_path / 'pre.db'}"
+    e = open_database(url)
+    registry.promote(e, register_model(e, "pi0", url).record.id, reason="pi0")
+    eid = queue_prevalidation(e, {"agent": "weak", "scale": "ci", "validation_workers": workers})
+    assert eid is not None
+    e.dispose()
+    return url, eid
+
+
+def _row(url: str, eid: int) -> dict:
+    from storage.models import Evaluation
+    from storage.schema import open_database
+    from workflow.evaluations import eval_out
+
+    e = open_database(url)
+    try:
+        with Session(e) as s:
+            return eval_out(s.get(Evaluation, eid))
+    finally:
+        e.dispose()
+
+
+def _val_keys(url: str) -> list[str]:
+    from storage import registry
+    from storage.schema import open_database
+
+    e = open_database(url)
+    try:
+        return [k for k in (registry.get(e, 1).metrics or {}) if k.startswith("val:")]
+    finally:
+        e.dispose()
+
+
+def _worker(url: str) -> threading.Thread:
+    from trainer.worker import worker_main
+    from workflow.jobs import JOBS
+
+    t = threading.Thread(target=worker_main, args=(url, JOBS), kwargs={"once": True}, daemon=True)
+    t.start()
+    return t
+
+
+def test_a_cancelled_prevalidation_on_two_workers_stops_and_keeps_nothing(tmp_path):
+    """The served model's validation runs its routes in a pool of worker processes: a cancel
+    reaches them (it did not: the flag was this process's, and the pool drove on to the end and
+    kept the scores in the registry)."""
+    from storage.schema import open_database
+    from workflow.evaluations import cancel_evaluation
+
+    url, eid = _prevalidation(tmp_path, workers=2)
+    t = _worker(url)
+    wait_for(lambda: _row(url, eid)["status"] == "running", 60)
+    time.sleep(6.0)  # the pool is up and driving
+    e = open_database(url)
+    t0 = time.monotonic()
+    assert cancel_evaluation(e, eid) == "running"
+    e.dispose()
+    t.join(60)
+    took = time.monotonic() - t0
+    assert not t.is_alive(), "the cancelled prevalidation kept running"
+    ev = _row(url, eid)
+    assert ev["status"] == "cancelled" and ev["routes"] == [] and not ev["groups"], ev
+    assert _val_keys(url) == []  # no score for a partial run, not in the registry either
+    # 1-5 s here (workers still importing torch stop when their job starts); the two routes
+    # take 12 s or more.
+    assert took < 10.0, took
+    assert not stop_requested().is_set()  # this evaluation's stop, not the worker's
+
+
+@pytest.mark.slow
+def test_a_prevalidation_shows_its_routes_as_they_finish(tmp_path):
+    url, eid = _prevalidation(tmp_path, workers=1)
+    t = _worker(url)
+    wait_for(lambda: _row(url, eid)["routes_done"] >= 1 or not t.is_alive(), 240)
+    ev = _row(url, eid)
+    assert ev["status"] == "running" and ev["routes_done"] == 1, ev  # one of two, mid-run
+    assert ev["routes_total"] == 2 and 0 <= ev["routes"][0]["ds"] <= 100, ev
+    t.join(240)
+    ev = _row(url, eid)
+    assert ev["status"] == "finished" and ev["routes_done"] == 2 and ev["groups"], ev
+    assert _val_keys(url) == ["val:weak:ci"]

@@ -57,9 +57,9 @@ def test_a_round_reuses_the_validation_measured_while_the_supervisor_drove(tmp_p
 
         real = workflow.validation.validate
 
-        def counting(cfg, rec, ids, desc, on_route=None):
+        def counting(cfg, rec, ids, desc, on_route=None, on_row=None):
             drove.append(desc)
-            return real(cfg, rec, ids, desc, on_route)
+            return real(cfg, rec, ids, desc, on_route, on_row)
 
         monkeypatch.setattr(workflow.validation, "validate", counting)
         monkeypatch.setattr("workflow.rounds.validate", counting)

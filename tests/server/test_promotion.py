@@ -46,7 +46,7 @@ def _conclude(monkeypatch, world, cand_ds: list[float]) -> dict:
     figures = {pi0: _val(OPT), cand: _val(cand_ds)}
     seen: list[int] = []
 
-    def fake_validate(cfg_, rec, ids, desc, on_route=None):
+    def fake_validate(cfg_, rec, ids, desc, on_route=None, on_row=None):
         assert sorted(ids) == sorted(ROUTES)
         seen.append(rec.id)
         return figures[rec.id]

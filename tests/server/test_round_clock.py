@@ -65,6 +65,28 @@ def test_elapsed_and_eta_while_training_and_validating(engine):
         assert round_clock(round_out(q)) == " · position 1 in the queue"
 
 
+def test_the_training_eta_counts_down_within_an_epoch(engine):
+    """The pace is the finished epochs' (60 s each here), less the time spent since the last
+    one ended; from the phase's start it grew while an epoch ran (a newcomer's trial read 261,
+    307, 353 ... s at 15 s intervals). The finished epochs' losses show as they come."""
+    now = time.time()
+    rows = [{"epoch": 1, "loss": 0.5, "l_act": 0.1, "l_to": 0.3, "l_brk": 0.1, "val_da": None}]
+    with Session(engine) as s:
+        etas = []
+        for since in (10.0, 25.0, 40.0):  # readings while epoch 2 of 4 runs
+            r = _add(s, "running", {"phase": "training", "started": now - 60 - since,
+                                    "phase_started": now - 60 - since, "epoch": 1,
+                                    "epochs": 4, "epoch_ended": now - since,
+                                    "losses": rows})  # fmt: skip
+            etas.append(round_out(r)["eta_training_s"])
+        assert etas == pytest.approx([170, 155, 140], abs=2), etas
+        assert round_out(r)["losses"] == rows  # before the round's history is written
+        late = _add(s, "running", {"phase": "training", "started": now - 400,
+                                   "phase_started": now - 400, "epoch": 1, "epochs": 2,
+                                   "epoch_ended": now - 300})  # fmt: skip
+        assert round_out(late)["eta_training_s"] == 0.0  # past its pace: never negative
+
+
 def test_a_round_that_ended_midway_stops_its_clock(engine, monkeypatch):
     """A cancelled (or failed) round never reaches the done phase: its elapsed time is its span
     to ``finished_at``, not a clock that keeps running; read back as SQLite hands it (a naive
