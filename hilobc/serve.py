@@ -4,6 +4,7 @@ and the headless demo."""
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from hilobc.common import CliError, Command, default_db, fail, nonempty, positive_int
@@ -43,9 +44,17 @@ def _port_free(host: str, port: int) -> bool:
     return True
 
 
+def _quiet_bars_in_logs() -> None:
+    """Into a log file rather than a terminal, no progress bars from the trainer (tqdm's carriage
+    returns made a log one long line): rounds and evaluations report progress on the API."""
+    if not sys.stderr.isatty():
+        os.environ.setdefault("TQDM_DISABLE", "1")  # the trainer child inherits it
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     from pydantic import ValidationError
 
+    _quiet_bars_in_logs()
     from server.settings import Settings
     from storage.engine import DatabaseError, redact
     from storage.schema import open_database
@@ -110,6 +119,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_trainer(args: argparse.Namespace) -> int:
+    _quiet_bars_in_logs()
     from storage.engine import redact
     from trainer.worker import worker_main
     from workflow.jobs import JOBS

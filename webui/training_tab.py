@@ -111,17 +111,20 @@ class TrainingTab:
         self.buffer = gui.add_progress_bar(0.0)
         self.training = gui.add_markdown("")
         gui.add_button("Start training round").on_click(lambda _: self.start_round())
-        z = np.zeros(1)
+        # No rounds yet: one empty round 1 (zeros drew a red point at the origin).
+        z = np.full(1, np.nan)
         self.history = gui.add_uplot(
-            (z, z, z, z),
+            (np.ones(1), z, z, z),
             (viser.uplot.Series(label="round"),
              viser.uplot.Series(label="val DS", stroke="green"),
              viser.uplot.Series(label="val DA [%]", stroke="blue"),
              viser.uplot.Series(label="intervention rate [%]", stroke="red")),
-            title="rounds", aspect=2.0,
-            scales={"x": viser.uplot.Scale(time=False)},  # round numbers, not timestamps
-            axes=(viser.uplot.Axis(label="round"),
-                  viser.uplot.Axis(label="val DS [0-100], val DA [%], interventions [%]")),
+            title="rounds", aspect=1.5,
+            # Round numbers, not timestamps; every series is 0-100, with room for the top tick.
+            scales={"x": viser.uplot.Scale(time=False),
+                    "y": viser.uplot.Scale(auto=False, range=(0.0, 105.0))},
+            axes=(viser.uplot.Axis(label="round", incrs=(1.0, 2.0, 5.0, 10.0, 20.0, 50.0)),
+                  viser.uplot.Axis(label="%", size=44.0)),  # the legend names the series
         )  # fmt: skip
         self.model_pick = gui.add_dropdown("Model", ("(none yet)",))
         gui.add_button("Activate the selected model").on_click(lambda _: self.activate_picked())
@@ -211,3 +214,9 @@ class TrainingTab:
             self.replay_pick.options = tuple(ep_labels)
             if keep in ep_labels:
                 self.replay_pick.value = keep
+            else:  # the newest recorded episode, not the one still being recorded
+                done = [
+                    lb for lb, e in zip(ep_labels, eps, strict=True) if e["status"] != "running"
+                ]
+                if done:
+                    self.replay_pick.value = done[0]

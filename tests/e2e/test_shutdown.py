@@ -91,6 +91,9 @@ def test_the_trainer_child_validates_two_routes_at_a_time(tmp_path):
         assert all(0.0 <= r["ds"] <= 100.0 for r in ev["routes"]), ev
     finally:
         stop(p)
+    # Its log is lines, not one line of progress bars (tqdm's carriage returns, off in a log).
+    log = (db.parent / f"serve-{url.rsplit(':', 1)[1]}.log").read_text()
+    assert "validate pi_opt" not in log and "\r" not in log, log[-500:]
     with sqlite3.connect(db) as c:
         (metrics,) = c.execute("select metrics from model_versions where id = 1").fetchone()
     assert '"val:weak:ci"' in metrics, metrics[:500]

@@ -143,6 +143,15 @@ def test_gauges_desired_path_and_training_tab(served):
     assert ui.last_error is None
 
 
+def test_the_replay_tab_opens_on_a_recorded_episode(served):
+    """Not on the one still being recorded (a newcomer's trial found it opened there)."""
+    _, lv, _ = served
+    ui = lv.ui
+    wait_for(lambda: any("· finished" in o for o in ui.replay_pick.options), 120)
+    wait_for(lambda: "· finished" in ui.replay_pick.value, 10)
+    assert any("· running" in o for o in ui.replay_pick.options)  # the live one is listed too
+
+
 def test_activating_a_rejected_model_asks_first(served):
     from storage import registry
     from storage.engine import write_transaction
