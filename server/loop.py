@@ -72,7 +72,7 @@ class LoopConfig:
     """Lets MOBC's P_to / uncertainty raise the takeover alert (``sim.hil.gate``)."""
 
     def __post_init__(self) -> None:
-        from sim.agents import registered_agents
+        from sim.agents.base import base_policies
         from sim.road.routes import get_route
 
         if not self.routes:
@@ -82,9 +82,9 @@ class LoopConfig:
                 get_route(r)
             except KeyError as e:
                 raise ValueError(reason(e)) from None
-        if self.agent not in registered_agents() or self.agent in ("learned", "expert"):
-            raise ValueError(f"the live base agent must be one of random, greedy, weak, medium, "
-                             f"strong; got {self.agent!r}")  # fmt: skip
+        if self.agent not in base_policies():
+            raise ValueError(f"the live base agent must be one of {', '.join(base_policies())}; "
+                             f"got {self.agent!r}")  # fmt: skip
         if not 1.0 <= self.rate_hz <= 60.0:
             raise ValueError("the loop rate must be in 1..60 Hz")
         if not self.threshold > 0.0:

@@ -118,7 +118,7 @@ class RoundsConfig:
     (``sim.hil.fusion.FusionConfig`` as JSON; None: eq. 4). Stored in each manifest."""
 
     def __post_init__(self) -> None:
-        from sim.agents import registered_agents
+        from sim.agents.base import base_policies
         from sim.hil.supervisors import PROFILES
         from trainer.train import MODES
 
@@ -126,9 +126,9 @@ class RoundsConfig:
             raise ValueError(f"--mode must be one of {', '.join(MODES)}, got {self.mode!r}")
         if self.scale not in SCALES:
             raise ValueError(f"unknown scale {self.scale!r}; use {', '.join(SCALES)}")
-        if self.agent not in registered_agents() or self.agent in ("learned", "expert"):
+        if self.agent not in base_policies():
             raise ValueError(
-                f"--agent must be a base agent (random, greedy, weak, medium, strong), got {self.agent!r}"
+                f"--agent must be a base agent ({', '.join(base_policies())}), got {self.agent!r}"
             )
         if self.supervisor not in PROFILES and self.supervisor != LIVE_SUPERVISOR:
             raise ValueError(

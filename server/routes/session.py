@@ -93,7 +93,7 @@ def session_action(request: Request, action: Literal["pause", "resume", "reset"]
 
 @session_r.put("", dependencies=Auth)
 def put_session(request: Request, body: SessionPut) -> dict:
-    from sim.agents import registered_agents
+    from sim.agents.base import base_policies
     from sim.road.routes import get_route
 
     lv = live(request)
@@ -103,10 +103,8 @@ def put_session(request: Request, body: SessionPut) -> dict:
         except KeyError:
             field = "route" if r == body.route else "playlist"
             raise unprocessable(field, f"unknown route {r!r} (hilobc routes lists them)") from None
-    if body.agent is not None and (
-        body.agent not in registered_agents() or body.agent in ("learned", "expert")
-    ):
-        base = ", ".join(a for a in registered_agents() if a not in ("learned", "expert"))
+    if body.agent is not None and body.agent not in base_policies():
+        base = ", ".join(base_policies())
         raise unprocessable("agent", f"unknown agent {body.agent!r}: the car drives under a base "
                             f"agent, one of {base} (the expert is the supervisor's manual "
                             "control, and MOBC rides along as the session's model)")  # fmt: skip

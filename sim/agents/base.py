@@ -88,6 +88,16 @@ def registered_agents() -> list[str]:
     return sorted(agent_entries())
 
 
+NOT_BASE = ("learned", "expert")
+"""Registered agents that are not base policies: MOBC alone, and the privileged expert (the
+supervisor's manual control)."""
+
+
+def base_policies() -> list[str]:
+    """The registered agents a car can drive under, with MOBC beside it (plugins included)."""
+    return [a for a in registered_agents() if a not in NOT_BASE]
+
+
 def _factory(name: str) -> Callable[..., Agent]:
     _load_builtin()
     if name in _BUILTIN:
